@@ -1,0 +1,30 @@
+# Two commands: `make demo` and `make test`. Each creates .venv when missing and installs what it needs.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint figures bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/aoa-rescue demo
+
+test: $(STAMP)
+	$(BIN)/ruff check src tests sim
+	$(BIN)/mypy src/aoa_rescue/science
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q
+
+figures: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/aoa-rescue figures --out docs/figures
+
+bench: $(STAMP)
+	$(BIN)/python sim/bench_montecarlo.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
