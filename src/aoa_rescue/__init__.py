@@ -1,3 +1,3 @@
-"""aoa-rescue: plan, fly and fuse DToA angle-of-arrival measurements of drone teams that find a lost person."""
+"""aoa-rescue: plan, fly and fuse the DToA angle-of-arrival measurements of drone rescue teams."""
 
 __version__ = "0.1.0"

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import _secular
 from .angles import phi_rad_to_bearing_deg
 from .formation import Formation
 from .measurement import NoiseModel, covariance
@@ -39,9 +40,6 @@ __all__ = [
     "gls",
     "mle",
 ]
-
-_NEWTON_MAX_ITER = 60
-_NEWTON_RTOL = 1e-13
 
 
 @dataclass(frozen=True)
@@ -72,52 +70,24 @@ class AoaEstimate:
 
 
 def circle_lsq(
-    s_small: ArrayLike, s_large: ArrayLike, h_small: ArrayLike, h_large: ArrayLike
+    s_small: float, s_large: float, h_small: ArrayLike, h_large: ArrayLike
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-    """Global minimiser of s₁w₁² + s₂w₂² − 2h₁w₁ − 2h₂w₂ on w₁² + w₂² = 1, vectorised, s₁ ≤ s₂.
+    """Global minimiser of s₁w₁² + s₂w₂² − 2h₁w₁ − 2h₂w₂ on the unit circle, vectorised over h, s₁ ≤ s₂.
 
-    This is the ML problem in the eigenbasis of S. With μ = s₁ − λ ≥ 0 and δ = s₂ − s₁ the solution is
-    w = (h₁/μ, h₂/(μ + δ)) where g(μ) = 1/‖w‖ = 1; g is increasing and concave, the root lies in
-    [‖h‖ − δ, ‖h‖], and Newton's method from the left converges monotonically. If h₁ = 0 and |h₂| < δ
-    (hard case) then μ = 0, w₂ = h₂/δ and both signs of w₁ are optimal; we take w₁ ≥ 0 and flag it.
-    Returns (w₁, w₂, ambiguous).
+    The ML problem in the eigenbasis of S (see :mod:`._secular`). Returns (w₁, w₂, ambiguous), where
+    ambiguous marks the hard case: the mirror solution (−w₁, w₂) is equally good; we return w₁ ≥ 0.
     """
-    s1 = np.asarray(s_small, dtype=np.float64)
-    s2 = np.asarray(s_large, dtype=np.float64)
-    h1 = np.asarray(h_small, dtype=np.float64)
-    h2 = np.asarray(h_large, dtype=np.float64)
-    delta = np.maximum(s2 - s1, 0.0)
-    hn = np.hypot(h1, h2)
-    scale = hn + delta + np.abs(s2)
-    floor = 1e-14 * np.where(scale > 0.0, scale, 1.0)
-    h1sq, h2sq = h1 * h1, h2 * h2
-    mu = np.maximum(hn - delta, floor)
-    for _ in range(_NEWTON_MAX_ITER):
-        a = 1.0 / mu
-        c = 1.0 / (mu + delta)
-        n2 = h1sq * a * a + h2sq * c * c
-        inv_n = 1.0 / np.sqrt(n2)
-        # g(μ) = 1/‖w‖, g'(μ) = ‖w‖⁻³ (h₁²/μ³ + h₂²/(μ+δ)³)
-        dg = inv_n**3 * (h1sq * a**3 + h2sq * c**3)
-        step = (1.0 - inv_n) / dg
-        new_mu = np.maximum(mu + step, floor)
-        done = np.all(np.abs(new_mu - mu) <= _NEWTON_RTOL * new_mu)
-        mu = new_mu
-        if done:
-            break
-    hard = mu <= floor * 1.0000001
-    w1 = h1 * (mu + delta)
-    w2 = h2 * mu
+    w1, w2, hard = _secular.solve(
+        float(s_small),
+        float(s_large),
+        np.asarray(h_small, dtype=np.float64),
+        np.asarray(h_large, dtype=np.float64),
+    )
     norm = np.hypot(w1, w2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w1n = np.where(norm > 0.0, w1 / norm, 1.0)
-        w2n = np.where(norm > 0.0, w2 / norm, 0.0)
-        w2_hard = np.clip(np.where(delta > 0.0, h2 / delta, 0.0), -1.0, 1.0)
-    w1_hard = np.sqrt(1.0 - w2_hard**2) * np.where(h1 < 0.0, -1.0, 1.0)
-    w1n = np.where(hard, w1_hard, w1n)
-    w2n = np.where(hard, w2_hard, w2n)
-    ambiguous = hard & (np.abs(h1) <= 1e-12 * np.where(scale > 0.0, scale, 1.0))
-    return np.asarray(w1n), np.asarray(w2n), np.asarray(ambiguous)
+    safe = norm > 0.0
+    u1 = np.divide(w1, norm, out=np.ones_like(norm), where=safe)
+    u2 = np.divide(w2, norm, out=np.zeros_like(norm), where=safe)
+    return np.asarray(u1), np.asarray(u2), hard
 
 
 def fisher_matrix(formation: Formation, noise: NoiseModel) -> NDArray[np.float64]:

@@ -88,7 +88,9 @@ def _psi_vector(psi_rad: ArrayLike, stops: int) -> NDArray[np.float64]:
     return psi
 
 
-def _walk(start_m: NDArray[np.float64], step_m: float, psi: NDArray[np.float64], sense: float) -> NDArray[np.float64]:
+def _walk(
+    start_m: NDArray[np.float64], step_m: float, psi: NDArray[np.float64], sense: float
+) -> NDArray[np.float64]:
     """Eq. 4: q(k+1) = q(k) + d·u(−ψ(k) + π/2 + θ(k)); ``sense = −1`` gives the mirror (clockwise) walk."""
     q = np.empty((psi.size + 1, 2))
     q[0] = start_m
@@ -98,7 +100,9 @@ def _walk(start_m: NDArray[np.float64], step_m: float, psi: NDArray[np.float64],
     return q
 
 
-def drf(radius_m: float, step_m: float, stops: int, psi_rad: ArrayLike = 0.0, *, clockwise: bool = False) -> Formation:
+def drf(
+    radius_m: float, step_m: float, stops: int, psi_rad: ArrayLike = 0.0, *, clockwise: bool = False
+) -> Formation:
     """Double-robot formation (eq. 4/5): one ER starting at ``[L0, 0]`` (θ1(0) = 0), K stops.
 
     ``psi_rad`` is the constant ψ of OP-1 or the full vector Ψ of K − 1 angles. ψ = 0 steps along the

@@ -29,7 +29,9 @@ __all__ = [
 ]
 
 
-def plane_wave_delay_m(formation: Formation, phi0_rad: ArrayLike, cos_elevation: float = 1.0) -> NDArray[np.float64]:
+def plane_wave_delay_m(
+    formation: Formation, phi0_rad: ArrayLike, cos_elevation: float = 1.0
+) -> NDArray[np.float64]:
     """Eq. 1 times c: ``L_m(k)·cos(θ_m(k) − φ0)·cos ω`` in metres, shape ``phi0.shape + (K, n)``.
 
     ``cos_elevation`` is cos ω; the paper (footnote 2) and this package take ω ≈ 0.

@@ -15,24 +15,21 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _checks
+from . import _checks, _secular
 from .angles import wrap_pi
 from .estimators import AoaEstimate, blue_quadrature, gls, mle
 from .formation import Formation
 from .measurement import NoiseModel, covariance, noisy_delays_m
 
-__all__ = ["Estimator", "MonteCarloResult", "evaluate", "evaluate_direct"]
+__all__ = ["Estimator", "MonteCarloResult", "evaluate", "evaluate_direct", "evaluate_many"]
 
 _CHUNK = 16384
-_NEWTON_MAX_ITER = 60
-_NEWTON_RTOL = 1e-13
-_FULL_PASSES = 3
 
 
 class Estimator(enum.Enum):
@@ -97,7 +94,8 @@ def _kernel(formation: Formation, noise: NoiseModel, estimator: Estimator) -> _K
         V[:, 1] = -V[:, 1]
     cov_h = V.T @ (W.T @ C @ W) @ V
     cvals, cvecs = np.linalg.eigh(0.5 * (cov_h + cov_h.T))
-    T = cvecs * np.sqrt(np.clip(cvals, 0.0, None))
+    # the symmetric square root is unique and continuous in the formation: common random numbers stay common
+    T = (cvecs * np.sqrt(np.clip(cvals, 0.0, None))) @ cvecs.T
     G = V.T @ (W.T @ P) @ V
     return _Kernel(
         G=G,
@@ -107,75 +105,6 @@ def _kernel(formation: Formation, noise: NoiseModel, estimator: Estimator) -> _K
         beta_rad=float(math.atan2(V[1, 0], V[0, 0])),
         constrained=estimator is Estimator.ML,
     )
-
-
-def _newton_step(
-    mu: NDArray[np.float64],
-    h1sq: NDArray[np.float64],
-    h2sq: NDArray[np.float64],
-    delta: float,
-    lower: NDArray[np.float64],
-) -> NDArray[np.float64]:
-    """One safeguarded Newton step on g(μ) = 1/‖w(μ)‖ = 1."""
-    a = 1.0 / mu
-    c = 1.0 / (mu + delta)
-    t1 = h1sq * a * a
-    t2 = h2sq * c * c
-    n2 = t1 + t2
-    # (1 − g)/g' = n2·(‖w‖ − 1)/(t1/μ + t2/(μ+δ))
-    step = n2 * (np.sqrt(n2) - 1.0) / (t1 * a + t2 * c)
-    return np.asarray(np.maximum(mu + step, lower))
-
-
-def _newton(
-    mu: NDArray[np.float64],
-    h1sq: NDArray[np.float64],
-    h2sq: NDArray[np.float64],
-    delta: float,
-    lower: NDArray[np.float64],
-) -> NDArray[np.float64]:
-    """Iterate to relative convergence; after a few full-array passes only the stragglers are iterated."""
-    for _ in range(_FULL_PASSES):
-        new = _newton_step(mu, h1sq, h2sq, delta, lower)
-        converged = np.abs(new - mu) <= _NEWTON_RTOL * new
-        mu = new
-        if bool(converged.all()):
-            return mu
-    idx = np.flatnonzero(~converged)
-    m, a, b, lo = mu[idx], h1sq[idx], h2sq[idx], lower[idx]
-    for _ in range(_NEWTON_MAX_ITER):
-        new = _newton_step(m, a, b, delta, lo)
-        keep = np.abs(new - m) > _NEWTON_RTOL * new
-        mu[idx] = new
-        if not keep.any():
-            break
-        idx, m, a, b, lo = idx[keep], new[keep], a[keep], b[keep], lo[keep]
-    return mu
-
-
-def _solve_circle(
-    a1: float, a2: float, h1: NDArray[np.float64], h2: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Unnormalised ML direction ŵ ∝ (h1/μ, h2/(μ+δ)) in A's eigenbasis (see estimators.circle_lsq)."""
-    delta = max(a2 - a1, 0.0)
-    h1sq = h1 * h1
-    h2sq = h2 * h2
-    hn = np.sqrt(h1sq + h2sq)
-    floor = 1e-14 * (float(np.max(hn)) + delta + abs(a2) + 1e-300)
-    lower = np.maximum(np.abs(h1), hn - delta)  # both are lower bounds of the root
-    np.maximum(lower, floor, out=lower)
-    # Start at λ = 0 (μ = a1, the unconstrained GLS point), which is close at any useful SNR. If that is
-    # right of the root, the first Newton step of the concave g lands left of it (or on the bound).
-    mu = np.maximum(lower, a1)
-    mu = _newton(mu, h1sq, h2sq, delta, lower)
-    w1 = h1 * (mu + delta)
-    w2 = h2 * mu
-    hard = mu <= floor * 1.0000001
-    if np.any(hard):
-        w2h = np.clip(h2[hard] / delta, -1.0, 1.0) if delta > 0.0 else np.zeros(int(hard.sum()))
-        w1[hard] = np.sqrt(1.0 - w2h**2) * np.where(h1[hard] < 0.0, -1.0, 1.0)
-        w2[hard] = w2h
-    return w1, w2
 
 
 def _errors_rad(
@@ -188,7 +117,9 @@ def _errors_rad(
     h1 = G[0, 0] * c0 + G[0, 1] * s0 + T[0, 0] * z[0] + T[0, 1] * z[1]
     h2 = G[1, 0] * c0 + G[1, 1] * s0 + T[1, 0] * z[0] + T[1, 1] * z[1]
     if kern.constrained:
-        w1, w2 = _solve_circle(kern.a1, kern.a2, np.asarray(h1), np.asarray(h2))
+        # the coin for the hard case: a low-order bit of z[0], independent of the truth and of the sign of z
+        coin = np.where(np.floor(np.abs(z[0]) * 1048576.0) % 2.0 == 0.0, 1.0, -1.0)
+        w1, w2, _ = _secular.solve(kern.a1, kern.a2, np.asarray(h1), np.asarray(h2), coin)
     else:
         w1, w2 = h1 / kern.a1, h2 / kern.a2
     return np.asarray(np.arctan2(c0 * w2 - s0 * w1, c0 * w1 + s0 * w2))
@@ -241,27 +172,39 @@ def evaluate(
     The same seed gives the same draws (z and the uniform φ0 offset) for every formation, so comparing
     designs evaluated with one seed uses common random numbers.
     """
+    return evaluate_many([formation], noise, trials=trials, rng=rng, phi0_rad=phi0_rad, estimator=estimator)[
+        0
+    ]
+
+
+def evaluate_many(
+    formations: Sequence[Formation],
+    noise: NoiseModel,
+    *,
+    trials: int,
+    rng: np.random.Generator | int | None,
+    phi0_rad: float | None = None,
+    estimator: Estimator = Estimator.ML,
+) -> list[MonteCarloResult]:
+    """:func:`evaluate` for several formations on one set of draws (common random numbers, drawn once)."""
     n_total = _checks.count("trials", trials, minimum=2)
     gen, seed = _rng_and_seed(rng)
     phi0 = None if phi0_rad is None else float(_checks.finite("phi0_rad", phi0_rad))
-    kern = _kernel(formation, noise, estimator)
+    kernels = [_kernel(f, noise, estimator) for f in formations]
     deg = 180.0 / math.pi
-    sums = [0.0, 0.0, 0.0]
+    sums = np.zeros((len(kernels), 3))
     done = 0
     while done < n_total:
         m = min(_CHUNK, n_total - done)
         z = gen.standard_normal((2, m))
-        if phi0 is None:
-            alpha: NDArray[np.float64] | float = gen.uniform(-math.pi, math.pi, m)
-        else:
-            alpha = phi0 - kern.beta_rad
-        e = _errors_rad(kern, alpha, z) * deg
-        e2 = e * e
-        sums[0] += float(e.sum())
-        sums[1] += float(e2.sum())
-        sums[2] += float(np.dot(e2, e2))
+        offset = gen.uniform(-math.pi, math.pi, m) if phi0 is None else None
+        for i, kern in enumerate(kernels):
+            alpha = offset if offset is not None else phi0 - kern.beta_rad  # type: ignore[operator]
+            e = _errors_rad(kern, alpha, z) * deg
+            e2 = e * e
+            sums[i] += (e.sum(), e2.sum(), np.dot(e2, e2))
         done += m
-    return _summary(sums[0], sums[1], sums[2], n_total, phi0, estimator, seed)
+    return [_summary(float(a), float(b), float(c), n_total, phi0, estimator, seed) for a, b, c in sums]
 
 
 _DIRECT: dict[Estimator, Callable[[Formation, NDArray[np.float64], NoiseModel], AoaEstimate]] = {
