@@ -1,0 +1,205 @@
+"""Command line: ``aoa-rescue design | figures | demo`` and ``plan-mission``.
+
+Every user error ends in one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from .science import design
+from .science.design import DesignResult
+from .science.measurement import DtoaNoise
+
+__all__ = ["main", "plan_mission_main"]
+
+PROG = "aoa-rescue"
+
+
+class UserError(Exception):
+    """A problem with what the user asked for: printed as one line, exit status 2."""
+
+
+def _phi0(args: argparse.Namespace) -> float | None:
+    if args.phi0_deg is not None:
+        if not math.isfinite(args.phi0_deg):
+            raise UserError(f"--phi0-deg must be finite, got {args.phi0_deg}")
+        return math.radians(args.phi0_deg)
+    return None
+
+
+def _design(args: argparse.Namespace) -> DesignResult:
+    noise = DtoaNoise(args.dtoa_sigma_m)
+    phi0 = _phi0(args)
+    common = {"seed": args.seed, "trials": args.trials, "phi0_rad": phi0}
+    if args.target_std_deg is not None:
+        return design.smallest_k(args.formation, args.radius_m, args.step_m, noise, args.target_std_deg, **common)
+    if args.stops is None:
+        raise UserError("give --stops K or --target-std-deg T")
+    if args.formation == "trf":
+        return design.trf_design(args.radius_m, args.step_m, args.stops, noise, **common)
+    if args.stops < 2:
+        raise UserError(f"--stops must be ≥ 2 for the DRF (one stop cannot fix a bearing), got {args.stops}")
+    return design.op1(args.radius_m, args.step_m, args.stops, noise, **common)
+
+
+def design_summary(args: argparse.Namespace, res: DesignResult) -> dict[str, object]:
+    """The JSON object of ``aoa-rescue design --json``."""
+    mc = res.monte_carlo
+    return {
+        "formation": args.formation,
+        "stops": res.formation.stops,
+        "psi_opt_deg": round(res.psi_opt_deg, 4) if args.formation == "drf" and res.psi_opt_deg is not None else None,
+        "var_deg2": mc.var_deg2,
+        "var_se_deg2": mc.var_se_deg2,
+        "std_deg": mc.std_deg,
+        "crlb_deg2": res.crlb_deg2,
+        "predicted_std_deg": res.predicted_std_deg,
+        "phi0_deg": mc.phi0_deg,
+        "phi0": "uniform" if mc.phi0_deg is None else "fixed",
+        "trials": mc.trials,
+        "seed": args.seed,
+        "radius_m": args.radius_m,
+        "step_m": args.step_m,
+        "dtoa_sigma_m": args.dtoa_sigma_m,
+        "target_std_deg": args.target_std_deg,
+        "status": res.status.value,
+        "message": res.message,
+        "stops_m": res.formation.stops_m.round(4).tolist(),
+    }
+
+
+def cmd_design(args: argparse.Namespace, console: Console) -> int:
+    """Design one team's trajectory and print ψ_opt, the CRLB and the Monte-Carlo variance."""
+    res = _design(args)
+    summary = design_summary(args, res)
+    if args.json:
+        print(json.dumps(summary))
+        return 0 if res.success else 1
+    t = Table(title=f"{args.formation.upper()} design, {res.formation.stops} stops", show_header=False)
+    if summary["psi_opt_deg"] is not None:
+        t.add_row("ψ_opt", f"{summary['psi_opt_deg']:.2f}°")
+    t.add_row("φ0", "uniform per trial" if res.monte_carlo.phi0_deg is None else f"{res.monte_carlo.phi0_deg:g}°")
+    t.add_row("CRLB", f"{res.crlb_deg2:.4g} deg²  (σ ≥ {res.predicted_std_deg:.3f}°)")
+    t.add_row("Monte-Carlo variance",
+              f"{res.monte_carlo.var_deg2:.4g} ± {res.monte_carlo.var_se_deg2:.2g} deg²  (σ = {res.monte_carlo.std_deg:.3f}°,"
+              f" {res.monte_carlo.trials:,} trials, seed {args.seed})")
+    t.add_row("status", f"{res.status.value}: {res.message}")
+    console.print(t)
+    return 0 if res.success else 1
+
+
+def _progress(console: Console) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=console, transient=False)
+
+
+def cmd_figures(args: argparse.Namespace, console: Console) -> int:
+    """Write the paper's Fig. 2, 3(a), 3(b) and the claims summary to ``--out``."""
+    from .reproduction import write_figures
+
+    with _progress(console) as bar:
+        task = bar.add_task("sweeps (K × ψ)", total=4 * 11)
+
+        def tick(n: int) -> None:
+            bar.advance(task, n)
+
+        summary = write_figures(Path(args.out), trials=args.trials, seed=args.seed, progress=tick,
+                                with_claims=not args.no_claims)
+    claims = summary.get("claims")
+    if isinstance(claims, dict):
+        console.print_json(json.dumps(claims["k_for_var_below_1"]))
+    console.print(f"wrote figures, CSV and summary.json to {args.out}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace, console: Console) -> int:
+    """Plan the paper's default team both ways (DRF OP-1, TRF) and print the predicted accuracy."""
+    noise = DtoaNoise(0.538)
+    rows = [
+        ("DRF, OP-1", design.op1(10.7, 10.7, 7, noise, seed=args.seed, trials=100_000)),
+        ("TRF, quadrature", design.trf_design(10.7, 10.7, 4, noise, seed=args.seed, trials=100_000)),
+    ]
+    t = Table(title="aoa-rescue plan: L0 = d = 10.7 m, c·σn = 53.8 cm, φ0 unknown (uniform)")
+    for col in ("team", "stops", "ψ", "CRLB σ", "simulated σ", "stops (E, N) m"):
+        t.add_column(col)
+    for name, r in rows:
+        stops = "; ".join(" ".join(f"({e:.1f}, {n:.1f})" for e, n in stop) for stop in r.formation.stops_m)
+        psi = "" if r.psi_opt_deg is None else f"{r.psi_opt_deg:.1f}°"
+        t.add_row(name, str(r.formation.stops), psi, f"{r.predicted_std_deg:.3f}°",
+                  f"{r.monte_carlo.std_deg:.3f}°", stops)
+    console.print(t)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``aoa-rescue`` argument parser."""
+    p = argparse.ArgumentParser(prog=PROG, description="Plan, fly and fuse DToA angle-of-arrival rescue missions.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("design", help="design one team's stopping points and predict its AoA accuracy")
+    d.add_argument("--formation", choices=["drf", "trf"], required=True)
+    d.add_argument("--stops", type=int, help="K, the number of stopping points")
+    d.add_argument("--radius-m", type=float, required=True, help="L0, the explorer's start radius")
+    d.add_argument("--step-m", type=float, required=True, help="d, the step between stops")
+    d.add_argument("--dtoa-sigma-m", type=float, required=True, help="c·σn, the DToA noise as a length")
+    g = d.add_mutually_exclusive_group()
+    g.add_argument("--phi0-deg", type=float, help="a fixed true AoA (CCW from East)")
+    g.add_argument("--phi0", choices=["uniform"], help="draw the true AoA uniformly per trial (default)")
+    d.add_argument("--trials", type=int, default=100_000)
+    d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--target-std-deg", type=float, help="choose the smallest K with σ below this")
+    d.add_argument("--json", action="store_true", help="print one JSON object")
+    d.set_defaults(func=cmd_design)
+
+    f = sub.add_parser("figures", help="reproduce the paper's figures (PNG + CSV) and claims")
+    f.add_argument("--out", required=True, help="output directory")
+    f.add_argument("--trials", type=int, default=100_000, help="trials per (K, ψ) point")
+    f.add_argument("--seed", type=int, default=2)
+    f.add_argument("--no-claims", action="store_true", help="skip the claims checks")
+    f.set_defaults(func=cmd_figures)
+
+    m = sub.add_parser("demo", help="the main job: a planned (and, later, simulated) rescue")
+    m.add_argument("--seed", type=int, default=1)
+    m.set_defaults(func=cmd_demo)
+    return p
+
+
+def run(argv: Sequence[str] | None, parser: argparse.ArgumentParser, prog: str) -> int:
+    """Parse, dispatch, and turn every user error into one line with exit status 2."""
+    args = parser.parse_args(argv)
+    console = Console(stderr=False)
+    func: Callable[[argparse.Namespace, Console], int] = args.func
+    try:
+        return func(args, console)
+    except (UserError, ValueError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``aoa-rescue``."""
+    return run(argv, build_parser(), PROG)
+
+
+def plan_mission_main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``plan-mission`` (see :mod:`aoa_rescue.missions`)."""
+    from .missions.cli import build_parser as build_plan_parser
+
+    return run(argv, build_plan_parser(), "plan-mission")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
