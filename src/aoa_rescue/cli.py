@@ -42,7 +42,9 @@ def _design(args: argparse.Namespace) -> DesignResult:
     phi0 = _phi0(args)
     common = {"seed": args.seed, "trials": args.trials, "phi0_rad": phi0}
     if args.target_std_deg is not None:
-        return design.smallest_k(args.formation, args.radius_m, args.step_m, noise, args.target_std_deg, **common)
+        return design.smallest_k(
+            args.formation, args.radius_m, args.step_m, noise, args.target_std_deg, **common
+        )
     if args.stops is None:
         raise UserError("give --stops K or --target-std-deg T")
     if args.formation == "trf":
@@ -58,7 +60,9 @@ def design_summary(args: argparse.Namespace, res: DesignResult) -> dict[str, obj
     return {
         "formation": args.formation,
         "stops": res.formation.stops,
-        "psi_opt_deg": round(res.psi_opt_deg, 4) if args.formation == "drf" and res.psi_opt_deg is not None else None,
+        "psi_opt_deg": round(res.psi_opt_deg, 4)
+        if args.formation == "drf" and res.psi_opt_deg is not None
+        else None,
         "var_deg2": mc.var_deg2,
         "var_se_deg2": mc.var_se_deg2,
         "std_deg": mc.std_deg,
@@ -88,19 +92,29 @@ def cmd_design(args: argparse.Namespace, console: Console) -> int:
     t = Table(title=f"{args.formation.upper()} design, {res.formation.stops} stops", show_header=False)
     if summary["psi_opt_deg"] is not None:
         t.add_row("ψ_opt", f"{summary['psi_opt_deg']:.2f}°")
-    t.add_row("φ0", "uniform per trial" if res.monte_carlo.phi0_deg is None else f"{res.monte_carlo.phi0_deg:g}°")
+    t.add_row(
+        "φ0", "uniform per trial" if res.monte_carlo.phi0_deg is None else f"{res.monte_carlo.phi0_deg:g}°"
+    )
     t.add_row("CRLB", f"{res.crlb_deg2:.4g} deg²  (σ ≥ {res.predicted_std_deg:.3f}°)")
-    t.add_row("Monte-Carlo variance",
-              f"{res.monte_carlo.var_deg2:.4g} ± {res.monte_carlo.var_se_deg2:.2g} deg²  (σ = {res.monte_carlo.std_deg:.3f}°,"
-              f" {res.monte_carlo.trials:,} trials, seed {args.seed})")
+    t.add_row(
+        "Monte-Carlo variance",
+        f"{res.monte_carlo.var_deg2:.4g} ± {res.monte_carlo.var_se_deg2:.2g} deg²  (σ = {res.monte_carlo.std_deg:.3f}°,"
+        f" {res.monte_carlo.trials:,} trials, seed {args.seed})",
+    )
     t.add_row("status", f"{res.status.value}: {res.message}")
     console.print(t)
     return 0 if res.success else 1
 
 
 def _progress(console: Console) -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=console, transient=False)
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    )
 
 
 def cmd_figures(args: argparse.Namespace, console: Console) -> int:
@@ -113,8 +127,9 @@ def cmd_figures(args: argparse.Namespace, console: Console) -> int:
         def tick(n: int) -> None:
             bar.advance(task, n)
 
-        summary = write_figures(Path(args.out), trials=args.trials, seed=args.seed, progress=tick,
-                                with_claims=not args.no_claims)
+        summary = write_figures(
+            Path(args.out), trials=args.trials, seed=args.seed, progress=tick, with_claims=not args.no_claims
+        )
     claims = summary.get("claims")
     if isinstance(claims, dict):
         console.print_json(json.dumps(claims["k_for_var_below_1"]))
@@ -135,15 +150,23 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
     for name, r in rows:
         stops = "; ".join(" ".join(f"({e:.1f}, {n:.1f})" for e, n in stop) for stop in r.formation.stops_m)
         psi = "" if r.psi_opt_deg is None else f"{r.psi_opt_deg:.1f}°"
-        t.add_row(name, str(r.formation.stops), psi, f"{r.predicted_std_deg:.3f}°",
-                  f"{r.monte_carlo.std_deg:.3f}°", stops)
+        t.add_row(
+            name,
+            str(r.formation.stops),
+            psi,
+            f"{r.predicted_std_deg:.3f}°",
+            f"{r.monte_carlo.std_deg:.3f}°",
+            stops,
+        )
     console.print(t)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``aoa-rescue`` argument parser."""
-    p = argparse.ArgumentParser(prog=PROG, description="Plan, fly and fuse DToA angle-of-arrival rescue missions.")
+    p = argparse.ArgumentParser(
+        prog=PROG, description="Plan, fly and fuse DToA angle-of-arrival rescue missions."
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("design", help="design one team's stopping points and predict its AoA accuracy")

@@ -115,19 +115,28 @@ def trf_vs_drf(drf_sweep: Sweep, ps: Iterable[int] = range(1, 7)) -> list[TrfVsD
     noise = DtoaNoise(drf_sweep.sigma_m)
     phi0 = None if drf_sweep.phi0_deg is None else math.radians(drf_sweep.phi0_deg)
     for p in ps:
-        t = design.trf_design(PAPER.radius_m, PAPER.step_m, p, noise, seed=drf_sweep.seed + 7,
-                              trials=drf_sweep.trials, phi0_rad=phi0)
+        t = design.trf_design(
+            PAPER.radius_m,
+            PAPER.step_m,
+            p,
+            noise,
+            seed=drf_sweep.seed + 7,
+            trials=drf_sweep.trials,
+            phi0_rad=phi0,
+        )
         i = drf_sweep.ks.index(2 * p)
         j = int(np.argmin(drf_sweep.var_deg2[i]))
-        rows.append(TrfVsDrf(
-            p=p,
-            trf_var_deg2=t.monte_carlo.var_deg2,
-            trf_se_deg2=t.monte_carlo.var_se_deg2,
-            trf_analytic_deg2=t.crlb_deg2,
-            drf_opt_var_deg2=float(drf_sweep.var_deg2[i, j]),
-            drf_psi_opt_deg=float(drf_sweep.psi_deg[j]),
-            drf_psi0_var_deg2=float(drf_sweep.at_psi(0.0)[i]),
-        ))
+        rows.append(
+            TrfVsDrf(
+                p=p,
+                trf_var_deg2=t.monte_carlo.var_deg2,
+                trf_se_deg2=t.monte_carlo.var_se_deg2,
+                trf_analytic_deg2=t.crlb_deg2,
+                drf_opt_var_deg2=float(drf_sweep.var_deg2[i, j]),
+                drf_psi_opt_deg=float(drf_sweep.psi_deg[j]),
+                drf_psi0_var_deg2=float(drf_sweep.at_psi(0.0)[i]),
+            )
+        )
     return rows
 
 
@@ -144,13 +153,21 @@ def claims(sweeps: dict[str, Sweep], seed: int = 11, trials: int = 400_000) -> d
         "L0=d=42.8 m, 53.8 cm": (42.8, 42.8, 0.538),
     }.items():
         r = design.op1(L0, d, 7, DtoaNoise(s), seed=seed, trials=trials // 4, repeats=3)
-        scaled[label] = {"psi_opt_deg": r.psi_opt_deg, "psi_spread_deg": r.psi_se_deg,
-                         "var_deg2": r.monte_carlo.var_deg2}
-    for label, (L0, d, s) in {"K=3, L0=d=10.7 m, 53.8 cm": (10.7, 10.7, 0.538),
-                              "K=3, L0=d=42.8 m, 53.8 cm": (42.8, 42.8, 0.538)}.items():
+        scaled[label] = {
+            "psi_opt_deg": r.psi_opt_deg,
+            "psi_spread_deg": r.psi_se_deg,
+            "var_deg2": r.monte_carlo.var_deg2,
+        }
+    for label, (L0, d, s) in {
+        "K=3, L0=d=10.7 m, 53.8 cm": (10.7, 10.7, 0.538),
+        "K=3, L0=d=42.8 m, 53.8 cm": (42.8, 42.8, 0.538),
+    }.items():
         r = design.op1(L0, d, 3, DtoaNoise(s), seed=seed, trials=trials // 4, repeats=3)
-        scaled[label] = {"psi_opt_deg": r.psi_opt_deg, "psi_spread_deg": r.psi_se_deg,
-                         "var_deg2": r.monte_carlo.var_deg2}
+        scaled[label] = {
+            "psi_opt_deg": r.psi_opt_deg,
+            "psi_spread_deg": r.psi_se_deg,
+            "var_deg2": r.monte_carlo.var_deg2,
+        }
     gain = (low.at_psi(0.0) / low.min_var_deg2()).tolist()
     physical = {}
     for K in (2, 4, 6):
@@ -159,12 +176,14 @@ def claims(sweeps: dict[str, Sweep], seed: int = 11, trials: int = 400_000) -> d
         physical[f"K={K}"] = {
             "paper_noise_var_deg2": evaluate(form, noise, trials=trials, rng=seed).var_deg2,
             "physical_ml_var_deg2": evaluate(form, phys, trials=trials, rng=seed).var_deg2,
-            "physical_eq10_var_deg2": evaluate(form, phys, trials=trials, rng=seed,
-                                               estimator=Estimator.EQ10).var_deg2,
+            "physical_eq10_var_deg2": evaluate(
+                form, phys, trials=trials, rng=seed, estimator=Estimator.EQ10
+            ).var_deg2,
         }
     return {
         "k_for_var_below_1": {
-            name: {"sigma_m": s.sigma_m, "phi0_deg": s.phi0_deg, "k": s.smallest_k(1.0)} for name, s in sweeps.items()
+            name: {"sigma_m": s.sigma_m, "phi0_deg": s.phi0_deg, "k": s.smallest_k(1.0)}
+            for name, s in sweeps.items()
         },
         "k_for_var_below_1_paper": {"53.8 cm": 7, "107.6 cm": 9},
         "xi_opt_deg": math.degrees(op2.xi_opt_rad or math.nan),
@@ -232,8 +251,14 @@ def _plot_trf_vs_drf(path: Path, rows: list[TrfVsDrf], sigma_m: float) -> None:
     plt.close(fig)
 
 
-def write_figures(out_dir: Path, *, trials: int = 100_000, seed: int = 2, progress: Progress | None = None,
-                  with_claims: bool = True) -> dict[str, object]:
+def write_figures(
+    out_dir: Path,
+    *,
+    trials: int = 100_000,
+    seed: int = 2,
+    progress: Progress | None = None,
+    with_claims: bool = True,
+) -> dict[str, object]:
     """Write Fig. 2, Fig. 3(a), Fig. 3(b) (PNG + CSV), the fixed-φ0 variants, and summary.json."""
     out_dir.mkdir(parents=True, exist_ok=True)
     sweeps = {

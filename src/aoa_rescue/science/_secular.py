@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 _MAX_ITER = 60
 _RTOL = 1e-9  # a Newton step ≈ the previous error; quadratic convergence then leaves ~1e-18
 _FULL_PASSES = 4
+_BLIND_PASSES = 2
 _FLOOR = 1e-14
 
 Array = NDArray[np.float64]
@@ -36,8 +37,10 @@ def _step(mu: Array, h1sq: Array, h2sq: Array, delta: float, lower: Array) -> Ar
 
 def _newton(mu: Array, h1sq: Array, h2sq: Array, delta: float, lower: Array) -> Array:
     """Iterate to convergence: a few passes over the whole array, then only over the stragglers."""
+    for _ in range(_BLIND_PASSES):  # at any SNR these never converge everything: skip the check
+        mu = _step(mu, h1sq, h2sq, delta, lower)
     converged = np.ones(mu.shape, dtype=bool)
-    for _ in range(_FULL_PASSES):
+    for _ in range(_FULL_PASSES - _BLIND_PASSES):
         new = _step(mu, h1sq, h2sq, delta, lower)
         converged = np.abs(new - mu) <= _RTOL * new
         mu = new
@@ -61,12 +64,13 @@ def solve(
     s_large: float,
     h_small: Array,
     h_large: Array,
-    coin: Array | None = None,
+    coin_source: Array | None = None,
 ) -> tuple[Array, Array, NDArray[np.bool_]]:
     """Unnormalised minimiser ŵ (a positive multiple of w) and the hard-case mask.
 
-    In the hard case ŵ is the exact unit vector; its w₁ sign is ``coin`` (±1 per element) when given,
-    else that of h₁ (+ for 0).
+    In the hard case ŵ is the exact unit vector. Its w₁ sign is that of h₁ (+ for 0), or, when
+    ``coin_source`` is given, a fair coin made from a low-order bit of it (a Monte Carlo passes a standard
+    normal draw that is independent of the truth): the estimator cannot choose, so neither may the study.
     """
     s1 = float(s_small)
     s2 = float(s_large)
@@ -91,9 +95,10 @@ def solve(
     if np.any(hard):
         h2h = np.broadcast_to(h2, hard.shape)[hard]
         w2h = np.clip(h2h / delta, -1.0, 1.0) if delta > 0.0 else np.zeros_like(h2h)
-        sign = (
-            np.where(np.broadcast_to(h1, hard.shape)[hard] < 0.0, -1.0, 1.0) if coin is None else coin[hard]
-        )
+        if coin_source is None:
+            sign = np.where(np.broadcast_to(h1, hard.shape)[hard] < 0.0, -1.0, 1.0)
+        else:
+            sign = np.where(np.floor(np.abs(coin_source[hard]) * 1048576.0) % 2.0 == 0.0, 1.0, -1.0)
         w1 = np.array(np.broadcast_to(w1, hard.shape))
         w2 = np.array(np.broadcast_to(w2, hard.shape))
         w1[hard] = np.sqrt(1.0 - w2h**2) * sign

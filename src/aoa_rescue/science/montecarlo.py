@@ -117,9 +117,7 @@ def _errors_rad(
     h1 = G[0, 0] * c0 + G[0, 1] * s0 + T[0, 0] * z[0] + T[0, 1] * z[1]
     h2 = G[1, 0] * c0 + G[1, 1] * s0 + T[1, 0] * z[0] + T[1, 1] * z[1]
     if kern.constrained:
-        # the coin for the hard case: a low-order bit of z[0], independent of the truth and of the sign of z
-        coin = np.where(np.floor(np.abs(z[0]) * 1048576.0) % 2.0 == 0.0, 1.0, -1.0)
-        w1, w2, _ = _secular.solve(kern.a1, kern.a2, np.asarray(h1), np.asarray(h2), coin)
+        w1, w2, _ = _secular.solve(kern.a1, kern.a2, np.asarray(h1), np.asarray(h2), coin_source=z[0])
     else:
         w1, w2 = h1 / kern.a1, h2 / kern.a2
     return np.asarray(np.arctan2(c0 * w2 - s0 * w1, c0 * w1 + s0 * w2))

@@ -1,0 +1,92 @@
+"""The command line as a user runs it: real processes, JSON out, one-line errors with exit status 2."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BASE = ["--radius-m", "10.7", "--step-m", "10.7", "--dtoa-sigma-m", "0.538"]
+
+
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "aoa_rescue.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_design_json_for_drf() -> None:
+    p = run("design", "--formation", "drf", "--stops", "5", *BASE, "--trials", "20000", "--seed", "3", "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    for key in ("formation", "stops", "psi_opt_deg", "var_deg2", "var_se_deg2", "crlb_deg2"):
+        assert key in out
+    assert out["formation"] == "drf"
+    assert out["stops"] == 5
+    assert 20.0 < out["psi_opt_deg"] < 40.0
+    assert out["var_deg2"] == pytest.approx(out["crlb_deg2"], rel=0.1)
+
+
+def test_design_json_for_trf_with_fixed_phi0() -> None:
+    p = run("design", "--formation", "trf", "--stops", "3", *BASE, "--phi0-deg", "30", "--trials", "20000", "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["psi_opt_deg"] is None
+    assert out["phi0_deg"] == pytest.approx(30.0)
+
+
+def test_design_target_chooses_the_smallest_k() -> None:
+    p = run("design", "--formation", "trf", *BASE, "--target-std-deg", "0.5", "--trials", "20000", "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["stops"] == 5  # analytic: σ²/ΣL² first below 0.25 deg² at K = 5
+    assert out["var_deg2"] <= 0.25
+
+
+def test_design_human_output() -> None:
+    p = run("design", "--formation", "drf", "--stops", "4", *BASE, "--trials", "5000")
+    assert p.returncode == 0, p.stderr
+    assert "ψ_opt" in p.stdout
+    assert "CRLB" in p.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["design", "--formation", "drf", "--stops", "5", "--radius-m", "0", "--step-m", "1", "--dtoa-sigma-m", "1"],
+         "radius_m"),
+        (["design", "--formation", "drf", "--stops", "5", "--radius-m", "5", "--step-m", "-1", "--dtoa-sigma-m", "1"],
+         "step_m"),
+        (["design", "--formation", "drf", "--stops", "5", "--radius-m", "5", "--step-m", "1", "--dtoa-sigma-m", "nan"],
+         "dtoa_sigma_m"),
+        (["design", "--formation", "drf", "--stops", "0", *BASE], "--stops"),
+        (["design", "--formation", "trf", "--stops", "0", *BASE], "stops"),
+        (["design", "--formation", "drf", *BASE], "--stops"),
+        (["design", "--formation", "drf", "--stops", "3", *BASE, "--trials", "0"], "trials"),
+        (["design", "--formation", "ring", "--stops", "3", *BASE], "invalid choice"),
+        (["design", "--formation", "drf", "--stops", "x", *BASE], "invalid int"),
+        (["design", "--formation", "drf", "--stops", "3", *BASE, "--phi0-deg", "inf"], "phi0"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(args: list[str], needle: str) -> None:
+    p = run(*args)
+    assert p.returncode == 2
+    assert "Traceback" not in p.stderr
+    last = p.stderr.strip().splitlines()[-1]
+    assert needle in last
+    assert p.stdout == ""
+
+
+def test_figures_write_png_and_csv(tmp_path: Path) -> None:
+    p = run("figures", "--out", str(tmp_path), "--trials", "2000", "--no-claims")
+    assert p.returncode == 0, p.stderr
+    for stem in ("fig2", "fig3a", "fig3b"):
+        assert (tmp_path / f"{stem}.png").stat().st_size > 10_000
+        assert (tmp_path / f"{stem}.csv").exists()
+    with (tmp_path / "fig2.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 11 * 181
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["per_k"]["uniform-53.8"]["K"] == list(range(2, 13))
