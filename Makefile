@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint figures bench clean
+.PHONY: demo test lint figures bench missions clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -13,11 +13,14 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/aoa-rescue demo
+	$(BIN)/plan-mission missions/demo.toml --out out/demo
+
+missions: $(STAMP)
+	for s in single-drf single-trf demo; do rm -rf missions/$$s; $(BIN)/plan-mission missions/$$s.toml --out missions/$$s || exit 1; done
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests sim
-	$(BIN)/mypy src/aoa_rescue/science
+	$(BIN)/mypy src/aoa_rescue
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
 
 figures: $(STAMP)

@@ -14,11 +14,15 @@ BASE = ["--radius-m", "10.7", "--step-m", "10.7", "--dtoa-sigma-m", "0.538"]
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "aoa_rescue.cli", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "aoa_rescue.cli", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def test_design_json_for_drf() -> None:
-    p = run("design", "--formation", "drf", "--stops", "5", *BASE, "--trials", "20000", "--seed", "3", "--json")
+    p = run(
+        "design", "--formation", "drf", "--stops", "5", *BASE, "--trials", "20000", "--seed", "3", "--json"
+    )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     for key in ("formation", "stops", "psi_opt_deg", "var_deg2", "var_se_deg2", "crlb_deg2"):
@@ -30,7 +34,19 @@ def test_design_json_for_drf() -> None:
 
 
 def test_design_json_for_trf_with_fixed_phi0() -> None:
-    p = run("design", "--formation", "trf", "--stops", "3", *BASE, "--phi0-deg", "30", "--trials", "20000", "--json")
+    p = run(
+        "design",
+        "--formation",
+        "trf",
+        "--stops",
+        "3",
+        *BASE,
+        "--phi0-deg",
+        "30",
+        "--trials",
+        "20000",
+        "--json",
+    )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["psi_opt_deg"] is None
@@ -55,12 +71,54 @@ def test_design_human_output() -> None:
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        (["design", "--formation", "drf", "--stops", "5", "--radius-m", "0", "--step-m", "1", "--dtoa-sigma-m", "1"],
-         "radius_m"),
-        (["design", "--formation", "drf", "--stops", "5", "--radius-m", "5", "--step-m", "-1", "--dtoa-sigma-m", "1"],
-         "step_m"),
-        (["design", "--formation", "drf", "--stops", "5", "--radius-m", "5", "--step-m", "1", "--dtoa-sigma-m", "nan"],
-         "dtoa_sigma_m"),
+        (
+            [
+                "design",
+                "--formation",
+                "drf",
+                "--stops",
+                "5",
+                "--radius-m",
+                "0",
+                "--step-m",
+                "1",
+                "--dtoa-sigma-m",
+                "1",
+            ],
+            "radius_m",
+        ),
+        (
+            [
+                "design",
+                "--formation",
+                "drf",
+                "--stops",
+                "5",
+                "--radius-m",
+                "5",
+                "--step-m",
+                "-1",
+                "--dtoa-sigma-m",
+                "1",
+            ],
+            "step_m",
+        ),
+        (
+            [
+                "design",
+                "--formation",
+                "drf",
+                "--stops",
+                "5",
+                "--radius-m",
+                "5",
+                "--step-m",
+                "1",
+                "--dtoa-sigma-m",
+                "nan",
+            ],
+            "dtoa_sigma_m",
+        ),
         (["design", "--formation", "drf", "--stops", "0", *BASE], "--stops"),
         (["design", "--formation", "trf", "--stops", "0", *BASE], "stops"),
         (["design", "--formation", "drf", *BASE], "--stops"),

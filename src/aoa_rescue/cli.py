@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from .errors import AoaRescueError
 from .science import design
 from .science.design import DesignResult
 from .science.measurement import DtoaNoise
@@ -204,6 +205,10 @@ def run(argv: Sequence[str] | None, parser: argparse.ArgumentParser, prog: str) 
     func: Callable[[argparse.Namespace, Console], int] = args.func
     try:
         return func(args, console)
+    except AoaRescueError as exc:
+        for line in exc.lines():
+            print(f"{prog}: error: {line}", file=sys.stderr)
+        return 2
     except (UserError, ValueError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,127 @@
+"""Team plan → one MAVLink mission per vehicle (dialect-independent items; numbering is in ``items``).
+
+Each vehicle takes off vertically from the ground point beneath its first position (the CR under its
+hover point, each ER under its first stop), so every vehicle reaches its first stop at the same moment
+``altitude / climb rate`` after a common start. The ERs then fly their stops with the team hover time
+(param1) and acceptance radius (param2), at the team speed set by one ``DO_CHANGE_SPEED``; the steps of
+all ERs of a formation have the same length, so they stay synchronous stop by stop. The CR holds one
+waypoint over its point for the whole measuring span plus one hover time of margin, then every vehicle
+returns to launch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geodesy import enu_to_geodetic
+from ..planning import ScenarioPlan, TeamPlan
+from ..scenario import TeamConfig, VehicleConfig
+from .items import Frame, MavCmd, Mission, MissionItem, e7
+
+__all__ = ["TeamMissions", "build_scenario_missions", "build_team_missions", "measuring_span_s"]
+
+
+@dataclass(frozen=True)
+class TeamMissions:
+    """The missions of one team's vehicles: the CR's first, then each ER's in team order."""
+
+    plan: TeamPlan
+    missions: tuple[Mission, ...]
+
+    @property
+    def team(self) -> TeamConfig:
+        """The team's configuration."""
+        return self.plan.team
+
+
+def measuring_span_s(team: TeamConfig, stops: int) -> float:
+    """Time from an ER's arrival at stop 0 to its departure from stop K − 1: K holds and K − 1 legs."""
+    return stops * team.hover_s + (stops - 1) * team.step_m / team.speed_m_s
+
+
+def _takeoff(lat_e7: int, lon_e7: int, alt_m: float) -> MissionItem:
+    # param1 pitch (ignored by copters), param4 yaw NaN = keep heading.
+    return MissionItem(
+        MavCmd.NAV_TAKEOFF, Frame.GLOBAL_RELATIVE_ALT, 0.0, 0.0, 0.0, math.nan, lat_e7, lon_e7, alt_m
+    )
+
+
+def _hover(lat_e7: int, lon_e7: int, alt_m: float, hold_s: float, acceptance_m: float) -> MissionItem:
+    # param3 pass radius 0 = stop at the point; param4 yaw NaN = keep heading.
+    return MissionItem(
+        MavCmd.NAV_WAYPOINT,
+        Frame.GLOBAL_RELATIVE_ALT,
+        hold_s,
+        acceptance_m,
+        0.0,
+        math.nan,
+        lat_e7,
+        lon_e7,
+        alt_m,
+    )
+
+
+def _speed(speed_m_s: float) -> MissionItem:
+    # param1 1 = ground speed, param3 −1 = throttle unchanged.
+    return MissionItem(MavCmd.DO_CHANGE_SPEED, Frame.MISSION, 1.0, speed_m_s, -1.0, 0.0)
+
+
+def _rtl() -> MissionItem:
+    return MissionItem(MavCmd.NAV_RETURN_TO_LAUNCH, Frame.MISSION)
+
+
+def _mission(
+    team: TeamConfig,
+    vehicle: VehicleConfig,
+    points_e7: list[tuple[int, int]],
+    hold_s: list[float],
+    speed: bool,
+) -> Mission:
+    lat0, lon0 = points_e7[0]
+    items = [_takeoff(lat0, lon0, team.altitude_m)]
+    if speed:
+        items.append(_speed(team.speed_m_s))
+    first_stop = len(items)
+    items += [
+        _hover(la, lo, team.altitude_m, h, team.acceptance_radius_m)
+        for (la, lo), h in zip(points_e7, hold_s, strict=True)
+    ]
+    stop_items = tuple(range(first_stop, first_stop + len(points_e7)))
+    items.append(_rtl())
+    return Mission(
+        team.name, vehicle.name, vehicle.sysid, vehicle.autopilot, lat0, lon0, tuple(items), stop_items
+    )
+
+
+def _to_e7(team: TeamConfig, east_m: np.ndarray, north_m: np.ndarray) -> list[tuple[int, int]]:
+    lat, lon, _ = enu_to_geodetic(
+        east_m, north_m, np.zeros_like(east_m), team.center.lat_deg, team.center.lon_deg
+    )
+    return [(e7(float(a)), e7(float(o))) for a, o in zip(lat, lon, strict=True)]
+
+
+def build_team_missions(plan: TeamPlan) -> TeamMissions:
+    """The CR's and every ER's mission for one team plan."""
+    team = plan.team
+    K = plan.stops
+    cr_hold = measuring_span_s(team, K) + team.hover_s
+    center = _mission(
+        team,
+        team.center_vehicle,
+        [(e7(team.center.lat_deg), e7(team.center.lon_deg))],
+        [cr_hold],
+        speed=False,
+    )
+    missions = [center]
+    for m, er in enumerate(team.explorers):
+        pts = _to_e7(team, plan.stops_en_m[:, m, 0], plan.stops_en_m[:, m, 1])
+        missions.append(_mission(team, er, pts, [team.hover_s] * K, speed=True))
+    return TeamMissions(plan, tuple(missions))
+
+
+def build_scenario_missions(plan: ScenarioPlan) -> tuple[TeamMissions, ...]:
+    """Every team's missions."""
+    return tuple(build_team_missions(t) for t in plan.teams)

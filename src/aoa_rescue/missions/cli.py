@@ -1,0 +1,87 @@
+"""``plan-mission SCENARIO.toml --out DIR [--json]``: design, build, validate and write every mission."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from ..scenario import load_scenario
+from .output import MissionSet, VehicleSummary, prepare, write_mission_set
+
+__all__ = ["build_parser", "cmd_plan", "summary_json"]
+
+
+def summary_json(ms: MissionSet, rows: list[VehicleSummary], out_dir: Path) -> dict[str, object]:
+    """The JSON object of ``plan-mission --json``."""
+    return {
+        "scenario": ms.scenario.name,
+        "out": str(out_dir),
+        "teams": [
+            {
+                "team": tp.team.name,
+                "formation": tp.team.resolved_formation.value,
+                "stops": tp.stops,
+                "predicted_std_deg": round(tp.predicted_std_deg, 4),
+                "crlb_std_deg": round(tp.crlb_std_deg, 4),
+                "psi_opt_deg": None if tp.design.psi_opt_deg is None else round(tp.design.psi_opt_deg, 3),
+                "files": [f"{tp.team.name}.geojson", f"{tp.team.name}.kml", f"{tp.team.name}.png"],
+            }
+            for tp in ms.plan.teams
+        ],
+        "predicted_std_deg": {tp.team.name: round(tp.predicted_std_deg, 4) for tp in ms.plan.teams},
+        "vehicles": [
+            {
+                "team": r.team,
+                "vehicle": r.vehicle,
+                "role": r.role,
+                "sysid": r.sysid,
+                "files": list(r.files),
+                "items": r.items,
+                "path_m": r.path_m,
+                "flight_s": r.flight_s,
+            }
+            for r in rows
+        ],
+    }
+
+
+def cmd_plan(args: argparse.Namespace, console: Console) -> int:
+    """Plan every team of the scenario and write its missions."""
+    scenario = load_scenario(args.scenario)
+    with console.status("designing trajectories and checking safety…"):
+        ms = prepare(scenario)
+    out = Path(args.out)
+    rows = write_mission_set(ms, out)
+    if args.json:
+        print(json.dumps(summary_json(ms, rows, out)))
+        return 0
+    sigma = {tp.team.name: tp.predicted_std_deg for tp in ms.plan.teams}
+    t = Table(title=f"{scenario.name}: missions written to {out}")
+    for col in ("team", "vehicle", "sysid", "items", "path (m)", "flight (s)", "predicted AoA σ"):
+        t.add_column(col, justify="right" if col not in ("team", "vehicle") else "left")
+    for r in rows:
+        t.add_row(
+            r.team,
+            r.vehicle,
+            str(r.sysid),
+            str(r.items),
+            f"{r.path_m:.1f}",
+            f"{r.flight_s:.0f}",
+            f"{sigma[r.team]:.2f}°",
+        )
+    console.print(t)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``plan-mission`` argument parser."""
+    p = argparse.ArgumentParser(prog="plan-mission", description=__doc__)
+    p.add_argument("scenario", help="scenario file (TOML, see docs/scenario.md)")
+    p.add_argument("--out", required=True, help="output directory for the mission files")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.set_defaults(func=cmd_plan)
+    return p

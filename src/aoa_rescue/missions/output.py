@@ -1,0 +1,107 @@
+"""Scenario → validated mission set → files on disk, with one summary row per vehicle."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..geodesy import geodetic_to_enu
+from ..planning import ScenarioPlan, plan_scenario
+from ..scenario import Role, Scenario
+from .builder import TeamMissions, build_scenario_missions
+from .formats import plan_json, write_plan, write_waypoints
+from .items import Mission
+from .maps import team_geojson, team_kml
+from .plot import plot_team
+from .safety import FlightCheck, validate
+
+__all__ = ["MissionSet", "VehicleSummary", "prepare", "write_mission_set"]
+
+
+@dataclass(frozen=True)
+class VehicleSummary:
+    """One row of the plan-mission summary."""
+
+    team: str
+    vehicle: str
+    role: str
+    sysid: int
+    items: int
+    path_m: float
+    flight_s: float
+    files: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class MissionSet:
+    """Everything ``plan-mission`` produces before writing: the plan, the missions and their safety check."""
+
+    scenario: Scenario
+    plan: ScenarioPlan
+    teams: tuple[TeamMissions, ...]
+    check: FlightCheck
+
+    def missions(self) -> list[tuple[TeamMissions, Mission]]:
+        """Every (team, mission) pair in scenario order."""
+        return [(tm, m) for tm in self.teams for m in tm.missions]
+
+
+def prepare(scenario: Scenario) -> MissionSet:
+    """Design, build and validate; raises :class:`~aoa_rescue.errors.SafetyError` on any violation."""
+    plan = plan_scenario(scenario)
+    teams = build_scenario_missions(plan)
+    return MissionSet(scenario, plan, teams, validate(teams, scenario.safety))
+
+
+def vehicle_files(m: Mission) -> tuple[str, str]:
+    """The per-vehicle file names."""
+    stem = f"{m.team}-{m.vehicle}"
+    return f"{stem}.plan", f"{stem}.waypoints"
+
+
+def _emitter_en(ms: MissionSet, tm: TeamMissions) -> tuple[float, float] | None:
+    em = ms.scenario.simulation.emitter
+    if em is None:
+        return None
+    e, n, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, tm.team.center.lat_deg, tm.team.center.lon_deg)
+    return float(e), float(n)
+
+
+def write_mission_set(ms: MissionSet, out_dir: Path) -> list[VehicleSummary]:
+    """Write every file of the set into ``out_dir`` (created); return the summary rows."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    safety = ms.scenario.safety
+    emitter = ms.scenario.simulation.emitter
+    rows = []
+    for tm in ms.teams:
+        c = tm.team.center
+        (out_dir / f"{tm.team.name}.geojson").write_text(
+            json.dumps(team_geojson(tm, safety.geofence_radius_m, emitter), indent=1) + "\n", encoding="utf-8"
+        )
+        (out_dir / f"{tm.team.name}.kml").write_text(
+            team_kml(tm, safety.geofence_radius_m, emitter), encoding="utf-8"
+        )
+        plot_team(out_dir / f"{tm.team.name}.png", tm.plan, _emitter_en(ms, tm))
+        for m in tm.missions:
+            plan_name, wp_name = vehicle_files(m)
+            write_plan(
+                out_dir / plan_name,
+                plan_json(m, safety.geofence_radius_m, c.lat_deg, c.lon_deg, tm.team.speed_m_s),
+            )
+            write_waypoints(out_dir / wp_name, m)
+            track = ms.check.track_of(m)
+            role = next(v.role for v in tm.team.vehicles if v.name == m.vehicle)
+            rows.append(
+                VehicleSummary(
+                    tm.team.name,
+                    m.vehicle,
+                    "center" if role is Role.CENTER else "explorer",
+                    m.sysid,
+                    len(m.items),
+                    round(track.path_m, 2),
+                    round(track.duration_s, 1),
+                    (plan_name, wp_name),
+                )
+            )
+    return rows
