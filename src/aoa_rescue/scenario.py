@@ -367,8 +367,18 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         r.fail("stops", f"the DRF needs at least 2 stops to fix a bearing, got {stops}")
     r.finish()
     if (
-        name is None or formation is None or radius is None or step is None or sigma is None or altitude is None
-        or hover is None or speed is None or climb is None or accept is None or bearing is None or center is None
+        name is None
+        or formation is None
+        or radius is None
+        or step is None
+        or sigma is None
+        or altitude is None
+        or hover is None
+        or speed is None
+        or climb is None
+        or accept is None
+        or bearing is None
+        or center is None
         or not vehicles
     ):
         return None

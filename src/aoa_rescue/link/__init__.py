@@ -1,0 +1,1 @@
+"""MAVLink link: the mission-protocol client, commands and progress (pymavlink, asyncio); MAVSDK backend."""

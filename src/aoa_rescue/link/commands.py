@@ -1,0 +1,154 @@
+"""Commands and progress: COMMAND_LONG with COMMAND_ACK, modes, arming, mission start, RTL, hold.
+
+Starting a mission: ArduPilot GUIDED → arm → AUTO → MAV_CMD_MISSION_START; PX4 arm → MISSION_START (which
+puts it in its mission mode). A refusal is a :class:`CommandError` with the MAV_RESULT.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+from ..scenario import Autopilot
+from .errors import CommandError, LinkTimeoutError, MavResult
+from .policy import DEFAULT_POLICY, TransferPolicy
+from .transport import MavEndpoint, Message
+
+__all__ = ["Progress", "VehicleControl"]
+
+MAV_CMD = {
+    "ARM_DISARM": 400,
+    "DO_SET_MODE": 176,
+    "MISSION_START": 300,
+    "NAV_TAKEOFF": 22,
+    "NAV_RETURN_TO_LAUNCH": 20,
+    "NAV_LAND": 21,
+    "OVERRIDE_GOTO": 252,
+}
+AP_MODES = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
+PX4_MODES = {"AUTO": (4, 4), "LOITER": (4, 3), "RTL": (4, 5), "LAND": (4, 6), "TAKEOFF": (4, 2)}
+
+
+@dataclass(frozen=True)
+class Progress:
+    """One progress event: the current item (MISSION_CURRENT) or an item reached (MISSION_ITEM_REACHED)."""
+
+    sysid: int
+    kind: str  # "current" | "reached"
+    seq: int
+    total: int | None = None
+    mission_state: int | None = None
+
+
+class VehicleControl:
+    """Commands to one vehicle over a shared link."""
+
+    def __init__(
+        self,
+        link: MavEndpoint,
+        sysid: int,
+        autopilot: Autopilot,
+        *,
+        compid: int = 1,
+        policy: TransferPolicy = DEFAULT_POLICY,
+    ) -> None:
+        self.link, self.sysid, self.autopilot, self.compid, self.policy = (
+            link,
+            sysid,
+            autopilot,
+            compid,
+            policy,
+        )
+
+    def _from_vehicle(self, types: tuple[str, ...]) -> object:
+        return lambda m: m.get_type() in types and m.get_srcSystem() == self.sysid
+
+    async def wait_for(self, msg_type: str, timeout_s: float) -> Message:
+        """The next message of this type from the vehicle, or LinkTimeoutError."""
+        with self.link.expect(lambda m: m.get_type() == msg_type and m.get_srcSystem() == self.sysid) as q:
+            try:
+                return await asyncio.wait_for(q.get(), timeout_s)
+            except TimeoutError:
+                raise LinkTimeoutError("wait", self.sysid, msg_type, 1, timeout_s) from None
+
+    async def command(self, name: str, *params: float) -> None:
+        """COMMAND_LONG, resent with an incremented confirmation until a COMMAND_ACK; raise unless ACCEPTED."""
+        cmd = MAV_CMD[name]
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        loop = asyncio.get_running_loop()
+
+        def match(m: Message) -> bool:
+            return bool(
+                m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == self.sysid and m.command == cmd
+            )
+
+        with self.link.expect(match) as q:
+            for confirmation in range(self.policy.retries):
+                self.link.send(
+                    self.link.mav.command_long_encode(self.sysid, self.compid, cmd, confirmation, *p),
+                    self.sysid,
+                )
+                deadline = loop.time() + self.policy.timeout_s
+                while (left := deadline - loop.time()) > 0:
+                    try:
+                        ack = await asyncio.wait_for(q.get(), left)
+                    except TimeoutError:
+                        break
+                    if ack.result == MavResult.IN_PROGRESS:
+                        deadline = loop.time() + self.policy.timeout_s
+                        continue
+                    if ack.result != MavResult.ACCEPTED:
+                        raise CommandError(self.sysid, f"MAV_CMD_{name}", int(ack.result))
+                    return
+        raise LinkTimeoutError(
+            f"MAV_CMD_{name}", self.sysid, "COMMAND_ACK", self.policy.retries, self.policy.timeout_s
+        )
+
+    async def set_mode(self, mode: str) -> None:
+        """Switch to a named mode (``AUTO``, ``GUIDED``, ``LOITER``, ``RTL``, ``LAND``) in the vehicle's dialect."""
+        if self.autopilot is Autopilot.ARDUPILOT:
+            await self.command("DO_SET_MODE", 1, AP_MODES[mode])
+        else:
+            main, sub = PX4_MODES[mode]
+            await self.command("DO_SET_MODE", 1, main, sub)
+
+    async def arm(self) -> None:
+        """Arm the motors."""
+        await self.command("ARM_DISARM", 1)
+
+    async def wait_position(self, timeout_s: float = 60.0) -> Message:
+        """Wait for a position fix (GLOBAL_POSITION_INT): arming before it is refused on ArduPilot."""
+        return await self.wait_for("GLOBAL_POSITION_INT", timeout_s)
+
+    async def start_mission(self) -> None:
+        """Take off and fly the uploaded mission."""
+        await self.wait_position()
+        if self.autopilot is Autopilot.ARDUPILOT:
+            await self.set_mode("GUIDED")
+            await self.arm()
+            await self.set_mode("AUTO")
+        else:
+            await self.arm()
+        await self.command("MISSION_START", 0, 0)
+
+    async def rtl(self) -> None:
+        """Return to launch."""
+        await self.command("NAV_RETURN_TO_LAUNCH")
+
+    async def hold(self) -> None:
+        """Stop and hover where it is."""
+        await self.set_mode("LOITER")
+
+    async def progress(self) -> AsyncIterator[Progress]:
+        """Progress events until the caller stops iterating: each item reached, and changes of current item."""
+        types = ("MISSION_CURRENT", "MISSION_ITEM_REACHED")
+        last: tuple[int, int] | None = None
+        with self.link.expect(lambda m: m.get_type() in types and m.get_srcSystem() == self.sysid) as q:
+            while True:
+                m = await q.get()
+                if m.get_type() == "MISSION_ITEM_REACHED":
+                    yield Progress(self.sysid, "reached", int(m.seq))
+                elif (int(m.seq), int(m.mission_state)) != last:
+                    last = (int(m.seq), int(m.mission_state))
+                    yield Progress(self.sysid, "current", int(m.seq), int(m.total), int(m.mission_state))

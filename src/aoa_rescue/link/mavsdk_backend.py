@@ -1,0 +1,112 @@
+"""Second backend: upload and verify a mission with MAVSDK 4 (native library, ``mavsdk.MissionRaw``).
+
+The 4.x wheel runs MAVSDK in-process (no gRPC server). MissionRaw uploads items exactly as given, so for
+ArduPilot we send our seq 0 = home ourselves. MAVSDK calls block in a worker thread; run this on a real-time
+event loop, not a virtual clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from types import TracebackType
+from typing import Any
+
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+from mavsdk.plugins.mission_raw import MissionItem as RawItem
+from mavsdk.plugins.mission_raw import MissionRawError, MissionRawResult
+
+from ..missions.items import Mission, MissionItem
+from ..scenario import Autopilot
+from .errors import LinkError, VerifyError
+from .mission import items_equal
+from .transport import parse_endpoint
+
+__all__ = ["MavsdkBackend"]
+
+
+def _raw(seq: int, current: bool, it: MissionItem) -> RawItem:
+    return RawItem(
+        seq,
+        int(it.frame),
+        int(it.command),
+        int(current),
+        int(it.autocontinue),
+        it.param1,
+        it.param2,
+        it.param3,
+        it.param4,
+        it.lat_e7,
+        it.lon_e7,
+        it.alt_m,
+        0,
+    )
+
+
+def _ours(r: Any) -> MissionItem:
+    return MissionItem(
+        r.command, r.frame, r.param1, r.param2, r.param3, r.param4, r.x, r.y, r.z, bool(r.autocontinue)
+    )
+
+
+class MavsdkBackend:
+    """One MAVSDK instance (a ground station) with connections to the vehicles' links."""
+
+    def __init__(self) -> None:
+        self._mavsdk: Mavsdk | None = None
+
+    async def __aenter__(self) -> MavsdkBackend:
+        self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        return self
+
+    async def __aexit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if self._mavsdk is not None:
+            self._mavsdk.destroy()
+            self._mavsdk = None
+
+    async def connect(self, url: str) -> None:
+        """Add a link; ``udpout:HOST:PORT`` (we write to a listening vehicle) or ``udpin:HOST:PORT``."""
+        if self._mavsdk is None:
+            raise LinkError("MAVSDK backend used outside its context")
+        e = parse_endpoint(url)
+        await self._mavsdk.add_any_connection(f"{e.mode}://{e.host}:{e.port}")
+
+    async def _system(self, sysid: int, timeout_s: float) -> Any:
+        assert self._mavsdk is not None
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while loop.time() < deadline:
+            for s in await self._mavsdk.get_systems():
+                if await s.get_system_id() == sysid and await s.has_autopilot():
+                    return s
+            await asyncio.sleep(0.1)
+        raise LinkError(f"MAVSDK: no autopilot with sysid {sysid} within {timeout_s:g} s")
+
+    async def upload_verified(self, mission: Mission, timeout_s: float = 10.0) -> list[MissionItem]:
+        """Upload with MissionRaw, download it back and compare as our own client does."""
+        system = await self._system(mission.sysid, timeout_s)
+        plugin = MissionRawAsync(system)
+        wire = mission.wire_items(int_frames=True)
+        raw = [_raw(w.seq, w.current, w.item) for w in wire]
+        try:
+            for attempt in range(8):  # ArduPilot refuses uploads for ~2.4 s after boot
+                try:
+                    await plugin.upload_mission(raw)
+                    break
+                except MissionRawError as exc:
+                    if attempt == 7 or exc.result != MissionRawResult.TOO_MANY_MISSION_ITEMS:  # NO_SPACE
+                        raise
+                    await asyncio.sleep(0.5)
+            got = [_ours(r) for r in await plugin.download_mission()]
+        except MissionRawError as exc:
+            raise LinkError(f"MAVSDK mission transfer with sysid {mission.sysid}: {exc}") from None
+        if len(got) != len(wire):
+            raise VerifyError(mission.sysid, None, f"{len(got)} items, expected {len(wire)}")
+        skip = 1 if mission.autopilot is Autopilot.ARDUPILOT else 0
+        for w, g in list(zip(wire, got, strict=True))[skip:]:
+            diff = items_equal(w.item, g)
+            if diff is not None:
+                raise VerifyError(mission.sysid, w.seq, diff)
+        return got

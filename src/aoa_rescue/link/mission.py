@@ -1,0 +1,305 @@
+"""Mission-protocol client: upload, download, clear, set current, verify; one transfer per key at a time.
+
+A transfer is keyed by ``(sysid, compid, mission_type)``; replies are matched on the sender, so several
+vehicles on one link transfer at the same time. The starting message is resent on timeout; during an
+upload the vehicle drives the item requests (we resend our last item only when it falls silent); an upload
+finishes only on MISSION_ACK. Numbers are in :class:`~aoa_rescue.link.policy.TransferPolicy`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..missions.items import Frame, Mission, MissionItem, WireItem
+from ..scenario import Autopilot
+from .errors import LinkError, LinkTimeoutError, MavMissionResult, MissionAckError, VerifyError
+from .policy import DEFAULT_POLICY, TransferPolicy
+from .transport import MavEndpoint, Message
+
+__all__ = ["MissionClient", "items_equal"]
+
+_REQUESTS = ("MISSION_REQUEST_INT", "MISSION_REQUEST")  # ArduPilot still sends the legacy MISSION_REQUEST
+_FLOAT_FRAME = {
+    int(Frame.GLOBAL_RELATIVE_ALT_INT): int(Frame.GLOBAL_RELATIVE_ALT),
+    int(Frame.GLOBAL_INT): int(Frame.GLOBAL),
+}
+
+
+@dataclass(frozen=True)
+class _Target:
+    sysid: int
+    compid: int
+    mission_type: int
+
+
+def _f32(x: float) -> float | None:
+    return None if math.isnan(x) else float(np.float32(x))
+
+
+def items_equal(sent: MissionItem, got: MissionItem) -> str | None:
+    """None if ``got`` is ``sent`` as a vehicle stores it (float32 params, INT and float frames alike,
+    frame ignored for commands without a position); else what differs."""
+    if int(sent.command) != int(got.command):
+        return f"command {got.command} ≠ {sent.command}"
+    if sent.has_position and _FLOAT_FRAME.get(sent.frame, sent.frame) != _FLOAT_FRAME.get(
+        got.frame, got.frame
+    ):
+        return f"frame {got.frame} ≠ {sent.frame}"
+    for name in ("param1", "param2", "param3", "param4", "alt_m"):
+        a, b = _f32(getattr(sent, name)), _f32(getattr(got, name))
+        if a != b:
+            return f"{name} {getattr(got, name)!r} ≠ {getattr(sent, name)!r}"
+    if (sent.lat_e7, sent.lon_e7) != (got.lat_e7, got.lon_e7):
+        return f"position {got.lat_e7, got.lon_e7} ≠ {sent.lat_e7, sent.lon_e7}"
+    return None
+
+
+def _item_of(msg: Message) -> MissionItem:
+    x, y = msg.x, msg.y
+    if msg.get_type() == "MISSION_ITEM":  # legacy float message: degrees
+        x, y = round(x * 1e7), round(y * 1e7)
+    return MissionItem(
+        msg.command,
+        msg.frame,
+        msg.param1,
+        msg.param2,
+        msg.param3,
+        msg.param4,
+        int(x),
+        int(y),
+        float(msg.z),
+        bool(msg.autocontinue),
+    )
+
+
+def _any(_msg: Message) -> bool:
+    return True
+
+
+class MissionClient:
+    """Mission transfers over one :class:`MavEndpoint` (see the module docstring)."""
+
+    def __init__(self, link: MavEndpoint, policy: TransferPolicy = DEFAULT_POLICY) -> None:
+        self.link = link
+        self.policy = policy
+        self._locks: dict[_Target, asyncio.Lock] = {}
+
+    def _lock(self, t: _Target) -> asyncio.Lock:
+        return self._locks.setdefault(t, asyncio.Lock())
+
+    def _from(self, t: _Target, types: tuple[str, ...]) -> Callable[[Message], bool]:
+        me = self.link.sysid
+
+        def match(msg: Message) -> bool:
+            return (
+                msg.get_type() in types
+                and msg.get_srcSystem() == t.sysid
+                and msg.get_srcComponent() == t.compid
+                and getattr(msg, "target_system", me) in (0, me)
+                and getattr(msg, "mission_type", t.mission_type) == t.mission_type
+            )
+
+        return match
+
+    async def _exchange(
+        self,
+        q: asyncio.Queue[Message],
+        send: Callable[[], None],
+        accept: Callable[[Message], bool],
+        operation: str,
+        t: _Target,
+        stage: str,
+        timeout_s: float,
+    ) -> Message:
+        """Send, then wait for an accepted reply; resend on each timeout; LinkTimeoutError after all retries."""
+        loop = asyncio.get_running_loop()
+        for _ in range(self.policy.retries):
+            send()
+            deadline = loop.time() + timeout_s
+            while (left := deadline - loop.time()) > 0:
+                try:
+                    msg = await asyncio.wait_for(q.get(), left)
+                except TimeoutError:
+                    break
+                if accept(msg):
+                    return msg
+        raise LinkTimeoutError(operation, t.sysid, stage, self.policy.retries, timeout_s)
+
+    # --- upload --------------------------------------------------------------------------------------
+
+    async def upload(
+        self, sysid: int, items: list[WireItem], *, compid: int = 1, mission_type: int = 0
+    ) -> None:
+        """Upload wire items (already numbered in the vehicle's dialect); return on MISSION_ACK ACCEPTED."""
+        t = _Target(sysid, compid, mission_type)
+        async with self._lock(t):
+            for attempt in range(self.policy.not_ready_retries + 1):
+                try:
+                    await self._upload_once(t, items)
+                    return
+                except MissionAckError as exc:
+                    if exc.result != MavMissionResult.NO_SPACE or attempt == self.policy.not_ready_retries:
+                        raise
+                await asyncio.sleep(self.policy.not_ready_wait_s)
+
+    async def _upload_once(self, t: _Target, items: list[WireItem]) -> None:
+        op, n, mav = "mission upload", len(items), self.link.mav
+        with self.link.expect(self._from(t, (*_REQUESTS, "MISSION_ACK"))) as q:
+
+            def count() -> None:
+                self.link.send(mav.mission_count_encode(t.sysid, t.compid, n, t.mission_type), t.sysid)
+
+            msg = await self._exchange(q, count, _any, op, t, "MISSION_COUNT", self.policy.timeout_s)
+            highest = -1
+            while True:
+                if msg.get_type() == "MISSION_ACK":
+                    if msg.type != MavMissionResult.ACCEPTED:
+                        raise MissionAckError(op, t.sysid, msg.type, t.mission_type)
+                    if highest == n - 1:
+                        return
+                    raise LinkError(f"{op} to sysid {t.sysid}: accepted after {highest + 1} of {n} items")
+                seq = int(msg.seq)
+                if not 0 <= seq < n:
+                    raise LinkError(f"{op} to sysid {t.sysid}: vehicle requested seq {seq} of {n}")
+                highest = max(highest, seq)
+
+                def item(seq: int = seq) -> None:
+                    w = items[seq]
+                    it = w.item
+                    self.link.send(
+                        mav.mission_item_int_encode(
+                            t.sysid,
+                            t.compid,
+                            seq,
+                            int(it.frame),
+                            int(it.command),
+                            int(w.current),
+                            int(it.autocontinue),
+                            it.param1,
+                            it.param2,
+                            it.param3,
+                            it.param4,
+                            it.lat_e7,
+                            it.lon_e7,
+                            it.alt_m,
+                            t.mission_type,
+                        ),
+                        t.sysid,
+                    )
+
+                def moved_on(m: Message, s: int = seq) -> bool:
+                    return bool(m.get_type() == "MISSION_ACK" or m.seq != s)
+
+                msg = await self._exchange(
+                    q,
+                    item,
+                    moved_on,
+                    op,
+                    t,
+                    f"MISSION_ITEM {seq}",
+                    self.policy.item_timeout_s,
+                )
+
+    # --- download ------------------------------------------------------------------------------------
+
+    async def download(self, sysid: int, *, compid: int = 1, mission_type: int = 0) -> list[MissionItem]:
+        """Read the whole mission back, in the vehicle's numbering (seq 0 first)."""
+        t = _Target(sysid, compid, mission_type)
+        op, mav = "mission download", self.link.mav
+        async with self._lock(t):
+            with self.link.expect(self._from(t, ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM"))) as q:
+                msg = await self._exchange(
+                    q,
+                    lambda: self.link.send(
+                        mav.mission_request_list_encode(t.sysid, t.compid, t.mission_type), t.sysid
+                    ),
+                    lambda m: m.get_type() == "MISSION_COUNT",
+                    op,
+                    t,
+                    "MISSION_REQUEST_LIST",
+                    self.policy.timeout_s,
+                )
+                out = []
+                for seq in range(int(msg.count)):
+
+                    def request(s: int = seq) -> None:
+                        self.link.send(
+                            mav.mission_request_int_encode(t.sysid, t.compid, s, t.mission_type), t.sysid
+                        )
+
+                    def is_item(m: Message, s: int = seq) -> bool:
+                        return bool(m.get_type() != "MISSION_COUNT" and m.seq == s)
+
+                    got = await self._exchange(
+                        q,
+                        request,
+                        is_item,
+                        op,
+                        t,
+                        f"MISSION_REQUEST_INT {seq}",
+                        self.policy.item_timeout_s,
+                    )
+                    out.append(_item_of(got))
+                self.link.send(
+                    mav.mission_ack_encode(t.sysid, t.compid, MavMissionResult.ACCEPTED, t.mission_type),
+                    t.sysid,
+                )
+                return out
+
+    # --- clear, set current --------------------------------------------------------------------------
+
+    async def clear(self, sysid: int, *, compid: int = 1, mission_type: int = 0) -> None:
+        """MISSION_CLEAR_ALL, finished by MISSION_ACK."""
+        t = _Target(sysid, compid, mission_type)
+        op, mav = "mission clear", self.link.mav
+        async with self._lock(t):
+            with self.link.expect(self._from(t, ("MISSION_ACK",))) as q:
+                ack = await self._exchange(
+                    q,
+                    lambda: self.link.send(
+                        mav.mission_clear_all_encode(t.sysid, t.compid, t.mission_type), t.sysid
+                    ),
+                    _any,
+                    op,
+                    t,
+                    "MISSION_CLEAR_ALL",
+                    self.policy.timeout_s,
+                )
+        if ack.type != MavMissionResult.ACCEPTED:
+            raise MissionAckError(op, sysid, ack.type, mission_type)
+
+    async def set_current(self, sysid: int, seq: int, *, compid: int = 1) -> None:
+        """MISSION_SET_CURRENT, confirmed by a MISSION_CURRENT with that seq."""
+        t = _Target(sysid, compid, 0)
+        mav = self.link.mav
+        with self.link.expect(self._from(t, ("MISSION_CURRENT",))) as q:
+            await self._exchange(
+                q,
+                lambda: self.link.send(mav.mission_set_current_encode(sysid, compid, seq), sysid),
+                lambda m: m.seq == seq,
+                "mission set current",
+                t,
+                "MISSION_SET_CURRENT",
+                self.policy.timeout_s,
+            )
+
+    # --- the whole job -------------------------------------------------------------------------------
+
+    async def upload_verified(self, mission: Mission) -> list[MissionItem]:
+        """Upload ``mission`` in its dialect, read it back and compare (ArduPilot's seq 0 is home: skipped)."""
+        wire = mission.wire_items()
+        await self.upload(mission.sysid, wire)
+        got = await self.download(mission.sysid)
+        if len(got) != len(wire):
+            raise VerifyError(mission.sysid, None, f"{len(got)} items, expected {len(wire)}")
+        skip = 1 if mission.autopilot is Autopilot.ARDUPILOT else 0
+        for w, g in list(zip(wire, got, strict=True))[skip:]:
+            diff = items_equal(w.item, g)
+            if diff is not None:
+                raise VerifyError(mission.sysid, w.seq, diff)
+        return got

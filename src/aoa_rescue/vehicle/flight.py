@@ -1,0 +1,203 @@
+"""Kinematic flight of the fake vehicle: modes, mission execution, take-off, hover, RTL and land.
+
+The model is the one the planner's schedule assumes (``missions.schedule``): straight legs at the set
+horizontal speed, limited by the climb rate vertically; holds of param1 seconds; RTL flies home at the
+current altitude and descends. :meth:`Flight.step` advances by simulated seconds and carries what is left
+of a step into the next item, so a coarse step (a large speed-up) loses no time.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..geodesy import geodetic_to_enu
+from ..missions.items import MavCmd, MissionItem
+
+__all__ = ["Flight", "FlightMode", "MissionState"]
+
+Array = NDArray[np.float64]
+_EPS_M = 1e-6
+
+
+class FlightMode(enum.Enum):
+    """What the autopilot is doing (each dialect maps its own custom modes onto these)."""
+
+    STABILIZE = "stabilize"
+    GUIDED = "guided"
+    AUTO = "auto"
+    LOITER = "loiter"
+    RTL = "rtl"
+    LAND = "land"
+
+
+class MissionState(enum.IntEnum):
+    """MISSION_STATE of MISSION_CURRENT."""
+
+    UNKNOWN = 0
+    NO_MISSION = 1
+    NOT_STARTED = 2
+    ACTIVE = 3
+    PAUSED = 4
+    COMPLETE = 5
+
+
+@dataclass
+class Flight:
+    """The vehicle's kinematic state around its home (ENU metres, up relative to take-off).
+
+    ``items`` are in the vehicle's wire numbering; ``first_seq`` is the first one to fly (1 on ArduPilot,
+    whose seq 0 is home; 0 on PX4). ``on_reached(seq)`` is called when an item is reached.
+    """
+
+    home_lat_deg: float
+    home_lon_deg: float
+    speed_m_s: float = 5.0
+    climb_rate_m_s: float = 2.5
+    items: list[MissionItem] = field(default_factory=list)
+    first_seq: int = 1
+    on_reached: Callable[[int], None] | None = None
+    pos_m: Array = field(default_factory=lambda: np.zeros(3))
+    armed: bool = False
+    mode: FlightMode = FlightMode.STABILIZE
+    current_seq: int = 0
+    state: MissionState = MissionState.NO_MISSION
+    flight_time_s: float = 0.0
+    _hold_left_s: float | None = None
+    _guided_target: Array | None = None
+    _targets: dict[int, Array] = field(default_factory=dict)
+
+    def load(self, items: list[MissionItem]) -> None:
+        """A new mission (replaces the old; restarts from its first item)."""
+        self.items = list(items)
+        self.current_seq = self.first_seq if len(items) > self.first_seq else 0
+        self.state = MissionState.NOT_STARTED if items else MissionState.NO_MISSION
+        self._targets = {}
+        self._hold_left_s = None
+        for seq, it in enumerate(self.items):
+            if it.has_position and seq >= self.first_seq:
+                e, n, _ = geodetic_to_enu(it.lat_deg, it.lon_deg, 0.0, self.home_lat_deg, self.home_lon_deg)
+                self._targets[seq] = np.array([float(e), float(n), it.alt_m])
+
+    @property
+    def landed(self) -> bool:
+        """On the ground."""
+        return bool(self.pos_m[2] <= _EPS_M)
+
+    def start_mission(self, first_seq: int | None = None) -> None:
+        """Fly the mission in AUTO from ``first_seq`` (default: the first item)."""
+        if first_seq is not None and first_seq >= self.first_seq:
+            self.current_seq = first_seq
+        elif self.state in (MissionState.COMPLETE, MissionState.NOT_STARTED):
+            self.current_seq = self.first_seq
+        self.mode = FlightMode.AUTO
+        self.state = MissionState.ACTIVE
+        self._hold_left_s = None
+
+    def takeoff(self, alt_m: float) -> None:
+        """GUIDED take-off to ``alt_m`` above home."""
+        self.mode = FlightMode.GUIDED
+        self._guided_target = np.array([self.pos_m[0], self.pos_m[1], alt_m])
+
+    def _move(self, target: Array, dt: float) -> float:
+        """Move toward ``target``; return the time left over after arriving (0 if still travelling)."""
+        d = target - self.pos_m
+        h = math.hypot(d[0], d[1])
+        need = max(h / self.speed_m_s, abs(float(d[2])) / self.climb_rate_m_s)
+        if need <= dt:
+            self.pos_m = target.copy()
+            return float(dt - need)
+        self.pos_m = self.pos_m + d * (dt / need)
+        return 0.0
+
+    def _advance_item(self) -> None:
+        self.current_seq += 1
+        self._hold_left_s = None
+        if self.current_seq >= len(self.items):
+            self.current_seq = len(self.items) - 1
+            self.state = MissionState.COMPLETE
+            self.mode = FlightMode.LOITER
+
+    def _reached(self, seq: int) -> None:
+        if self.on_reached is not None:
+            self.on_reached(seq)
+
+    def _auto(self, dt: float) -> float:
+        """Fly the current item for up to dt; return the time left over."""
+        if self.state is not MissionState.ACTIVE or not self.items:
+            return 0.0
+        seq = self.current_seq
+        it = self.items[seq]
+        cmd = it.command
+        if cmd == MavCmd.NAV_TAKEOFF:
+            target = np.array([self.pos_m[0], self.pos_m[1], it.alt_m])
+            left = self._move(target, dt)
+            if np.linalg.norm(target - self.pos_m) <= _EPS_M:
+                self._reached(seq)
+                self._advance_item()
+            return left
+        if cmd == MavCmd.NAV_WAYPOINT:
+            if self._hold_left_s is None:
+                left = self._move(self._targets[seq], dt)
+                if left <= 0 and np.linalg.norm(self._targets[seq] - self.pos_m) > _EPS_M:
+                    return 0.0
+                self._reached(seq)
+                self._hold_left_s = max(float(it.param1), 0.0)
+                dt = left
+            used = min(dt, self._hold_left_s)
+            self._hold_left_s -= used
+            if self._hold_left_s <= 0:
+                self._advance_item()
+                return dt - used
+            return 0.0
+        if cmd == MavCmd.DO_CHANGE_SPEED:
+            if it.param2 > 0:
+                self.speed_m_s = float(it.param2)
+            self._advance_item()
+            return dt
+        if cmd == MavCmd.NAV_RETURN_TO_LAUNCH:
+            self._reached(seq)
+            self.mode = FlightMode.RTL
+            return dt
+        if cmd == MavCmd.NAV_LAND:
+            self._reached(seq)
+            self.mode = FlightMode.LAND
+            return dt
+        self._advance_item()  # an item we do not fly: skip it, as autopilots skip unknown DO commands
+        return dt
+
+    def step(self, dt_s: float) -> None:
+        """Advance the simulation by ``dt_s`` simulated seconds."""
+        if self.armed and not self.landed:
+            self.flight_time_s += dt_s
+        left = dt_s
+        for _ in range(1000):
+            if left <= 0 or not self.armed:
+                break
+            if self.mode is FlightMode.AUTO:
+                before = (self.current_seq, self.mode, self._hold_left_s)
+                left = self._auto(left)
+                if (self.current_seq, self.mode, self._hold_left_s) == before and left > 0:
+                    break
+            elif self.mode is FlightMode.GUIDED and self._guided_target is not None:
+                left = self._move(self._guided_target, left)
+                break
+            elif self.mode is FlightMode.RTL:
+                if math.hypot(self.pos_m[0], self.pos_m[1]) > _EPS_M:
+                    left = self._move(np.array([0.0, 0.0, self.pos_m[2]]), left)
+                else:
+                    self.mode = FlightMode.LAND
+            elif self.mode is FlightMode.LAND:
+                left = self._move(np.array([self.pos_m[0], self.pos_m[1], 0.0]), left)
+                if self.landed:
+                    self.armed = False
+                    if self.state is MissionState.ACTIVE:
+                        self.state = MissionState.COMPLETE
+                break
+            else:
+                break
