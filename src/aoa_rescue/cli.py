@@ -163,6 +163,52 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def _home(text: str) -> tuple[float, float]:
+    try:
+        lat_s, lon_s = text.split(",")
+        lat, lon = float(lat_s), float(lon_s)
+    except ValueError:
+        raise UserError(f"--home must be LAT,LON in degrees, got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise UserError(f"--home out of range: {text!r}")
+    return lat, lon
+
+
+def cmd_fake_vehicle(args: argparse.Namespace, console: Console) -> int:
+    """Serve one fake vehicle until interrupted."""
+    import asyncio
+
+    from .link.transport import load_signing_key
+    from .scenario import Autopilot
+    from .vehicle.fake import FakeVehicle, FakeVehicleConfig
+
+    lat, lon = _home(args.home)
+    if not 1 <= args.sysid <= 255:
+        raise UserError(f"--sysid must be 1–255, got {args.sysid}")
+    if not 0 <= args.loss < 1:
+        raise UserError(f"--loss must be in [0, 1), got {args.loss}")
+    if not 0 < args.speedup <= 1000:
+        raise UserError(f"--speedup must be in (0, 1000], got {args.speedup}")
+    cfg = FakeVehicleConfig(
+        sysid=args.sysid,
+        link=args.listen,
+        home_lat_deg=lat,
+        home_lon_deg=lon,
+        autopilot=Autopilot(args.autopilot),
+        speedup=args.speedup,
+        loss=args.loss,
+        seed=args.seed,
+        signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
+    )
+    console.print(
+        f"fake vehicle sysid {cfg.sysid} ({cfg.autopilot.value}) on {cfg.link}, home {lat:.7f},{lon:.7f}, "
+        f"speed-up ×{cfg.speedup:g}, loss {cfg.loss:.0%}" + (", signed" if cfg.signing_key else ""),
+        highlight=False,
+    )
+    asyncio.run(FakeVehicle(cfg).run_forever())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``aoa-rescue`` argument parser."""
     p = argparse.ArgumentParser(
@@ -191,6 +237,17 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=2)
     f.add_argument("--no-claims", action="store_true", help="skip the claims checks")
     f.set_defaults(func=cmd_figures)
+
+    v = sub.add_parser("fake-vehicle", help="a simulated autopilot speaking MAVLink over UDP")
+    v.add_argument("--sysid", type=int, required=True)
+    v.add_argument("--listen", required=True, help="udpin:HOST:PORT to listen on (or udpout:HOST:PORT)")
+    v.add_argument("--home", required=True, help="LAT,LON of the take-off point, degrees")
+    v.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot")
+    v.add_argument("--speedup", type=float, default=1.0, help="fly this many times faster than real time")
+    v.add_argument("--loss", type=float, default=0.0, help="drop this fraction of datagrams each way")
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--signing-key", help="MAVLink 2 signing key file: unsigned commands are then ignored")
+    v.set_defaults(func=cmd_fake_vehicle)
 
     m = sub.add_parser("demo", help="the main job: a planned (and, later, simulated) rescue")
     m.add_argument("--seed", type=int, default=1)

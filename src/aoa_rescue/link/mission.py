@@ -202,7 +202,7 @@ class MissionClient:
                     op,
                     t,
                     f"MISSION_ITEM {seq}",
-                    self.policy.item_timeout_s,
+                    self.policy.timeout_s,  # the vehicle drives: it re-requests every item timeout,
                 )
 
     # --- download ------------------------------------------------------------------------------------
@@ -292,8 +292,12 @@ class MissionClient:
 
     async def upload_verified(self, mission: Mission) -> list[MissionItem]:
         """Upload ``mission`` in its dialect, read it back and compare (ArduPilot's seq 0 is home: skipped)."""
+        await self.upload(mission.sysid, mission.wire_items())
+        return await self.verify(mission)
+
+    async def verify(self, mission: Mission) -> list[MissionItem]:
+        """The verify half of :meth:`upload_verified`: download and compare with what was uploaded."""
         wire = mission.wire_items()
-        await self.upload(mission.sysid, wire)
         got = await self.download(mission.sysid)
         if len(got) != len(wire):
             raise VerifyError(mission.sysid, None, f"{len(got)} items, expected {len(wire)}")

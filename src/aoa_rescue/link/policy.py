@@ -13,8 +13,9 @@ class TransferPolicy:
 
     Attributes:
         timeout_s: wait for the answer to a transfer-starting message (MISSION_COUNT, REQUEST_LIST,
-            CLEAR_ALL, SET_CURRENT) or a command, before resending it.
-        item_timeout_s: wait for the next request (upload) or item (download) before resending.
+            CLEAR_ALL, SET_CURRENT) or a command, before resending it; during an upload, wait this long
+            for the vehicle's next request (the vehicle re-requests every item timeout on its own).
+        item_timeout_s: when we receive (download), wait this long for each item before re-requesting.
         retries: resends per step before giving up (so a step is tried ``retries`` times in all).
         not_ready_retries, not_ready_wait_s: an ArduPilot that has just booted refuses uploads with
             MAV_MISSION_NO_SPACE for ~2.4 s; retry this many times, this far apart.

@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 from pathlib import Path
 
 from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from ..link.fleet import upload_all
+from ..link.policy import TransferPolicy
+from ..link.transport import load_signing_key
 from ..scenario import load_scenario
+from .items import Mission
 from .output import MissionSet, VehicleSummary, prepare, write_mission_set
 
 __all__ = ["build_parser", "cmd_plan", "summary_json"]
@@ -49,8 +55,35 @@ def summary_json(ms: MissionSet, rows: list[VehicleSummary], out_dir: Path) -> d
     }
 
 
+def _upload(ms: MissionSet, args: argparse.Namespace, console: Console) -> int:
+    """Upload every mission concurrently with a progress display; one line per vehicle; 1 if any failed."""
+    links = {(t.name, v.name): v.link for t, v in ms.scenario.all_vehicles()}
+    jobs = [(m, links[(m.team, m.vehicle)]) for _, m in ms.missions()]
+    key = load_signing_key(args.signing_key)
+    policy = TransferPolicy(retries=args.retries)
+    progress = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.fields[stage]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+    )
+    steps = {"upload": 0, "verify": 1, "done": 2, "failed": 2}
+    with progress:
+        tasks = {m.label: progress.add_task(m.label, total=2, stage="waiting") for m, _ in jobs}
+
+        def on_stage(m: Mission, stage: str) -> None:
+            progress.update(tasks[m.label], completed=steps[stage], stage=stage)
+
+        outcomes = asyncio.run(upload_all(jobs, policy=policy, signing_key=key, on_stage=on_stage))
+    for o in outcomes:
+        console.print(o.line(), style=None if o.ok else "bold red", highlight=False)
+    return 0 if all(o.ok for o in outcomes) else 1
+
+
 def cmd_plan(args: argparse.Namespace, console: Console) -> int:
-    """Plan every team of the scenario and write its missions."""
+    """Plan every team of the scenario, write its missions and, with ``--upload``, upload them."""
     scenario = load_scenario(args.scenario)
     with console.status("designing trajectories and checking safety…"):
         ms = prepare(scenario)
@@ -58,7 +91,7 @@ def cmd_plan(args: argparse.Namespace, console: Console) -> int:
     rows = write_mission_set(ms, out)
     if args.json:
         print(json.dumps(summary_json(ms, rows, out)))
-        return 0
+        return _upload(ms, args, Console(stderr=True)) if args.upload else 0
     sigma = {tp.team.name: tp.predicted_std_deg for tp in ms.plan.teams}
     t = Table(title=f"{scenario.name}: missions written to {out}")
     for col in ("team", "vehicle", "sysid", "items", "path (m)", "flight (s)", "predicted AoA σ"):
@@ -74,7 +107,7 @@ def cmd_plan(args: argparse.Namespace, console: Console) -> int:
             f"{sigma[r.team]:.2f}°",
         )
     console.print(t)
-    return 0
+    return _upload(ms, args, console) if args.upload else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,5 +116,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario file (TOML, see docs/scenario.md)")
     p.add_argument("--out", required=True, help="output directory for the mission files")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--upload", action="store_true", help="upload each mission to its vehicle and verify it")
+    p.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=TransferPolicy().retries,
+        help="resends per protocol step before a vehicle is declared failed (spec: 5)",
+    )
     p.set_defaults(func=cmd_plan)
     return p

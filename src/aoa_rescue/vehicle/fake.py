@@ -56,7 +56,7 @@ class FakeVehicleConfig:
     """How one fake vehicle is set up (``aoa-rescue fake-vehicle`` flags)."""
 
     sysid: int
-    listen: str
+    link: str  # udpin:HOST:PORT (listen for the ground station) or udpout:HOST:PORT (write to it)
     home_lat_deg: float
     home_lon_deg: float
     autopilot: Autopilot = Autopilot.ARDUPILOT
@@ -91,7 +91,7 @@ class FakeVehicle:
     def __init__(self, config: FakeVehicleConfig) -> None:
         self.config = config
         self.link = MavEndpoint(
-            config.listen,
+            config.link,
             sysid=config.sysid,
             compid=1,
             signing_key=config.signing_key,

@@ -1,0 +1,424 @@
+"""Mission protocol over loopback UDP against the fake vehicle, mostly on a virtual clock."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from aoa_rescue import vclock
+from aoa_rescue.geodesy import geodetic_to_enu
+from aoa_rescue.link.commands import VehicleControl
+from aoa_rescue.link.errors import (
+    CommandError,
+    LinkError,
+    LinkTimeoutError,
+    MavMissionResult,
+    MavResult,
+    MissionAckError,
+    describe,
+)
+from aoa_rescue.link.fleet import upload_all
+from aoa_rescue.link.mission import MissionClient, items_equal
+from aoa_rescue.link.policy import TransferPolicy
+from aoa_rescue.link.transport import MavEndpoint, load_signing_key, parse_endpoint
+from aoa_rescue.missions.items import Frame, MavCmd, Mission, MissionItem
+from aoa_rescue.scenario import Autopilot
+from aoa_rescue.vehicle.fake import FakeVehicle
+from aoa_rescue.vehicle.flight import MissionState
+
+from .linkutil import example_missions, fake_for, free_udp_port
+
+KEY = bytes(range(32))
+
+
+def er1() -> Mission:
+    return example_missions()[0].missions[1]
+
+
+# The fake drops a fraction p of datagrams in each direction, so a round trip succeeds with (1 − p)². With the
+# spec's 5 tries a step then fails with probability (1 − (1 − p)²)⁵: 3.5 % at p = 0.3; 15 tries: 4e-5.
+LOSSY = TransferPolicy(retries=15)
+
+
+@pytest.mark.parametrize(("loss", "policy"), [(0.0, TransferPolicy()), (0.2, LOSSY), (0.3, LOSSY)])
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_upload_and_verify_under_loss(loss: float, policy: TransferPolicy, seed: int) -> None:
+    """Random loss in both directions; bounded in (virtual) time."""
+    m = er1()
+    port = free_udp_port()
+
+    async def main() -> tuple[float, int]:
+        loop = asyncio.get_running_loop()
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", loss=loss, seed=seed)) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            t0 = loop.time()
+            got = await MissionClient(link, policy).upload_verified(m)
+            assert len(got) == len(m.wire_items())
+            assert v.mission.items[1:] == [w.item for w in m.wire_items()[1:]]
+            return loop.time() - t0, v.link.stats.dropped_in + v.link.stats.dropped_out
+
+    elapsed, dropped = vclock.run(main())
+    assert elapsed < 30.0
+    assert (dropped > 0) == (loss > 0)
+
+
+def test_three_vehicles_one_udp_port_concurrently() -> None:
+    """The ground station listens on one port; three fakes write to it; uploads run side by side."""
+    team = example_missions("demo")[0]
+    port = free_udp_port()
+
+    async def main() -> list[int]:
+        async with MavEndpoint(f"udpin:127.0.0.1:{port}") as gcs:
+            fakes = [
+                FakeVehicle(fake_for(m, f"udpout:127.0.0.1:{port}", ready_after_s=0.0)) for m in team.missions
+            ]
+            for f in fakes:
+                await f.__aenter__()
+            try:
+                await asyncio.sleep(1.5)  # heartbeats: the ground station learns each sender's address
+                client = MissionClient(gcs)
+                await asyncio.gather(*(client.upload_verified(m) for m in team.missions))
+                return [len(f.mission.items) for f in fakes]
+            finally:
+                for f in fakes:
+                    await f.__aexit__(None, None, None)
+
+    counts = vclock.run(main())
+    assert counts == [len(m.wire_items()) for m in team.missions]
+
+
+def test_fleet_reports_one_line_per_vehicle_and_names_the_failure() -> None:
+    team = example_missions()[0]
+    ports = [free_udp_port() for _ in team.missions]
+
+    async def main() -> list[str]:
+        fakes = [
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{p}"))
+            for m, p in zip(team.missions, ports, strict=True)
+        ]
+        for f in fakes[:2]:  # the third vehicle is not there
+            await f.__aenter__()
+        try:
+            jobs = [(m, f"udpout:127.0.0.1:{p}") for m, p in zip(team.missions, ports, strict=True)]
+            return [o.line() for o in await upload_all(jobs)]
+        finally:
+            for f in fakes[:2]:
+                await f.__aexit__(None, None, None)
+
+    lines = vclock.run(main())
+    assert lines[0].startswith("alpha/cr (sysid 1): uploaded and verified, 4 items")
+    assert lines[2] == (
+        "alpha/er2 (sysid 3): FAILED: mission upload to sysid 3: MISSION_COUNT timed out after 5 × 1.5 s"
+    )
+
+
+def test_vehicle_that_never_answers_times_out_after_the_policy() -> None:
+    port = free_udp_port()
+
+    async def main() -> tuple[LinkTimeoutError, float]:
+        loop = asyncio.get_running_loop()
+        async with (
+            FakeVehicle(fake_for(er1(), f"udpin:127.0.0.1:{port}")) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            v.answering = False
+            t0 = loop.time()
+            with pytest.raises(LinkTimeoutError) as info:
+                await MissionClient(link).upload(v.sysid, er1().wire_items())
+            return info.value, loop.time() - t0
+
+    err, elapsed = vclock.run(main())
+    assert str(err) == "mission upload to sysid 2: MISSION_COUNT timed out after 5 × 1.5 s"
+    assert (err.sysid, err.stage, err.tries, err.timeout_s) == (2, "MISSION_COUNT", 5, 1.5)
+    assert elapsed == pytest.approx(7.5, abs=0.01)
+
+
+def test_vehicle_that_stops_answering_mid_upload() -> None:
+    port = free_udp_port()
+
+    async def main() -> tuple[str, float]:
+        loop = asyncio.get_running_loop()
+        async with (
+            FakeVehicle(fake_for(er1(), f"udpin:127.0.0.1:{port}", ready_after_s=0.0)) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+
+            def silence(msg: object) -> None:
+                if getattr(msg, "get_type", lambda: "")() == "MISSION_ITEM_INT" and msg.seq == 2:  # type: ignore[attr-defined]
+                    v.answering = False
+
+            v.link.add_handler(silence)
+            t0 = loop.time()
+            with pytest.raises(LinkTimeoutError) as info:
+                await MissionClient(link).upload(v.sysid, er1().wire_items())
+            return str(info.value), loop.time() - t0
+
+    text, elapsed = vclock.run(main())
+    assert (
+        text == "mission upload to sysid 2: MISSION_ITEM 3 timed out after 5 × 1.5 s"
+    )  # its request for 3 was its last word
+    assert elapsed == pytest.approx(7.5, abs=0.01)
+
+
+def test_not_ready_ardupilot_is_retried_then_accepted() -> None:
+    port = free_udp_port()
+
+    async def main() -> float:
+        loop = asyncio.get_running_loop()
+        async with (
+            FakeVehicle(fake_for(er1(), f"udpin:127.0.0.1:{port}", ready_after_s=2.4)),
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            t0 = loop.time()
+            await MissionClient(link).upload_verified(er1())
+            return loop.time() - t0
+
+    assert 2.4 <= vclock.run(main()) < 5.0
+
+
+def test_refusals_carry_the_mission_result() -> None:
+    port = free_udp_port()
+    m = er1()
+    bad_frame = list(m.wire_items())
+    bad_frame[3] = replace(
+        bad_frame[3], item=replace(bad_frame[3].item, frame=int(Frame.MISSION))
+    )  # a waypoint
+    too_many = [m.wire_items()[1]] * 701
+
+    async def main() -> list[MissionAckError]:
+        out = []
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", ready_after_s=0.0)),
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            client = MissionClient(link, TransferPolicy(not_ready_retries=1, not_ready_wait_s=0.1))
+            for items in (bad_frame, too_many):
+                with pytest.raises(MissionAckError) as info:
+                    await client.upload(m.sysid, items)
+                out.append(info.value)
+        return out
+
+    frame_err, space_err = vclock.run(main())
+    assert frame_err.result == MavMissionResult.UNSUPPORTED_FRAME
+    assert str(frame_err) == "mission upload to sysid 2: refused with MAV_MISSION_UNSUPPORTED_FRAME"
+    assert space_err.result == MavMissionResult.NO_SPACE
+    assert describe(MavMissionResult, 99) == "unknown result (99)"
+    assert (
+        str(MissionAckError("mission upload", 4, 99))
+        == "mission upload to sysid 4: refused with unknown result (99)"
+    )
+
+
+def test_px4_dialect_has_no_home_item() -> None:
+    port = free_udp_port()
+    m = replace(er1(), autopilot=Autopilot.PX4)
+
+    async def main() -> list[MissionItem]:
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}")) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            got = await MissionClient(link).upload_verified(m)
+            assert v.mission.items[0].command == MavCmd.NAV_TAKEOFF
+            return got
+
+    got = vclock.run(main())
+    assert len(got) == len(m.items) and got[0].frame == Frame.GLOBAL_RELATIVE_ALT_INT
+
+
+def test_ardupilot_download_returns_home_and_float_frames() -> None:
+    port = free_udp_port()
+    m = er1()
+
+    async def main() -> list[MissionItem]:
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", ready_after_s=0.0)),
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            client = MissionClient(link)
+            await client.upload(m.sysid, m.wire_items())
+            return await client.download(m.sysid)
+
+    got = vclock.run(main())
+    assert got[0].frame == Frame.GLOBAL and got[0].lat_e7 == m.home_lat_e7
+    assert got[1].frame == Frame.GLOBAL_RELATIVE_ALT and got[-1].frame == 0  # RTL comes back in frame 0
+    assert all(items_equal(w.item, g) is None for w, g in zip(m.wire_items()[1:], got[1:], strict=True))
+
+
+def test_items_equal_tolerates_only_what_vehicles_change() -> None:
+    it = MissionItem(
+        MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT_INT, 5.0, 1.0, 0.0, float("nan"), 1, 2, 30.0
+    )
+    assert items_equal(it, replace(it, frame=Frame.GLOBAL_RELATIVE_ALT)) is None
+    assert items_equal(it, replace(it, param1=float(np.float32(5.0)))) is None
+    assert items_equal(it, replace(it, lat_e7=3)) is not None
+    assert items_equal(it, replace(it, param4=0.0)) == "param4 0.0 ≠ nan"
+    assert items_equal(it, replace(it, frame=Frame.GLOBAL_INT)) is not None
+
+
+def test_signing_refuses_unsigned_and_accepts_signed() -> None:
+    port = free_udp_port()
+    m = er1()
+
+    async def main() -> tuple[str, int]:
+        async with FakeVehicle(
+            fake_for(m, f"udpin:127.0.0.1:{port}", ready_after_s=0.0, signing_key=KEY)
+        ) as v:
+            async with MavEndpoint(f"udpout:127.0.0.1:{port}") as plain:
+                with pytest.raises(LinkTimeoutError) as info:
+                    await MissionClient(plain).upload(m.sysid, m.wire_items())
+            async with MavEndpoint(f"udpout:127.0.0.1:{port}", signing_key=bytes(32)) as wrong:
+                with pytest.raises(LinkTimeoutError):
+                    await MissionClient(wrong).upload(m.sysid, m.wire_items())
+            async with MavEndpoint(f"udpout:127.0.0.1:{port}", signing_key=KEY) as signed:
+                await MissionClient(signed).upload_verified(m)
+            return str(info.value), v.link.stats.bad_signature
+
+    text, bad = vclock.run(main())
+    assert "MISSION_COUNT timed out" in text and bad >= 10
+
+
+def test_signing_key_sources(tmp_path: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    p = tmp_path / "k"  # type: ignore[operator]
+    p.write_text(KEY.hex() + "\n")
+    assert load_signing_key(p) == KEY
+    p.write_bytes(KEY)
+    assert load_signing_key(p) == KEY
+    p.write_text("short")
+    with pytest.raises(LinkError, match="expected 32 raw bytes or 64 hex digits"):
+        load_signing_key(p)
+    monkeypatch.setenv("AOA_MAVLINK_KEY", KEY.hex())
+    assert load_signing_key() == KEY
+    monkeypatch.delenv("AOA_MAVLINK_KEY")
+    assert load_signing_key() is None
+
+
+def test_flight_reaches_every_item_in_order_and_hovers() -> None:
+    """Upload, start; every item reached in order; within the acceptance radius for the whole hold."""
+    m = er1()
+    port = free_udp_port()
+
+    async def main() -> tuple[list[int], list[tuple[float, float, float, int | None]], list[int]]:
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", speedup=1.0)) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            track: list[tuple[float, float, float, int | None]] = []
+            v.add_position_listener(lambda p: track.append((p.t_sim_s, p.lat_deg, p.lon_deg, p.hovering_seq)))
+            await MissionClient(link).upload_verified(m)
+            ctl = VehicleControl(link, m.sysid, m.autopilot)
+            reached: list[int] = []
+            await ctl.start_mission()
+
+            async def follow() -> None:
+                async for ev in ctl.progress():
+                    if ev.kind == "reached":
+                        reached.append(ev.seq)
+                    if ev.kind == "current" and ev.mission_state == MissionState.COMPLETE:
+                        return
+
+            await asyncio.wait_for(follow(), 300)
+            while v.flight.armed:
+                await asyncio.sleep(1.0)
+            return reached, track, v.reached
+
+    reached, track, vehicle_reached = vclock.run(main())
+    nav = [w.seq for w in m.wire_items() if w.item.command != MavCmd.DO_CHANGE_SPEED and w.seq > 0]
+    assert reached == nav and vehicle_reached == nav
+    for k, idx in enumerate(m.stop_items):
+        seq = idx + 1
+        it = m.items[idx]
+        pts = [(lat, lon) for _, lat, lon, h in track if h == seq]
+        times = [t for t, *_, h in track if h == seq]
+        assert max(times) - min(times) >= it.param1 - 0.05, k
+        e, n, _ = geodetic_to_enu(
+            [p[0] for p in pts], [p[1] for p in pts], np.zeros(len(pts)), it.lat_deg, it.lon_deg
+        )
+        assert float(np.hypot(e, n).max()) <= it.param2
+
+
+def test_commands_are_acknowledged_or_refused_with_the_result() -> None:
+    port = free_udp_port()
+    m = er1()
+
+    async def main() -> CommandError:
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}")) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            ctl = VehicleControl(link, m.sysid, m.autopilot)
+            with pytest.raises(CommandError) as info:
+                await ctl.command("MISSION_START", 0, 0)  # no mission yet
+            await ctl.set_mode("GUIDED")
+            await ctl.arm()
+            await ctl.command("NAV_TAKEOFF", 0, 0, 0, 0, 0, 0, 10.0)
+            await asyncio.sleep(10.0)
+            assert v.flight.pos_m[2] == pytest.approx(10.0)
+            await ctl.hold()
+            await ctl.rtl()
+            await asyncio.sleep(10.0)
+            assert not v.flight.armed and v.flight.landed
+            return info.value
+
+    err = vclock.run(main())
+    assert (
+        err.result == MavResult.DENIED and str(err) == "MAV_CMD_MISSION_START on sysid 2: MAV_RESULT_DENIED"
+    )
+
+
+def test_messages_for_other_systems_are_ignored() -> None:
+    port = free_udp_port()
+
+    async def main() -> None:
+        async with (
+            FakeVehicle(fake_for(er1(), f"udpin:127.0.0.1:{port}")),
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            with pytest.raises(LinkTimeoutError):
+                await MissionClient(link, TransferPolicy(retries=2)).upload(9, er1().wire_items())
+
+    vclock.run(main())
+
+
+def test_endpoint_lifecycle() -> None:
+    async def main() -> None:
+        ep = MavEndpoint(f"udpin:127.0.0.1:{free_udp_port()}")
+        ep.close()  # close before open: harmless
+        with pytest.raises(LinkError, match="closed endpoints cannot be reopened"):
+            await ep.open()
+        ep2 = MavEndpoint(f"udpin:127.0.0.1:{free_udp_port()}")
+        async with ep2:
+            with pytest.raises(LinkError, match="already open"):
+                await ep2.open()
+        ep2.close()  # twice: harmless
+        with pytest.raises(LinkError, match="not open"):
+            ep2.send(ep2.mav.heartbeat_encode(6, 8, 0, 0, 0))
+        busy = MavEndpoint(f"udpin:127.0.0.1:{free_udp_port()}")
+        async with busy:
+            clash = MavEndpoint(f"udpin:{busy.local_address[0]}:{busy.local_address[1]}")
+            with pytest.raises(LinkError, match="cannot open"):
+                await clash.open()
+
+    vclock.run(main())
+    with pytest.raises(LinkError, match="expected udpin:HOST:PORT"):
+        parse_endpoint("serial:/dev/ttyACM0")
+    with pytest.raises(LinkError, match="loss must be"):
+        MavEndpoint("udpin:127.0.0.1:1", loss=1.5)
+
+
+def test_virtual_clock_really_is_virtual() -> None:
+    async def main() -> float:
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        await asyncio.sleep(3600)
+        return loop.time() - t0
+
+    wall = time.monotonic()
+    assert vclock.run(main()) == pytest.approx(3600)
+    assert time.monotonic() - wall < 5
