@@ -10,6 +10,8 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
+	# MAVProxy is a test-only third-party client; its wp module needs only pyserial beyond our deps
+	$(BIN)/python -m pip install -q --no-deps 'mavproxy==1.8.75' && $(BIN)/python -m pip install -q pyserial
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -28,6 +30,7 @@ figures: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python sim/bench_montecarlo.py
+	$(BIN)/python sim/bench_link.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -40,7 +40,9 @@ def naive_variance_deg2(form: Formation, noise: DtoaNoise, trials: int, seed: in
             return float(r @ r)
 
         g0 = grid[int(np.argmin([cost(g) for g in grid]))]
-        res = minimize_scalar(cost, bounds=(g0 - 0.1745, g0 + 0.1745), method="bounded", options={"xatol": 1e-9})
+        res = minimize_scalar(
+            cost, bounds=(g0 - 0.1745, g0 + 0.1745), method="bounded", options={"xatol": 1e-9}
+        )
         errors[i] = float(wrap_pi(res.x - phi0))
     return float(np.mean(np.degrees(errors) ** 2))
 
@@ -70,8 +72,10 @@ def main() -> None:
     v_fast = evaluate(form, noise, trials=args.trials, rng=1)
     v_naive = naive_variance_deg2(form, noise, 20_000, 3)
     print(f"K=7 ψ=36°: fast {fast:,.0f} trials/s (φ0 uniform), {fast_fixed:,.0f} trials/s (φ0 fixed)")
-    print(f"           naive {naive:,.0f} trials/s; variance fast {v_fast.var_deg2:.4f} ± {v_fast.var_se_deg2:.4f},"
-          f" naive (2e4 trials) {v_naive:.4f} deg²")
+    print(
+        f"           naive {naive:,.0f} trials/s; variance fast {v_fast.var_deg2:.4f} ± {v_fast.var_se_deg2:.4f},"
+        f" naive (2e4 trials) {v_naive:.4f} deg²"
+    )
 
     t = time.perf_counter()
     s1 = sweep(PAPER.sigma_m, trials=args.sweep_trials, seed=2)
@@ -80,8 +84,12 @@ def main() -> None:
     print("ψ_opt per K, seeds 2 and 3 (φ0 uniform):")
     for K, a, b in zip(s1.ks, s1.psi_opt_deg(), s2.psi_opt_deg(), strict=True):
         print(f"  K={K:2d}  {a:6.1f}°  {b:6.1f}°  Δ={abs(a - b):.1f}°")
-    print(f"Fig. 2 sweep: {len(s1.ks)} K × {s1.psi_deg.size} ψ × {args.sweep_trials:,} trials in {sweep_s:.1f} s")
-    print(f"trials_per_s={fast:.0f} naive_trials_per_s={naive:.0f} ratio={fast / naive:.0f} sweep_s={sweep_s:.1f}")
+    print(
+        f"Fig. 2 sweep: {len(s1.ks)} K × {s1.psi_deg.size} ψ × {args.sweep_trials:,} trials in {sweep_s:.1f} s"
+    )
+    print(
+        f"trials_per_s={fast:.0f} naive_trials_per_s={naive:.0f} ratio={fast / naive:.0f} sweep_s={sweep_s:.1f}"
+    )
 
 
 if __name__ == "__main__":

@@ -101,7 +101,9 @@ class MavsdkBackend:
                     await asyncio.sleep(0.5)
             got = [_ours(r) for r in await plugin.download_mission()]
         except MissionRawError as exc:
-            raise LinkError(f"MAVSDK mission transfer with sysid {mission.sysid}: {exc}") from None
+            raise LinkError(
+                f"MAVSDK mission transfer with sysid {mission.sysid}: {exc.result.name} in {exc.origin}"
+            ) from None
         if len(got) != len(wire):
             raise VerifyError(mission.sysid, None, f"{len(got)} items, expected {len(wire)}")
         skip = 1 if mission.autopilot is Autopilot.ARDUPILOT else 0

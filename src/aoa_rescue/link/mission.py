@@ -224,32 +224,41 @@ class MissionClient:
                     "MISSION_REQUEST_LIST",
                     self.policy.timeout_s,
                 )
-                out = []
-                for seq in range(int(msg.count)):
-
-                    def request(s: int = seq) -> None:
-                        self.link.send(
-                            mav.mission_request_int_encode(t.sysid, t.compid, s, t.mission_type), t.sysid
-                        )
-
-                    def is_item(m: Message, s: int = seq) -> bool:
-                        return bool(m.get_type() != "MISSION_COUNT" and m.seq == s)
-
-                    got = await self._exchange(
-                        q,
-                        request,
-                        is_item,
-                        op,
-                        t,
-                        f"MISSION_REQUEST_INT {seq}",
-                        self.policy.item_timeout_s,
-                    )
-                    out.append(_item_of(got))
+                out = await self._fetch_items(q, t, int(msg.count))
                 self.link.send(
                     mav.mission_ack_encode(t.sysid, t.compid, MavMissionResult.ACCEPTED, t.mission_type),
                     t.sysid,
                 )
-                return out
+                return [out[i] for i in range(len(out))]
+
+    async def _fetch_items(self, q: asyncio.Queue[Message], t: _Target, count: int) -> dict[int, MissionItem]:
+        """Request items in a window of ``policy.window`` ahead; re-request the missing ones after each item
+        timeout; give up after ``retries`` rounds in a row that bring nothing."""
+        loop = asyncio.get_running_loop()
+        mav, out, silent = self.link.mav, {}, 0
+        while len(out) < count:
+            window = [s for s in range(count) if s not in out][: self.policy.window]
+            for s in window:
+                self.link.send(mav.mission_request_int_encode(t.sysid, t.compid, s, t.mission_type), t.sysid)
+            deadline = loop.time() + self.policy.item_timeout_s
+            before = len(out)
+            while any(s not in out for s in window) and (left := deadline - loop.time()) > 0:
+                try:
+                    m = await asyncio.wait_for(q.get(), left)
+                except TimeoutError:
+                    break
+                if m.get_type() != "MISSION_COUNT" and 0 <= int(m.seq) < count:
+                    out.setdefault(int(m.seq), _item_of(m))
+            silent = 0 if len(out) > before else silent + 1
+            if silent >= self.policy.retries:
+                raise LinkTimeoutError(
+                    "mission download",
+                    t.sysid,
+                    f"MISSION_REQUEST_INT {window[0]}",
+                    self.policy.retries,
+                    self.policy.item_timeout_s,
+                )
+        return out
 
     # --- clear, set current --------------------------------------------------------------------------
 

@@ -17,6 +17,8 @@ class TransferPolicy:
             for the vehicle's next request (the vehicle re-requests every item timeout on its own).
         item_timeout_s: when we receive (download), wait this long for each item before re-requesting.
         retries: resends per step before giving up (so a step is tried ``retries`` times in all).
+        window: items requested ahead during a download (MAVProxy uses 5), so a lost item costs one
+            item timeout for the whole window instead of one per item.
         not_ready_retries, not_ready_wait_s: an ArduPilot that has just booted refuses uploads with
             MAV_MISSION_NO_SPACE for ~2.4 s; retry this many times, this far apart.
     """
@@ -24,6 +26,7 @@ class TransferPolicy:
     timeout_s: float = 1.5
     item_timeout_s: float = 0.25
     retries: int = 5
+    window: int = 5
     not_ready_retries: int = 6
     not_ready_wait_s: float = 1.0
 

@@ -78,7 +78,7 @@ def _upload(ms: MissionSet, args: argparse.Namespace, console: Console) -> int:
 
         outcomes = asyncio.run(upload_all(jobs, policy=policy, signing_key=key, on_stage=on_stage))
     for o in outcomes:
-        console.print(o.line(), style=None if o.ok else "bold red", highlight=False)
+        console.print(o.line(), style=None if o.ok else "bold red", highlight=False, soft_wrap=True)
     return 0 if all(o.ok for o in outcomes) else 1
 
 
