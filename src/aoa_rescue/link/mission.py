@@ -235,7 +235,8 @@ class MissionClient:
         """Request items in a window of ``policy.window`` ahead; re-request the missing ones after each item
         timeout; give up after ``retries`` rounds in a row that bring nothing."""
         loop = asyncio.get_running_loop()
-        mav, out, silent = self.link.mav, {}, 0
+        mav, silent = self.link.mav, 0
+        out: dict[int, MissionItem] = {}
         while len(out) < count:
             window = [s for s in range(count) if s not in out][: self.policy.window]
             for s in window:

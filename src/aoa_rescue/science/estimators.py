@@ -38,7 +38,9 @@ __all__ = [
     "crlb_uniform",
     "fisher_matrix",
     "gls",
+    "gls_design",
     "mle",
+    "mle_design",
 ]
 
 
@@ -170,6 +172,51 @@ def gls(formation: Formation, delays_m: ArrayLike, noise: NoiseModel) -> AoaEsti
         raise ValueError("gls needs stops that are not all collinear with the CR (S is singular)")
     a = np.linalg.solve(S, (y @ Cinv_P)[..., None])[..., 0]
     phi = np.asarray(np.arctan2(a[..., 1], a[..., 0]))
+    return AoaEstimate(phi, _std_at(S, phi), np.zeros(phi.shape, dtype=bool), P.shape[0])
+
+
+def _design_checked(
+    positions_m: ArrayLike, delays_m: ArrayLike, cov_m2: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    P = np.asarray(positions_m, dtype=np.float64)
+    y = np.asarray(delays_m, dtype=np.float64)
+    C = np.asarray(cov_m2, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 2 or P.shape[0] < 1:
+        raise ValueError(f"positions_m must have shape (N, 2), got {P.shape}")
+    if y.shape != (P.shape[0],) or C.shape != (P.shape[0], P.shape[0]):
+        raise ValueError(f"delays_m must be ({P.shape[0]},) and cov_m2 ({P.shape[0]}, {P.shape[0]})")
+    if not (np.isfinite(P).all() and np.isfinite(y).all() and np.isfinite(C).all()):
+        raise ValueError("positions_m, delays_m and cov_m2 must be finite")
+    return P, y, C
+
+
+def mle_design(positions_m: ArrayLike, delays_m: ArrayLike, cov_m2: ArrayLike) -> AoaEstimate:
+    """Exact global ML of φ0 from any set of DToAs: y_i = p_i·u(φ0) + n, n ~ N(0, C) (eq. 1 per row).
+
+    For measured data whose rows do not share one formation (missing stops, pulses averaged per stop,
+    measured rather than planned positions): ``positions_m`` (N, 2) is each ER's East/North relative to
+    the CR, ``delays_m`` (N,) the DToAs c·(T_C − T_E), ``cov_m2`` their covariance.
+    """
+    P, y, C = _design_checked(positions_m, delays_m, cov_m2)
+    Cinv_P = np.linalg.solve(C, P)
+    S = P.T @ Cinv_P
+    b = y @ Cinv_P
+    vals, vecs = np.linalg.eigh(S)
+    h = b @ vecs
+    w1, w2, amb = circle_lsq(vals[0], vals[1], h[..., 0], h[..., 1])
+    phi = _angle_from_eig(vecs, w1, w2)
+    return AoaEstimate(phi, _std_at(S, phi), amb, P.shape[0])
+
+
+def gls_design(positions_m: ArrayLike, delays_m: ArrayLike, cov_m2: ArrayLike) -> AoaEstimate:
+    """GLS (the BLUE of u(φ0)) from any set of DToAs, as :func:`mle_design`; needs a non-singular S."""
+    P, y, C = _design_checked(positions_m, delays_m, cov_m2)
+    Cinv_P = np.linalg.solve(C, P)
+    S = P.T @ Cinv_P
+    if np.linalg.cond(S) > 1e12:
+        raise ValueError("gls needs stops that are not all collinear with the CR (S is singular)")
+    a = np.linalg.solve(S, y @ Cinv_P)
+    phi = np.asarray(np.arctan2(a[1], a[0]))
     return AoaEstimate(phi, _std_at(S, phi), np.zeros(phi.shape, dtype=bool), P.shape[0])
 
 

@@ -1,0 +1,106 @@
+"""Fuse a whole operation: every team's bearing and, with two or more teams, the emitter's fix.
+
+Each team first gets the paper's plane-wave estimate (``team.estimate_team``). With two or more teams the
+bearings are crossed and the fix refined with the spherical model (``fix``); each team's bearing is then
+re-estimated at the fix's range, which removes the plane-wave bias near the emitter, and that is the
+bearing reported. A team within ``NEAR_FIELD_BASELINES`` baselines of the fix gets a warning.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..bus.report import ToaReport
+from ..geodesy import geodetic_to_enu
+from ..scenario import Scenario, TeamConfig
+from .fix import BearingLine, Fix, SphericalTeam, refine_spherical, spherical_bearing, triangulate
+from .team import EstimateStatus, TeamEstimate, estimate_team, stacked, stop_data
+
+__all__ = ["NEAR_FIELD_BASELINES", "OperationEstimate", "fuse"]
+
+NEAR_FIELD_BASELINES = 20.0
+
+
+@dataclass(frozen=True)
+class OperationEstimate:
+    """Every team's estimate (bearing at the fix's range when there is a fix) and the fix."""
+
+    teams: tuple[TeamEstimate, ...]
+    plane_wave: tuple[TeamEstimate, ...]
+    fix: Fix | None
+
+    def team(self, name: str) -> TeamEstimate:
+        """One team's estimate."""
+        return next(t for t in self.teams if t.team == name)
+
+    def to_json(self) -> dict[str, object]:
+        """``teams`` and ``fix`` as ``aoa-rescue run --json`` prints them."""
+        return {
+            "teams": [t.to_json() for t in self.teams],
+            "fix": None if self.fix is None else self.fix.to_json(),
+        }
+
+
+def _origin(team: TeamConfig, ref: TeamConfig) -> tuple[float, float]:
+    e, n, _ = geodetic_to_enu(
+        team.center.lat_deg, team.center.lon_deg, 0.0, ref.center.lat_deg, ref.center.lon_deg
+    )
+    return float(e), float(n)
+
+
+def fuse(
+    scenario: Scenario, reports: Iterable[ToaReport], planned_stops: Mapping[str, int]
+) -> OperationEstimate:
+    """Estimate every team from the reports so far, and the fix when two or more teams have a bearing."""
+    by_team: dict[str, list[ToaReport]] = {t.name: [] for t in scenario.teams}
+    for r in reports:
+        if r.team in by_team:
+            by_team[r.team].append(r)
+    plane = tuple(estimate_team(t, by_team[t.name], planned_stops.get(t.name)) for t in scenario.teams)
+    ready = [
+        (t, e) for t, e in zip(scenario.teams, plane, strict=True) if e.status is EstimateStatus.ESTIMATE
+    ]
+    if len(ready) < 2:
+        return OperationEstimate(plane, plane, None)
+    ref_team = scenario.teams[0]
+    ref = ref_team.center
+    lines = [BearingLine(t.name, _origin(t, ref_team), e.phi_rad, e.std_rad) for t, e in ready]
+    try:
+        first = triangulate(lines, ref)
+        sph = []
+        for t, _ in ready:
+            data = stop_data(t, by_team[t.name], ref)
+            _, y, C = stacked(t, data)
+            sph.append(
+                SphericalTeam(
+                    t.name,
+                    np.concatenate([d.er_enu_m for d in data]),
+                    np.concatenate([d.cr_enu_m for d in data]),
+                    y,
+                    C,
+                )
+            )
+        fix = refine_spherical(sph, first, ref)
+    except np.linalg.LinAlgError:
+        return OperationEstimate(plane, plane, None)
+    out = list(plane)
+    for (t, e), st in zip(ready, sph, strict=True):
+        c = st.cr_enu_m[:, :2].mean(axis=0)
+        rng_m = math.hypot(fix.east_m - c[0], fix.north_m - c[1])
+        phi, sd = spherical_bearing(st, rng_m, e.phi_rad)
+        baseline = float(np.max(np.linalg.norm(st.er_enu_m[:, :2] - st.cr_enu_m[:, :2], axis=1)))
+        warn = list(e.warnings)
+        if rng_m < NEAR_FIELD_BASELINES * baseline:
+            warn.append(
+                f"the fix is {rng_m:.0f} m away, {rng_m / baseline:.1f} baselines: the plane-wave bearing "
+                f"is biased by {math.degrees(abs(math.remainder(e.phi_rad - phi, 2 * math.pi))):.2f}°; "
+                f"the spherical model at that range is used"
+            )
+        out[scenario.teams.index(t)] = replace(
+            e, phi_rad=phi, std_rad=sd, estimator=e.estimator + "+spherical", warnings=tuple(warn)
+        )
+    return OperationEstimate(tuple(out), plane, fix)

@@ -1,0 +1,224 @@
+"""One team's AoA from its ToA reports: pair CR and ER per pulse, average per stop, estimate.
+
+At stop k, ER m's DToA for pulse p is c·(T_C,p − T_m,p) (metres; positive when the ER is nearer the
+emitter, the science convention). Pulses are averaged *as delays* over the set P_m(k) of pulses both
+heard. With each robot's ToA error σ_E, σ_C (``ToaNoise.matching(dtoa_sigma_m)``), the averaged DToAs of
+a stop have
+
+    var(d̄_m) = (σ_E² + σ_C²) / |P_m|,   cov(d̄_m, d̄_m') = σ_C² · |P_m ∩ P_m'| / (|P_m|·|P_m'|),
+
+since every ER's DToA of a pulse shares that pulse's CR error. ER positions are the *reported* ones,
+relative to the CR's reported position, in East/North at the team's centre. The estimator: exact global
+ML for the DRF and for more than two ERs, GLS (the BLUE, eq. 10 generalised) for the TRF.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..bus.report import ToaReport
+from ..geodesy import geodetic_to_enu
+from ..scenario import FormationKind, LatLon, Role, TeamConfig
+from ..science.angles import phi_rad_to_bearing_deg
+from ..science.estimators import gls_design, mle_design
+from ..science.measurement import ToaNoise
+
+__all__ = ["EstimateStatus", "StopData", "TeamEstimate", "estimate_team", "stacked", "stop_data"]
+
+C_M_PER_PS = 299_792_458.0e-12
+Z95 = 1.959963984540054
+
+
+class EstimateStatus(enum.Enum):
+    """Whether there is an estimate yet."""
+
+    NO_DATA = "no_data"
+    ESTIMATE = "estimate"
+
+
+@dataclass(frozen=True)
+class StopData:
+    """The averaged DToAs of one stop: per ER with data, position relative to the CR and pulses used."""
+
+    stop: int
+    explorers: tuple[str, ...]
+    positions_m: np.ndarray  # (n, 2) East/North of each ER relative to the CR
+    dtoa_m: np.ndarray  # (n,)
+    pulses: tuple[frozenset[int], ...]
+    er_enu_m: np.ndarray  # (n, 3) each ER's mean position, East/North/Up at the reference point
+    cr_enu_m: np.ndarray  # (n, 3) the CR's mean position over the same pulses
+
+
+@dataclass(frozen=True)
+class TeamEstimate:
+    """A team's bearing to the emitter and its uncertainty, after the stops received so far.
+
+    Attributes:
+        bearing_deg: degrees clockwise from true North; std_deg its standard error (√CRLB at the estimate);
+        ci95_deg: (low, high) bearings of the 95 % interval; stops_used and pulses_used: the data behind it;
+        missing_stops: planned stops without usable data (0-based); ambiguous: mirror solution as good.
+    """
+
+    team: str
+    status: EstimateStatus
+    phi_rad: float = math.nan
+    std_rad: float = math.nan
+    stops_used: tuple[int, ...] = ()
+    pulses_used: int = 0
+    missing_stops: tuple[int, ...] = ()
+    ambiguous: bool = False
+    estimator: str = ""
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def bearing_deg(self) -> float:
+        """Bearing from true North, degrees in [0, 360)."""
+        return float(phi_rad_to_bearing_deg(self.phi_rad))
+
+    @property
+    def std_deg(self) -> float:
+        """Standard error, degrees."""
+        return math.degrees(self.std_rad)
+
+    @property
+    def ci95_deg(self) -> tuple[float, float]:
+        """The 95 % interval as (low, high) bearings (low may exceed high across North)."""
+        half = Z95 * self.std_deg
+        return ((self.bearing_deg - half) % 360.0, (self.bearing_deg + half) % 360.0)
+
+    def to_json(self) -> dict[str, object]:
+        """The body published on ``aoa/v1/<team>/estimate`` and stored."""
+        ok = self.status is EstimateStatus.ESTIMATE
+        return {
+            "v": 1,
+            "team": self.team,
+            "status": self.status.value,
+            "bearing_deg": round(self.bearing_deg, 4) if ok else None,
+            "std_deg": round(self.std_deg, 4) if ok else None,
+            "ci95_deg": [round(x, 4) for x in self.ci95_deg] if ok else None,
+            "stops_used": list(self.stops_used),
+            "pulses_used": self.pulses_used,
+            "missing_stops": list(self.missing_stops),
+            "ambiguous": self.ambiguous,
+            "estimator": self.estimator,
+            "warnings": list(self.warnings),
+        }
+
+
+def stop_data(team: TeamConfig, reports: Iterable[ToaReport], ref: LatLon | None = None) -> list[StopData]:
+    """Pair and average a team's reports per stop (see the module docstring); absolute positions are
+    given in East/North/Up at ``ref`` (default: the team's centre)."""
+    cr_name = team.center_vehicle.name
+    er_names = [v.name for v in team.explorers]
+    c = ref or team.center
+    cr: dict[int, ToaReport] = {}
+    er: dict[str, dict[int, dict[int, ToaReport]]] = {n: defaultdict(dict) for n in er_names}
+    for r in reports:
+        if r.team != team.name:
+            continue
+        if r.vehicle == cr_name and r.role == Role.CENTER.value:
+            cr[r.pulse] = r
+        elif r.vehicle in er and r.role == Role.EXPLORER.value:
+            er[r.vehicle][r.stop][r.pulse] = r
+    out = []
+    stops = sorted({k for n in er_names for k in er[n]})
+    for k in stops:
+        names, pos, dtoa, pulses, er_abs, cr_abs = [], [], [], [], [], []
+        for n in er_names:
+            got = er[n].get(k, {})
+            both = sorted(p for p in got if p in cr)
+            if not both:
+                continue
+            lat = [got[p].lat_deg for p in both] + [cr[p].lat_deg for p in both]
+            lon = [got[p].lon_deg for p in both] + [cr[p].lon_deg for p in both]
+            alt = [got[p].alt_m for p in both] + [cr[p].alt_m for p in both]
+            e, nn, u = geodetic_to_enu(lat, lon, alt, c.lat_deg, c.lon_deg)
+            m = len(both)
+            er_abs.append([float(np.mean(e[:m])), float(np.mean(nn[:m])), float(np.mean(u[:m]))])
+            cr_abs.append([float(np.mean(e[m:])), float(np.mean(nn[m:])), float(np.mean(u[m:]))])
+            pos.append([er_abs[-1][0] - cr_abs[-1][0], er_abs[-1][1] - cr_abs[-1][1]])
+            dtoa.append(float(np.mean([(cr[p].toa_ps - got[p].toa_ps) * C_M_PER_PS for p in both])))
+            names.append(n)
+            pulses.append(frozenset(both))
+        if names:
+            out.append(
+                StopData(
+                    k,
+                    tuple(names),
+                    np.array(pos),
+                    np.array(dtoa),
+                    tuple(pulses),
+                    np.array(er_abs),
+                    np.array(cr_abs),
+                )
+            )
+    return out
+
+
+def stacked(team: TeamConfig, data: list[StopData]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(positions (N, 2), DToAs (N,), covariance (N, N)) of every stop's averaged DToAs."""
+    return _stacked(team, data)
+
+
+def _stacked(team: TeamConfig, data: list[StopData]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    noise = ToaNoise.matching(team.dtoa_sigma_m)
+    se2, sc2 = noise.explorer_sigma_m**2, noise.center_sigma_m**2
+    P = np.concatenate([d.positions_m for d in data])
+    y = np.concatenate([d.dtoa_m for d in data])
+    C = np.zeros((len(y), len(y)))
+    i = 0
+    for d in data:
+        for a, pa in enumerate(d.pulses):
+            for b, pb in enumerate(d.pulses):
+                C[i + a, i + b] = (
+                    (se2 + sc2) / len(pa) if a == b else sc2 * len(pa & pb) / (len(pa) * len(pb))
+                )
+        i += len(d.pulses)
+    return P, y, C
+
+
+def estimate_team(
+    team: TeamConfig, reports: Iterable[ToaReport], planned_stops: int | None = None
+) -> TeamEstimate:
+    """The team's estimate from every report so far."""
+    data = stop_data(team, reports)
+    K = planned_stops if planned_stops is not None else (team.stops or 0)
+    used = tuple(d.stop for d in data)
+    missing = tuple(k for k in range(K) if k not in used)
+    if not data:
+        return TeamEstimate(team.name, EstimateStatus.NO_DATA, missing_stops=missing)
+    P, y, C = _stacked(team, data)
+    kind = team.resolved_formation
+    warnings: list[str] = []
+    est, name = None, "ml"
+    if kind is FormationKind.TRF:
+        try:
+            est, name = gls_design(P, y, C), "gls"
+        except ValueError:
+            warnings.append("GLS singular with the stops so far: exact ML used")
+    if est is None:
+        est = mle_design(P, y, C)
+    amb = bool(np.asarray(est.ambiguous))
+    if amb:
+        warnings.append("stops collinear with the CR so far: the mirror bearing fits as well")
+    if missing and planned_stops is not None and len(used) < K:
+        warnings.append(f"no data yet for stop(s) {', '.join(str(k + 1) for k in missing)}")
+    pulses = sum(len(p) for d in data for p in d.pulses)
+    return TeamEstimate(
+        team.name,
+        EstimateStatus.ESTIMATE,
+        float(est.phi_rad),
+        float(est.std_rad),
+        used,
+        pulses,
+        missing,
+        amb,
+        name,
+        tuple(warnings),
+    )

@@ -1,0 +1,129 @@
+"""SQLite persistence (WAL): every accepted report, every rejection with its reason, every estimate.
+
+Reports are unique on (team, vehicle, stop, pulse): inserting a repeat returns False and changes nothing,
+so a collector restarted on the same file resumes without counting anything twice.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from .bus.report import ToaReport
+
+__all__ = ["Store"]
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS reports (
+    team TEXT NOT NULL, vehicle TEXT NOT NULL, stop INTEGER NOT NULL, pulse INTEGER NOT NULL,
+    role TEXT NOT NULL, toa_ps INTEGER NOT NULL, lat_deg REAL NOT NULL, lon_deg REAL NOT NULL,
+    alt_m REAL NOT NULL, time_utc TEXT NOT NULL, received_s REAL NOT NULL, payload TEXT NOT NULL,
+    PRIMARY KEY (team, vehicle, stop, pulse)
+);
+CREATE TABLE IF NOT EXISTS rejections (
+    id INTEGER PRIMARY KEY, received_s REAL NOT NULL, topic TEXT NOT NULL, reason TEXT NOT NULL,
+    detail TEXT NOT NULL, payload BLOB
+);
+CREATE TABLE IF NOT EXISTS estimates (
+    id INTEGER PRIMARY KEY, team TEXT NOT NULL, received_s REAL NOT NULL, body TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+
+class Store:
+    """One SQLite file; open with ``with Store(path) as s:``."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._db: sqlite3.Connection | None = None
+
+    def open(self) -> Store:
+        """Open (creating the schema if needed)."""
+        if self._db is not None:
+            raise RuntimeError(f"store {self.path} is already open")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        db.execute("PRAGMA journal_mode=WAL")
+        db.execute("PRAGMA synchronous=NORMAL")
+        db.executescript(_SCHEMA)
+        self._db = db
+        return self
+
+    def close(self) -> None:
+        """Close; idempotent."""
+        if self._db is not None:
+            self._db.close()
+            self._db = None
+
+    def __enter__(self) -> Store:
+        return self.open()
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    @property
+    def db(self) -> sqlite3.Connection:
+        """The connection (raises if closed)."""
+        if self._db is None:
+            raise RuntimeError(f"store {self.path} is not open")
+        return self._db
+
+    def add_report(self, r: ToaReport, received_s: float | None = None) -> bool:
+        """Insert a report; False if its (team, vehicle, stop, pulse) is already stored."""
+        cur = self.db.execute(
+            "INSERT OR IGNORE INTO reports VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+            (
+                r.team,
+                r.vehicle,
+                r.stop,
+                r.pulse,
+                r.role,
+                r.toa_ps,
+                r.lat_deg,
+                r.lon_deg,
+                r.alt_m,
+                r.time_utc,
+                time.time() if received_s is None else received_s,
+                r.to_json().decode(),
+            ),
+        )
+        return cur.rowcount == 1
+
+    def add_rejection(self, topic: str, reason: str, detail: str, payload: bytes) -> None:
+        """Record a refused message."""
+        self.db.execute(
+            "INSERT INTO rejections (received_s, topic, reason, detail, payload) VALUES (?,?,?,?,?)",
+            (time.time(), topic, reason, detail, payload),
+        )
+
+    def add_estimate(self, team: str, body: dict[str, Any]) -> None:
+        """Record an estimate (the JSON published on the estimate topic)."""
+        self.db.execute(
+            "INSERT INTO estimates (team, received_s, body) VALUES (?,?,?)",
+            (team, time.time(), json.dumps(body, sort_keys=True)),
+        )
+
+    def reports(self, team: str | None = None) -> list[ToaReport]:
+        """Stored reports in arrival order (all teams, or one)."""
+        q = "SELECT payload FROM reports" + (" WHERE team = ?" if team else "") + " ORDER BY rowid"
+        return [ToaReport.from_json(p) for (p,) in self.db.execute(q, (team,) if team else ())]
+
+    def rejection_counts(self) -> dict[str, int]:
+        """Rejections per reason."""
+        return dict(self.db.execute("SELECT reason, COUNT(*) FROM rejections GROUP BY reason").fetchall())
+
+    def estimates(self, team: str | None = None) -> list[dict[str, Any]]:
+        """Stored estimates in order."""
+        q = "SELECT body FROM estimates" + (" WHERE team = ?" if team else "") + " ORDER BY id"
+        return [json.loads(b) for (b,) in self.db.execute(q, (team,) if team else ())]
+
+    def count(self) -> int:
+        """Number of stored reports."""
+        return int(self.db.execute("SELECT COUNT(*) FROM reports").fetchone()[0])
