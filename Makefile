@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/plan-mission missions/demo.toml --out out/demo
+	$(BIN)/aoa-rescue run missions/demo.toml --simulate --out out/demo
 
 missions: $(STAMP)
 	for s in single-drf single-trf demo; do rm -rf missions/$$s; $(BIN)/plan-mission missions/$$s.toml --out missions/$$s || exit 1; done

@@ -138,28 +138,82 @@ def cmd_figures(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace, console: Console) -> int:
-    """Plan the paper's default team both ways (DRF OP-1, TRF) and print the predicted accuracy."""
-    noise = DtoaNoise(0.538)
-    rows = [
-        ("DRF, OP-1", design.op1(10.7, 10.7, 7, noise, seed=args.seed, trials=100_000)),
-        ("TRF, quadrature", design.trf_design(10.7, 10.7, 4, noise, seed=args.seed, trials=100_000)),
-    ]
-    t = Table(title="aoa-rescue plan: L0 = d = 10.7 m, c·σn = 53.8 cm, φ0 unknown (uniform)")
-    for col in ("team", "stops", "ψ", "CRLB σ", "simulated σ", "stops (E, N) m"):
+def _live_table(p: object) -> Table:
+    from .operation import Progress as OpProgress
+
+    assert isinstance(p, OpProgress)
+    t = Table(title=f"aoa-rescue: {p.stage}, {p.reports} reports", title_justify="left")
+    for col in ("vehicle", "item", "team", "bearing", "σ", "stops"):
         t.add_column(col)
-    for name, r in rows:
-        stops = "; ".join(" ".join(f"({e:.1f}, {n:.1f})" for e, n in stop) for stop in r.formation.stops_m)
-        psi = "" if r.psi_opt_deg is None else f"{r.psi_opt_deg:.1f}°"
+    est = {e.team: e for e in p.estimate.teams} if p.estimate else {}
+    for label, total in p.totals.items():
+        team = label.split("/")[0]
+        e = est.get(team)
+        ok = e is not None and e.status.value == "estimate"
         t.add_row(
-            name,
-            str(r.formation.stops),
-            psi,
-            f"{r.predicted_std_deg:.3f}°",
-            f"{r.monte_carlo.std_deg:.3f}°",
-            stops,
+            label,
+            f"{p.reached.get(label, 0)}/{total}",
+            team,
+            f"{e.bearing_deg:.2f}°" if ok and e else "–",
+            f"{e.std_deg:.2f}°" if ok and e else "–",
+            str(len(e.stops_used)) if e else "0",
+        )
+    return t
+
+
+def cmd_run(args: argparse.Namespace, console: Console) -> int:
+    """The whole operation; with ``--simulate`` fake vehicles and, if no broker is named, the embedded one."""
+    import asyncio
+
+    from rich.live import Live
+
+    from .operation import run_operation
+    from .scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    out = Path(args.out or f"out/{scenario.name}")
+    if args.json:
+        result = asyncio.run(run_operation(scenario, out, simulate=args.simulate))
+        print(json.dumps(result.to_json()))
+        return 0
+    with Live(console=console, refresh_per_second=8, transient=True) as live:
+        result = asyncio.run(
+            run_operation(
+                scenario, out, simulate=args.simulate, on_progress=lambda p: live.update(_live_table(p))
+            )
+        )
+    t = Table(
+        title=f"{scenario.name}: final estimates ({result.counts.get('accepted', 0)} reports accepted, "
+        f"{sum(v for k, v in result.counts.items() if k.startswith('rejected'))} rejected)"
+    )
+    for col in ("team", "bearing", "σ", "95 % interval", "stops", "true bearing", "error / σ"):
+        t.add_column(col, justify="right")
+    for d in result.to_json()["teams"]:  # type: ignore[union-attr]
+        ci = d.get("ci95_deg")
+        t.add_row(
+            d["name"],
+            f"{d['bearing_deg']:.2f}°" if d.get("bearing_deg") is not None else "–",
+            f"{d['std_deg']:.2f}°" if d.get("std_deg") is not None else "–",
+            f"{ci[0]:.2f}–{ci[1]:.2f}°" if ci else "–",
+            str(d["stops_used"]),
+            f"{d['true_bearing_deg']:.2f}°" if "true_bearing_deg" in d else "",
+            f"{d['error_sigma']:+.2f}" if "error_sigma" in d else "",
         )
     console.print(t)
+    est = result.estimate
+    if est is not None and est.fix is not None:
+        el = est.fix.ellipse
+        line = (
+            f"fix: {est.fix.lat_deg:.6f}, {est.fix.lon_deg:.6f}  95 % ellipse {el.semi_major_m:.1f} × "
+            f"{el.semi_minor_m:.1f} m (major axis {el.major_bearing_deg:.0f}°)"
+        )
+        if result.fix_error_m is not None:
+            line += f"; {result.fix_error_m:.1f} m from the true position"
+        console.print(line, highlight=False)
+    for e in est.teams if est else ():
+        for w in e.warnings:
+            console.print(f"note ({e.team}): {w}", style="yellow", highlight=False)
+    console.print(f"missions and store in {out}", highlight=False)
     return 0
 
 
@@ -249,9 +303,16 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--signing-key", help="MAVLink 2 signing key file: unsigned commands are then ignored")
     v.set_defaults(func=cmd_fake_vehicle)
 
-    m = sub.add_parser("demo", help="the main job: a planned (and, later, simulated) rescue")
-    m.add_argument("--seed", type=int, default=1)
-    m.set_defaults(func=cmd_demo)
+    r = sub.add_parser(
+        "run", help="a whole operation: plan, upload, fly, collect, fuse (--simulate: fake vehicles)"
+    )
+    r.add_argument("scenario")
+    r.add_argument(
+        "--simulate", action="store_true", help="fake vehicles and, with no broker named, the embedded one"
+    )
+    r.add_argument("--out", help="directory for missions and the store (default out/<scenario>)")
+    r.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    r.set_defaults(func=cmd_run)
     return p
 
 

@@ -56,7 +56,9 @@ async def upload_all(
             if url in clients:
                 continue
             try:
-                link = await stack.enter_async_context(MavEndpoint(url, signing_key=signing_key))
+                link = await stack.enter_async_context(
+                    MavEndpoint(url, signing_key=signing_key, heartbeat_s=1.0)
+                )
                 clients[url] = MissionClient(link, policy)
             except LinkError as exc:
                 clients[url] = exc

@@ -116,7 +116,8 @@ class _Protocol(asyncio.DatagramProtocol):
 class MavEndpoint:
     """A MAVLink 2 endpoint with its own system/component id (see the module docstring).
 
-    ``loss`` drops that fraction of datagrams in each direction (seeded), for fault injection.
+    ``heartbeat_s``: send a ground-station HEARTBEAT at this period (a listening vehicle learns our address
+    from it). ``loss`` drops that fraction of datagrams in each direction (seeded), for fault injection.
     """
 
     def __init__(
@@ -128,6 +129,7 @@ class MavEndpoint:
         signing_key: bytes | None = None,
         loss: float = 0.0,
         seed: int = 0,
+        heartbeat_s: float | None = None,
     ) -> None:
         if not 0.0 <= loss < 1.0:
             raise LinkError(f"loss must be in [0, 1), got {loss}")
@@ -144,6 +146,8 @@ class MavEndpoint:
         self._waiters: list[_Waiter] = []
         self._handlers: list[Callable[[Message], None]] = []
         self._closed = False
+        self.heartbeat_s = heartbeat_s
+        self._beat: asyncio.Task[None] | None = None
         if signing_key is not None:
             self._setup_signing(signing_key)
 
@@ -191,11 +195,22 @@ class MavEndpoint:
         except OSError as exc:
             raise LinkError(f"{self.url}: cannot open: {exc.strerror or exc}") from None
         self._transport = transport
+        if self.heartbeat_s:
+            self._beat = loop.create_task(self._heartbeats(self.heartbeat_s), name=f"{self.url} heartbeat")
         return self
+
+    async def _heartbeats(self, period_s: float) -> None:
+        """A ground station's HEARTBEAT (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID): vehicles learn where we are."""
+        while True:
+            self.send(self.mav.heartbeat_encode(6, 8, 0, 0, 4))
+            await asyncio.sleep(period_s)
 
     def close(self) -> None:
         """Close the socket and fail every pending waiter's queue with nothing more to come. Idempotent."""
         self._closed = True
+        if self._beat is not None:
+            self._beat.cancel()
+            self._beat = None
         if self._transport is not None:
             self._transport.close()
             self._transport = None

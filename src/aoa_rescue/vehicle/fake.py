@@ -68,6 +68,7 @@ class FakeVehicleConfig:
     speed_m_s: float = 5.0
     climb_rate_m_s: float = 2.5
     endurance_s: float = 1200.0
+    epoch_s: float | None = None  # loop time of simulated t = 0, shared by a team's vehicles (pulse timing)
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,7 @@ class FakeVehicle:
         self._listeners: list[Callable[[Position], None]] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._t0 = 0.0
+        self._epoch = 0.0
 
     @property
     def sysid(self) -> int:
@@ -136,6 +138,7 @@ class FakeVehicle:
         await self.link.open()
         loop = asyncio.get_running_loop()
         self._t0 = loop.time()
+        self._epoch = self.config.epoch_s if self.config.epoch_s is not None else self._t0
         ready = self.config.ready_after_s
         self.mission.ready_at_s = self._t0 + (ready if ready is not None else 2.4 if self.ardupilot else 0.0)
         self.link.add_handler(self._on_message)
@@ -258,7 +261,7 @@ class FakeVehicle:
             dt = (now - last) * self.config.speedup
             last = now
             self.flight.step(dt)
-            self.t_sim_s += dt
+            self.t_sim_s = (now - self._epoch) * self.config.speedup
             if self._listeners:
                 lat, lon, alt = self.geodetic()
                 f = self.flight
