@@ -11,6 +11,7 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -188,7 +189,8 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     )
     for col in ("team", "bearing", "σ", "95 % interval", "stops", "true bearing", "error / σ"):
         t.add_column(col, justify="right")
-    for d in result.to_json()["teams"]:  # type: ignore[union-attr]
+    teams: list[dict[str, Any]] = result.to_json()["teams"]  # type: ignore[assignment]
+    for d in teams:
         ci = d.get("ci95_deg")
         t.add_row(
             d["name"],

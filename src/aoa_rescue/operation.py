@@ -32,7 +32,7 @@ from .missions.items import Mission
 from .missions.output import MissionSet, prepare, write_mission_set
 from .scenario import Scenario
 from .store import Store
-from .vehicle.fake import FakeVehicle, FakeVehicleConfig
+from .vehicle.fake import FakeVehicle, FakeVehicleConfig, Position
 from .vehicle.flight import MissionState
 from .vehicle.toa_sensor import ToaSensor
 
@@ -108,7 +108,6 @@ def _truth(scenario: Scenario) -> tuple[dict[str, float], tuple[float, float] | 
 
 
 async def _fly(
-    ms: MissionSet,
     jobs: list[tuple[Mission, str]],
     policy: TransferPolicy,
     progress: Progress,
@@ -196,7 +195,7 @@ async def run_operation(
                 raise LinkError("; ".join(o.line() for o in failed))
             duration = max(ms.check.track_of(m).duration_s for m, _ in jobs)
             speed = scenario.simulation.speedup if simulate else 1.0
-            await _fly(ms, jobs, policy, progress, 3 * duration / speed + 60.0, tick)
+            await _fly(jobs, policy, progress, 3 * duration / speed + 60.0, tick)
             progress.stage = "collecting"
             tick()
             for r in reporters:
@@ -223,6 +222,20 @@ async def run_operation(
     if em_en is not None and estimate.fix is not None:
         err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
     return OperationResult(ms, estimate, dict(collector.counts), truth, err, db_path)
+
+
+def _feed(sensor: ToaSensor) -> Callable[[Position], None]:
+    def on_position(p: Position) -> None:
+        sensor.on_position(p.t_sim_s, p.lat_deg, p.lon_deg, p.alt_m, p.hovering_seq)
+
+    return on_position
+
+
+def _feed(sensor: ToaSensor) -> Callable[[Position], None]:
+    def on_position(p: Position) -> None:
+        sensor.on_position(p.t_sim_s, p.lat_deg, p.lon_deg, p.alt_m, p.hovering_seq)
+
+    return on_position
 
 
 async def _start_fakes(
@@ -266,9 +279,7 @@ async def _start_fakes(
                 reporter.submit,
                 np.random.default_rng(rng.integers(2**63)),
             )
-            fake.add_position_listener(
-                lambda p, s=sensor: s.on_position(p.t_sim_s, p.lat_deg, p.lon_deg, p.alt_m, p.hovering_seq)
-            )
+            fake.add_position_listener(_feed(sensor))
             await stack.enter_async_context(fake)
             reporters.append(reporter)
             tasks.append(asyncio.create_task(reporter.run(), name=f"reporter {m.label}"))
