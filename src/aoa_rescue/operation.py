@@ -231,13 +231,6 @@ def _feed(sensor: ToaSensor) -> Callable[[Position], None]:
     return on_position
 
 
-def _feed(sensor: ToaSensor) -> Callable[[Position], None]:
-    def on_position(p: Position) -> None:
-        sensor.on_position(p.t_sim_s, p.lat_deg, p.lon_deg, p.alt_m, p.hovering_seq)
-
-    return on_position
-
-
 async def _start_fakes(
     ms: MissionSet,
     scenario: Scenario,
