@@ -219,6 +219,34 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace, console: Console) -> int:
+    """Recompute every estimate from a store and compare with the estimates it recorded."""
+    from .operation import replay
+
+    est, stored = replay(Path(args.db))
+    same = True
+    t = Table(title=f"replay of {args.db}")
+    for col in ("team", "bearing", "σ", "stops", "recorded bearing", "same"):
+        t.add_column(col, justify="right")
+    for e, s in zip(est.teams, stored, strict=False):
+        b = round(e.bearing_deg, 4) if e.status.value == "estimate" else None
+        ok = b == s.get("bearing_deg") and (None if b is None else round(e.std_deg, 4)) == s.get("std_deg")
+        same &= ok
+        t.add_row(
+            e.team,
+            "–" if b is None else f"{b:.4f}°",
+            "–" if b is None else f"{e.std_deg:.4f}°",
+            str(len(e.stops_used)),
+            str(s.get("bearing_deg")),
+            "yes" if ok else "NO",
+        )
+    console.print(t)
+    console.print(
+        "replay matches the recorded estimates" if same else "replay DIFFERS from the recorded estimates"
+    )
+    return 0 if same else 1
+
+
 def _home(text: str) -> tuple[float, float]:
     try:
         lat_s, lon_s = text.split(",")
@@ -315,6 +343,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", help="directory for missions and the store (default out/<scenario>)")
     r.add_argument("--json", action="store_true", help="print one JSON object at the end")
     r.set_defaults(func=cmd_run)
+
+    p2 = sub.add_parser("replay", help="recompute the estimates from an operation's store")
+    p2.add_argument("db", help="the SQLite store (out/<scenario>/operation.db)")
+    p2.set_defaults(func=cmd_replay)
     return p
 
 

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +23,7 @@ from .bus.broker import BrokerAddress, EmbeddedBroker
 from .bus.collector import Collector
 from .bus.reporter import Reporter
 from .errors import AoaRescueError
-from .fusion.operation import OperationEstimate
+from .fusion.operation import OperationEstimate, fuse
 from .geodesy import geodetic_to_enu
 from .link.commands import VehicleControl
 from .link.errors import LinkError
@@ -30,13 +32,13 @@ from .link.policy import TransferPolicy
 from .link.transport import MavEndpoint, parse_endpoint
 from .missions.items import Mission
 from .missions.output import MissionSet, prepare, write_mission_set
-from .scenario import Scenario
+from .scenario import Scenario, parse_scenario
 from .store import Store
 from .vehicle.fake import FakeVehicle, FakeVehicleConfig, Position
 from .vehicle.flight import MissionState
 from .vehicle.toa_sensor import ToaSensor
 
-__all__ = ["OperationResult", "Progress", "run_operation"]
+__all__ = ["OperationResult", "Progress", "remember", "replay", "run_operation"]
 
 
 @dataclass
@@ -86,6 +88,32 @@ class OperationResult:
             if self.fix_error_m is not None:
                 fix["error_m"] = round(self.fix_error_m, 3)
         return {"teams": teams, "fix": fix, "reports": self.counts, "db": str(self.db_path)}
+
+
+def remember(store: Store, scenario: Scenario, planned: dict[str, int]) -> None:
+    """Keep what replay needs: the scenario file's text and the planned K per team."""
+    if scenario.source_text:
+        store.set_meta("scenario_toml", scenario.source_text)
+        store.set_meta("scenario_name", scenario.name)
+    store.set_meta("planned_stops", json.dumps(planned, sort_keys=True))
+
+
+def replay(db_path: Path) -> tuple[OperationEstimate, list[dict[str, object]]]:
+    """Recompute the estimates from a store; return them with the last estimates stored per team."""
+    with Store(db_path) as store:
+        text, planned = store.meta("scenario_toml"), store.meta("planned_stops")
+        if text is None or planned is None:
+            raise AoaRescueError(
+                f"{db_path}: no scenario recorded in this store (written by aoa-rescue run?)"
+            )
+        scenario = parse_scenario(
+            tomllib.loads(text), source=str(db_path), name=store.meta("scenario_name") or "replay"
+        )
+        est = fuse(scenario, store.reports(), json.loads(planned))
+        last = {}
+        for e in store.estimates():
+            last[str(e["team"])] = e
+        return est, [last[t.name] for t in scenario.teams if t.name in last]
 
 
 def _fake_link(url: str) -> str:
@@ -173,6 +201,7 @@ async def run_operation(
         else:
             address = (await stack.enter_async_context(EmbeddedBroker())).address
         store = stack.enter_context(Store(db_path))
+        remember(store, scenario, planned)
         collector = Collector(scenario, store, address, planned)
 
         def on_estimate(est: OperationEstimate) -> None:
@@ -210,6 +239,7 @@ async def run_operation(
             ):
                 await asyncio.sleep(0.05)
             estimate = collector.fuse_now()
+            collector.record(estimate)
             progress.stage = "done"
             progress.estimate = estimate
             tick()

@@ -13,7 +13,7 @@ import re
 import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -154,6 +154,7 @@ class Scenario:
     safety: SafetyConfig
     simulation: SimulationConfig
     seed: int
+    source_text: str = ""
 
     def all_vehicles(self) -> Iterator[tuple[TeamConfig, VehicleConfig]]:
         """Every (team, vehicle) pair."""
@@ -477,5 +478,6 @@ def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; raise :class:`ScenarioError` listing every problem."""
     p = Path(path)
     with _reading(p):
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    return parse_scenario(data, source=str(p), name=p.stem)
+        text = p.read_text(encoding="utf-8")
+        data = tomllib.loads(text)
+    return replace(parse_scenario(data, source=str(p), name=p.stem), source_text=text)

@@ -124,6 +124,15 @@ class Store:
         q = "SELECT body FROM estimates" + (" WHERE team = ?" if team else "") + " ORDER BY id"
         return [json.loads(b) for (b,) in self.db.execute(q, (team,) if team else ())]
 
+    def set_meta(self, key: str, value: str) -> None:
+        """Remember a value (the scenario text, the planned stops) for replay."""
+        self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+    def meta(self, key: str) -> str | None:
+        """A remembered value, or None."""
+        row = self.db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return None if row is None else str(row[0])
+
     def count(self) -> int:
         """Number of stored reports."""
         return int(self.db.execute("SELECT COUNT(*) FROM reports").fetchone()[0])

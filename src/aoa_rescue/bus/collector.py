@@ -154,13 +154,19 @@ class Collector:
             self.on_estimate(self.estimate)
         return self.estimate
 
-    async def _publish_estimates(self, c: aiomqtt.Client) -> None:
-        est = self.fuse_now()
+    def record(self, est: OperationEstimate) -> dict[str, dict[str, object]]:
+        """Store every team's estimate; return the bodies to publish."""
         body_fix = None if est.fix is None else est.fix.to_json()
+        out = {}
         for t in est.teams:
             body = t.to_json() | {"fix": body_fix, "time_s": time.time()}
             self.store.add_estimate(t.team, body)
-            await c.publish(estimate_topic(t.team), json.dumps(body).encode(), qos=1, retain=True)
+            out[t.team] = body
+        return out
+
+    async def _publish_estimates(self, c: aiomqtt.Client) -> None:
+        for team, body in self.record(self.fuse_now()).items():
+            await c.publish(estimate_topic(team), json.dumps(body).encode(), qos=1, retain=True)
 
     async def _fuser(self, c: aiomqtt.Client) -> None:
         while True:

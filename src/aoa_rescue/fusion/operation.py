@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..bus.report import ToaReport
-from ..geodesy import geodetic_to_enu
+from ..geodesy import enu_to_geodetic, geodetic_to_enu
 from ..scenario import Scenario, TeamConfig
 from .fix import BearingLine, Fix, SphericalTeam, refine_spherical, spherical_bearing, triangulate
 from .team import EstimateStatus, TeamEstimate, estimate_team, stacked, stop_data
@@ -50,6 +50,19 @@ def _origin(team: TeamConfig, ref: TeamConfig) -> tuple[float, float]:
         team.center.lat_deg, team.center.lon_deg, 0.0, ref.center.lat_deg, ref.center.lon_deg
     )
     return float(e), float(n)
+
+
+def _local_angle(
+    team: TeamConfig, ref: TeamConfig, cr_m: np.ndarray, range_m: float, phi_common: float
+) -> float:
+    """An angle in the common frame (ENU at the first team) → the same direction in the team's own frame
+    (they differ by the meridians' convergence, ~0.004° per 400 m of longitude here)."""
+    x = cr_m + range_m * np.array([math.cos(phi_common), math.sin(phi_common)])
+    lat, lon, _ = enu_to_geodetic(x[0], x[1], 0.0, ref.center.lat_deg, ref.center.lon_deg)
+    clat, clon, _ = enu_to_geodetic(cr_m[0], cr_m[1], 0.0, ref.center.lat_deg, ref.center.lon_deg)
+    e, n, _ = geodetic_to_enu(lat, lon, 0.0, team.center.lat_deg, team.center.lon_deg)
+    e0, n0, _ = geodetic_to_enu(clat, clon, 0.0, team.center.lat_deg, team.center.lon_deg)
+    return math.atan2(float(n) - float(n0), float(e) - float(e0))
 
 
 def fuse(
@@ -91,7 +104,8 @@ def fuse(
     for (t, e), st in zip(ready, sph, strict=True):
         c = st.cr_enu_m[:, :2].mean(axis=0)
         rng_m = math.hypot(fix.east_m - c[0], fix.north_m - c[1])
-        phi, sd = spherical_bearing(st, rng_m, e.phi_rad)
+        phi_common, sd = spherical_bearing(st, rng_m, e.phi_rad)
+        phi = _local_angle(t, ref_team, c, rng_m, phi_common)
         baseline = float(np.max(np.linalg.norm(st.er_enu_m[:, :2] - st.cr_enu_m[:, :2], axis=1)))
         warn = list(e.warnings)
         if rng_m < NEAR_FIELD_BASELINES * baseline:

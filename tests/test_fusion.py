@@ -1,0 +1,205 @@
+"""Fusion: pairing and its covariance, team estimates and the fix, checked for calibration (200 seeded operations)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from aoa_rescue.fusion.fix import BearingLine, triangulate
+from aoa_rescue.fusion.operation import fuse
+from aoa_rescue.fusion.team import EstimateStatus, estimate_team, stacked, stop_data
+from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
+from aoa_rescue.planning import ScenarioPlan, plan_scenario
+from aoa_rescue.scenario import LatLon, Scenario, load_scenario
+from aoa_rescue.science import estimators as E
+from aoa_rescue.science.formation import trf
+from aoa_rescue.science.measurement import ToaNoise, covariance, noisy_delays_m
+from aoa_rescue.vehicle.toa_sensor import synthetic_reports
+
+from .linkutil import ROOT
+
+N_OPS = 200
+
+
+@pytest.fixture(scope="module")
+def demo() -> tuple[Scenario, ScenarioPlan]:
+    s = load_scenario(ROOT / "missions" / "demo.toml")
+    return s, plan_scenario(s)
+
+
+def truth_bearing(s: Scenario, team: str) -> float:
+    t = next(t for t in s.teams if t.name == team)
+    em = s.simulation.emitter
+    assert em is not None
+    e, n, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, t.center.lat_deg, t.center.lon_deg)
+    return math.degrees(math.atan2(float(e), float(n))) % 360.0
+
+
+def test_design_estimators_equal_the_formation_ones() -> None:
+    rng = np.random.default_rng(4)
+    f = trf(10.7, 10.7, 4)
+    noise = ToaNoise.matching(0.538)
+    y = noisy_delays_m(f, 0.3, noise, rng)
+    a, b = E.mle(f, y, noise), E.mle_design(f.design_matrix(), y.reshape(-1), covariance(f, noise))
+    assert float(a.phi_rad) == pytest.approx(float(b.phi_rad), abs=1e-12)
+    assert float(E.gls(f, y, noise).phi_rad) == pytest.approx(
+        float(E.gls_design(f.design_matrix(), y.reshape(-1), covariance(f, noise)).phi_rad)
+    )
+    with pytest.raises(ValueError, match="positions_m must have shape"):
+        E.mle_design(np.zeros(3), np.zeros(3), np.eye(3))
+
+
+def test_stop_covariance_matches_brute_force(demo: tuple[Scenario, ScenarioPlan]) -> None:
+    """The analytic covariance of the pulse-averaged DToAs against 3000 simulated data sets."""
+    s, plan = demo
+    tp = plan.teams[0]
+    rng = np.random.default_rng(8)
+    ys = []
+    for _ in range(3000):
+        data = stop_data(tp.team, synthetic_reports(tp.team, tp, s.simulation.emitter, s.simulation, rng))  # type: ignore[arg-type]
+        ys.append(stacked(tp.team, data)[1])
+    _, _, C = stacked(tp.team, data)
+    emp = np.cov(np.array(ys).T)
+    assert np.allclose(emp, C, atol=0.15 * C[0, 0])
+    assert emp[0, 1] == pytest.approx(C[0, 1], rel=0.25)  # the CR's shared error correlates the two ERs
+
+
+def test_noise_free_operation_is_exact(demo: tuple[Scenario, ScenarioPlan]) -> None:
+    """Without noise the spherical-model fix and the bearings at its range recover the truth."""
+    s, plan = demo
+    sim = replace(s.simulation, toa_sigma_m=1e-9)
+    em = s.simulation.emitter
+    assert em is not None
+    reports = [
+        r for tp in plan.teams for r in synthetic_reports(tp.team, tp, em, sim, np.random.default_rng(1))
+    ]
+    op = fuse(s, reports, {tp.team.name: tp.stops for tp in plan.teams})
+    assert op.fix is not None
+    ref = s.teams[0].center
+    ex, ny, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
+    assert math.hypot(op.fix.east_m - float(ex), op.fix.north_m - float(ny)) < 0.01
+    for t in op.teams:
+        assert math.remainder(t.bearing_deg - truth_bearing(s, t.team), 360.0) == pytest.approx(0.0, abs=1e-3)
+
+
+def test_plane_wave_bias_falls_as_one_over_range() -> None:
+    """The paper's plane wave is biased by the wavefront's curvature: the bias halves when the range doubles."""
+    s = load_scenario(ROOT / "missions" / "single-drf.toml")
+    tp = plan_scenario(s).teams[0]
+    c = tp.team.center
+    sim = replace(s.simulation, toa_sigma_m=1e-9)
+    bias = []
+    for r_m in (2e3, 4e3, 8e3):
+        lat, lon, _ = enu_to_geodetic(r_m * math.sin(1.0), r_m * math.cos(1.0), 0.0, c.lat_deg, c.lon_deg)
+        far = LatLon(float(lat), float(lon))
+        est = estimate_team(
+            tp.team, synthetic_reports(tp.team, tp, far, sim, np.random.default_rng(1)), tp.stops
+        )
+        e, n, _ = geodetic_to_enu(far.lat_deg, far.lon_deg, 0.0, c.lat_deg, c.lon_deg)
+        bias.append(math.remainder(est.bearing_deg - math.degrees(math.atan2(float(e), float(n))), 360.0))
+    assert bias[0] / bias[1] == pytest.approx(2.0, rel=0.05) and bias[1] / bias[2] == pytest.approx(
+        2.0, rel=0.05
+    )
+
+
+@pytest.mark.parametrize("scenario", ["single-drf", "single-trf"])
+def test_plane_wave_estimate_is_calibrated_in_the_far_field(scenario: str) -> None:
+    """Where the paper's model holds (emitter 100 km away), (estimate − truth)/σ ~ N(0, 1)."""
+    s = load_scenario(ROOT / "missions" / f"{scenario}.toml")
+    tp = plan_scenario(s).teams[0]
+    c = tp.team.center
+    lat, lon, _ = enu_to_geodetic(1e5 * math.sin(0.7), 1e5 * math.cos(0.7), 0.0, c.lat_deg, c.lon_deg)
+    far = LatLon(float(lat), float(lon))
+    truth = math.degrees(0.7)
+    rng = np.random.default_rng(21)
+    z = []
+    for _ in range(N_OPS):
+        est = estimate_team(tp.team, synthetic_reports(tp.team, tp, far, s.simulation, rng), tp.stops)
+        z.append(math.remainder(est.bearing_deg - truth, 360.0) / est.std_deg)
+    z_arr = np.array(z)
+    assert 0.93 <= np.mean(np.abs(z_arr) < 1.96) <= 0.97
+    assert abs(z_arr.mean()) < 0.1 + 2 / math.sqrt(N_OPS)  # allowance: the sampling error of the mean
+
+
+def test_operation_bearings_and_fix_are_calibrated(demo: tuple[Scenario, ScenarioPlan]) -> None:
+    """Three teams 300–630 m from the emitter: each bearing (spherical model at the fix's range) and the fix."""
+    s, plan = demo
+    em = s.simulation.emitter
+    assert em is not None
+    K = {tp.team.name: tp.stops for tp in plan.teams}
+    truth = {t.name: truth_bearing(s, t.name) for t in s.teams}
+    ref = s.teams[0].center
+    ex, ny, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
+    rng = np.random.default_rng(5)
+    z: dict[str, list[float]] = {k: [] for k in truth}
+    plane: dict[str, list[float]] = {k: [] for k in truth}
+    m2 = []
+    for _ in range(N_OPS):
+        reports = [r for tp in plan.teams for r in synthetic_reports(tp.team, tp, em, s.simulation, rng)]
+        op = fuse(s, reports, K)
+        for te, pw in zip(op.teams, op.plane_wave, strict=True):
+            z[te.team].append(math.remainder(te.bearing_deg - truth[te.team], 360.0) / te.std_deg)
+            plane[te.team].append(math.remainder(pw.bearing_deg - truth[te.team], 360.0) / pw.std_deg)
+        assert op.fix is not None
+        m2.append(op.fix.mahalanobis2(float(ex), float(ny)))
+    for team, values in z.items():
+        v = np.array(values)
+        assert 0.93 <= np.mean(np.abs(v) < 1.96) <= 0.97, team
+        assert abs(v.mean()) < 0.1 + 2 / math.sqrt(N_OPS), team
+    # The plane-wave bearing alone is biased by several σ at these ranges: the reason for the spherical step.
+    assert max(abs(float(np.mean(v))) for v in plane.values()) > 3.0
+    assert 0.93 <= np.mean(np.array(m2) < 5.991) <= 0.97
+
+
+def test_missing_stops_and_no_data(demo: tuple[Scenario, ScenarioPlan]) -> None:
+    s, plan = demo
+    tp = plan.teams[0]
+    reports = synthetic_reports(
+        tp.team,
+        tp,
+        s.simulation.emitter,
+        s.simulation,
+        np.random.default_rng(2),  # type: ignore[arg-type]
+        skip_stops=frozenset({2, 3}),
+    )
+    est = estimate_team(tp.team, reports, tp.stops)
+    assert est.status is EstimateStatus.ESTIMATE and est.stops_used == (0, 1) and est.missing_stops == (2, 3)
+    assert "no data yet for stop(s) 3, 4" in est.warnings
+    full = estimate_team(
+        tp.team,
+        synthetic_reports(
+            tp.team,
+            tp,
+            s.simulation.emitter,
+            s.simulation,  # type: ignore[arg-type]
+            np.random.default_rng(2),
+        ),
+        tp.stops,
+    )
+    assert est.std_deg > full.std_deg  # honest: fewer stops, larger σ
+    none = estimate_team(tp.team, [], tp.stops)
+    assert none.status is EstimateStatus.NO_DATA and none.to_json()["bearing_deg"] is None
+
+
+def test_triangulation_against_brute_force() -> None:
+    rng = np.random.default_rng(3)
+    origins = [(0.0, 0.0), (-300.0, 200.0), (100.0, 500.0)]
+    target = np.array([250.0, 300.0])
+    phis = [math.atan2(target[1] - o[1], target[0] - o[0]) + rng.normal(0, 0.004) for o in origins]
+    lines = [BearingLine(f"t{i}", o, p, 0.004) for i, (o, p) in enumerate(zip(origins, phis, strict=True))]
+    fix = triangulate(lines, LatLon(46.5, 6.6))
+    xs, ys = np.meshgrid(
+        np.linspace(fix.east_m - 5, fix.east_m + 5, 401), np.linspace(fix.north_m - 5, fix.north_m + 5, 401)
+    )
+    cost = sum(
+        ((np.arctan2(ys - o[1], xs - o[0]) - p + np.pi) % (2 * np.pi) - np.pi) ** 2
+        for o, p in zip(origins, phis, strict=True)
+    )
+    i = np.unravel_index(np.argmin(cost), cost.shape)
+    assert (xs[i], ys[i]) == pytest.approx((fix.east_m, fix.north_m), abs=0.03)
+    assert fix.converged and fix.ellipse.semi_major_m > fix.ellipse.semi_minor_m > 0
+    with pytest.raises(ValueError, match="at least two"):
+        triangulate(lines[:1], LatLon(46.5, 6.6))
