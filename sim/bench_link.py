@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import socket
 import statistics
 import time
 
@@ -20,8 +21,6 @@ from aoa_rescue.link.transport import MavEndpoint
 from aoa_rescue.missions.items import Frame, MavCmd, Mission, MissionItem, e7
 from aoa_rescue.scenario import Autopilot
 from aoa_rescue.vehicle.fake import FakeVehicle, FakeVehicleConfig
-
-import socket
 
 N_ITEMS = 100
 REPEATS = 3

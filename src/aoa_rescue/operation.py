@@ -100,6 +100,8 @@ def remember(store: Store, scenario: Scenario, planned: dict[str, int]) -> None:
 
 def replay(db_path: Path) -> tuple[OperationEstimate, list[dict[str, object]]]:
     """Recompute the estimates from a store; return them with the last estimates stored per team."""
+    if not db_path.is_file():
+        raise AoaRescueError(f"{db_path}: no such store")
     with Store(db_path) as store:
         text, planned = store.meta("scenario_toml"), store.meta("planned_stops")
         if text is None or planned is None:

@@ -1,0 +1,57 @@
+"""Test brokers: mosquitto on a free loopback port (persistence on, so a restart keeps sessions), amqtt embedded."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+from aoa_rescue.bus.broker import BrokerAddress, free_tcp_port
+
+MOSQUITTO = shutil.which("mosquitto") or (
+    "/usr/sbin/mosquitto" if Path("/usr/sbin/mosquitto").exists() else None
+)
+
+
+class Mosquitto:
+    """A mosquitto process bound to 127.0.0.1 that can be stopped and restarted on the same port and store."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.port = free_tcp_port()
+        self.dir = workdir
+        self.conf = workdir / "mosquitto.conf"
+        self.conf.write_text(
+            f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence true\n"
+            f"persistence_location {workdir}/\nautosave_interval 1\nmax_queued_messages 100000\n"
+            "log_dest none\n"
+        )
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def address(self) -> BrokerAddress:
+        """Where clients connect."""
+        return BrokerAddress("127.0.0.1", self.port)
+
+    def start(self) -> None:
+        """Start and wait until it accepts connections."""
+        assert MOSQUITTO is not None
+        self.proc = subprocess.Popen(
+            [MOSQUITTO, "-c", str(self.conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.2):
+                    return
+            except OSError:
+                time.sleep(0.05)
+        raise RuntimeError("mosquitto did not start")
+
+    def stop(self) -> None:
+        """SIGTERM: mosquitto saves its sessions and queues to its persistence file."""
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.wait(10)
+            self.proc = None

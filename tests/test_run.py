@@ -1,0 +1,50 @@
+"""`aoa-rescue run --simulate`: the whole chain on loopback (fake vehicles, embedded broker, SQLite), and replay."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from aoa_rescue.cli import main
+
+from .linkutil import ROOT, free_udp_port
+
+
+def with_free_ports(name: str, tmp_path: Path) -> Path:
+    text = (ROOT / "missions" / f"{name}.toml").read_text()
+    text = re.sub(r"udpout:127\.0\.0\.1:\d+", lambda _m: f"udpout:127.0.0.1:{free_udp_port()}", text)
+    p = tmp_path / f"{name}.toml"
+    p.write_text(text)
+    return p
+
+
+def test_demo_end_to_end_json_and_replay(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    scenario = with_free_ports("demo", tmp_path)
+    assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "out")]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert [t["name"] for t in doc["teams"]] == ["alpha", "bravo", "charlie"]
+    for t in doc["teams"]:
+        assert t["stops_used"] == 4 and t["std_deg"] < 0.5
+        assert abs(t["error_sigma"]) < 4.0  # one run: within 4 σ (calibration is tested in test_fusion)
+        lo, hi = t["ci95_deg"]
+        assert (hi - lo) % 360 == pytest.approx(2 * 1.959964 * t["std_deg"], abs=1e-3)
+    assert doc["fix"]["error_m"] < 10.0 and doc["fix"]["ellipse"]["semi_major_m"] > 0
+    assert doc["reports"]["accepted"] > 150
+    assert main(["replay", str(tmp_path / "out" / "operation.db")]) == 0
+    assert "replay matches the recorded estimates" in capsys.readouterr().out
+
+
+def test_run_table_output_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    scenario = with_free_ports("single-drf", tmp_path)
+    assert main(["run", str(scenario), "--simulate", "--out", str(tmp_path / "o")]) == 0
+    out = capsys.readouterr().out
+    assert "final estimates" in out and "alpha" in out
+    no_emitter = tmp_path / "x.toml"
+    no_emitter.write_text(scenario.read_text().split("[simulation]")[0])
+    assert main(["run", str(no_emitter), "--simulate", "--out", str(tmp_path / "p")]) == 2
+    assert "--simulate needs [simulation].emitter" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path / "nothing.db")]) == 2
+    assert "no such store" in capsys.readouterr().err
