@@ -75,8 +75,9 @@ class Store:
             raise RuntimeError(f"store {self.path} is not open")
         return self._db
 
-    def add_report(self, r: ToaReport, received_s: float | None = None) -> bool:
-        """Insert a report; False if its (team, vehicle, stop, pulse) is already stored."""
+    def add_report(self, r: ToaReport, received_s: float | None = None, payload: bytes | None = None) -> bool:
+        """Insert a report (with the payload as received, if given); False if its (team, vehicle, stop, pulse)
+        is already stored."""
         cur = self.db.execute(
             "INSERT OR IGNORE INTO reports VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
             (

@@ -99,7 +99,7 @@ class Collector:
             self.store.add_rejection(topic, exc.reason.value, exc.detail, payload)
             log.warning("rejected report on %s: %s", topic, exc)
             return Outcome.REJECTED
-        if r.key in self._reports or not self.store.add_report(r):
+        if r.key in self._reports or not self.store.add_report(r, payload=payload):
             self.counts["duplicate"] += 1
             return Outcome.DUPLICATE
         self._reports[r.key] = r

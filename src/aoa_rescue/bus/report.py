@@ -144,11 +144,24 @@ class ToaReport:
         """The identity of the measurement."""
         return (self.team, self.vehicle, self.stop, self.pulse)
 
+    def _fields(self) -> dict[str, Any]:
+        return {
+            "alt_m": self.alt_m,
+            "lat_deg": self.lat_deg,
+            "lon_deg": self.lon_deg,
+            "pulse": self.pulse,
+            "role": self.role,
+            "stop": self.stop,
+            "team": self.team,
+            "time_utc": self.time_utc,
+            "toa_ps": self.toa_ps,
+            "v": self.v,
+            "vehicle": self.vehicle,
+        }
+
     def canonical(self) -> bytes:
         """The signed bytes: compact JSON of every field but ``sig``, keys sorted."""
-        d = asdict(self)
-        d.pop("sig")
-        return json.dumps(d, sort_keys=True, separators=(",", ":")).encode()
+        return json.dumps(self._fields(), sort_keys=True, separators=(",", ":")).encode()
 
     def signed(self, key: bytes) -> ToaReport:
         """A copy with ``sig`` = HMAC-SHA256(key, canonical) in hex."""
@@ -167,9 +180,9 @@ class ToaReport:
 
     def to_json(self) -> bytes:
         """The wire payload."""
-        d = asdict(self)
-        if d["sig"] is None:
-            d.pop("sig")
+        d = self._fields()
+        if self.sig is not None:
+            d["sig"] = self.sig
         return json.dumps(d, sort_keys=True, separators=(",", ":")).encode()
 
     @classmethod
