@@ -92,7 +92,7 @@ class Store:
                 r.alt_m,
                 r.time_utc,
                 time.time() if received_s is None else received_s,
-                r.to_json().decode(),
+                (payload or r.to_json()).decode(),
             ),
         )
         return cur.rowcount == 1
