@@ -8,8 +8,6 @@ uses. Progress goes to a callback; the result carries the final estimate and, in
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import json
 import math
 import tomllib
@@ -17,26 +15,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
-from .bus.broker import BrokerAddress, EmbeddedBroker
-from .bus.collector import Collector
-from .bus.reporter import Reporter
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate, fuse
 from .geodesy import geodetic_to_enu
-from .link.commands import VehicleControl
+from .ground import Ground
 from .link.errors import LinkError
-from .link.fleet import upload_all
 from .link.policy import TransferPolicy
-from .link.transport import MavEndpoint, parse_endpoint
-from .missions.items import Mission
-from .missions.output import MissionSet, prepare, write_mission_set
+from .missions.output import MissionSet
 from .scenario import Scenario, parse_scenario
 from .store import Store
-from .vehicle.fake import FakeVehicle, FakeVehicleConfig, Position
-from .vehicle.flight import MissionState
-from .vehicle.toa_sensor import ToaSensor
 
 __all__ = ["OperationResult", "Progress", "remember", "replay", "run_operation"]
 
@@ -118,12 +105,6 @@ def replay(db_path: Path) -> tuple[OperationEstimate, list[dict[str, object]]]:
         return est, [last[t.name] for t in scenario.teams if t.name in last]
 
 
-def _fake_link(url: str) -> str:
-    """The fake vehicle listens where the ground station writes (and vice versa)."""
-    e = parse_endpoint(url)
-    return f"{'udpin' if e.mode == 'udpout' else 'udpout'}:{e.host}:{e.port}"
-
-
 def _truth(scenario: Scenario) -> tuple[dict[str, float], tuple[float, float] | None]:
     em = scenario.simulation.emitter
     if em is None:
@@ -137,36 +118,6 @@ def _truth(scenario: Scenario) -> tuple[dict[str, float], tuple[float, float] | 
     return out, (float(e), float(n))
 
 
-async def _fly(
-    jobs: list[tuple[Mission, str]],
-    policy: TransferPolicy,
-    progress: Progress,
-    timeout_s: float,
-    tick: Callable[[], None],
-) -> None:
-    async with contextlib.AsyncExitStack() as stack:
-        links: dict[str, MavEndpoint] = {}
-        for _, url in jobs:
-            if url not in links:
-                links[url] = await stack.enter_async_context(MavEndpoint(url, heartbeat_s=1.0))
-        controls = [(m, VehicleControl(links[u], m.sysid, m.autopilot, policy=policy)) for m, u in jobs]
-        progress.stage = "starting"
-        tick()
-        await asyncio.gather(*(c.start_mission() for _, c in controls))
-        progress.stage = "flying"
-        tick()
-
-        async def follow(m: Mission, c: VehicleControl) -> None:
-            async for ev in c.progress():
-                if ev.kind == "reached":
-                    progress.reached[m.label] = ev.seq
-                    tick()
-                if ev.kind == "current" and ev.mission_state == MissionState.COMPLETE:
-                    return
-
-        await asyncio.wait_for(asyncio.gather(*(follow(m, c) for m, c in controls)), timeout_s)
-
-
 async def run_operation(
     scenario: Scenario,
     out_dir: Path,
@@ -177,134 +128,39 @@ async def run_operation(
 ) -> OperationResult:
     """The whole operation (module docstring). Raises :class:`AoaRescueError` subclasses for user errors."""
     progress = Progress()
+    async with Ground(scenario, out_dir, simulate=simulate, policy=policy) as g:
 
-    def tick() -> None:
-        if on_progress is not None:
-            on_progress(progress)
+        def tick() -> None:
+            progress.reached = {
+                label: (max(v.reached) if v.reached else 0) for label, v in g.vehicles.items()
+            }
+            progress.estimate = g.estimate
+            progress.reports = g.collector.counts["accepted"] if g.collector else 0
+            if on_progress is not None:
+                on_progress(progress)
 
-    ms = prepare(scenario)
-    write_mission_set(ms, out_dir)
-    jobs = [
-        (m, v.link)
-        for tm in ms.teams
-        for m in tm.missions
-        for t, v in scenario.all_vehicles()
-        if t.name == m.team and v.name == m.vehicle
-    ]
-    progress.totals = {m.label: m.wire_items()[-1].seq for m, _ in jobs}
-    planned = {tp.team.name: tp.stops for tp in ms.plan.teams}
-    db_path = out_dir / "operation.db"
-    if simulate and scenario.simulation.emitter is None:
-        raise AoaRescueError("--simulate needs [simulation].emitter in the scenario")
-    policy = policy or TransferPolicy()
-    async with contextlib.AsyncExitStack() as stack:
-        if scenario.bus.broker:
-            address = BrokerAddress.parse(scenario.bus.broker)
-        else:
-            address = (await stack.enter_async_context(EmbeddedBroker())).address
-        store = stack.enter_context(Store(db_path))
-        remember(store, scenario, planned)
-        collector = Collector(scenario, store, address, planned)
-
-        def on_estimate(est: OperationEstimate) -> None:
-            progress.estimate = est
-            progress.reports = collector.counts["accepted"]
+        progress.totals = {m.label: m.wire_items()[-1].seq for m, _ in g.jobs}
+        g.on_change = tick
+        for stage, action in (("uploading", g.upload), ("starting", g.start)):
+            progress.stage = stage
             tick()
-
-        collector.on_estimate = on_estimate
-        tasks = [asyncio.create_task(collector.run(), name="collector")]
-        reporters: list[Reporter] = []
-        try:
-            if simulate:
-                await _start_fakes(ms, scenario, address, stack, reporters, tasks)
-            await asyncio.wait_for(collector.connected.wait(), 10)
-            progress.stage = "uploading"
-            tick()
-            outcomes = await upload_all(jobs, policy=policy)
-            failed = [o for o in outcomes if not o.ok]
-            if failed:
-                raise LinkError("; ".join(o.line() for o in failed))
-            duration = max(ms.check.track_of(m).duration_s for m, _ in jobs)
-            speed = scenario.simulation.speedup if simulate else 1.0
-            await _fly(jobs, policy, progress, 3 * duration / speed + 60.0, tick)
-            progress.stage = "collecting"
-            tick()
-            for r in reporters:
-                await r.flush(10.0)
-            sent = sum(r.published for r in reporters)
-            loop = asyncio.get_running_loop()
-            deadline = loop.time() + 10.0
-            while (
-                simulate
-                and collector.counts["accepted"] + collector.counts["duplicate"] < sent
-                and loop.time() < deadline
-            ):
-                await asyncio.sleep(0.05)
-            estimate = collector.fuse_now()
-            collector.record(estimate)
-            progress.stage = "done"
-            progress.estimate = estimate
-            tick()
-        finally:
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+            result = await action()
+            if result is False or (isinstance(result, list) and not all(o.ok for o in result)):
+                failed = [e.text for e in g.events if e.level == "error"]
+                raise LinkError("; ".join(failed) or f"{stage} failed")
+        progress.stage = "flying"
+        tick()
+        await g.wait_complete(g.flight_timeout_s())
+        progress.stage = "collecting"
+        tick()
+        estimate = await g.drain()
+        progress.stage = "done"
+        tick()
+        counts = dict(g.collector.counts) if g.collector else {}
+        db_path = g.db_path
+        ms = g.missions
     truth, em_en = _truth(scenario) if simulate else ({}, None)
     err = None
     if em_en is not None and estimate.fix is not None:
         err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
-    return OperationResult(ms, estimate, dict(collector.counts), truth, err, db_path)
-
-
-def _feed(sensor: ToaSensor) -> Callable[[Position], None]:
-    def on_position(p: Position) -> None:
-        sensor.on_position(p.t_sim_s, p.lat_deg, p.lon_deg, p.alt_m, p.hovering_seq)
-
-    return on_position
-
-
-async def _start_fakes(
-    ms: MissionSet,
-    scenario: Scenario,
-    address: BrokerAddress,
-    stack: contextlib.AsyncExitStack,
-    reporters: list[Reporter],
-    tasks: list[asyncio.Task[None]],
-) -> None:
-    sim = scenario.simulation
-    assert sim.emitter is not None
-    rng = np.random.default_rng(sim.seed)
-    epoch = asyncio.get_running_loop().time()
-    for tm in ms.teams:
-        for m in tm.missions:
-            v = next(v for v in tm.team.vehicles if v.name == m.vehicle)
-            fake = FakeVehicle(
-                FakeVehicleConfig(
-                    sysid=m.sysid,
-                    link=_fake_link(v.link),
-                    home_lat_deg=m.home_lat_e7 / 1e7,
-                    home_lon_deg=m.home_lon_e7 / 1e7,
-                    autopilot=m.autopilot,
-                    speedup=sim.speedup,
-                    speed_m_s=tm.team.speed_m_s,
-                    climb_rate_m_s=tm.team.climb_rate_m_s,
-                    ready_after_s=0.0,
-                    endurance_s=scenario.safety.endurance_s,
-                    epoch_s=epoch,
-                )
-            )
-            reporter = Reporter(address, tm.team.name, v.name)
-            stops = {seq: (k if v.role.value == "explorer" else 0) for k, seq in enumerate(m.stop_seqs())}
-            sensor = ToaSensor(
-                tm.team.name,
-                v,
-                sim.emitter,
-                sim,
-                stops,
-                reporter.submit,
-                np.random.default_rng(rng.integers(2**63)),
-            )
-            fake.add_position_listener(_feed(sensor))
-            await stack.enter_async_context(fake)
-            reporters.append(reporter)
-            tasks.append(asyncio.create_task(reporter.run(), name=f"reporter {m.label}"))
+    return OperationResult(ms, estimate, counts, truth, err, db_path)

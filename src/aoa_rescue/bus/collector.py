@@ -62,6 +62,7 @@ class Collector:
         keys: dict[str, bytes] | None = None,
         fuse_interval_s: float = 0.1,
         on_estimate: Callable[[OperationEstimate], None] | None = None,
+        on_event: Callable[[str, str], None] | None = None,
     ) -> None:
         self.scenario, self.store, self.address, self.planned = scenario, store, address, planned_stops
         self.keys = (
@@ -71,6 +72,7 @@ class Collector:
         )
         self.fuse_interval_s = fuse_interval_s
         self.on_estimate = on_estimate
+        self.on_event = on_event
         self.counts: collections.Counter[str] = collections.Counter()
         self.vehicle_status: dict[tuple[str, str], str] = {}
         self.estimate: OperationEstimate | None = None
@@ -98,6 +100,8 @@ class Collector:
             self.counts[f"rejected:{exc.reason.value}"] += 1
             self.store.add_rejection(topic, exc.reason.value, exc.detail, payload)
             log.warning("rejected report on %s: %s", topic, exc)
+            if self.on_event is not None:
+                self.on_event("warning", f"rejected report on {topic}: {exc}")
             return Outcome.REJECTED
         if r.key in self._reports or not self.store.add_report(r, payload=payload):
             self.counts["duplicate"] += 1
@@ -211,6 +215,8 @@ class Collector:
             key = (parts[2], parts[3])
             if self.vehicle_status.get(key) != state:
                 log.info("%s/%s is %s", key[0], key[1], state)
+                if self.on_event is not None:
+                    self.on_event("error" if state == "offline" else "info", f"{key[0]}/{key[1]} is {state}")
             self.vehicle_status[key] = state
             return
         self.handle(topic, payload)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 from ..missions.items import Mission
@@ -17,7 +17,7 @@ from .mission import MissionClient
 from .policy import DEFAULT_POLICY, TransferPolicy
 from .transport import MavEndpoint
 
-__all__ = ["UploadOutcome", "upload_all"]
+__all__ = ["UploadOutcome", "upload_all", "upload_with"]
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,6 @@ async def upload_all(
 ) -> list[UploadOutcome]:
     """Upload and verify each ``(mission, link_url)``; ``on_stage(mission, "upload"|"verify"|"done"|"failed")``."""
     stage = on_stage or _ignore
-    loop = asyncio.get_running_loop()
     async with contextlib.AsyncExitStack() as stack:
         clients: dict[str, MissionClient | LinkError] = {}
         for _, url in jobs:
@@ -63,20 +62,33 @@ async def upload_all(
             except LinkError as exc:
                 clients[url] = exc
 
-        async def one(mission: Mission, url: str) -> UploadOutcome:
-            t0 = loop.time()
-            client = clients[url]
-            try:
-                if isinstance(client, LinkError):
-                    raise client
-                stage(mission, "upload")
-                await client.upload(mission.sysid, mission.wire_items())
-                stage(mission, "verify")
-                await client.verify(mission)
-            except LinkError as exc:
-                stage(mission, "failed")
-                return UploadOutcome(mission, False, loop.time() - t0, str(exc))
-            stage(mission, "done")
-            return UploadOutcome(mission, True, loop.time() - t0)
+        return await upload_with(clients, jobs, on_stage=stage)
 
-        return list(await asyncio.gather(*(one(m, u) for m, u in jobs)))
+
+async def upload_with(
+    clients: Mapping[str, MissionClient | LinkError],
+    jobs: Sequence[tuple[Mission, str]],
+    *,
+    on_stage: Callable[[Mission, str], None] | None = None,
+) -> list[UploadOutcome]:
+    """Upload and verify each job with already-open clients (keyed by link URL), concurrently."""
+    stage = on_stage or _ignore
+    loop = asyncio.get_running_loop()
+
+    async def one(mission: Mission, url: str) -> UploadOutcome:
+        t0 = loop.time()
+        client = clients[url]
+        try:
+            if isinstance(client, LinkError):
+                raise client
+            stage(mission, "upload")
+            await client.upload(mission.sysid, mission.wire_items())
+            stage(mission, "verify")
+            await client.verify(mission)
+        except LinkError as exc:
+            stage(mission, "failed")
+            return UploadOutcome(mission, False, loop.time() - t0, str(exc))
+        stage(mission, "done")
+        return UploadOutcome(mission, True, loop.time() - t0)
+
+    return list(await asyncio.gather(*(one(m, u) for m, u in jobs)))
