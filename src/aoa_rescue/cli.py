@@ -247,6 +247,23 @@ def cmd_replay(args: argparse.Namespace, console: Console) -> int:
     return 0 if same else 1
 
 
+def cmd_console(args: argparse.Namespace, _console: Console) -> int:
+    """The operator console on a scenario (``--simulate``: fake vehicles)."""
+    from .console.app import ConsoleApp
+    from .ground import Ground
+    from .scenario import LatLon, load_scenario
+
+    scenario = load_scenario(args.scenario)
+    out = Path(args.out or f"out/{scenario.name}")
+    operator = None
+    if args.operator:
+        lat, lon = _home(args.operator)
+        operator = LatLon(lat, lon)
+    Ground(scenario, out, simulate=args.simulate, broker=args.broker)  # validate before the screen opens
+    ConsoleApp(lambda: Ground(scenario, out, simulate=args.simulate, broker=args.broker), operator).run()
+    return 0
+
+
 def _home(text: str) -> tuple[float, float]:
     try:
         lat_s, lon_s = text.split(",")
@@ -343,6 +360,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", help="directory for missions and the store (default out/<scenario>)")
     r.add_argument("--json", action="store_true", help="print one JSON object at the end")
     r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser(
+        "console", help="the operator console (keys: u upload, s start, h hold, r RTL, x export)"
+    )
+    c.add_argument("scenario")
+    c.add_argument(
+        "--simulate", action="store_true", help="fake vehicles and, with no broker named, the embedded one"
+    )
+    c.add_argument("--broker", help="mqtt://HOST[:PORT] (overrides the scenario's)")
+    c.add_argument("--operator", help="LAT,LON of the operator, for distance and bearing to the fix")
+    c.add_argument("--out", help="directory for missions, store and exports (default out/<scenario>)")
+    c.set_defaults(func=cmd_console)
 
     p2 = sub.add_parser("replay", help="recompute the estimates from an operation's store")
     p2.add_argument("db", help="the SQLite store (out/<scenario>/operation.db)")

@@ -19,7 +19,7 @@ from types import TracebackType
 
 import numpy as np
 
-from .bus.broker import BrokerAddress, EmbeddedBroker
+from .bus.broker import BrokerAddress, BusError, EmbeddedBroker
 from .bus.collector import Collector
 from .bus.reporter import Reporter
 from .errors import AoaRescueError
@@ -38,7 +38,9 @@ from .vehicle.fake import FakeVehicle, FakeVehicleConfig, Position
 from .vehicle.flight import MissionState
 from .vehicle.toa_sensor import ToaSensor
 
-__all__ = ["Event", "Ground", "VehicleState"]
+__all__ = ["LOST_AFTER_S", "Event", "Ground", "VehicleState"]
+
+LOST_AFTER_S = 1.5  # heartbeats come every 1 s: highlighted within two periods of the last one
 
 
 @dataclass
@@ -55,6 +57,7 @@ class VehicleState:
     mission_state: int = 0
     reached: list[int] = field(default_factory=list)
     uploaded: bool = False
+    lost: bool = False
 
     @property
     def label(self) -> str:
@@ -166,7 +169,11 @@ class Ground:
                 link.add_handler(self._telemetry)
                 self._links[url] = link
                 self._clients[url] = MissionClient(link, self.policy)
-        await asyncio.wait_for(self.collector.connected.wait(), 10)
+        self._tasks.append(asyncio.create_task(self._watch(), name="link watch"))
+        try:
+            await asyncio.wait_for(self.collector.connected.wait(), 10)
+        except TimeoutError:
+            raise BusError(f"broker {address.url}: not reachable within 10 s") from None
         self.log("info", f"ground station up: {len(self.jobs)} vehicles, broker {address.url}")
 
     async def __aexit__(
@@ -218,6 +225,17 @@ class Ground:
                 self.reporters.append(reporter)
                 self._tasks.append(asyncio.create_task(reporter.run(), name=f"reporter {m.label}"))
 
+    async def _watch(self) -> None:
+        """Log a vehicle whose heartbeats stop for more than two periods (and again when it is back)."""
+        while True:
+            await asyncio.sleep(0.5)
+            now = time.monotonic()
+            for v in self.vehicles.values():
+                silent = v.silent_s(now)
+                if silent is not None and silent > LOST_AFTER_S and not v.lost:
+                    v.lost = True
+                    self.log("error", f"{v.label}: no heartbeat for {silent:.1f} s")
+
     # --- state ---------------------------------------------------------------------------------------
 
     def log(self, level: str, text: str) -> None:
@@ -241,12 +259,12 @@ class Ground:
             return
         t = msg.get_type()
         if t == "HEARTBEAT" and msg.get_srcComponent() == 1:
-            was_silent = st.last_heartbeat_s is None
+            if st.lost:
+                self.log("info", f"{st.label}: link back")
+                st.lost = False
             st.last_heartbeat_s = time.monotonic()
             st.mode = _mode_name(st.mission.autopilot, int(msg.custom_mode))
             st.armed = bool(msg.base_mode & 128)
-            if was_silent:
-                self.log("info", f"{st.label}: heartbeat")
         elif t == "GLOBAL_POSITION_INT":
             st.alt_m = msg.relative_alt / 1000.0
         elif t == "SYS_STATUS":

@@ -97,8 +97,8 @@ class EmbeddedBroker:
         return BrokerAddress("127.0.0.1", self.port)
 
     async def __aenter__(self) -> EmbeddedBroker:
-        for name in ("amqtt", "transitions"):
-            logging.getLogger(name).setLevel(logging.WARNING)
+        for name in ("amqtt", "transitions"):  # amqtt logs its own cancellation at shutdown as an error
+            logging.getLogger(name).setLevel(logging.CRITICAL)
         config = {
             "listeners": {"default": {"type": "tcp", "bind": f"127.0.0.1:{self.port}"}},
             "plugins": {"amqtt.plugins.authentication.AnonymousAuthPlugin": {"allow_anonymous": True}},

@@ -1,0 +1,1 @@
+"""The operator console (textual), rendering the ground-station service."""

@@ -1,0 +1,297 @@
+"""The operator console (textual): vehicles, estimates, the fix on a map, events; keys drive the operation.
+
+It drives a :class:`~aoa_rescue.ground.Ground`, the same service ``aoa-rescue run`` uses, and only
+renders its state. Laid out for 80×24 and the keyboard alone: u upload, s start, h hold, r return to
+launch (both with a confirmation), x export the fix, q quit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import ClassVar
+
+from rich.text import Text
+from textual.app import App, ComposeResult
+from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.screen import ModalScreen
+from textual.widgets import DataTable, Footer, Header, RichLog, Static
+
+from ..geodesy import geodetic_to_enu
+from ..ground import LOST_AFTER_S, Ground
+from ..scenario import LatLon, Role
+from .canvas import compass, fix_map
+
+__all__ = ["Confirm", "ConsoleApp"]
+
+
+class Confirm(ModalScreen[bool]):
+    """A yes/no question; y or Enter confirms, n or Escape cancels."""
+
+    BINDINGS: ClassVar[list[Binding | tuple[str, str] | tuple[str, str, str]]] = [
+        Binding("y", "answer(True)", "yes"),
+        Binding("enter", "answer(True)", "yes", show=False),
+        Binding("n", "answer(False)", "no"),
+        Binding("escape", "answer(False)", "no", show=False),
+    ]
+
+    def __init__(self, question: str) -> None:
+        super().__init__()
+        self.question = question
+
+    def compose(self) -> ComposeResult:
+        yield Static(f"{self.question}\n\n[b]y[/b] yes    [b]n[/b] no", id="question")
+
+    def action_answer(self, yes: bool) -> None:
+        self.dismiss(yes)
+
+
+class ConsoleApp(App[None]):
+    """See the module docstring. ``make_ground`` builds the service once the app's event loop runs."""
+
+    CSS = """
+    #vehicles { width: 50; height: 1fr; }
+    #right { width: 1fr; }
+    #estimate { height: auto; }
+    #map { height: 1fr; }
+    #events { height: 6; }
+    #question { width: 50; height: 7; border: thick $warning; padding: 1 2; background: $surface; }
+    Confirm { align: center middle; }
+    """
+    BINDINGS: ClassVar[list[Binding | tuple[str, str] | tuple[str, str, str]]] = [
+        Binding("u", "upload", "Upload"),
+        Binding("s", "start", "Start"),
+        Binding("h", "hold", "Hold"),
+        Binding("r", "rtl", "RTL all"),
+        Binding("x", "export", "Export fix"),
+        Binding("q", "quit", "Quit"),
+    ]
+
+    def __init__(self, make_ground: Callable[[], Ground], operator: LatLon | None = None) -> None:
+        super().__init__()
+        self.make_ground = make_ground
+        self.operator = operator
+        self.ground: Ground | None = None
+        self.busy = False
+        self._seen_events = 0
+        self._ground_ready = asyncio.Event()
+
+    def compose(self) -> ComposeResult:
+        yield Header(show_clock=True)
+        with Horizontal():
+            yield DataTable(id="vehicles", cursor_type="none", zebra_stripes=True)
+            with Vertical(id="right"):
+                yield Static("starting…", id="estimate")
+                yield Static("", id="map")
+        yield RichLog(id="events", wrap=True, markup=False)
+        yield Footer()
+
+    async def on_mount(self) -> None:
+        self.title = "aoa-rescue"
+        table = self.query_one("#vehicles", DataTable)
+        for col in ("vehicle", "link", "mode", "arm", "alt", "bat", "stop", "rep"):
+            table.add_column(col, key=col)
+        self.run_worker(self._serve(), exclusive=True, name="ground")
+        self.set_interval(0.25, self.refresh_panels)
+
+    async def _serve(self) -> None:
+        try:
+            async with self.make_ground() as g:
+                self.ground = g
+                self.sub_title = f"{g.scenario.name}: {len(g.jobs)} vehicles"
+                self.refresh_panels()
+                self._ground_ready.set()
+                await asyncio.Event().wait()
+        except Exception as exc:  # a user error at start-up: show it, never a traceback
+            self.query_one("#events", RichLog).write(Text(f"cannot start: {exc}", style="bold red"))
+            self._ground_ready.set()
+
+    async def wait_ready(self) -> None:
+        """For tests: until the ground station is up (or failed)."""
+        await self._ground_ready.wait()
+
+    # --- rendering -----------------------------------------------------------------------------------
+
+    def _reports(self) -> Counter[tuple[str, str, int]]:
+        g = self.ground
+        if g is None or g.collector is None:
+            return Counter()
+        return Counter((r.team, r.vehicle, r.stop) for r in g.collector.reports)
+
+    def refresh_panels(self) -> None:
+        """Redraw every panel from the ground station's state."""
+        g = self.ground
+        if g is None:
+            return
+        self._vehicles(g)
+        self._estimate(g)
+        self._events(g)
+
+    def _vehicles(self, g: Ground) -> None:
+        table = self.query_one("#vehicles", DataTable)
+        import time
+
+        now = time.monotonic()
+        reports = self._reports()
+        roles = {(t.name, v.name): v.role for t, v in g.scenario.all_vehicles()}
+        for label, v in g.vehicles.items():
+            silent = v.silent_s(now)
+            if silent is None:
+                link = Text("none", style="bold red")
+            elif silent > LOST_AFTER_S:
+                link = Text(f"LOST{silent:.0f}", style="bold white on red")
+            else:
+                link = Text(f"{silent:.1f}s", style="green")
+            m = v.mission
+            K = len(m.stop_items) if roles[(m.team, m.vehicle)] is Role.EXPLORER else g.planned[m.team]
+            reached = v.stop()
+            if roles[(m.team, m.vehicle)] is Role.EXPLORER:
+                counts = [reports[(m.team, m.vehicle, k)] for k in range(K)]
+                missing = any(c == 0 for c in counts[:reached])
+                rep = Text(str(sum(counts)), style="bold red" if missing else "")
+                stop = f"{reached}/{K}"
+            else:
+                rep = Text(str(reports[(m.team, m.vehicle, 0)]))
+                stop = "hov" if reached else "–"
+            row = [
+                f"{m.team}/{m.vehicle}",
+                link,
+                v.mode[:6],
+                "yes" if v.armed else "no",
+                "–" if v.alt_m is None else f"{v.alt_m:.0f}",
+                "–" if v.battery_pct is None else f"{v.battery_pct}",
+                stop,
+                rep,
+            ]
+            if label not in table.rows:
+                table.add_row(*row, key=label)
+            else:
+                for col, value in zip(
+                    ("vehicle", "link", "mode", "arm", "alt", "bat", "stop", "rep"), row, strict=True
+                ):
+                    table.update_cell(label, col, value)
+
+    def _estimate(self, g: Ground) -> None:
+        est = g.estimate
+        lines = Text()
+        pulses = max(1, int(min(t.hover_s for t in g.scenario.teams) // g.scenario.simulation.pulse_period_s))
+        # the plan's σ is for one DToA per stop; pulses averaged per stop divide it by √n
+        predicted = {tp.team.name: tp.predicted_std_deg / math.sqrt(pulses) for tp in g.missions.plan.teams}
+        if est is None:
+            lines.append("no reports yet\n")
+        for t in est.teams if est else ():
+            if t.status.value != "estimate":
+                lines.append(f"{t.team:8} waiting for reports\n")
+                continue
+            lo, hi = t.ci95_deg
+            done = len(t.stops_used) == g.planned[t.team]
+            lines.append(
+                f"{t.team[:7]:7} {t.bearing_deg:6.2f}°±{t.std_deg:.2f} {len(t.stops_used)}/{g.planned[t.team]}\n",
+                style="bold" if done else "",
+            )
+            lines.append(f"  95% {lo:.1f}–{hi:.1f}° plan σ {predicted[t.team]:.2f}\n", style="dim")
+        fix = est.fix if est else None
+        if fix is not None:
+            el = fix.ellipse
+            lines.append(
+                f"fix {fix.lat_deg:.5f},{fix.lon_deg:.5f}\n 95% {el.semi_major_m:.1f}×{el.semi_minor_m:.1f} m",
+                style="bold green",
+            )
+            op = self.operator or g.scenario.teams[0].center
+            e, n, _ = geodetic_to_enu(fix.lat_deg, fix.lon_deg, 0.0, op.lat_deg, op.lon_deg)
+            lines.append(
+                f"  you→fix {math.hypot(float(e), float(n)):.0f} m "
+                f"{math.degrees(math.atan2(float(e), float(n))) % 360:.0f}°"
+            )
+        self.query_one("#estimate", Static).update(lines)
+        first = est.teams[0] if est and est.teams and est.teams[0].status.value == "estimate" else None
+        rose = compass(first.bearing_deg if first else None, first.std_deg if first else None)
+        self.query_one("#map", Static).update(fix_map(g.scenario, est, width=28, height=5) + "\n" + rose)
+
+    def _events(self, g: Ground) -> None:
+        log = self.query_one("#events", RichLog)
+        events = list(g.events)
+        for e in events[self._seen_events :]:
+            style = {"error": "bold red", "warning": "yellow"}.get(e.level, "")
+            log.write(Text(e.text, style=style))
+        self._seen_events = len(events)
+
+    # --- actions -------------------------------------------------------------------------------------
+
+    def _run(self, what: str, job: Callable[[Ground], object]) -> None:
+        g = self.ground
+        if g is None or self.busy:
+            self.notify(f"{what}: busy or not connected", severity="warning")
+            return
+
+        async def go() -> None:
+            self.busy = True
+            try:
+                await job(g)  # type: ignore[misc]
+            finally:
+                self.busy = False
+                self.refresh_panels()
+
+        self.run_worker(go(), group="actions", name=what)
+
+    def action_upload(self) -> None:
+        """Upload and verify every mission."""
+        self._run("upload", lambda g: g.upload())
+
+    def action_start(self) -> None:
+        """Start every vehicle's mission."""
+        self._run("start", lambda g: g.start())
+
+    def action_hold(self) -> None:
+        """Hold every vehicle, after a confirmation."""
+        self.push_screen(
+            Confirm("Hold every vehicle where it is?"),
+            lambda yes: self._run("hold", lambda g: g.hold()) if yes else None,
+        )
+
+    def action_rtl(self) -> None:
+        """Return every vehicle to launch, after a confirmation."""
+        self.push_screen(
+            Confirm("Return ALL vehicles to launch?"),
+            lambda yes: self._run("rtl", lambda g: g.rtl()) if yes else None,
+        )
+
+    def action_export(self) -> None:
+        """Write the current fix as GeoJSON and KML next to the missions."""
+        g = self.ground
+        fix = g.estimate.fix if g and g.estimate else None
+        if g is None or fix is None:
+            self.notify("no fix to export yet", severity="warning")
+            return
+        el = fix.ellipse
+        props = {
+            "kind": "fix",
+            "semi_major_m": el.semi_major_m,
+            "semi_minor_m": el.semi_minor_m,
+            "major_bearing_deg": el.major_bearing_deg,
+            "confidence": el.confidence,
+        }
+        doc = {
+            "type": "FeatureCollection",
+            "features": [
+                {
+                    "type": "Feature",
+                    "properties": props,
+                    "geometry": {"type": "Point", "coordinates": [fix.lon_deg, fix.lat_deg]},
+                }
+            ],
+        }
+        out: Path = g.out_dir
+        (out / "fix.geojson").write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+        (out / "fix.kml").write_text(
+            '<?xml version="1.0" encoding="UTF-8"?>\n<kml xmlns="http://www.opengis.net/kml/2.2"><Document>'
+            f"<Placemark><name>fix (95 % {el.semi_major_m:.1f} × {el.semi_minor_m:.1f} m)</name><Point><coordinates>"
+            f"{fix.lon_deg:.7f},{fix.lat_deg:.7f},0</coordinates></Point></Placemark></Document></kml>\n",
+            encoding="utf-8",
+        )
+        g.log("info", f"fix exported to {out / 'fix.geojson'} and fix.kml")

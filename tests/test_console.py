@@ -1,0 +1,118 @@
+"""The operator console, headless (textual's pilot), attached to a simulated operation."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import time
+from pathlib import Path
+
+from textual.widgets import DataTable, RichLog, Static
+
+from aoa_rescue.console.app import Confirm, ConsoleApp
+from aoa_rescue.ground import Ground
+from aoa_rescue.scenario import load_scenario
+
+from .linkutil import ROOT, free_udp_port
+
+
+def scenario_file(name: str, tmp_path: Path) -> Path:
+    text = (ROOT / "missions" / f"{name}.toml").read_text()
+    text = re.sub(r"udpout:127\.0\.0\.1:\d+", lambda _m: f"udpout:127.0.0.1:{free_udp_port()}", text)
+    p = tmp_path / f"{name}.toml"
+    p.write_text(text)
+    return p
+
+
+def events(app: ConsoleApp) -> list[str]:
+    assert app.ground is not None
+    return [e.text for e in app.ground.events]
+
+
+async def until(pilot: object, cond: object, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():  # type: ignore[operator]
+        assert time.monotonic() < deadline, "condition not met in time"
+        await pilot.pause(0.05)  # type: ignore[attr-defined]
+
+
+async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
+    s = load_scenario(scenario_file("demo", tmp_path))
+    out = tmp_path / "out"
+    app = ConsoleApp(lambda: Ground(s, out, simulate=True))
+    async with app.run_test(size=(80, 24)) as pilot:
+        await app.wait_ready()
+        g = app.ground
+        assert g is not None
+        await pilot.press("u")
+        await until(pilot, lambda: all(v.uploaded for v in g.vehicles.values()))
+        await pilot.press("s")
+        await until(pilot, g.complete, 60)
+        await g.drain()
+        await pilot.pause(0.5)
+        text = str(app.query_one("#estimate", Static).render())
+        for t in ("alpha", "bravo", "charlie"):
+            assert re.search(rf"{t}\s+\d+\.\d\d°±0\.\d\d 4/4", text), text
+        assert "fix 46.52" in text and "you→fix" in text
+        table = app.query_one("#vehicles", DataTable)
+        assert table.row_count == 9
+        # RTL asks first: "n" cancels, "y" sends it
+        await pilot.press("r")
+        assert isinstance(app.screen, Confirm)
+        await pilot.press("n")
+        await pilot.pause(0.2)
+        assert not any("return to launch" in e for e in events(app))
+        await pilot.press("r")
+        await pilot.press("y")
+        await until(pilot, lambda: any(e == "return to launch: all 9 vehicles" for e in events(app)))
+        await pilot.press("h")
+        await pilot.press("escape")
+        await pilot.press("x")
+        await until(pilot, lambda: (out / "fix.geojson").exists())
+        doc = json.loads((out / "fix.geojson").read_text())
+        lon, lat = doc["features"][0]["geometry"]["coordinates"]
+        assert abs(lat - 46.5223) < 0.001 and abs(lon - 6.5701) < 0.001
+        log = app.query_one("#events", RichLog)
+        assert len(log.lines) > 5
+        app.save_screenshot(str(tmp_path / "console.svg"))
+    final = (tmp_path / "console.svg").read_text()
+    assert "alpha" in final and "fix" in final
+
+
+async def test_a_vehicle_going_offline_is_highlighted_within_two_heartbeats(tmp_path: Path) -> None:
+    s = load_scenario(scenario_file("single-trf", tmp_path))
+    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", simulate=True))
+    async with app.run_test(size=(80, 24)) as pilot:
+        await app.wait_ready()
+        g = app.ground
+        assert g is not None
+        await until(pilot, lambda: all(v.last_heartbeat_s is not None for v in g.vehicles.values()), 10)
+        fake = g.fakes["alpha/er2 (sysid 3)"]
+        fake.answering = False
+        t0 = time.monotonic()
+        table = app.query_one("#vehicles", DataTable)
+
+        def highlighted() -> bool:
+            return "LOST" in str(table.get_cell("alpha/er2 (sysid 3)", "link"))
+
+        await until(pilot, highlighted, 5)
+        assert time.monotonic() - t0 <= 2.0 + 0.3  # two heartbeat periods (1 s each) and a refresh
+        await until(pilot, lambda: any("alpha/er2 (sysid 3): no heartbeat" in e for e in events(app)), 3)
+        assert "LOST" not in str(table.get_cell("alpha/er1 (sysid 2)", "link"))
+        fake.answering = True
+        await until(pilot, lambda: not highlighted(), 5)
+        assert any("link back" in e for e in events(app))
+
+
+async def test_console_shows_a_start_up_error_instead_of_a_traceback(tmp_path: Path) -> None:
+    s = load_scenario(scenario_file("single-trf", tmp_path))
+    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", simulate=True, broker="mqtt://127.0.0.1:1"))
+    async with app.run_test(size=(80, 24)) as pilot:
+        await asyncio.wait_for(app.wait_ready(), 30)
+        await pilot.pause(0.2)
+        log = app.query_one("#events", RichLog)
+        assert any(
+            "cannot start: broker mqtt://127.0.0.1:1: not reachable within 10 s" in str(line.text)
+            for line in log.lines
+        )
