@@ -215,6 +215,48 @@ def test_refusals_carry_the_mission_result() -> None:
     )
 
 
+def test_out_of_order_item_is_refused_with_invalid_sequence() -> None:
+    port = free_udp_port()
+    m = er1()
+
+    async def main() -> int:
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", ready_after_s=0.0)),
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            with link.expect(lambda msg: msg.get_type() in ("MISSION_REQUEST", "MISSION_ACK")) as q:
+                link.send(link.mav.mission_count_encode(m.sysid, 1, 3, 0), m.sysid)
+                first = await asyncio.wait_for(q.get(), 2)
+                assert first.get_type() == "MISSION_REQUEST" and first.seq == 0
+                it = m.wire_items()[1].item
+                link.send(
+                    link.mav.mission_item_int_encode(
+                        m.sysid,
+                        1,
+                        2,
+                        it.frame,
+                        it.command,
+                        0,
+                        1,
+                        it.param1,
+                        it.param2,
+                        it.param3,
+                        it.param4,
+                        it.lat_e7,
+                        it.lon_e7,
+                        it.alt_m,
+                        0,
+                    ),
+                    m.sysid,
+                )
+                while True:
+                    ack = await asyncio.wait_for(q.get(), 2)
+                    if ack.get_type() == "MISSION_ACK":
+                        return int(ack.type)
+
+    assert vclock.run(main()) == MavMissionResult.INVALID_SEQUENCE
+
+
 def test_px4_dialect_has_no_home_item() -> None:
     port = free_udp_port()
     m = replace(er1(), autopilot=Autopilot.PX4)

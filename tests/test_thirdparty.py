@@ -194,6 +194,17 @@ def test_plan_mission_upload_against_three_fake_vehicle_processes(
             in out
         )
         assert "alpha/er1 (sysid 2): uploaded and verified" in out
+        assert (
+            plan_mission_main(
+                [str(scenario), "--out", str(tmp_path / "out"), "--upload", "--backend", "mavsdk"]
+            )
+            == 1
+        )
+        out = capsys.readouterr().out
+        assert (
+            "alpha/cr (sysid 1): uploaded and verified" in out
+            and "alpha/er2 (sysid 3): FAILED: MAVSDK" in out
+        )
     finally:
         for p in procs:
             p.terminate()

@@ -8,6 +8,7 @@ event loop, not a virtual clock.
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable, Sequence
 from types import TracebackType
 from typing import Any
 
@@ -19,10 +20,11 @@ from mavsdk.plugins.mission_raw import MissionRawError, MissionRawResult
 from ..missions.items import Mission, MissionItem
 from ..scenario import Autopilot
 from .errors import LinkError, VerifyError
+from .fleet import UploadOutcome
 from .mission import items_equal
 from .transport import parse_endpoint
 
-__all__ = ["MavsdkBackend"]
+__all__ = ["MavsdkBackend", "mavsdk_upload_all"]
 
 
 def _raw(seq: int, current: bool, it: MissionItem) -> RawItem:
@@ -112,3 +114,29 @@ class MavsdkBackend:
             if diff is not None:
                 raise VerifyError(mission.sysid, w.seq, diff)
         return got
+
+
+async def mavsdk_upload_all(
+    jobs: Sequence[tuple[Mission, str]], on_stage: Callable[[Mission, str], None] | None = None
+) -> list[UploadOutcome]:
+    """``upload_all`` with MAVSDK as the client: one MAVSDK instance, one connection per distinct link."""
+    loop = asyncio.get_running_loop()
+    async with MavsdkBackend() as b:
+        for url in dict.fromkeys(u for _, u in jobs):
+            await b.connect(url)
+
+        async def one(m: Mission) -> UploadOutcome:
+            t0 = loop.time()
+            if on_stage is not None:
+                on_stage(m, "upload")
+            try:
+                await b.upload_verified(m)
+            except LinkError as exc:
+                if on_stage is not None:
+                    on_stage(m, "failed")
+                return UploadOutcome(m, False, loop.time() - t0, str(exc))
+            if on_stage is not None:
+                on_stage(m, "done")
+            return UploadOutcome(m, True, loop.time() - t0)
+
+        return list(await asyncio.gather(*(one(m) for m, _ in jobs)))

@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from ..link.errors import LinkError
 from ..link.fleet import upload_all
 from ..link.policy import TransferPolicy
 from ..link.transport import load_signing_key
@@ -76,7 +77,14 @@ def _upload(ms: MissionSet, args: argparse.Namespace, console: Console) -> int:
         def on_stage(m: Mission, stage: str) -> None:
             progress.update(tasks[m.label], completed=steps[stage], stage=stage)
 
-        outcomes = asyncio.run(upload_all(jobs, policy=policy, signing_key=key, on_stage=on_stage))
+        if args.backend == "mavsdk":
+            from ..link.mavsdk_backend import mavsdk_upload_all
+
+            if key is not None:
+                raise LinkError("--backend mavsdk: signing is supported by the pymavlink backend only")
+            outcomes = asyncio.run(mavsdk_upload_all(jobs, on_stage=on_stage))
+        else:
+            outcomes = asyncio.run(upload_all(jobs, policy=policy, signing_key=key, on_stage=on_stage))
     for o in outcomes:
         console.print(o.line(), style=None if o.ok else "bold red", highlight=False, soft_wrap=True)
     return 0 if all(o.ok for o in outcomes) else 1
@@ -118,6 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--upload", action="store_true", help="upload each mission to its vehicle and verify it")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
+    p.add_argument(
+        "--backend",
+        choices=["pymavlink", "mavsdk"],
+        default="pymavlink",
+        help="mission-protocol client for --upload (default: ours, on pymavlink)",
+    )
     p.add_argument(
         "--retries",
         type=int,
