@@ -4,20 +4,26 @@ from __future__ import annotations
 
 import asyncio
 import json
+import shutil
+import subprocess
+import time
+import tomllib
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import asdict, replace
 from pathlib import Path
 
+import aiomqtt
 import numpy as np
 import pytest
 
-from aoa_rescue.bus.broker import BrokerAddress, EmbeddedBroker
+from aoa_rescue.bus.broker import BrokerAddress, EmbeddedBroker, free_tcp_port
 from aoa_rescue.bus.collector import Collector, Outcome
 from aoa_rescue.bus.report import ToaReport, estimate_topic, status_topic, toa_topic
 from aoa_rescue.bus.reporter import Reporter
+from aoa_rescue.errors import ScenarioError
 from aoa_rescue.planning import plan_scenario
-from aoa_rescue.scenario import Scenario, load_scenario
+from aoa_rescue.scenario import Scenario, load_scenario, parse_scenario
 from aoa_rescue.store import Store
 from aoa_rescue.vehicle.toa_sensor import synthetic_reports
 
@@ -292,3 +298,115 @@ async def test_status_topic_is_retained_with_a_will(
                 async for m in c.messages:
                     assert m.payload == b"online" and m.retain
                     break
+
+
+def _tls_broker(tmp_path: Path) -> tuple[subprocess.Popen[bytes], int, Path]:
+    """mosquitto with a self-signed CA, a server certificate for 127.0.0.1 and a password file."""
+    d = tmp_path
+    run = lambda *a: subprocess.run(a, check=True, capture_output=True)  # noqa: E731
+    run(
+        "openssl",
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=test-ca",
+        "-keyout",
+        str(d / "ca.key"),
+        "-out",
+        str(d / "ca.crt"),
+    )
+    run(
+        "openssl",
+        "req",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-subj",
+        "/CN=127.0.0.1",
+        "-keyout",
+        str(d / "srv.key"),
+        "-out",
+        str(d / "srv.csr"),
+    )
+    (d / "ext.cnf").write_text("subjectAltName=IP:127.0.0.1\n")
+    run(
+        "openssl",
+        "x509",
+        "-req",
+        "-in",
+        str(d / "srv.csr"),
+        "-CA",
+        str(d / "ca.crt"),
+        "-CAkey",
+        str(d / "ca.key"),
+        "-CAcreateserial",
+        "-days",
+        "2",
+        "-extfile",
+        str(d / "ext.cnf"),
+        "-out",
+        str(d / "srv.crt"),
+    )
+    (d / "passwd").write_text("")
+    run("mosquitto_passwd", "-b", str(d / "passwd"), "gcs", "s3cret")
+    port = free_tcp_port()
+    conf = d / "tls.conf"
+    # started as root, mosquitto drops to its own user, which cannot read pytest's private tmp dirs
+    conf.write_text(
+        f"user root\nlistener {port} 127.0.0.1\nallow_anonymous false\npassword_file {d / 'passwd'}\n"
+        f"cafile {d / 'ca.crt'}\ncertfile {d / 'srv.crt'}\nkeyfile {d / 'srv.key'}\nlog_dest none\n"
+    )
+    assert MOSQUITTO is not None
+    proc = subprocess.Popen(
+        [MOSQUITTO, "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    time.sleep(0.5)
+    return proc, port, d / "ca.crt"
+
+
+@needs_mosquitto
+@pytest.mark.skipif(
+    shutil.which("openssl") is None or shutil.which("mosquitto_passwd") is None,
+    reason="openssl and mosquitto_passwd are needed to make a TLS broker",
+)
+async def test_tls_and_password_to_a_real_broker(
+    trf: tuple[Scenario, list[ToaReport], dict[str, int]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    s, reports, planned = trf
+    proc, port, ca = _tls_broker(tmp_path)
+    try:
+        monkeypatch.setenv("AOA_MQTT_PASSWORD", "s3cret")
+        good = BrokerAddress.parse(f"mqtts://127.0.0.1:{port}", "gcs", str(ca))
+        col = await _deliver_all(s, reports, planned, good, tmp_path / "t.db")
+        assert col.counts["accepted"] == len(reports)
+        monkeypatch.setenv("AOA_MQTT_PASSWORD", "wrong")
+        bad = BrokerAddress.parse(f"mqtts://127.0.0.1:{port}", "gcs", str(ca))
+        with pytest.raises(aiomqtt.MqttError):
+            async with bad.client("intruder", clean_session=True):
+                pass
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_bus_options_in_the_scenario() -> None:
+    text = (ROOT / "missions" / "single-trf.toml").read_text()
+    s = parse_scenario(
+        tomllib.loads(
+            text.replace(
+                "[simulation]",
+                '[bus]\nbroker = "mqtts://broker.local:8883"\n'
+                'username = "gcs"\ntls_ca_file = "ca.crt"\n\n[simulation]\n'
+                "gnss_sigma_m = 0.05\nclock_offset_sigma_m = 0.1",
+            )
+        )
+    )
+    assert (s.bus.username, s.bus.tls_ca_file) == ("gcs", "ca.crt")
+    assert (s.simulation.gnss_sigma_m, s.simulation.clock_offset_sigma_m) == (0.05, 0.1)
+    with pytest.raises(ScenarioError, match=r"bus\.username: needs a named broker"):
+        parse_scenario(tomllib.loads(text.replace("[simulation]", '[bus]\nusername = "x"\n\n[simulation]')))

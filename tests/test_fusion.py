@@ -203,3 +203,25 @@ def test_triangulation_against_brute_force() -> None:
     assert fix.converged and fix.ellipse.semi_major_m > fix.ellipse.semi_minor_m > 0
     with pytest.raises(ValueError, match="at least two"):
         triangulate(lines[:1], LatLon(46.5, 6.6))
+
+
+def test_sensor_clock_offset_and_gnss_error() -> None:
+    """A clock offset shifts every ToA by offset/c; a GNSS error moves the reported (not the true) position."""
+    from aoa_rescue.scenario import Role, VehicleConfig
+    from aoa_rescue.vehicle.toa_sensor import ToaSensor
+
+    s = load_scenario(ROOT / "missions" / "single-trf.toml")
+    assert s.simulation.emitter is not None
+    v = VehicleConfig("er1", Role.EXPLORER, 2, "udpout:127.0.0.1:1", s.teams[0].vehicles[1].autopilot)
+    sim = replace(s.simulation, toa_sigma_m=1e-12)
+    out: list[object] = []
+    args = ("alpha", v, s.simulation.emitter, sim, {5: 0}, out.append)
+    plain = ToaSensor(*args, np.random.default_rng(1))  # type: ignore[arg-type]
+    offset = ToaSensor(*args, np.random.default_rng(1), clock_offset_m=2.99792458)  # type: ignore[arg-type]
+    gnss = ToaSensor(*args, np.random.default_rng(1), gnss_sigma_m=3.0)  # type: ignore[arg-type]
+    for sensor in (plain, offset, gnss):
+        sensor.on_position(0.5, 46.519, 6.5669, 30.0, None)
+        sensor.on_position(1.5, 46.519, 6.5669, 30.0, 5)
+    a, b, c = out
+    assert b.toa_ps - a.toa_ps == 10_000  # 2.998 m / c = 10 ns  # type: ignore[attr-defined]
+    assert abs(c.toa_ps - a.toa_ps) <= 1 and (c.lat_deg, c.lon_deg) != (a.lat_deg, a.lon_deg)  # type: ignore[attr-defined]

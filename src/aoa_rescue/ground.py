@@ -152,7 +152,7 @@ class Ground:
 
         s = self._stack
         address = (
-            BrokerAddress.parse(self.broker_url)
+            BrokerAddress.parse(self.broker_url, self.scenario.bus.username, self.scenario.bus.tls_ca_file)
             if self.broker_url
             else (await s.enter_async_context(EmbeddedBroker())).address
         )
@@ -218,6 +218,10 @@ class Ground:
                     stops,
                     reporter.submit,
                     np.random.default_rng(rng.integers(2**63)),
+                    gnss_sigma_m=sim.gnss_sigma_m,
+                    clock_offset_m=float(rng.normal(0.0, sim.clock_offset_sigma_m))
+                    if sim.clock_offset_sigma_m
+                    else 0.0,
                 )
                 fake.add_position_listener(_feed(sensor))
                 await self._stack.enter_async_context(fake)

@@ -118,9 +118,12 @@ class TeamConfig:
 
 @dataclass(frozen=True)
 class BusConfig:
-    """The MQTT broker; an empty ``broker`` means the embedded one."""
+    """The MQTT broker; an empty ``broker`` means the embedded one. The password is never in the file:
+    it comes from ``$AOA_MQTT_PASSWORD``."""
 
     broker: str
+    username: str | None = None
+    tls_ca_file: str | None = None
 
 
 @dataclass(frozen=True)
@@ -142,6 +145,8 @@ class SimulationConfig:
     pulse_period_s: float
     speedup: float
     seed: int
+    gnss_sigma_m: float = 0.0
+    clock_offset_sigma_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -421,9 +426,16 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
                     tr.fail("name", f"{t.name!r} is already used by another team")
                 teams.append(t)
     bus_r = top.sub("bus")
-    broker = ""
+    broker, username, ca_file = "", None, None
     if bus_r is not None:
         broker = bus_r.string("broker", "") or ""
+        username = bus_r.string("username")
+        ca_file = bus_r.string("tls_ca_file")
+        if (username or ca_file) and not broker:
+            bus_r.fail(
+                "username" if username else "tls_ca_file",
+                "needs a named broker (the embedded one is anonymous)",
+            )
         if broker and not re.match(r"^mqtts?://[^\s/:]+(:\d{1,5})?/?$", broker):
             bus_r.fail("broker", f"must be empty (embedded broker) or mqtt://HOST[:PORT], got {broker!r}")
         bus_r.finish()
@@ -447,6 +459,8 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         pulse_period_s=sim_r.number("pulse_period_s", 1.0, positive=True) or 1.0,
         speedup=sim_r.number("speedup", 1.0, positive=True, maximum=1000.0) or 1.0,
         seed=sim_r.integer("seed", 1, minimum=0) or 0,
+        gnss_sigma_m=sim_r.number("gnss_sigma_m", 0.0, minimum=0.0) or 0.0,
+        clock_offset_sigma_m=sim_r.number("clock_offset_sigma_m", 0.0, minimum=0.0) or 0.0,
     )
     sim_r.finish()
     top.finish()
@@ -455,7 +469,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
     return Scenario(
         name=name,
         teams=tuple(teams),
-        bus=BusConfig(broker),
+        bus=BusConfig(broker, username, ca_file),
         safety=safety,
         simulation=simulation,
         seed=seed if seed is not None else 1,

@@ -46,7 +46,7 @@ class BrokerAddress:
     ca_file: str | None = None
 
     @classmethod
-    def parse(cls, url: str, username: str | None = None) -> BrokerAddress:
+    def parse(cls, url: str, username: str | None = None, ca_file: str | None = None) -> BrokerAddress:
         """``mqtt://HOST[:PORT]`` or ``mqtts://HOST[:PORT]``; the password comes from ``$AOA_MQTT_PASSWORD``."""
         u = urlparse(url)
         if u.scheme not in ("mqtt", "mqtts") or not u.hostname:
@@ -58,6 +58,7 @@ class BrokerAddress:
             tls,
             username or u.username,
             os.environ.get("AOA_MQTT_PASSWORD") or u.password,
+            ca_file,
         )
 
     @property
