@@ -54,7 +54,13 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         text = str(app.query_one("#estimate", Static).render())
         for t in ("alpha", "bravo", "charlie"):
             assert re.search(rf"{t}\s+\d+\.\d\d°±0\.\d\d 4/4", text), text
-        assert "fix 46.52" in text and "you→fix" in text
+        assert "fix 46.52" in text and "you→fix" in text and " plan " in text
+        assert re.search(r" σ    (\d\.\d\d ){3}\d\.\d\d", text), text  # σ after each of the 4 stops
+        await pilot.press("m")
+        await pilot.pause(0.4)
+        shown = str(app.query_one("#estimate", Static).render())
+        assert "X fix" in shown and "compass" in shown and "A" in shown
+        await pilot.press("m")
         table = app.query_one("#vehicles", DataTable)
         assert table.row_count == 9
         # RTL asks first: "n" cancels, "y" sends it

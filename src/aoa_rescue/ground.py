@@ -24,6 +24,7 @@ from .bus.collector import Collector
 from .bus.reporter import Reporter
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
+from .fusion.team import estimate_team
 from .link.commands import AP_MODES, PX4_MODES, VehicleControl
 from .link.errors import LinkError
 from .link.fleet import UploadOutcome, upload_with
@@ -130,6 +131,7 @@ class Ground:
         self.fakes: dict[str, FakeVehicle] = {}
         self.reporters: list[Reporter] = []
         self.on_change: Callable[[], None] | None = None
+        self._sigma_cache: dict[tuple[str, int], list[float | None]] = {}
         self.collector: Collector | None = None
         self.db_path = out_dir / "operation.db"
         self._stack = contextlib.AsyncExitStack()
@@ -159,7 +161,7 @@ class Ground:
         store = s.enter_context(Store(self.db_path))
         remember(store, self.scenario, self.planned)
         self.collector = Collector(self.scenario, store, address, self.planned, on_event=self.log)
-        self.collector.on_estimate = lambda _e: self._changed()
+        self.collector.on_estimate = self._on_estimate
         self._tasks.append(asyncio.create_task(self.collector.run(), name="collector"))
         if self.simulate:
             await self._start_fakes(address)
@@ -246,6 +248,31 @@ class Ground:
         """Add a line to the event log."""
         self.events.append(Event(time.time(), level, text))
         self._changed()
+
+    def _on_estimate(self, _est: OperationEstimate) -> None:
+        self._changed()
+
+    def sigma_by_stop(self, team: str) -> list[float | None]:
+        """The team's σ (plane wave, degrees) from its first k stops, k = 1…K, recomputed from the reports
+        (so it survives a restart); None where those stops have no data yet."""
+        if self.collector is None:
+            return []
+        reports = [r for r in self.collector.reports if r.team == team]
+        key = (team, len(reports))
+        if key not in self._sigma_cache:
+            cfg = next(t for t in self.scenario.teams if t.name == team)
+            out: list[float | None] = []
+            for k in range(1, self.planned[team] + 1):
+                subset = [r for r in reports if r.role == "center" or r.stop < k]
+                e = estimate_team(cfg, subset, self.planned[team])
+                out.append(e.std_deg if e.status.value == "estimate" and k - 1 in e.stops_used else None)
+            self._sigma_cache[key] = out
+        return self._sigma_cache[key]
+
+    def pulses_per_stop(self) -> int:
+        """Pulses heard per hover (for the plan's σ with several pulses averaged per stop)."""
+        hover = min(t.hover_s for t in self.scenario.teams)
+        return max(1, int(hover // self.scenario.simulation.pulse_period_s))
 
     def _changed(self) -> None:
         if self.on_change is not None:

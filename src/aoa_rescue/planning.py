@@ -18,8 +18,9 @@ from .errors import PlanError
 from .scenario import FormationKind, Scenario, TeamConfig
 from .science import design
 from .science.design import DesignResult
+from .science.estimators import crlb_uniform
 from .science.formation import Formation
-from .science.measurement import DtoaNoise
+from .science.measurement import DtoaNoise, ToaNoise
 
 __all__ = ["ScenarioPlan", "TeamPlan", "plan_scenario", "plan_team"]
 
@@ -51,6 +52,17 @@ class TeamPlan:
     def predicted_std_deg(self) -> float:
         """The Monte-Carlo σ of the bearing estimate (unknown bearing), degrees."""
         return self.design.monte_carlo.std_deg
+
+    def std_by_stop_deg(self, pulses_per_stop: int = 1) -> list[float]:
+        """√CRLB (uniform bearing) after the first k stops, k = 1…K, with that many pulses averaged per stop."""
+        noise = ToaNoise.matching(self.team.dtoa_sigma_m)
+        out = []
+        for k in range(1, self.stops + 1):
+            v = crlb_uniform(Formation(self.stops_en_m[:k]), noise)
+            out.append(
+                math.degrees(math.sqrt(v)) / math.sqrt(pulses_per_stop) if math.isfinite(v) else math.inf
+            )
+        return out
 
     @property
     def crlb_std_deg(self) -> float:

@@ -2,7 +2,8 @@
 
 It drives a :class:`~aoa_rescue.ground.Ground`, the same service ``aoa-rescue run`` uses, and only
 renders its state. Laid out for 80×24 and the keyboard alone: u upload, s start, h hold, r return to
-launch (both with a confirmation), x export the fix, q quit.
+launch (both with a confirmation), m toggles the right panel between the estimates (bearing ± σ, the
+95 % interval, σ after each stop against the plan's) and the map, x exports the fix, q quits.
 """
 
 from __future__ import annotations
@@ -57,8 +58,7 @@ class ConsoleApp(App[None]):
     CSS = """
     #vehicles { width: 50; height: 1fr; }
     #right { width: 1fr; }
-    #estimate { height: auto; }
-    #map { height: 1fr; }
+    #estimate { height: 1fr; }
     #events { height: 6; }
     #question { width: 50; height: 7; border: thick $warning; padding: 1 2; background: $surface; }
     Confirm { align: center middle; }
@@ -68,6 +68,7 @@ class ConsoleApp(App[None]):
         Binding("s", "start", "Start"),
         Binding("h", "hold", "Hold"),
         Binding("r", "rtl", "RTL all"),
+        Binding("m", "toggle_map", "Map"),
         Binding("x", "export", "Export fix"),
         Binding("q", "quit", "Quit"),
     ]
@@ -78,6 +79,7 @@ class ConsoleApp(App[None]):
         self.operator = operator
         self.ground: Ground | None = None
         self.busy = False
+        self.show_map = False
         self._seen_events = 0
         self._ground_ready = asyncio.Event()
 
@@ -87,7 +89,6 @@ class ConsoleApp(App[None]):
             yield DataTable(id="vehicles", cursor_type="none", zebra_stripes=True)
             with Vertical(id="right"):
                 yield Static("starting…", id="estimate")
-                yield Static("", id="map")
         yield RichLog(id="events", wrap=True, markup=False)
         yield Footer()
 
@@ -179,39 +180,50 @@ class ConsoleApp(App[None]):
     def _estimate(self, g: Ground) -> None:
         est = g.estimate
         lines = Text()
-        pulses = max(1, int(min(t.hover_s for t in g.scenario.teams) // g.scenario.simulation.pulse_period_s))
-        # the plan's σ is for one DToA per stop; pulses averaged per stop divide it by √n
-        predicted = {tp.team.name: tp.predicted_std_deg / math.sqrt(pulses) for tp in g.missions.plan.teams}
+        pulses = g.pulses_per_stop()
+        plan = {tp.team.name: tp.std_by_stop_deg(pulses) for tp in g.missions.plan.teams}
         if est is None:
             lines.append("no reports yet\n")
         for t in est.teams if est else ():
             if t.status.value != "estimate":
-                lines.append(f"{t.team:8} waiting for reports\n")
+                lines.append(f"{t.team[:7]:7} waiting for reports\n")
                 continue
             lo, hi = t.ci95_deg
-            done = len(t.stops_used) == g.planned[t.team]
+            K = g.planned[t.team]
             lines.append(
-                f"{t.team[:7]:7} {t.bearing_deg:6.2f}°±{t.std_deg:.2f} {len(t.stops_used)}/{g.planned[t.team]}\n",
-                style="bold" if done else "",
+                f"{t.team[:7]:7} {t.bearing_deg:6.2f}°±{t.std_deg:.2f} {len(t.stops_used)}/{K}\n",
+                style="bold" if len(t.stops_used) == K else "",
             )
-            lines.append(f"  95% {lo:.1f}–{hi:.1f}° plan σ {predicted[t.team]:.2f}\n", style="dim")
+            lines.append(f" 95% {lo:.1f}–{hi:.1f}°\n")
+            got = " ".join(
+                f"{x:.2f}" if x is not None and math.isfinite(x) else "  – " for x in g.sigma_by_stop(t.team)
+            )
+            want = " ".join(f"{x:.2f}" if math.isfinite(x) else "  ∞ " for x in plan[t.team])
+            lines.append(f" σ    {got}\n plan {want}\n", style="dim")
         fix = est.fix if est else None
         if fix is not None:
             el = fix.ellipse
-            lines.append(
-                f"fix {fix.lat_deg:.5f},{fix.lon_deg:.5f}\n 95% {el.semi_major_m:.1f}×{el.semi_minor_m:.1f} m",
-                style="bold green",
-            )
             op = self.operator or g.scenario.teams[0].center
             e, n, _ = geodetic_to_enu(fix.lat_deg, fix.lon_deg, 0.0, op.lat_deg, op.lon_deg)
             lines.append(
-                f"  you→fix {math.hypot(float(e), float(n)):.0f} m "
-                f"{math.degrees(math.atan2(float(e), float(n))) % 360:.0f}°"
+                f"fix {fix.lat_deg:.5f},{fix.lon_deg:.5f} ±{el.semi_major_m:.0f}×{el.semi_minor_m:.0f}m\n"
+                f" you→fix {math.hypot(float(e), float(n)):.0f} m "
+                f"{math.degrees(math.atan2(float(e), float(n))) % 360:.0f}°",
+                style="bold green",
             )
-        self.query_one("#estimate", Static).update(lines)
         first = est.teams[0] if est and est.teams and est.teams[0].status.value == "estimate" else None
         rose = compass(first.bearing_deg if first else None, first.std_deg if first else None)
-        self.query_one("#map", Static).update(fix_map(g.scenario, est, width=28, height=5) + "\n" + rose)
+        if self.show_map:
+            self.query_one("#estimate", Static).update(
+                fix_map(g.scenario, est, width=29, height=11) + "\n" + rose
+            )
+        else:
+            self.query_one("#estimate", Static).update(lines)
+
+    def action_toggle_map(self) -> None:
+        """Switch the right panel between the estimates and the map."""
+        self.show_map = not self.show_map
+        self.refresh_panels()
 
     def _events(self, g: Ground) -> None:
         log = self.query_one("#events", RichLog)
