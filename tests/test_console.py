@@ -122,3 +122,71 @@ async def test_console_shows_a_start_up_error_instead_of_a_traceback(tmp_path: P
             "cannot start: broker mqtt://127.0.0.1:1: not reachable within 10 s" in str(line.text)
             for line in log.lines
         )
+
+
+async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) -> None:
+    """`aoa-rescue run` drives the operation; the console watches it (store, bus, telemetry), read-only;
+    a console started after the run still shows the final picture from the store."""
+    import subprocess
+    import sys
+
+    from .brokers import MOSQUITTO, Mosquitto
+
+    if MOSQUITTO is None:
+        import pytest
+
+        pytest.skip("mosquitto not installed")
+    broker = Mosquitto(tmp_path)
+    broker.start()
+    try:
+        text = scenario_file("single-trf", tmp_path).read_text().replace("speedup = 50", "speedup = 8")
+        text = text.replace(
+            "[simulation]", f'[bus]\nbroker = "mqtt://127.0.0.1:{broker.port}"\n\n[simulation]'
+        )
+        path = tmp_path / "attach.toml"
+        path.write_text(text)
+        out = tmp_path / "out"
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "aoa_rescue.cli",
+                "run",
+                str(path),
+                "--simulate",
+                "--json",
+                "--out",
+                str(out),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        s = load_scenario(path)
+        app = ConsoleApp(lambda: Ground(s, out, simulate=False, attach=True))
+        async with app.run_test(size=(80, 24)) as pilot:
+            await app.wait_ready()
+            g = app.ground
+            assert g is not None
+            await until(pilot, lambda: all(v.last_heartbeat_s is not None for v in g.vehicles.values()), 30)
+            await until(pilot, lambda: proc.poll() is not None, 90)
+            assert proc.returncode == 0, proc.stderr.read() if proc.stderr else ""
+            await until(
+                pilot, lambda: g.estimate is not None and len(g.estimate.teams[0].stops_used) == 3, 10
+            )
+            await pilot.press("u")
+            await until(pilot, lambda: any("read-only" in e for e in events(app)), 5)
+        final = json.loads(proc.stdout.read() if proc.stdout else "{}")
+        bearing = final["teams"][0]["bearing_deg"]
+        # a new console after the run: the picture comes back from the store
+        again = ConsoleApp(lambda: Ground(s, out, simulate=False, attach=True))
+        async with again.run_test(size=(80, 24)) as pilot:
+            await again.wait_ready()
+            g2 = again.ground
+            assert g2 is not None
+            await until(pilot, lambda: g2.estimate is not None, 10)
+            assert g2.estimate is not None
+            assert len(g2.estimate.teams[0].stops_used) == 3
+            assert abs(g2.estimate.teams[0].bearing_deg - bearing) < 1e-3
+    finally:
+        broker.stop()

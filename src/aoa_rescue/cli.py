@@ -259,8 +259,12 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
     if args.operator:
         lat, lon = _home(args.operator)
         operator = LatLon(lat, lon)
-    Ground(scenario, out, simulate=args.simulate, broker=args.broker)  # validate before the screen opens
-    ConsoleApp(lambda: Ground(scenario, out, simulate=args.simulate, broker=args.broker), operator).run()
+
+    def ground() -> Ground:
+        return Ground(scenario, out, simulate=args.simulate, broker=args.broker, attach=args.attach)
+
+    ground()  # plan and validate before the screen opens: errors are one line here, not inside the screen
+    ConsoleApp(ground, operator).run()
     return 0
 
 
@@ -369,6 +373,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--simulate", action="store_true", help="fake vehicles and, with no broker named, the embedded one"
     )
     c.add_argument("--broker", help="mqtt://HOST[:PORT] (overrides the scenario's)")
+    c.add_argument(
+        "--attach",
+        action="store_true",
+        help="watch an operation `aoa-rescue run` drives (its store, the bus, telemetry); read-only",
+    )
     c.add_argument("--operator", help="LAT,LON of the operator, for distance and bearing to the fix")
     c.add_argument("--out", help="directory for missions, store and exports (default out/<scenario>)")
     c.set_defaults(func=cmd_console)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -115,14 +116,23 @@ class Ground:
         simulate: bool,
         policy: TransferPolicy | None = None,
         broker: str | None = None,
+        attach: bool = False,
     ) -> None:
         if simulate and scenario.simulation.emitter is None:
             raise AoaRescueError("--simulate needs [simulation].emitter in the scenario")
+        if attach and simulate:
+            raise AoaRescueError("--attach watches an operation another process runs: it cannot --simulate")
+        if attach and not (broker or scenario.bus.broker):
+            raise AoaRescueError(
+                "--attach needs a named broker (an embedded one lives inside the other process)"
+            )
+        self.attached = attach
         self.scenario, self.out_dir, self.simulate = scenario, out_dir, simulate
         self.policy = policy or TransferPolicy()
         self.broker_url = broker if broker is not None else scenario.bus.broker
         self.missions: MissionSet = prepare(scenario)
-        write_mission_set(self.missions, out_dir)
+        if not attach:
+            write_mission_set(self.missions, out_dir)
         links = {(t.name, v.name): v.link for t, v in scenario.all_vehicles()}
         self.jobs = [(m, links[(m.team, m.vehicle)]) for _, m in self.missions.missions()]
         self.planned = {tp.team.name: tp.stops for tp in self.missions.plan.teams}
@@ -158,9 +168,26 @@ class Ground:
             if self.broker_url
             else (await s.enter_async_context(EmbeddedBroker())).address
         )
-        store = s.enter_context(Store(self.db_path))
-        remember(store, self.scenario, self.planned)
-        self.collector = Collector(self.scenario, store, address, self.planned, on_event=self.log)
+        if self.attached:
+            # a private copy: the run's store is read, never written; then the live reports on the bus
+            store = s.enter_context(Store(":memory:"))
+            if self.db_path.is_file():
+                with Store(self.db_path) as theirs:
+                    for r in theirs.reports():
+                        store.add_report(r)
+            self.collector = Collector(
+                self.scenario,
+                store,
+                address,
+                self.planned,
+                on_event=self.log,
+                client_id=f"aoa-console-{os.getpid()}",
+                read_only=True,
+            )
+        else:
+            store = s.enter_context(Store(self.db_path))
+            remember(store, self.scenario, self.planned)
+            self.collector = Collector(self.scenario, store, address, self.planned, on_event=self.log)
         self.collector.on_estimate = self._on_estimate
         self._tasks.append(asyncio.create_task(self.collector.run(), name="collector"))
         if self.simulate:
@@ -308,8 +335,15 @@ class Ground:
 
     # --- actions -------------------------------------------------------------------------------------
 
+    def _refuse_if_attached(self, what: str) -> bool:
+        if self.attached:
+            self.log("warning", f"{what}: this console is attached to another ground station (read-only)")
+        return self.attached
+
     async def upload(self) -> list[UploadOutcome]:
         """Upload and verify every mission; log one line per vehicle."""
+        if self._refuse_if_attached("upload"):
+            return []
         outcomes = await upload_with(self._clients, self.jobs)
         for o in outcomes:
             self.vehicles[o.mission.label].uploaded = o.ok
@@ -323,6 +357,9 @@ class Ground:
         ]
 
     async def _each(self, what: str, action: Callable[[VehicleControl], object]) -> bool:
+        if self._refuse_if_attached(what):
+            return False
+
         async def one(m: Mission, c: VehicleControl) -> bool:
             try:
                 await action(c)  # type: ignore[misc]

@@ -63,6 +63,8 @@ class Collector:
         fuse_interval_s: float = 0.1,
         on_estimate: Callable[[OperationEstimate], None] | None = None,
         on_event: Callable[[str, str], None] | None = None,
+        client_id: str | None = None,
+        read_only: bool = False,
     ) -> None:
         self.scenario, self.store, self.address, self.planned = scenario, store, address, planned_stops
         self.keys = (
@@ -73,6 +75,10 @@ class Collector:
         self.fuse_interval_s = fuse_interval_s
         self.on_estimate = on_estimate
         self.on_event = on_event
+        self.client_id = client_id or f"aoa-collector-{scenario.name}"[:64]
+        self.read_only = (
+            read_only  # an observer: clean session, publishes nothing (the console attached to a run)
+        )
         self.counts: collections.Counter[str] = collections.Counter()
         self.vehicle_status: dict[tuple[str, str], str] = {}
         self.estimate: OperationEstimate | None = None
@@ -176,20 +182,23 @@ class Collector:
         while True:
             await asyncio.sleep(self.fuse_interval_s)
             if self._dirty:
-                await self._publish_estimates(c)
+                if self.read_only:
+                    self.fuse_now()
+                else:
+                    await self._publish_estimates(c)
 
     # --- the loop ------------------------------------------------------------------------------------
 
     async def run(self) -> None:
         """Collect until cancelled, reconnecting to the broker with back-off."""
-        will = aiomqtt.Will(COLLECTOR_STATUS, b"offline", qos=1, retain=True)
-        ident = f"aoa-collector-{self.scenario.name}"[:64]
+        will = None if self.read_only else aiomqtt.Will(COLLECTOR_STATUS, b"offline", qos=1, retain=True)
         while True:
             try:
-                async with self.address.client(ident, clean_session=False, will=will) as c:
+                async with self.address.client(self.client_id, clean_session=self.read_only, will=will) as c:
                     await c.subscribe(f"{PREFIX}/+/+/toa", qos=1)
                     await c.subscribe(f"{PREFIX}/+/+/status", qos=1)
-                    await c.publish(COLLECTOR_STATUS, b"online", qos=1, retain=True)
+                    if not self.read_only:
+                        await c.publish(COLLECTOR_STATUS, b"online", qos=1, retain=True)
                     self.connected.set()
                     fuser = asyncio.create_task(self._fuser(c), name="collector fusion")
                     try:
