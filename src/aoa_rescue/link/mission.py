@@ -17,6 +17,7 @@ import numpy as np
 
 from ..missions.items import Frame, Mission, MissionItem, WireItem
 from ..scenario import Autopilot
+from .codec import encode_item, item_of
 from .errors import LinkError, LinkTimeoutError, MavMissionResult, MissionAckError, VerifyError
 from .policy import DEFAULT_POLICY, TransferPolicy
 from .transport import MavEndpoint, Message
@@ -57,24 +58,6 @@ def items_equal(sent: MissionItem, got: MissionItem) -> str | None:
     if (sent.lat_e7, sent.lon_e7) != (got.lat_e7, got.lon_e7):
         return f"position {got.lat_e7, got.lon_e7} ≠ {sent.lat_e7, sent.lon_e7}"
     return None
-
-
-def _item_of(msg: Message) -> MissionItem:
-    x, y = msg.x, msg.y
-    if msg.get_type() == "MISSION_ITEM":  # legacy float message: degrees
-        x, y = round(x * 1e7), round(y * 1e7)
-    return MissionItem(
-        msg.command,
-        msg.frame,
-        msg.param1,
-        msg.param2,
-        msg.param3,
-        msg.param4,
-        int(x),
-        int(y),
-        float(msg.z),
-        bool(msg.autocontinue),
-    )
 
 
 def _any(_msg: Message) -> bool:
@@ -170,26 +153,8 @@ class MissionClient:
 
                 def item(seq: int = seq) -> None:
                     w = items[seq]
-                    it = w.item
                     self.link.send(
-                        mav.mission_item_int_encode(
-                            t.sysid,
-                            t.compid,
-                            seq,
-                            int(it.frame),
-                            int(it.command),
-                            int(w.current),
-                            int(it.autocontinue),
-                            it.param1,
-                            it.param2,
-                            it.param3,
-                            it.param4,
-                            it.lat_e7,
-                            it.lon_e7,
-                            it.alt_m,
-                            t.mission_type,
-                        ),
-                        t.sysid,
+                        encode_item(mav, (t.sysid, t.compid), seq, w.current, w.item, t.mission_type), t.sysid
                     )
 
                 def moved_on(m: Message, s: int = seq) -> bool:
@@ -249,7 +214,7 @@ class MissionClient:
                 except TimeoutError:
                     break
                 if m.get_type() != "MISSION_COUNT" and 0 <= int(m.seq) < count:
-                    out.setdefault(int(m.seq), _item_of(m))
+                    out.setdefault(int(m.seq), item_of(m))
             silent = 0 if len(out) > before else silent + 1
             if silent >= self.policy.retries:
                 raise LinkTimeoutError(

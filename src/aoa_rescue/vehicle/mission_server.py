@@ -13,9 +13,10 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
+from ..link.codec import encode_item, item_of
 from ..link.errors import MavMissionResult
 from ..link.transport import Message
 from ..missions.items import Frame, MavCmd, MissionItem
@@ -192,25 +193,7 @@ class MissionServer:
             self._cancel_upload()
             self._ack(msg, MavMissionResult.UNSUPPORTED_FRAME)
             return
-        x, y = (
-            (msg.x, msg.y)
-            if msg.get_type() == "MISSION_ITEM_INT"
-            else (round(msg.x * 1e7), round(msg.y * 1e7))
-        )
-        up.items.append(
-            MissionItem(
-                cmd,
-                frame,
-                msg.param1,
-                msg.param2,
-                msg.param3,
-                msg.param4,
-                int(x),
-                int(y),
-                float(msg.z),
-                bool(msg.autocontinue),
-            )
-        )
+        up.items.append(item_of(msg))
         up.progress += 1
         if len(up.items) < up.count:
             self._request(partner, len(up.items))
@@ -245,18 +228,7 @@ class MissionServer:
         if seq == 0:
             return self.home()
         frame = _FLOAT_FRAME.get(int(it.frame), int(it.frame)) if it.command in _POSITION_CMDS else 0
-        return MissionItem(
-            it.command,
-            frame,
-            it.param1,
-            it.param2,
-            it.param3,
-            it.param4,
-            it.lat_e7,
-            it.lon_e7,
-            it.alt_m,
-            it.autocontinue,
-        )
+        return replace(it, frame=frame)
 
     def _on_request(self, msg: Message) -> None:
         seq = int(msg.seq)
@@ -264,23 +236,5 @@ class MissionServer:
             self._ack(msg, MavMissionResult.INVALID_SEQUENCE)
             return
         it = self._stored(seq)
-        self.send(
-            self.mav.mission_item_int_encode(
-                msg.get_srcSystem(),
-                msg.get_srcComponent(),
-                seq,
-                int(it.frame),
-                int(it.command),
-                int(seq == 0),
-                int(it.autocontinue),
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                it.lat_e7,
-                it.lon_e7,
-                it.alt_m,
-                0,
-            ),
-            msg.get_srcSystem(),
-        )
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        self.send(encode_item(self.mav, partner, seq, seq == 0, it), msg.get_srcSystem())
