@@ -60,9 +60,12 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await pilot.pause(0.4)
         shown = str(app.query_one("#estimate", Static).render())
         assert "X fix" in shown and "compass" in shown and "A" in shown
+        assert "+ CR, 1/2 ER stops, * bearing" in shown and "*" in shown.split("alpha:")[0]
         await pilot.press("m")
         table = app.query_one("#vehicles", DataTable)
         assert table.row_count == 9
+        per_stop = str(table.get_cell("alpha/er1 (sysid 2)", "rep"))
+        assert re.fullmatch(r"[1-9]{4}", per_stop), per_stop  # one digit per stop, none missing
         # RTL asks first: "n" cancels, "y" sends it
         await pilot.press("r")
         assert isinstance(app.screen, Confirm)
@@ -190,3 +193,17 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
             assert abs(g2.estimate.teams[0].bearing_deg - bearing) < 1e-3
     finally:
         broker.stop()
+
+
+async def test_a_safety_refusal_is_shown_in_the_event_log(tmp_path: Path) -> None:
+    path = scenario_file("single-trf", tmp_path)
+    path.write_text(path.read_text().replace("altitude_m = 30", "altitude_m = 130"))
+    s = load_scenario(path)
+    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", simulate=True))
+    async with app.run_test(size=(80, 24)) as pilot:
+        await asyncio.wait_for(app.wait_ready(), 30)
+        await pilot.pause(0.2)
+        text = "".join(str(line.text) for line in app.query_one("#events", RichLog).lines)  # the log wraps
+        assert (
+            "cannot start: safety: alpha/er1 (sysid 2) item 1: altitude 130 m (max_altitude_m = 120)" in text
+        )

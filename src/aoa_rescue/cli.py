@@ -263,8 +263,7 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
     def ground() -> Ground:
         return Ground(scenario, out, simulate=args.simulate, broker=args.broker, attach=args.attach)
 
-    ground()  # plan and validate before the screen opens: errors are one line here, not inside the screen
-    ConsoleApp(ground, operator).run()
+    ConsoleApp(ground, operator).run()  # a safety refusal or broker error is shown in the event log
     return 0
 
 

@@ -23,10 +23,11 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Header, RichLog, Static
 
+from ..errors import AoaRescueError
 from ..geodesy import geodetic_to_enu
 from ..ground import LOST_AFTER_S, Ground
 from ..scenario import LatLon, Role
-from .canvas import compass, fix_map
+from .canvas import compass, fix_map, rose_with_geometry
 
 __all__ = ["Confirm", "ConsoleApp"]
 
@@ -108,7 +109,11 @@ class ConsoleApp(App[None]):
                 self.refresh_panels()
                 self._ground_ready.set()
                 await asyncio.Event().wait()
-        except Exception as exc:  # a user error at start-up: show it, never a traceback
+        except AoaRescueError as exc:  # a safety refusal or a user error: every line in the log
+            for line in exc.lines():
+                self.query_one("#events", RichLog).write(Text(f"cannot start: {line}", style="bold red"))
+            self._ground_ready.set()
+        except Exception as exc:  # anything else at start-up: one line, never a traceback
             self.query_one("#events", RichLog).write(Text(f"cannot start: {exc}", style="bold red"))
             self._ground_ready.set()
 
@@ -152,9 +157,14 @@ class ConsoleApp(App[None]):
             K = len(m.stop_items) if roles[(m.team, m.vehicle)] is Role.EXPLORER else g.planned[m.team]
             reached = v.stop()
             if roles[(m.team, m.vehicle)] is Role.EXPLORER:
-                counts = [reports[(m.team, m.vehicle, k)] for k in range(K)]
-                missing = any(c == 0 for c in counts[:reached])
-                rep = Text(str(sum(counts)), style="bold red" if missing else "")
+                # one digit per stop (9 = nine or more); a stop reached with no report is red
+                rep = Text()
+                for k in range(K):
+                    c = reports[(m.team, m.vehicle, k)]
+                    rep.append(
+                        str(min(c, 9)) if c or k < reached else "·",
+                        style="bold white on red" if k < reached and c == 0 else "",
+                    )
                 stop = f"{reached}/{K}"
             else:
                 rep = Text(str(reports[(m.team, m.vehicle, 0)]))
@@ -214,8 +224,11 @@ class ConsoleApp(App[None]):
         first = est.teams[0] if est and est.teams and est.teams[0].status.value == "estimate" else None
         rose = compass(first.bearing_deg if first else None, first.std_deg if first else None)
         if self.show_map:
+            geometry = rose_with_geometry(
+                g.missions.plan.teams[0], first.bearing_deg if first else None, size=5
+            )
             self.query_one("#estimate", Static).update(
-                fix_map(g.scenario, est, width=29, height=11) + "\n" + rose
+                fix_map(g.scenario, est, width=29, height=5) + "\n" + geometry + "\n" + rose
             )
         else:
             self.query_one("#estimate", Static).update(lines)
