@@ -48,3 +48,15 @@ def test_run_table_output_and_errors(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "--simulate needs [simulation].emitter" in capsys.readouterr().err
     assert main(["replay", str(tmp_path / "nothing.db")]) == 2
     assert "no such store" in capsys.readouterr().err
+
+
+def test_a_second_run_starts_a_new_store(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Pulses of an earlier flight never mix with a new one: the old store is kept aside."""
+    scenario = with_free_ports("single-trf", tmp_path)
+    out = tmp_path / "o"
+    counts = []
+    for _ in range(2):
+        assert main(["run", str(scenario), "--simulate", "--json", "--out", str(out)]) == 0
+        counts.append(json.loads(capsys.readouterr().out)["reports"])
+    assert counts[1].get("resumed", 0) == 0 and counts[1]["accepted"] <= counts[0]["accepted"] + 10
+    assert len(list(out.glob("operation-*.db"))) == 1

@@ -100,7 +100,7 @@ def _fake_link(url: str) -> str:
 
 def _feed(sensor: ToaSensor) -> Callable[[Position], None]:
     def on_position(p: Position) -> None:
-        sensor.on_position(p.t_sim_s, p.lat_deg, p.lon_deg, p.alt_m, p.hovering_seq)
+        sensor.on_position(p.t_sim_s, p.lat_deg, p.lon_deg, p.alt_m, p.hovering_seq, p.hover_since_s)
 
     return on_position
 
@@ -117,6 +117,7 @@ class Ground:
         policy: TransferPolicy | None = None,
         broker: str | None = None,
         attach: bool = False,
+        fresh: bool = False,
     ) -> None:
         if simulate and scenario.simulation.emitter is None:
             raise AoaRescueError("--simulate needs [simulation].emitter in the scenario")
@@ -127,6 +128,7 @@ class Ground:
                 "--attach needs a named broker (an embedded one lives inside the other process)"
             )
         self.attached = attach
+        self.fresh = fresh
         self.scenario, self.out_dir, self.simulate = scenario, out_dir, simulate
         self.policy = policy or TransferPolicy()
         self.broker_url = broker if broker is not None else scenario.bus.broker
@@ -148,6 +150,7 @@ class Ground:
         self._tasks: list[asyncio.Task[None]] = []
         self._links: dict[str, MavEndpoint] = {}
         self._clients: dict[str, MissionClient] = {}
+        self._store: Store | None = None
 
     # --- lifetime ------------------------------------------------------------------------------------
 
@@ -185,8 +188,10 @@ class Ground:
                 read_only=True,
             )
         else:
+            self._archive_previous()
             store = s.enter_context(Store(self.db_path))
             remember(store, self.scenario, self.planned)
+            self._store = store
             self.collector = Collector(self.scenario, store, address, self.planned, on_event=self.log)
         self.collector.on_estimate = self._on_estimate
         self._tasks.append(asyncio.create_task(self.collector.run(), name="collector"))
@@ -204,6 +209,35 @@ class Ground:
         except TimeoutError:
             raise BusError(f"broker {address.url}: not reachable within 10 s") from None
         self.log("info", f"ground station up: {len(self.jobs)} vehicles, broker {address.url}")
+
+    def _archive_previous(self) -> None:
+        """A store from a finished operation, another scenario, or (``fresh``) any earlier run is moved aside
+        (``operation-<time>.db``): its pulses must not mix with this flight's. An unfinished store of the
+        same scenario is resumed, so a restarted console keeps its picture."""
+        if not self.db_path.is_file():
+            return
+        with Store(self.db_path) as old:
+            keep = (
+                not self.fresh
+                and old.meta("finished") != "1"
+                and old.meta("scenario_toml") == self.scenario.source_text
+            )
+        if keep:
+            self.log("info", f"resuming the operation in {self.db_path}")
+            return
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(self.db_path.stat().st_mtime))
+        target = self.db_path.with_name(f"operation-{stamp}.db")
+        self.db_path.rename(target)
+        for suffix in ("-wal", "-shm"):
+            side = self.db_path.with_name(self.db_path.name + suffix)
+            if side.exists():
+                side.rename(target.with_name(target.name + suffix))
+        self.log("info", f"previous operation kept as {target.name}")
+
+    def mark_finished(self) -> None:
+        """Record that the operation is over (a later run or console then starts a new store)."""
+        if self._store is not None:
+            self._store.set_meta("finished", "1")
 
     async def __aexit__(
         self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None

@@ -128,7 +128,7 @@ async def run_operation(
 ) -> OperationResult:
     """The whole operation (module docstring). Raises :class:`AoaRescueError` subclasses for user errors."""
     progress = Progress()
-    async with Ground(scenario, out_dir, simulate=simulate, policy=policy) as g:
+    async with Ground(scenario, out_dir, simulate=simulate, policy=policy, fresh=True) as g:
 
         def tick() -> None:
             progress.reached = {
@@ -154,6 +154,7 @@ async def run_operation(
         progress.stage = "collecting"
         tick()
         estimate = await g.drain()
+        g.mark_finished()
         progress.stage = "done"
         tick()
         counts = dict(g.collector.counts) if g.collector else {}

@@ -57,7 +57,7 @@ class ConsoleApp(App[None]):
     """See the module docstring. ``make_ground`` builds the service once the app's event loop runs."""
 
     CSS = """
-    #vehicles { width: 50; height: 1fr; }
+    #vehicles { width: 52; height: 1fr; }
     #right { width: 1fr; }
     #estimate { height: 1fr; }
     #events { height: 6; }

@@ -80,6 +80,7 @@ class Position:
     lon_deg: float
     alt_m: float
     hovering_seq: int | None
+    hover_since_s: float | None = None  # simulated time the current hold began (a step can start mid-leg)
 
 
 def _px4_custom(main: int, sub: int) -> int:
@@ -265,8 +266,12 @@ class FakeVehicle:
             if self._listeners:
                 lat, lon, alt = self.geodetic()
                 f = self.flight
-                hover = f.current_seq if (f.mode is FlightMode.AUTO and f._hold_left_s is not None) else None
-                pos = Position(self.t_sim_s, lat, lon, alt, hover)
+                holding = f.mode is FlightMode.AUTO and f._hold_left_s is not None
+                hover = f.current_seq if holding else None
+                since = None
+                if holding and f._hold_left_s is not None:
+                    since = self.t_sim_s - (float(f.items[f.current_seq].param1) - f._hold_left_s)
+                pos = Position(self.t_sim_s, lat, lon, alt, hover, since)
                 for cb in self._listeners:
                     cb(pos)
 

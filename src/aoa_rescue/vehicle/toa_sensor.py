@@ -59,13 +59,24 @@ class ToaSensor:
     _last_pulse: int = field(default=-1)
 
     def on_position(
-        self, t_sim_s: float, lat: float, lon: float, alt: float, hovering_seq: int | None
+        self,
+        t_sim_s: float,
+        lat: float,
+        lon: float,
+        alt: float,
+        hovering_seq: int | None,
+        hover_since_s: float | None = None,
     ) -> None:
-        """Called after every physics step: report each pulse emitted since the last step, if hovering."""
+        """Called after every physics step: report each pulse emitted since the last step while hovering
+        (``hover_since_s``: when the hold began, so a long step that started mid-leg adds no early pulse)."""
         pulse = math.floor(t_sim_s / self.sim.pulse_period_s)
         if hovering_seq is None or hovering_seq not in self.stop_of_seq:
             self._last_pulse = pulse
             return
+        if hover_since_s is not None:
+            self._last_pulse = max(
+                self._last_pulse, math.ceil(hover_since_s / self.sim.pulse_period_s - 1e-9) - 1
+            )
         for p in range(self._last_pulse + 1, pulse + 1):
             self.publish(self._report(p, lat, lon, alt, self.stop_of_seq[hovering_seq]))
         self._last_pulse = pulse
