@@ -139,6 +139,9 @@ class Ground:
         self.jobs = [(m, links[(m.team, m.vehicle)]) for _, m in self.missions.missions()]
         self.planned = {tp.team.name: tp.stops for tp in self.missions.plan.teams}
         self.vehicles = {m.label: VehicleState(m) for m, _ in self.jobs}
+        self._by_sysid = {
+            v.mission.sysid: v for v in self.vehicles.values()
+        }  # sysids are unique per scenario
         self.events: collections.deque[Event] = collections.deque(maxlen=500)
         self.fakes: dict[str, FakeVehicle] = {}
         self.reporters: list[Reporter] = []
@@ -346,7 +349,7 @@ class Ground:
 
     def _telemetry(self, msg: Message) -> None:
         sysid = msg.get_srcSystem()
-        st = next((v for v in self.vehicles.values() if v.mission.sysid == sysid), None)
+        st = self._by_sysid.get(sysid)
         if st is None:
             return
         t = msg.get_type()

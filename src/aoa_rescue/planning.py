@@ -121,8 +121,3 @@ def plan_team(team: TeamConfig, seed: int) -> TeamPlan:
 def plan_scenario(scenario: Scenario) -> ScenarioPlan:
     """Design every team of the scenario."""
     return ScenarioPlan(scenario, tuple(plan_team(t, scenario.seed) for t in scenario.teams))
-
-
-def formation_of(plan: TeamPlan) -> Formation:
-    """The team's formation in its rotated local frame (for estimators working in East/North)."""
-    return Formation(plan.stops_en_m, kind=plan.design.formation.kind)

@@ -84,6 +84,7 @@ class Collector:
         self.estimate: OperationEstimate | None = None
         self.connected = asyncio.Event()
         self._roles = {(t.name, v.name): v.role for t, v in scenario.all_vehicles()}
+        self._teams = {t.name: t for t in scenario.teams}
         self._reports: dict[tuple[str, str, int, int], ToaReport] = {r.key: r for r in store.reports()}
         self._cr_by_pulse: dict[tuple[str, int], ToaReport] = {
             (r.team, r.pulse): r for r in self._reports.values() if r.role == Role.CENTER.value
@@ -146,7 +147,7 @@ class Collector:
             return
         e, n, u = geodetic_to_enu(r.lat_deg, r.lon_deg, r.alt_m, cr.lat_deg, cr.lon_deg, cr.alt_m)
         baseline = math.sqrt(float(e) ** 2 + float(n) ** 2 + float(u) ** 2)
-        team = next(t for t in self.scenario.teams if t.name == r.team)
+        team = self._teams[r.team]
         dtoa = abs(cr.toa_ps - r.toa_ps) * C_M_PER_PS
         if dtoa > baseline + 10 * team.dtoa_sigma_m:
             raise ReportError(

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -140,8 +141,6 @@ class ConsoleApp(App[None]):
 
     def _vehicles(self, g: Ground) -> None:
         table = self.query_one("#vehicles", DataTable)
-        import time
-
         now = time.monotonic()
         reports = self._reports()
         roles = {(t.name, v.name): v.role for t, v in g.scenario.all_vehicles()}

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..geodesy import enu_to_geodetic
 from ..scenario import LatLon
-from ..science.angles import phi_rad_to_bearing_deg, wrap_pi
+from ..science.angles import wrap_pi
 
 __all__ = [
     "BearingLine",
@@ -209,8 +209,3 @@ def spherical_bearing(
         if abs(step) < 1e-12:
             break
     return float(wrap_pi(phi)), 1.0 / math.sqrt(float(g @ W @ g))
-
-
-def bearing_deg(phi_rad: float) -> float:
-    """Science angle → bearing (re-exported for callers of this module)."""
-    return float(phi_rad_to_bearing_deg(phi_rad))

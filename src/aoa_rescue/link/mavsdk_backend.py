@@ -18,10 +18,9 @@ from mavsdk.plugins.mission_raw import MissionItem as RawItem
 from mavsdk.plugins.mission_raw import MissionRawError, MissionRawResult
 
 from ..missions.items import Mission, MissionItem
-from ..scenario import Autopilot
-from .errors import LinkError, VerifyError
+from .errors import LinkError
 from .fleet import UploadOutcome
-from .mission import items_equal
+from .mission import check_download
 from .transport import parse_endpoint
 
 __all__ = ["MavsdkBackend", "mavsdk_upload_all"]
@@ -106,13 +105,7 @@ class MavsdkBackend:
             raise LinkError(
                 f"MAVSDK mission transfer with sysid {mission.sysid}: {exc.result.name} in {exc.origin}"
             ) from None
-        if len(got) != len(wire):
-            raise VerifyError(mission.sysid, None, f"{len(got)} items, expected {len(wire)}")
-        skip = 1 if mission.autopilot is Autopilot.ARDUPILOT else 0
-        for w, g in list(zip(wire, got, strict=True))[skip:]:
-            diff = items_equal(w.item, g)
-            if diff is not None:
-                raise VerifyError(mission.sysid, w.seq, diff)
+        check_download(mission, got)
         return got
 
 

@@ -15,20 +15,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..missions.items import Frame, Mission, MissionItem, WireItem
+from ..missions.items import FLOAT_FRAME, Mission, MissionItem, WireItem
 from ..scenario import Autopilot
 from .codec import encode_item, item_of
 from .errors import LinkError, LinkTimeoutError, MavMissionResult, MissionAckError, VerifyError
 from .policy import DEFAULT_POLICY, TransferPolicy
 from .transport import MavEndpoint, Message
 
-__all__ = ["MissionClient", "items_equal"]
+__all__ = ["MissionClient", "check_download", "items_equal"]
 
 _REQUESTS = ("MISSION_REQUEST_INT", "MISSION_REQUEST")  # ArduPilot still sends the legacy MISSION_REQUEST
-_FLOAT_FRAME = {
-    int(Frame.GLOBAL_RELATIVE_ALT_INT): int(Frame.GLOBAL_RELATIVE_ALT),
-    int(Frame.GLOBAL_INT): int(Frame.GLOBAL),
-}
 
 
 @dataclass(frozen=True)
@@ -47,9 +43,7 @@ def items_equal(sent: MissionItem, got: MissionItem) -> str | None:
     frame ignored for commands without a position); else what differs."""
     if int(sent.command) != int(got.command):
         return f"command {got.command} ≠ {sent.command}"
-    if sent.has_position and _FLOAT_FRAME.get(sent.frame, sent.frame) != _FLOAT_FRAME.get(
-        got.frame, got.frame
-    ):
+    if sent.has_position and FLOAT_FRAME.get(sent.frame, sent.frame) != FLOAT_FRAME.get(got.frame, got.frame):
         return f"frame {got.frame} ≠ {sent.frame}"
     for name in ("param1", "param2", "param3", "param4", "alt_m"):
         a, b = _f32(getattr(sent, name)), _f32(getattr(got, name))
@@ -58,6 +52,19 @@ def items_equal(sent: MissionItem, got: MissionItem) -> str | None:
     if (sent.lat_e7, sent.lon_e7) != (got.lat_e7, got.lon_e7):
         return f"position {got.lat_e7, got.lon_e7} ≠ {sent.lat_e7, sent.lon_e7}"
     return None
+
+
+def check_download(mission: Mission, got: list[MissionItem]) -> None:
+    """Raise :class:`VerifyError` unless ``got`` is ``mission`` as its vehicle stores it (ArduPilot's seq 0,
+    the actual home, is not compared)."""
+    wire = mission.wire_items()
+    if len(got) != len(wire):
+        raise VerifyError(mission.sysid, None, f"{len(got)} items, expected {len(wire)}")
+    skip = 1 if mission.autopilot is Autopilot.ARDUPILOT else 0
+    for w, g in list(zip(wire, got, strict=True))[skip:]:
+        diff = items_equal(w.item, g)
+        if diff is not None:
+            raise VerifyError(mission.sysid, w.seq, diff)
 
 
 def _any(_msg: Message) -> bool:
@@ -272,13 +279,6 @@ class MissionClient:
 
     async def verify(self, mission: Mission) -> list[MissionItem]:
         """The verify half of :meth:`upload_verified`: download and compare with what was uploaded."""
-        wire = mission.wire_items()
         got = await self.download(mission.sysid)
-        if len(got) != len(wire):
-            raise VerifyError(mission.sysid, None, f"{len(got)} items, expected {len(wire)}")
-        skip = 1 if mission.autopilot is Autopilot.ARDUPILOT else 0
-        for w, g in list(zip(wire, got, strict=True))[skip:]:
-            diff = items_equal(w.item, g)
-            if diff is not None:
-                raise VerifyError(mission.sysid, w.seq, diff)
+        check_download(mission, got)
         return got

@@ -8,11 +8,22 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from ..scenario import Autopilot
 
-__all__ = ["Frame", "MavCmd", "Mission", "MissionItem", "WireItem", "e7", "from_e7"]
+__all__ = [
+    "FLOAT_FRAME",
+    "INT_FRAME",
+    "MAV_AUTOPILOT",
+    "Frame",
+    "MavCmd",
+    "Mission",
+    "MissionItem",
+    "WireItem",
+    "e7",
+    "from_e7",
+]
 
 
 class MavCmd(enum.IntEnum):
@@ -36,6 +47,13 @@ class Frame(enum.IntEnum):
 
 
 MAV_AUTOPILOT = {Autopilot.ARDUPILOT: 3, Autopilot.PX4: 12}  # MAV_AUTOPILOT_ARDUPILOTMEGA, _PX4
+
+# The float frame of each INT frame: files and ArduPilot's downloads use the former, our uploads the latter.
+FLOAT_FRAME = {
+    int(Frame.GLOBAL_RELATIVE_ALT_INT): int(Frame.GLOBAL_RELATIVE_ALT),
+    int(Frame.GLOBAL_INT): int(Frame.GLOBAL),
+}
+INT_FRAME = {v: k for k, v in FLOAT_FRAME.items()}
 
 
 def e7(deg: float) -> int:
@@ -161,19 +179,4 @@ class Mission:
 
 
 def _wire_frame(item: MissionItem) -> MissionItem:
-    frame = {Frame.GLOBAL_RELATIVE_ALT: Frame.GLOBAL_RELATIVE_ALT_INT, Frame.GLOBAL: Frame.GLOBAL_INT}.get(
-        Frame(item.frame) if item.frame in Frame._value2member_map_ else item.frame,
-        item.frame,  # type: ignore[call-overload]
-    )
-    return MissionItem(
-        item.command,
-        int(frame),
-        item.param1,
-        item.param2,
-        item.param3,
-        item.param4,
-        item.lat_e7,
-        item.lon_e7,
-        item.alt_m,
-        item.autocontinue,
-    )
+    return replace(item, frame=INT_FRAME.get(int(item.frame), int(item.frame)))

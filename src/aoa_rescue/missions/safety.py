@@ -11,6 +11,7 @@ Item numbers in messages are as QGroundControl shows them: home is 0, the take-o
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -101,7 +102,7 @@ def check(teams: Sequence[TeamMissions], limits: SafetyConfig) -> FlightCheck:
     for tm in teams:
         for m in tm.missions:
             out += _per_mission(tm, m, by_mission[id(m)], limits)
-    for (_, ta), (_, tb) in _mission_pairs(tracks):
+    for (_, ta), (_, tb) in itertools.combinations(tracks, 2):
         ap = closest_approach(ta, tb)
         if ap.distance_m < limits.min_separation_m:
             out.append(
@@ -113,10 +114,6 @@ def check(teams: Sequence[TeamMissions], limits: SafetyConfig) -> FlightCheck:
                 )
             )
     return FlightCheck(tracks, tuple(out))
-
-
-def _mission_pairs(tracks: tuple[tuple[Mission, Track], ...]) -> list[tuple[tuple[Mission, Track], ...]]:
-    return [(tracks[i], tracks[j]) for i in range(len(tracks)) for j in range(i + 1, len(tracks))]
 
 
 def validate(teams: Sequence[TeamMissions], limits: SafetyConfig) -> FlightCheck:

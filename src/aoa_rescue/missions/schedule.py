@@ -13,7 +13,6 @@ on every interval between the union of both breakpoints the relative position is
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +21,7 @@ from numpy.typing import NDArray
 from ..geodesy import geodetic_to_enu
 from .items import MavCmd, Mission
 
-__all__ = ["Approach", "Kinematics", "Track", "closest_approach", "fly", "pairs"]
+__all__ = ["Approach", "Kinematics", "Track", "closest_approach", "fly"]
 
 Array = NDArray[np.float64]
 
@@ -155,8 +154,3 @@ def closest_approach(a: Track, b: Track) -> Approach:
     j = int(np.argmin(dist))
     tj = float(t[j] + s[j] * (t[j + 1] - t[j])) if j < len(t) - 1 else float(t[-1])
     return Approach(float(dist[j]), tj, a.item_at(tj), b.item_at(tj))
-
-
-def pairs(tracks: Sequence[Track]) -> list[tuple[Track, Track]]:
-    """Every unordered pair of tracks."""
-    return [(tracks[i], tracks[j]) for i in range(len(tracks)) for j in range(i + 1, len(tracks))]

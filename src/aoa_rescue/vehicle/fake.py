@@ -20,7 +20,7 @@ from typing import Any
 from ..geodesy import enu_to_geodetic
 from ..link.errors import MavResult
 from ..link.transport import MavEndpoint, Message
-from ..missions.items import Frame, MavCmd, MissionItem, e7
+from ..missions.items import MAV_AUTOPILOT, Frame, MavCmd, MissionItem, e7
 from ..scenario import Autopilot
 from .flight import Flight, FlightMode, MissionState
 from .mission_server import MissionServer
@@ -30,7 +30,6 @@ __all__ = ["FakeVehicle", "FakeVehicleConfig", "Position"]
 log = logging.getLogger(__name__)
 
 MAV_TYPE_QUADROTOR = 2
-MAV_AUTOPILOT = {Autopilot.ARDUPILOT: 3, Autopilot.PX4: 12}
 CAP_MISSION_FLOAT, CAP_MISSION_INT, CAP_COMMAND_INT, CAP_MAVLINK2 = 1, 4, 8, 8192
 _AP_MODES = {
     FlightMode.STABILIZE: 0,

@@ -19,7 +19,7 @@ from typing import Any
 from ..link.codec import encode_item, item_of
 from ..link.errors import MavMissionResult
 from ..link.transport import Message
-from ..missions.items import Frame, MavCmd, MissionItem
+from ..missions.items import FLOAT_FRAME, Frame, MavCmd, MissionItem
 from ..scenario import Autopilot
 
 __all__ = ["MissionServer"]
@@ -32,10 +32,6 @@ _POSITION_FRAMES = {
     int(Frame.GLOBAL_RELATIVE_ALT),
     int(Frame.GLOBAL_INT),
     int(Frame.GLOBAL_RELATIVE_ALT_INT),
-}
-_FLOAT_FRAME = {
-    int(Frame.GLOBAL_RELATIVE_ALT_INT): int(Frame.GLOBAL_RELATIVE_ALT),
-    int(Frame.GLOBAL_INT): int(Frame.GLOBAL),
 }
 _POSITION_CMDS = {int(MavCmd.NAV_WAYPOINT), int(MavCmd.NAV_TAKEOFF), int(MavCmd.NAV_LAND)}
 
@@ -227,7 +223,7 @@ class MissionServer:
             return it
         if seq == 0:
             return self.home()
-        frame = _FLOAT_FRAME.get(int(it.frame), int(it.frame)) if it.command in _POSITION_CMDS else 0
+        frame = FLOAT_FRAME.get(int(it.frame), int(it.frame)) if it.command in _POSITION_CMDS else 0
         return replace(it, frame=frame)
 
     def _on_request(self, msg: Message) -> None:
