@@ -123,6 +123,8 @@ def cmd_figures(args: argparse.Namespace, console: Console) -> int:
     """Write the paper's Fig. 2, 3(a), 3(b) and the claims summary to ``--out``."""
     from .reproduction import write_figures
 
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise UserError(f"--out {args.out}: exists and is not a directory")
     with _progress(console) as bar:
         task = bar.add_task("sweeps (K × ψ)", total=4 * 11)
 
@@ -168,19 +170,26 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
 
     from rich.live import Live
 
+    from .link.transport import load_signing_key
     from .operation import run_operation
     from .scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
     out = Path(args.out or f"out/{scenario.name}")
+    key = load_signing_key(args.signing_key)
     if args.json:
-        result = asyncio.run(run_operation(scenario, out, simulate=args.simulate))
+        result = asyncio.run(run_operation(scenario, out, simulate=args.simulate, signing_key=key))
         print(json.dumps(result.to_json()))
-        return 0
+        _say_incomplete(result, Console(stderr=True))
+        return 0 if result.complete else 1
     with Live(console=console, refresh_per_second=8, transient=True) as live:
         result = asyncio.run(
             run_operation(
-                scenario, out, simulate=args.simulate, on_progress=lambda p: live.update(_live_table(p))
+                scenario,
+                out,
+                simulate=args.simulate,
+                on_progress=lambda p: live.update(_live_table(p)),
+                signing_key=key,
             )
         )
     t = Table(
@@ -215,8 +224,35 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     for e in est.teams if est else ():
         for w in e.warnings:
             console.print(f"note ({e.team}): {w}", style="yellow", highlight=False)
-    console.print(f"missions and store in {out}", highlight=False)
-    return 0
+    console.print(f"operation {result.op}: missions and store in {out}", highlight=False)
+    return 0 if _say_incomplete(result, console) else 1
+
+
+def _say_incomplete(result: object, console: Console) -> bool:
+    """Print, loudly, each vehicle whose reports did not all arrive; True when nothing is missing."""
+    from .operation import OperationResult
+
+    assert isinstance(result, OperationResult)
+    for g in result.gaps:
+        if not g.missing:
+            continue
+        lost = f"{g.team}/{g.vehicle}" in result.lost
+        where = ", ".join(
+            f"seq {a}–{b}" + (f" (after stop {s0})" if s0 is not None else "") for a, b, s0, _ in g.ranges[:5]
+        )
+        console.print(
+            f"{'note' if lost else 'INCOMPLETE'}: {g.team}/{g.vehicle} made {g.announced} reports, "
+            f"{g.missing} never arrived ({where})" + (" — the vehicle was lost" if lost else ""),
+            style="yellow" if lost else "bold red",
+            highlight=False,
+        )
+    if not result.complete:
+        console.print(
+            "INCOMPLETE RESULT: the estimates above rest on fewer reports than were measured",
+            style="bold red",
+            highlight=False,
+        )
+    return result.complete
 
 
 def cmd_replay(args: argparse.Namespace, console: Console) -> int:
@@ -251,9 +287,11 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
     """The operator console on a scenario (``--simulate``: fake vehicles)."""
     from .console.app import ConsoleApp
     from .ground import Ground
+    from .link.transport import load_signing_key
     from .scenario import LatLon, load_scenario
 
     scenario = load_scenario(args.scenario)
+    key = load_signing_key(args.signing_key)
     out = Path(args.out or f"out/{scenario.name}")
     operator = None
     if args.operator:
@@ -261,7 +299,9 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
         operator = LatLon(lat, lon)
 
     def ground() -> Ground:
-        return Ground(scenario, out, simulate=args.simulate, broker=args.broker, attach=args.attach)
+        return Ground(
+            scenario, out, simulate=args.simulate, broker=args.broker, attach=args.attach, signing_key=key
+        )
 
     ConsoleApp(ground, operator).run()  # a safety refusal or broker error is shown in the event log
     return 0
@@ -282,11 +322,12 @@ def cmd_fake_vehicle(args: argparse.Namespace, console: Console) -> int:
     """Serve one fake vehicle until interrupted."""
     import asyncio
 
-    from .link.transport import load_signing_key
+    from .link.transport import load_signing_key, parse_endpoint
     from .scenario import Autopilot
     from .vehicle.fake import FakeVehicle, FakeVehicleConfig
 
     lat, lon = _home(args.home)
+    parse_endpoint(args.listen)
     if not 1 <= args.sysid <= 255:
         raise UserError(f"--sysid must be 1–255, got {args.sysid}")
     if not 0 <= args.loss < 1:
@@ -362,6 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--out", help="directory for missions and the store (default out/<scenario>)")
     r.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    r.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser(
@@ -379,10 +421,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument("--operator", help="LAT,LON of the operator, for distance and bearing to the fix")
     c.add_argument("--out", help="directory for missions, store and exports (default out/<scenario>)")
+    c.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
     c.set_defaults(func=cmd_console)
 
     p2 = sub.add_parser("replay", help="recompute the estimates from an operation's store")
-    p2.add_argument("db", help="the SQLite store (out/<scenario>/operation.db)")
+    p2.add_argument("db", help="the SQLite store (out/<scenario>/operation.db, or its directory)")
     p2.set_defaults(func=cmd_replay)
     return p
 

@@ -11,17 +11,20 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import os
+import json
+import secrets
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 
 from .bus.broker import BrokerAddress, BusError, EmbeddedBroker
-from .bus.collector import Collector
+from .bus.collector import Collector, VehicleGaps
 from .bus.reporter import Reporter
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
@@ -34,13 +37,14 @@ from .link.policy import TransferPolicy
 from .link.transport import MavEndpoint, Message, parse_endpoint
 from .missions.items import Mission
 from .missions.output import MissionSet, prepare, write_mission_set
+from .report import report_keys_from_env
 from .scenario import Autopilot, Scenario
 from .store import Store
 from .vehicle.fake import FakeVehicle, FakeVehicleConfig, Position
 from .vehicle.flight import MissionState
 from .vehicle.toa_sensor import ToaSensor
 
-__all__ = ["LOST_AFTER_S", "Event", "Ground", "VehicleState"]
+__all__ = ["LOST_AFTER_S", "Event", "Ground", "OperationFailedError", "VehicleState", "new_operation_id"]
 
 LOST_AFTER_S = 1.5  # heartbeats come every 1 s: highlighted within two periods of the last one
 
@@ -85,6 +89,16 @@ class Event:
     text: str
 
 
+class OperationFailedError(AoaRescueError):
+    """A part of the ground station stopped (collector, link watch): the operation cannot go on unseen."""
+
+
+def new_operation_id(now_s: float | None = None) -> str:
+    """``YYYYMMDD-HHMMSS-xxxxxx`` (UTC, then 24 random bits): chosen when an operation starts."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(time.time() if now_s is None else now_s))
+    return f"{stamp}-{secrets.token_hex(3)}"
+
+
 def _mode_name(autopilot: Autopilot, custom: int) -> str:
     if autopilot is Autopilot.ARDUPILOT:
         return next((k for k, v in AP_MODES.items() if v == custom), str(custom))
@@ -118,6 +132,7 @@ class Ground:
         broker: str | None = None,
         attach: bool = False,
         fresh: bool = False,
+        signing_key: bytes | None = None,
     ) -> None:
         if simulate and scenario.simulation.emitter is None:
             raise AoaRescueError("--simulate needs [simulation].emitter in the scenario")
@@ -129,6 +144,9 @@ class Ground:
             )
         self.attached = attach
         self.fresh = fresh
+        self.signing_key = signing_key  # MAVLink 2 signing of every link (and of the fake vehicles)
+        self.op = ""
+        self.failure: BaseException | None = None
         self.scenario, self.out_dir, self.simulate = scenario, out_dir, simulate
         self.policy = policy or TransferPolicy()
         self.broker_url = broker if broker is not None else scenario.bus.broker
@@ -145,6 +163,7 @@ class Ground:
         self.events: collections.deque[Event] = collections.deque(maxlen=500)
         self.fakes: dict[str, FakeVehicle] = {}
         self.reporters: list[Reporter] = []
+        self.keys: dict[str, bytes] = {}
         self.on_change: Callable[[], None] | None = None
         self._sigma_cache: dict[tuple[str, int], list[float | None]] = {}
         self.collector: Collector | None = None
@@ -177,41 +196,116 @@ class Ground:
         if self.attached:
             # a private copy: the run's store is read, never written; then the live reports on the bus
             store = s.enter_context(Store(":memory:"))
-            if self.db_path.is_file():
-                with Store(self.db_path) as theirs:
-                    for r in theirs.reports():
-                        store.add_report(r)
-            self.collector = Collector(
-                self.scenario,
-                store,
-                address,
-                self.planned,
-                on_event=self.log,
-                client_id=f"aoa-console-{os.getpid()}",
-                read_only=True,
+            if not self.db_path.is_file():
+                raise AoaRescueError(f"--attach: no operation store at {self.db_path} (is the run started?)")
+            with Store(self.db_path) as theirs:
+                for r in theirs.reports():
+                    store.add_report(r)
+                self.op = theirs.meta("operation_id") or ""
+                started = float(theirs.meta("operation_started_s") or time.time())
+                sim_keys = theirs.meta("simulation_keys")
+                sim_clock = theirs.meta("simulation_clock")
+            if not self.op:
+                raise AoaRescueError(f"--attach: {self.db_path} names no operation")
+            keys = (
+                {t: bytes.fromhex(k) for t, k in json.loads(sim_keys).items()}
+                if sim_keys
+                else self._report_keys()
             )
         else:
             self._archive_previous()
             store = s.enter_context(Store(self.db_path))
+            self.op = store.meta("operation_id") or new_operation_id()
+            started = float(store.meta("operation_started_s") or time.time())
+            keys = self._report_keys(store)
+            store.set_meta("operation_id", self.op)
+            store.set_meta("operation_started_s", repr(started))
             remember(store, self.scenario, self.planned)
             self._store = store
-            self.collector = Collector(self.scenario, store, address, self.planned, on_event=self.log)
+            sim_clock = store.meta("simulation_clock") if self.simulate else None
+            if self.simulate and sim_clock is None:
+                sim_clock = json.dumps({"epoch_s": time.time(), "speedup": self.scenario.simulation.speedup})
+                store.set_meta("simulation_clock", sim_clock)
+        clock = json.loads(sim_clock) if sim_clock else {"epoch_s": time.time(), "speedup": 1.0}
+        self._sim_epoch_s, self._speedup = float(clock["epoch_s"]), float(clock["speedup"])
+        self._sim_epoch_loop = asyncio.get_running_loop().time() - (time.time() - self._sim_epoch_s)
+        self.keys = keys
+        self.collector = Collector(
+            self.scenario,
+            store,
+            address,
+            self.planned,
+            op=self.op,
+            started_s=started,
+            keys=keys,
+            allow_unsigned=self.scenario.bus.allow_unsigned,
+            clock=self.clock,
+            on_event=self.log,
+            read_only=self.attached,
+        )
         self.collector.on_estimate = self._on_estimate
-        self._tasks.append(asyncio.create_task(self.collector.run(), name="collector"))
+        self._spawn(self.collector.run(), "collector")
         if self.simulate:
             await self._start_fakes(address)
         for _, url in self.jobs:
             if url not in self._links:
-                link = await s.enter_async_context(MavEndpoint(url, heartbeat_s=1.0))
+                link = await s.enter_async_context(
+                    MavEndpoint(url, heartbeat_s=1.0, signing_key=self.signing_key)
+                )
                 link.add_handler(self._telemetry)
                 self._links[url] = link
                 self._clients[url] = MissionClient(link, self.policy)
-        self._tasks.append(asyncio.create_task(self._watch(), name="link watch"))
-        try:
-            await asyncio.wait_for(self.collector.connected.wait(), 10)
-        except TimeoutError:
-            raise BusError(f"broker {address.url}: not reachable within 10 s") from None
-        self.log("info", f"ground station up: {len(self.jobs)} vehicles, broker {address.url}")
+        self._spawn(self._watch(), "link watch")
+        connected = asyncio.create_task(self.collector.connected.wait())
+        await asyncio.wait([connected, *self._tasks], timeout=10, return_when=asyncio.FIRST_COMPLETED)
+        connected.cancel()
+        self.check()
+        if not self.collector.connected.is_set():
+            raise BusError(f"broker {address.url}: not reachable within 10 s")
+        self.log("info", f"ground station up: operation {self.op}, {len(self.jobs)} vehicles, broker {address.url}")
+
+    def _report_keys(self, store: Store | None = None) -> dict[str, bytes]:
+        """Per-team report keys: generated for this run in simulation (kept in the store so a console can
+        attach), else from ``$AOA_REPORT_KEY_<TEAM>``, required unless the scenario allows unsigned reports."""
+        teams = [t.name for t in self.scenario.teams]
+        if self.simulate and store is not None:
+            kept = store.meta("simulation_keys")
+            keys = (
+                {t: bytes.fromhex(k) for t, k in json.loads(kept).items()}
+                if kept
+                else {t: secrets.token_bytes(32) for t in teams}
+            )
+            store.set_meta("simulation_keys", json.dumps({t: k.hex() for t, k in keys.items()}))
+            return keys
+        return report_keys_from_env(teams, required=not self.scenario.bus.allow_unsigned)
+
+    def clock(self) -> float:
+        """The operation's time now (Unix seconds): the wall clock, or in simulation the fake vehicles'
+        clock, which runs ``speedup`` times faster from the simulation's start (kept in the store, so an
+        attached console shares it)."""
+        if self._speedup == 1.0:
+            return time.time()
+        return self._sim_epoch_s + (time.time() - self._sim_epoch_s) * self._speedup
+
+    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+        """Run a background part; if it ends, the operation fails loudly (``check``)."""
+        task = asyncio.create_task(coro, name=name)
+        task.add_done_callback(self._ended)
+        self._tasks.append(task)
+
+    def _ended(self, task: asyncio.Task[None]) -> None:
+        if task.cancelled() or self.failure is not None:
+            return
+        exc = task.exception()
+        self.failure = exc or OperationFailedError(f"{task.get_name()} stopped")
+        self.log("error", f"{task.get_name()} stopped: {self.failure}")
+
+    def check(self) -> None:
+        """Raise if a background part of the ground station has stopped."""
+        if self.failure is not None:
+            if isinstance(self.failure, AoaRescueError):
+                raise self.failure
+            raise OperationFailedError(f"ground station failed: {type(self.failure).__name__}: {self.failure}")
 
     def _archive_previous(self) -> None:
         """A store from a finished operation, another scenario, or (``fresh``) any earlier run is moved aside
@@ -237,15 +331,24 @@ class Ground:
                 side.rename(target.with_name(target.name + suffix))
         self.log("info", f"previous operation kept as {target.name}")
 
-    def mark_finished(self) -> None:
-        """Record that the operation is over (a later run or console then starts a new store)."""
+    async def finish(self) -> None:
+        """Record that the operation is over (a later run or console then starts a new store) and end its
+        broker session, so the broker queues nothing more for it."""
         if self._store is not None:
             self._store.set_meta("finished", "1")
+        if self.collector is not None:
+            for task in self._tasks:
+                if task.get_name() == "collector":
+                    task.remove_done_callback(self._ended)
+                    task.cancel()
+                    await asyncio.gather(task, return_exceptions=True)
+            await self.collector.release()
 
     async def __aexit__(
         self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
     ) -> None:
         for task in self._tasks:
+            task.remove_done_callback(self._ended)
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks.clear()
@@ -255,7 +358,8 @@ class Ground:
         sim = self.scenario.simulation
         assert sim.emitter is not None
         rng = np.random.default_rng(sim.seed)
-        epoch = asyncio.get_running_loop().time()
+        epoch = self._sim_epoch_loop
+        epoch_utc = datetime.fromtimestamp(self._sim_epoch_s, UTC)
         for tm in self.missions.teams:
             for m in tm.missions:
                 v = next(v for v in tm.team.vehicles if v.name == m.vehicle)
@@ -272,9 +376,10 @@ class Ground:
                         ready_after_s=0.0,
                         endurance_s=self.scenario.safety.endurance_s,
                         epoch_s=epoch,
+                        signing_key=self.signing_key,
                     )
                 )
-                reporter = Reporter(address, tm.team.name, v.name)
+                reporter = Reporter(address, self.op, tm.team.name, v.name, key=self.keys.get(tm.team.name))
                 stops = {seq: (k if v.role.value == "explorer" else 0) for k, seq in enumerate(m.stop_seqs())}
                 sensor = ToaSensor(
                     tm.team.name,
@@ -288,12 +393,13 @@ class Ground:
                     clock_offset_m=float(rng.normal(0.0, sim.clock_offset_sigma_m))
                     if sim.clock_offset_sigma_m
                     else 0.0,
+                    epoch_utc=epoch_utc,
                 )
                 fake.add_position_listener(_feed(sensor))
                 await self._stack.enter_async_context(fake)
                 self.fakes[m.label] = fake
                 self.reporters.append(reporter)
-                self._tasks.append(asyncio.create_task(reporter.run(), name=f"reporter {m.label}"))
+                self._spawn(reporter.run(), f"reporter {m.label}")
 
     async def _watch(self) -> None:
         """Log a vehicle whose heartbeats stop for more than two periods (and again when it is back)."""
@@ -431,6 +537,7 @@ class Ground:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
         while not self.complete():
+            self.check()
             if loop.time() > deadline:
                 late = [v.label for v in self.vehicles.values() if v.mission_state != MissionState.COMPLETE]
                 raise LinkError(f"missions not complete after {timeout_s:.0f} s: {', '.join(late)}")
@@ -445,16 +552,23 @@ class Ground:
     async def drain(self, timeout_s: float = 10.0) -> OperationEstimate:
         """Flush the vehicles' reporters, wait for the collector to have everything, fuse and record."""
         assert self.collector is not None
-        for r in self.reporters:
-            await r.flush(timeout_s)
-        sent = sum(r.published for r in self.reporters)
+        c = self.collector
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
-        c = self.collector
-        while (
-            self.simulate and c.counts["accepted"] + c.counts["duplicate"] < sent and loop.time() < deadline
-        ):
+        await asyncio.gather(*(r.flush(timeout_s) for r in self.reporters))
+        while any(g.missing for g in self.gaps()) and loop.time() < deadline:
+            self.check()
             await asyncio.sleep(0.05)
+        self.check()
         est = c.fuse_now()
         c.record(est)
         return est
+
+    def gaps(self) -> list[VehicleGaps]:
+        """Per vehicle, the reports it made that the ground has not stored. A simulated vehicle's count
+        comes from its reporter (which the ground can see in-process); a real one's from its status."""
+        assert self.collector is not None
+        for r in self.reporters:
+            key = (r.team, r.vehicle)
+            self.collector.announced_seq[key] = max(self.collector.announced_seq.get(key, 0), r.last_seq)
+        return self.collector.gaps()

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .bus.collector import VehicleGaps
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate, fuse
 from .geodesy import geodetic_to_enu
@@ -41,7 +42,9 @@ class Progress:
 
 @dataclass(frozen=True)
 class OperationResult:
-    """The outcome: the estimate, collector counters, and (simulation) the truth per team and the fix error."""
+    """The outcome: the estimate, collector counters, what never arrived, and (simulation) the truth per
+    team and the fix error. ``complete`` is False when a vehicle that was not lost made reports the
+    ground does not have: the estimate then rests on less than was measured and must say so."""
 
     missions: MissionSet
     estimate: OperationEstimate | None
@@ -49,6 +52,19 @@ class OperationResult:
     truth_bearing_deg: dict[str, float]
     fix_error_m: float | None
     db_path: Path
+    op: str = ""
+    gaps: tuple[VehicleGaps, ...] = ()
+    lost: tuple[str, ...] = ()
+
+    @property
+    def incomplete(self) -> list[VehicleGaps]:
+        """Vehicles, not lost, whose reports did not all arrive."""
+        return [g for g in self.gaps if g.missing and f"{g.team}/{g.vehicle}" not in self.lost]
+
+    @property
+    def complete(self) -> bool:
+        """True when every vehicle that was not lost delivered every report it made."""
+        return not self.incomplete
 
     def to_json(self) -> dict[str, object]:
         """``aoa-rescue run --json``."""
@@ -74,7 +90,17 @@ class OperationResult:
             fix = self.estimate.fix.to_json()
             if self.fix_error_m is not None:
                 fix["error_m"] = round(self.fix_error_m, 3)
-        return {"teams": teams, "fix": fix, "reports": self.counts, "db": str(self.db_path)}
+        return {
+            "operation": self.op,
+            "complete": self.complete,
+            "teams": teams,
+            "fix": fix,
+            "reports": self.counts,
+            "missing_by_vehicle": {f"{g.team}/{g.vehicle}": g.missing for g in self.gaps},
+            "gaps": [g.to_json() for g in self.gaps if g.missing],
+            "lost": list(self.lost),
+            "db": str(self.db_path),
+        }
 
 
 def remember(store: Store, scenario: Scenario, planned: dict[str, int]) -> None:
@@ -87,9 +113,13 @@ def remember(store: Store, scenario: Scenario, planned: dict[str, int]) -> None:
 
 def replay(db_path: Path) -> tuple[OperationEstimate, list[dict[str, object]]]:
     """Recompute the estimates from a store; return them with the last estimates stored per team."""
+    if db_path.is_dir():
+        db_path = db_path / "operation.db"
     if not db_path.is_file():
         raise AoaRescueError(f"{db_path}: no such store")
     with Store(db_path) as store:
+        if store.is_empty() and store.meta("scenario_toml") is None:
+            raise AoaRescueError(f"{db_path}: the store is empty (no operation was recorded in it)")
         text, planned = store.meta("scenario_toml"), store.meta("planned_stops")
         if text is None or planned is None:
             raise AoaRescueError(
@@ -125,10 +155,11 @@ async def run_operation(
     simulate: bool,
     on_progress: Callable[[Progress], None] | None = None,
     policy: TransferPolicy | None = None,
+    signing_key: bytes | None = None,
 ) -> OperationResult:
     """The whole operation (module docstring). Raises :class:`AoaRescueError` subclasses for user errors."""
     progress = Progress()
-    async with Ground(scenario, out_dir, simulate=simulate, policy=policy, fresh=True) as g:
+    async with Ground(scenario, out_dir, simulate=simulate, policy=policy, fresh=True, signing_key=signing_key) as g:
 
         def tick() -> None:
             progress.reached = {
@@ -154,14 +185,22 @@ async def run_operation(
         progress.stage = "collecting"
         tick()
         estimate = await g.drain()
-        g.mark_finished()
+        gaps = tuple(g.gaps())
+        status = g.collector.vehicle_status if g.collector else {}
+        lost = tuple(
+            f"{v.mission.team}/{v.mission.vehicle}"
+            for v in g.vehicles.values()
+            if v.lost or status.get((v.mission.team, v.mission.vehicle)) == "offline"
+        )
+        await g.finish()
         progress.stage = "done"
         tick()
         counts = dict(g.collector.counts) if g.collector else {}
         db_path = g.db_path
         ms = g.missions
+        op = g.op
     truth, em_en = _truth(scenario) if simulate else ({}, None)
     err = None
     if em_en is not None and estimate.fix is not None:
         err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
-    return OperationResult(ms, estimate, counts, truth, err, db_path)
+    return OperationResult(ms, estimate, counts, truth, err, db_path, op, gaps, lost)

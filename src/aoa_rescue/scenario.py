@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ScenarioError
+from .report import key_variable
 
 __all__ = [
     "Autopilot",
@@ -124,6 +125,7 @@ class BusConfig:
     broker: str
     username: str | None = None
     tls_ca_file: str | None = None
+    allow_unsigned: bool = False  # accept unsigned ToA reports (off: every team needs $AOA_REPORT_KEY_<TEAM>)
 
 
 @dataclass(frozen=True)
@@ -252,6 +254,15 @@ class _Reader:
             return default
         if not isinstance(v, str):
             self.fail(key, f"must be a string, got {v!r}")
+            return default
+        return v
+
+    def boolean(self, key: str, default: bool) -> bool:
+        v = self.raw(key, False)
+        if v is None:
+            return default
+        if not isinstance(v, bool):
+            self.fail(key, f"must be true or false, got {v!r}")
             return default
         return v
 
@@ -425,10 +436,16 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
                 if any(o.name == t.name for o in teams):
                     tr.fail("name", f"{t.name!r} is already used by another team")
                 teams.append(t)
+    variables: dict[str, str] = {}
+    for i, t in enumerate(teams):
+        other = variables.setdefault(key_variable(t.name), t.name)
+        if other != t.name:
+            problems.append(f"team[{i}].name: {t.name!r} and {other!r} would share the key ${key_variable(t.name)}")
     bus_r = top.sub("bus")
-    broker, username, ca_file = "", None, None
+    broker, username, ca_file, unsigned = "", None, None, False
     if bus_r is not None:
         broker = bus_r.string("broker", "") or ""
+        unsigned = bus_r.boolean("allow_unsigned", False)
         username = bus_r.string("username")
         ca_file = bus_r.string("tls_ca_file")
         if (username or ca_file) and not broker:
@@ -469,7 +486,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
     return Scenario(
         name=name,
         teams=tuple(teams),
-        bus=BusConfig(broker, username, ca_file),
+        bus=BusConfig(broker, username, ca_file, unsigned),
         safety=safety,
         simulation=simulation,
         seed=seed if seed is not None else 1,

@@ -1,28 +1,44 @@
-"""SQLite persistence (WAL): every accepted report, every rejection with its reason, every estimate.
+"""SQLite persistence (WAL, ``synchronous=FULL``): every accepted report, rejections with their reason, estimates.
 
-Reports are unique on (team, vehicle, stop, pulse): inserting a repeat returns False and changes nothing,
-so a collector restarted on the same file resumes without counting anything twice.
+Reports are unique on (team, vehicle, stop, pulse) and on (team, vehicle, seq): inserting a repeat returns
+False and changes nothing, so a collector restarted on the same file resumes without counting anything
+twice. A committed transaction is on disk (FULL syncs the WAL at each commit), which is what lets the
+collector acknowledge a report to the broker only after it is stored. Rejections keep at most
+``MAX_DETAIL`` characters of detail and ``MAX_PAYLOAD`` bytes of payload, so a flood cannot fill the disk
+through them; the caller decides how many rows to keep.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from .bus.report import ToaReport
+from .errors import AoaRescueError
+from .report import ToaReport
 
-__all__ = ["Store"]
+__all__ = ["Store", "StoreError"]
+
+STORE_VERSION = "2"
+MAX_DETAIL = 200
+MAX_PAYLOAD = 512
+
+
+class StoreError(AoaRescueError):
+    """A file that is not an operation store of this version, or cannot be opened."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS reports (
     team TEXT NOT NULL, vehicle TEXT NOT NULL, stop INTEGER NOT NULL, pulse INTEGER NOT NULL,
     role TEXT NOT NULL, toa_ps INTEGER NOT NULL, lat_deg REAL NOT NULL, lon_deg REAL NOT NULL,
     alt_m REAL NOT NULL, time_utc TEXT NOT NULL, received_s REAL NOT NULL, payload TEXT NOT NULL,
-    PRIMARY KEY (team, vehicle, stop, pulse)
+    op TEXT NOT NULL, seq INTEGER NOT NULL,
+    PRIMARY KEY (team, vehicle, stop, pulse), UNIQUE (team, vehicle, seq)
 );
 CREATE TABLE IF NOT EXISTS rejections (
     id INTEGER PRIMARY KEY, received_s REAL NOT NULL, topic TEXT NOT NULL, reason TEXT NOT NULL,
@@ -48,10 +64,23 @@ class Store:
             raise RuntimeError(f"store {self.path} is already open")
         if str(self.path) != ":memory:":
             self.path.parent.mkdir(parents=True, exist_ok=True)
-        db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False)
-        db.execute("PRAGMA journal_mode=WAL")
-        db.execute("PRAGMA synchronous=NORMAL")
-        db.executescript(_SCHEMA)
+        try:
+            db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False)
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA synchronous=FULL")
+            tables = {n for (n,) in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            if tables and "reports" in tables:
+                cols = {c[1] for c in db.execute("PRAGMA table_info(reports)")}
+                if "seq" not in cols:
+                    db.close()
+                    raise StoreError(f"{self.path}: an operation store of schema v1 (aoa-rescue < 0.2)")
+            elif tables and "meta" not in tables:
+                db.close()
+                raise StoreError(f"{self.path}: not an aoa-rescue operation store")
+            db.executescript(_SCHEMA)
+            db.execute("INSERT OR IGNORE INTO meta VALUES ('store_version', ?)", (STORE_VERSION,))
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: not an aoa-rescue operation store ({exc})") from None
         self._db = db
         return self
 
@@ -76,11 +105,22 @@ class Store:
             raise RuntimeError(f"store {self.path} is not open")
         return self._db
 
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        """One durable transaction: everything inside is on disk when the block ends (or nothing is)."""
+        self.db.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+        except BaseException:
+            self.db.execute("ROLLBACK")
+            raise
+        self.db.execute("COMMIT")
+
     def add_report(self, r: ToaReport, received_s: float | None = None, payload: bytes | None = None) -> bool:
         """Insert a report (with the payload as received, if given); False if its (team, vehicle, stop, pulse)
-        is already stored."""
+        or its (team, vehicle, seq) is already stored."""
         cur = self.db.execute(
-            "INSERT OR IGNORE INTO reports VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+            "INSERT OR IGNORE INTO reports VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
             (
                 r.team,
                 r.vehicle,
@@ -94,15 +134,18 @@ class Store:
                 r.time_utc,
                 time.time() if received_s is None else received_s,
                 (payload or r.to_json()).decode(),
+                r.op,
+                r.seq,
             ),
         )
         return cur.rowcount == 1
 
     def add_rejection(self, topic: str, reason: str, detail: str, payload: bytes) -> None:
-        """Record a refused message."""
+        """Record a refused message (topic and detail cut to ``MAX_DETAIL`` characters, payload to
+        ``MAX_PAYLOAD`` bytes)."""
         self.db.execute(
             "INSERT INTO rejections (received_s, topic, reason, detail, payload) VALUES (?,?,?,?,?)",
-            (time.time(), topic, reason, detail, payload),
+            (time.time(), topic[:MAX_DETAIL], reason, detail[:MAX_DETAIL], payload[:MAX_PAYLOAD]),
         )
 
     def add_estimate(self, team: str, body: dict[str, Any]) -> None:
@@ -134,6 +177,13 @@ class Store:
         """A remembered value, or None."""
         row = self.db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
         return None if row is None else str(row[0])
+
+    def is_empty(self) -> bool:
+        """True when the store holds no report, rejection nor estimate."""
+        return all(
+            self.db.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] == 0
+            for t in ("reports", "rejections", "estimates")
+        )
 
     def count(self) -> int:
         """Number of stored reports."""

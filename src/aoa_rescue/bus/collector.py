@@ -1,38 +1,68 @@
-"""The ground station's collector: validate, de-duplicate and store every report; fuse; publish estimates.
+"""The ground station's collector: validate, de-duplicate and store every report of one operation; fuse; publish.
 
-It subscribes at QoS 1 with a persistent session (a fixed client id, ``clean_session=False``), so a broker
-that queues (mosquitto) keeps its reports while it is away; on start it reloads the store, so a restarted
-collector resumes with nothing lost and nothing counted twice. Every refusal is stored with its reason,
-counted and logged in one line; nothing stops the collector but cancellation. Estimates are recomputed for
-the teams with new data at most every ``fuse_interval_s`` and published retained on ``aoa/v1/<team>/estimate``.
+Identity. Everything it reads and writes is under the operation's id (``aoa/v2/<op>/…``). The driving
+collector subscribes with a persistent session whose client id is the operation's own
+(``aoa-ground-<op>``), so the broker keeps the operation's reports while it is away and no other
+operation's; before it takes that id it checks the operation's retained ground status and refuses to
+start when another live ground station holds it (:class:`GroundConflictError`). An observer (``read_only``)
+uses a clean session with an id unique to its process and publishes nothing.
+
+Acknowledged means stored. aiomqtt 2.5 has no manual acknowledgement, so the collector switches its paho
+client to paho's own (``manual_ack_set``) and acknowledges each QoS 1 message only after the transaction
+that stored it (or its rejection) has committed: a collector killed at any moment loses nothing the broker
+had acknowledged to a vehicle; the broker re-sends what was not acknowledged and the duplicate is dropped.
+Messages that arrived together are stored in one transaction.
+
+Bounded. Every payload, whatever it holds, is accepted or rejected with a reason; a rejection is counted
+always, stored for the first ``MAX_STORED_REJECTIONS`` of each reason and logged for the first few. Only
+the scenario's vehicles' status is kept; accepted pulses per vehicle and stop are capped; fusion runs in a
+worker thread at most every ``fuse_interval_s`` on a bounded set of reports.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import enum
 import json
 import logging
 import math
 import os
+import secrets
+import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import aiomqtt
 
+from ..errors import AoaRescueError
 from ..fusion.operation import OperationEstimate, fuse
 from ..geodesy import geodetic_to_enu
+from ..report import (
+    MAX_PAYLOAD_BYTES,
+    PREFIX,
+    RejectReason,
+    ReportError,
+    ToaReport,
+    estimate_topic,
+    ground_status_topic,
+    parse_toa_topic,
+)
 from ..scenario import Role, Scenario
 from ..store import Store
 from .broker import BrokerAddress
-from .report import PREFIX, RejectReason, ReportError, ToaReport, estimate_topic, parse_toa_topic
 
-__all__ = ["Collector", "Outcome", "team_key_from_env"]
+__all__ = ["Collector", "GroundConflictError", "Outcome", "VehicleGaps"]
 
 log = logging.getLogger(__name__)
-COLLECTOR_STATUS = f"{PREFIX}/ground/collector/status"
 C_M_PER_PS = 299_792_458.0e-12
+MAX_STORED_REJECTIONS = 1000  # per reason; beyond it only the count grows
+LOGGED_REJECTIONS = 10  # per reason; then one line every LOG_EVERY
+LOG_EVERY = 1000
+TIME_MARGIN_S = 120.0  # clock disagreement allowed between a vehicle's GNSS time and the ground's
+BATCH = 500
 
 
 class Outcome(enum.Enum):
@@ -43,14 +73,52 @@ class Outcome(enum.Enum):
     REJECTED = "rejected"
 
 
-def team_key_from_env(team: str) -> bytes | None:
-    """The team's report key from ``$AOA_REPORT_KEY_<TEAM>`` (hex), if set."""
-    value = os.environ.get(f"AOA_REPORT_KEY_{team.upper().replace('-', '_')}")
-    return bytes.fromhex(value) if value else None
+class GroundConflictError(AoaRescueError):
+    """Another live ground station drives this operation."""
+
+
+@dataclass(frozen=True)
+class VehicleGaps:
+    """One vehicle's reports that the ground has not got: by sequence range, with the stops around them."""
+
+    team: str
+    vehicle: str
+    announced: int  # the vehicle's last sequence number, as it last said (or the highest one received)
+    received: int
+    ranges: tuple[tuple[int, int, int | None, int | None], ...]  # (first seq, last seq, stop before, after)
+
+    @property
+    def missing(self) -> int:
+        """Reports the vehicle made that are not in the store."""
+        return self.announced - self.received
+
+    def to_json(self) -> dict[str, object]:
+        """The ``gaps`` entry of ``run --json``."""
+        return {
+            "vehicle": f"{self.team}/{self.vehicle}",
+            "announced": self.announced,
+            "received": self.received,
+            "missing": self.missing,
+            "ranges": [
+                {"seq": [a, b], "after_stop": s0, "before_stop": s1} for a, b, s0, s1 in self.ranges[:20]
+            ],
+        }
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 class Collector:
-    """See the module docstring. ``planned_stops`` is K per team; ``keys`` the per-team HMAC keys."""
+    """See the module docstring. ``planned_stops`` is K per team; ``keys`` the per-team HMAC keys (a team
+    without one is accepted unsigned only with ``allow_unsigned``); ``clock`` the operation's time now, in
+    Unix seconds (a simulation runs faster than the wall)."""
 
     def __init__(
         self,
@@ -59,71 +127,116 @@ class Collector:
         address: BrokerAddress,
         planned_stops: dict[str, int],
         *,
-        keys: dict[str, bytes] | None = None,
+        op: str,
+        started_s: float,
+        keys: dict[str, bytes],
+        allow_unsigned: bool = False,
+        clock: Callable[[], float] = time.time,
         fuse_interval_s: float = 0.1,
         on_estimate: Callable[[OperationEstimate], None] | None = None,
         on_event: Callable[[str, str], None] | None = None,
-        client_id: str | None = None,
         read_only: bool = False,
     ) -> None:
         self.scenario, self.store, self.address, self.planned = scenario, store, address, planned_stops
-        self.keys = (
-            keys
-            if keys is not None
-            else {t.name: k for t in scenario.teams if (k := team_key_from_env(t.name))}
-        )
+        self.op, self.started_s, self.keys, self.allow_unsigned = op, started_s, keys, allow_unsigned
+        self.clock = clock
         self.fuse_interval_s = fuse_interval_s
         self.on_estimate = on_estimate
         self.on_event = on_event
-        self.client_id = client_id or f"aoa-collector-{scenario.name}"[:64]
-        self.read_only = (
-            read_only  # an observer: clean session, publishes nothing (the console attached to a run)
-        )
+        self.read_only = read_only
+        token = secrets.token_hex(4)
+        self.client_id = f"aoa-watch-{os.getpid()}-{token}" if read_only else f"aoa-ground-{op}"
+        self.claim = {"state": "online", "pid": os.getpid(), "host": socket.gethostname(), "token": token}
         self.counts: collections.Counter[str] = collections.Counter()
         self.vehicle_status: dict[tuple[str, str], str] = {}
+        self.announced_seq: dict[tuple[str, str], int] = {}
         self.estimate: OperationEstimate | None = None
         self.connected = asyncio.Event()
         self._roles = {(t.name, v.name): v.role for t, v in scenario.all_vehicles()}
         self._teams = {t.name: t for t in scenario.teams}
-        self._reports: dict[tuple[str, str, int, int], ToaReport] = {r.key: r for r in store.reports()}
-        self._cr_by_pulse: dict[tuple[str, int], ToaReport] = {
-            (r.team, r.pulse): r for r in self._reports.values() if r.role == Role.CENTER.value
+        self._cap = {
+            (t.name, v.name): self._pulse_cap(t.name, v.role) for t, v in scenario.all_vehicles()
         }
+        self._reports: dict[tuple[str, str, int, int], ToaReport] = {}
+        self._by_seq: dict[tuple[str, str, int], ToaReport] = {}
+        self._per_stop: collections.Counter[tuple[str, str, int]] = collections.Counter()
+        self._cr_by_pulse: dict[tuple[str, int], ToaReport] = {}
+        self._stored_rejections: collections.Counter[str] = collections.Counter(store.rejection_counts())
+        for r in store.reports():
+            self._remember(r)
         self._dirty = bool(self._reports)
         self.counts["resumed"] = len(self._reports)
+
+    def _pulse_cap(self, team: str, role: Role) -> int:
+        """Most pulses a vehicle can hear at one stop: 4× the hover's for an explorer, all stops' for the CR."""
+        t = self._teams[team]
+        per_hover = 4 * math.ceil(t.hover_s / self.scenario.simulation.pulse_period_s) + 20
+        return per_hover * (3 * self.planned.get(team, 1) if role is Role.CENTER else 1)
 
     @property
     def reports(self) -> list[ToaReport]:
         """Every accepted report."""
         return list(self._reports.values())
 
-    # --- one message ---------------------------------------------------------------------------------
-
-    def handle(self, topic: str, payload: bytes) -> Outcome:
-        """Validate and store one message from a ToA topic; never raises for bad input."""
-        try:
-            r = self._validate(topic, payload)
-        except ReportError as exc:
-            self.counts[f"rejected:{exc.reason.value}"] += 1
-            self.store.add_rejection(topic, exc.reason.value, exc.detail, payload)
-            log.warning("rejected report on %s: %s", topic, exc)
-            if self.on_event is not None:
-                self.on_event("warning", f"rejected report on {topic}: {exc}")
-            return Outcome.REJECTED
-        if r.key in self._reports or not self.store.add_report(r, payload=payload):
-            self.counts["duplicate"] += 1
-            return Outcome.DUPLICATE
+    def _remember(self, r: ToaReport) -> None:
         self._reports[r.key] = r
+        self._by_seq[(r.team, r.vehicle, r.seq)] = r
+        self._per_stop[(r.team, r.vehicle, r.stop)] += 1
         if r.role == Role.CENTER.value:
             self._cr_by_pulse[(r.team, r.pulse)] = r
+
+    # --- one message ---------------------------------------------------------------------------------
+
+    def handle(self, topic: str, payload: bytes, qos: int = 1) -> Outcome:
+        """Validate and store one message from a ToA topic. Bad input of any kind is a counted rejection;
+        only a failing store raises (and then nothing is acknowledged)."""
+        try:
+            r = self._validate(topic, payload, qos)
+            dup = self._duplicate(r)
+        except ReportError as exc:
+            self._reject(topic, exc.reason, exc.detail, payload)
+            return Outcome.REJECTED
+        except Exception as exc:  # a validator bug must not stop collection: count it, say it loudly
+            log.exception("collector: unexpected error on a message of %d bytes", len(payload))
+            self._reject(topic, RejectReason.MALFORMED, f"unexpected {type(exc).__name__}", payload)
+            return Outcome.REJECTED
+        if dup:
+            self.counts["duplicate"] += 1
+            return Outcome.DUPLICATE
+        if not self.store.add_report(r, payload=payload):
+            raise AoaRescueError(f"store {self.store.path} and collector disagree on {r.key}")
+        self._remember(r)
         self.counts["accepted"] += 1
         self._dirty = True
         return Outcome.ACCEPTED
 
-    def _validate(self, topic: str, payload: bytes) -> ToaReport:
-        r = ToaReport.from_json(payload)
+    def _reject(self, topic: str, reason: RejectReason, detail: str, payload: bytes) -> None:
+        key = f"rejected:{reason.value}"
+        self.counts[key] += 1
+        n = self.counts[key]
+        if self._stored_rejections[reason.value] < MAX_STORED_REJECTIONS:
+            self.store.add_rejection(topic, reason.value, detail, payload)
+            self._stored_rejections[reason.value] += 1
+        if n <= LOGGED_REJECTIONS or n % LOG_EVERY == 0:
+            line = f"rejected report on {topic[:80]}: {reason.value}: {detail[:120]}" + (
+                f" ({n} {reason.value} so far)" if n > LOGGED_REJECTIONS else ""
+            )
+            log.warning("%s", line)
+            if self.on_event is not None:
+                self.on_event("warning", line)
+
+    def _validate(self, topic: str, payload: bytes, qos: int) -> ToaReport:
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise ReportError(RejectReason.TOO_LARGE, f"{len(payload)} bytes (at most {MAX_PAYLOAD_BYTES})")
+        if qos == 0:
+            raise ReportError(RejectReason.QOS, "reports travel at QoS 1")
         where = parse_toa_topic(topic)
-        if where != (r.team, r.vehicle):
+        if where is None or where[0] != self.op:
+            raise ReportError(RejectReason.OTHER_OPERATION, f"topic {topic[:80]!r} is not this operation's")
+        r = ToaReport.from_json(payload)
+        if r.op != self.op:
+            raise ReportError(RejectReason.OTHER_OPERATION, f"report of operation {r.op!r}, this is {self.op!r}")
+        if where[1:] != (r.team, r.vehicle):
             raise ReportError(RejectReason.TOPIC_MISMATCH, f"payload names {r.team}/{r.vehicle}")
         if r.team not in self.planned:
             raise ReportError(RejectReason.UNKNOWN_TEAM, f"team {r.team!r} is not in the scenario")
@@ -134,9 +247,35 @@ class Collector:
             )
         if (role is Role.CENTER and r.stop != 0) or r.stop >= self.planned[r.team]:
             raise ReportError(RejectReason.STOP_RANGE, f"stop {r.stop} outside 0…{self.planned[r.team] - 1}")
-        r.check_signature(self.keys.get(r.team))
+        key = self.keys.get(r.team)
+        if key is None and not self.allow_unsigned:
+            raise ReportError(RejectReason.UNSIGNED, f"no key for team {r.team} and unsigned reports not allowed")
+        r.check_signature(key)
+        t = r.time_s
+        now = self.clock()
+        if t is None or not self.started_s - TIME_MARGIN_S <= t <= now + TIME_MARGIN_S:
+            raise ReportError(
+                RejectReason.OUT_OF_TIME,
+                f"time {r.time_utc} outside the operation (started {self.started_s:.0f}, now {now:.0f})",
+            )
         self._check_physics(r)
         return r
+
+    def _duplicate(self, r: ToaReport) -> bool:
+        """True for an exact repeat; raises CONFLICT for a repeat that says something else, TOO_MANY past the cap."""
+        old = self._reports.get(r.key) or self._by_seq.get((r.team, r.vehicle, r.seq))
+        if old is not None:
+            if old.measurement == r.measurement and old.seq == r.seq:
+                return True
+            raise ReportError(
+                RejectReason.CONFLICT,
+                f"{r.team}/{r.vehicle} stop {r.stop} pulse {r.pulse} seq {r.seq} differs from the stored "
+                f"report (seq {old.seq}, stop {old.stop}, pulse {old.pulse})",
+            )
+        cap = self._cap[(r.team, r.vehicle)]
+        if self._per_stop[(r.team, r.vehicle, r.stop)] >= cap:
+            raise ReportError(RejectReason.TOO_MANY, f"{r.team}/{r.vehicle} stop {r.stop}: more than {cap} pulses")
+        return False
 
     def _check_physics(self, r: ToaReport) -> None:
         """|T_C − T_E| can never exceed the distance between the two receivers (plus 10 noise σ)."""
@@ -155,78 +294,175 @@ class Collector:
                 f"DToA {dtoa:.1f} m with pulse {r.pulse} exceeds the {baseline:.1f} m baseline",
             )
 
+    def handle_batch(self, messages: Sequence[tuple[str, bytes, int]]) -> list[Outcome | None]:
+        """Handle messages in one durable transaction (status messages give None)."""
+        with self.store.transaction():
+            out = [self._on_message(t, p, q) for t, p, q in messages]
+            self.store.set_meta("counts", json.dumps(self.counts, sort_keys=True))
+        return out
+
+    # --- completeness --------------------------------------------------------------------------------
+
+    def gaps(self) -> list[VehicleGaps]:
+        """Per scenario vehicle: what it said it sent against what is stored, and where the holes are."""
+        out = []
+        for team, vehicle in self._roles:
+            mine = sorted((s, r.stop) for (t, v, s), r in self._by_seq.items() if (t, v) == (team, vehicle))
+            top = max(self.announced_seq.get((team, vehicle), 0), mine[-1][0] if mine else 0)
+            ranges: list[tuple[int, int, int | None, int | None]] = []
+            prev_seq: int = 0
+            prev_stop: int | None = None
+            for s, stop in [*mine, (top + 1, None)]:
+                if s > prev_seq + 1:
+                    ranges.append((prev_seq + 1, s - 1, prev_stop, stop))
+                prev_seq, prev_stop = s, stop
+            out.append(VehicleGaps(team, vehicle, top, len(mine), tuple(ranges)))
+        return out
+
     # --- fusion --------------------------------------------------------------------------------------
 
     def fuse_now(self) -> OperationEstimate:
         """Recompute every estimate from the accepted reports."""
-        self.estimate = fuse(self.scenario, self._reports.values(), self.planned)
-        self._dirty = False
+        return self._fused(fuse(self.scenario, list(self._reports.values()), self.planned))
+
+    def _fused(self, est: OperationEstimate) -> OperationEstimate:
+        self.estimate = est
         if self.on_estimate is not None:
-            self.on_estimate(self.estimate)
-        return self.estimate
+            self.on_estimate(est)
+        return est
 
     def record(self, est: OperationEstimate) -> dict[str, dict[str, object]]:
         """Store every team's estimate; return the bodies to publish."""
         body_fix = None if est.fix is None else est.fix.to_json()
         out = {}
         for t in est.teams:
-            body = t.to_json() | {"fix": body_fix, "time_s": time.time()}
+            body = t.to_json() | {"op": self.op, "fix": body_fix, "time_s": time.time()}
             self.store.add_estimate(t.team, body)
             out[t.team] = body
         return out
 
-    async def _publish_estimates(self, c: aiomqtt.Client) -> None:
-        for team, body in self.record(self.fuse_now()).items():
-            await c.publish(estimate_topic(team), json.dumps(body).encode(), qos=1, retain=True)
-
     async def _fuser(self, c: aiomqtt.Client) -> None:
         while True:
             await asyncio.sleep(self.fuse_interval_s)
-            if self._dirty:
-                if self.read_only:
-                    self.fuse_now()
-                else:
-                    await self._publish_estimates(c)
+            if not self._dirty:
+                continue
+            self._dirty = False
+            reports = list(self._reports.values())
+            est = self._fused(await asyncio.to_thread(fuse, self.scenario, reports, self.planned))
+            if not self.read_only:
+                for team, body in self.record(est).items():
+                    await c.publish(estimate_topic(self.op, team), json.dumps(body).encode(), qos=1, retain=True)
 
     # --- the loop ------------------------------------------------------------------------------------
 
+    async def check_claim(self) -> None:
+        """Raise :class:`GroundConflictError` if another live ground station holds this operation."""
+        topic = ground_status_topic(self.op)
+        got: dict[str, object] = {}
+        async with self.address.client(f"aoa-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True) as c:
+            await c.subscribe(topic, qos=1)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(1.0):
+                    async for m in c.messages:
+                        with contextlib.suppress(ValueError, TypeError):
+                            body = json.loads(_payload(m))
+                            got = body if isinstance(body, dict) else {}
+                        break
+        if got.get("state") != "online" or got.get("token") == self.claim["token"]:
+            return
+        pid, host = got.get("pid"), got.get("host")
+        if host == self.claim["host"] and isinstance(pid, int) and not _pid_alive(pid):
+            return  # a ground station of this machine that died without its last will reaching the broker
+        raise GroundConflictError(
+            f"operation {self.op} is already driven by a ground station (pid {pid} on {host}); "
+            "watch it with --attach, or stop that one first"
+        )
+
+    async def release(self) -> None:
+        """End the operation's broker session (a clean connect with its id), so nothing more is queued for it;
+        the retained ground status says ``finished``. Call after :meth:`run` is cancelled."""
+        if self.read_only:
+            return
+        with contextlib.suppress(aiomqtt.MqttError):
+            async with self.address.client(self.client_id, clean_session=True) as c:
+                done = json.dumps(self.claim | {"state": "finished"}).encode()
+                await c.publish(ground_status_topic(self.op), done, qos=1, retain=True)
+
+    def _client(self) -> aiomqtt.Client:
+        will = None
+        if not self.read_only:
+            offline = json.dumps(self.claim | {"state": "offline"}).encode()
+            will = aiomqtt.Will(ground_status_topic(self.op), offline, qos=1, retain=True)
+        c = self.address.client(self.client_id, clean_session=self.read_only, will=will)
+        # aiomqtt 2.5 acknowledges on receipt; paho's manual acknowledgement lets us ack after the commit
+        c._client.manual_ack_set(True)
+        return c
+
     async def run(self) -> None:
-        """Collect until cancelled, reconnecting to the broker with back-off."""
-        will = None if self.read_only else aiomqtt.Will(COLLECTOR_STATUS, b"offline", qos=1, retain=True)
+        """Collect until cancelled, reconnecting to the broker with back-off. Raises :class:`GroundConflictError`,
+        and whatever the store raises (a collector that cannot store must stop the operation)."""
         while True:
             try:
-                async with self.address.client(self.client_id, clean_session=self.read_only, will=will) as c:
-                    await c.subscribe(f"{PREFIX}/+/+/toa", qos=1)
-                    await c.subscribe(f"{PREFIX}/+/+/status", qos=1)
+                if not self.read_only:
+                    await self.check_claim()
+                c = self._client()
+                async with c:
+                    await c.subscribe(f"{PREFIX}/{self.op}/+/+/toa", qos=1)
+                    await c.subscribe(f"{PREFIX}/{self.op}/+/+/status", qos=1)
                     if not self.read_only:
-                        await c.publish(COLLECTOR_STATUS, b"online", qos=1, retain=True)
+                        claim = json.dumps(self.claim).encode()
+                        await c.publish(ground_status_topic(self.op), claim, qos=1, retain=True)
                     self.connected.set()
                     fuser = asyncio.create_task(self._fuser(c), name="collector fusion")
                     try:
-                        async for m in c.messages:
-                            self._on_message(
-                                str(m.topic),
-                                bytes(m.payload)
-                                if isinstance(m.payload, (bytes, bytearray))
-                                else str(m.payload).encode(),
-                            )
+                        await self._consume(c)
                     finally:
                         fuser.cancel()
+                        await asyncio.gather(fuser, return_exceptions=True)
             except aiomqtt.MqttError as exc:
                 self.connected.clear()
                 self.counts["reconnects"] += 1
                 log.info("collector: broker unavailable (%s); retrying", exc)
                 await asyncio.sleep(0.2)
 
-    def _on_message(self, topic: str, payload: bytes) -> None:
+    async def _consume(self, c: aiomqtt.Client) -> None:
+        batch: list[aiomqtt.Message] = []
+        async for m in c.messages:
+            batch.append(m)
+            if len(c.messages) and len(batch) < BATCH:
+                continue
+            self.handle_batch([(str(m.topic), _payload(m), m.qos) for m in batch])
+            for m in batch:  # after the commit, in the order received (MQTT 3.1.1 §4.6)
+                if m.qos > 0:
+                    c._client.ack(m.mid, m.qos)
+            batch.clear()
+
+    def _on_message(self, topic: str, payload: bytes, qos: int) -> Outcome | None:
         parts = topic.split("/")
-        if len(parts) == 5 and parts[4] == "status":
-            state = payload.decode(errors="replace")
-            key = (parts[2], parts[3])
-            if self.vehicle_status.get(key) != state:
-                log.info("%s/%s is %s", key[0], key[1], state)
-                if self.on_event is not None:
-                    self.on_event("error" if state == "offline" else "info", f"{key[0]}/{key[1]} is {state}")
-            self.vehicle_status[key] = state
+        if len(parts) == 6 and parts[5] == "status":
+            self._on_status((parts[3], parts[4]), payload)
+            return None
+        return self.handle(topic, payload, qos)
+
+    def _on_status(self, key: tuple[str, str], payload: bytes) -> None:
+        if key not in self._roles:
+            self.counts["ignored:status_of_unknown_vehicle"] += 1
             return
-        self.handle(topic, payload)
+        try:
+            body = json.loads(payload[:MAX_PAYLOAD_BYTES])
+            state = str(body["state"])[:20]
+            seq = body.get("last_seq")
+        except (ValueError, TypeError, KeyError, RecursionError, AttributeError):
+            state, seq = payload[:20].decode(errors="replace"), None
+        if isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq < 2**53:
+            self.announced_seq[key] = max(seq, self.announced_seq.get(key, 0))
+        if self.vehicle_status.get(key) != state:
+            log.info("%s/%s is %s", key[0], key[1], state)
+            if self.on_event is not None:
+                self.on_event("error" if state == "offline" else "info", f"{key[0]}/{key[1]} is {state}")
+        self.vehicle_status[key] = state
+
+
+def _payload(m: aiomqtt.Message) -> bytes:
+    p = m.payload
+    return bytes(p) if isinstance(p, (bytes, bytearray)) else str(p).encode()

@@ -1,61 +1,88 @@
-"""A vehicle's report publisher: buffers every report and re-sends it until the broker acknowledges it.
+"""A vehicle's report publisher: numbers, signs and buffers every measurement until the broker has it.
 
-Reports go out at QoS 1; a report leaves the buffer only when its PUBACK arrives (aiomqtt's ``publish``
-returns then). If the broker goes away, the reporter reconnects with back-off and carries on from the
-report it was sending, so a broker restart loses nothing (a report whose PUBACK was lost is sent again:
-the collector drops the duplicate). The vehicle's status topic is retained, with last-will ``offline``.
+Each measurement becomes the vehicle's next report of the operation (``seq`` 1, 2, 3 …), signed with the
+team's key. Reports go out at QoS 1, up to ``window`` in flight at once; a report leaves the buffer only
+when its PUBACK arrives (aiomqtt's ``publish`` returns then). If the broker goes away, the reporter
+reconnects with back-off and re-sends what was not acknowledged, so a broker restart loses nothing (a
+report whose PUBACK was lost is sent again: the collector drops the duplicate). The vehicle's retained
+status (``{"state": "online", "last_seq": N}``, last will ``{"state": "offline"}``) tells the ground how
+many reports the vehicle has made, so it can count the ones that never arrived.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import json
 import logging
+import os
+import secrets
 
 import aiomqtt
 
+from ..report import Measurement, ToaReport, status_topic, toa_topic
 from .broker import BrokerAddress
-from .report import ToaReport, status_topic, toa_topic
 
-__all__ = ["Reporter"]
+__all__ = ["Reporter", "status_payload"]
 
 log = logging.getLogger(__name__)
 
 
+def status_payload(state: str, last_seq: int | None = None) -> bytes:
+    """The JSON of a vehicle's status topic."""
+    body: dict[str, object] = {"state": state}
+    if last_seq is not None:
+        body["last_seq"] = last_seq
+    return json.dumps(body, sort_keys=True).encode()
+
+
 class Reporter:
-    """Publishes one vehicle's reports (see the module docstring)."""
+    """Publishes one vehicle's reports of one operation (see the module docstring)."""
 
     def __init__(
-        self, address: BrokerAddress, team: str, vehicle: str, key: bytes | None = None, retry_s: float = 0.2
+        self,
+        address: BrokerAddress,
+        op: str,
+        team: str,
+        vehicle: str,
+        key: bytes | None = None,
+        retry_s: float = 0.2,
+        window: int = 16,
     ) -> None:
-        self.address, self.team, self.vehicle, self.key, self.retry_s = address, team, vehicle, key, retry_s
+        self.address, self.op, self.team, self.vehicle = address, op, team, vehicle
+        self.key, self.retry_s, self.window = key, retry_s, window
         self._pending: collections.deque[ToaReport] = collections.deque()
         self._wake = asyncio.Event()
+        self.last_seq = 0
         self.published = 0
         self.reconnects = 0
         self.connected = False
+        self._announced = -1
+        self.client_id = f"aoa-{op}-{team}-{vehicle}-{os.getpid()}-{secrets.token_hex(2)}"
 
     @property
     def pending(self) -> int:
         """Reports not yet acknowledged by the broker."""
         return len(self._pending)
 
-    def submit(self, report: ToaReport) -> None:
-        """Queue a report (never blocks; safe from a sensor callback)."""
-        self._pending.append(report.signed(self.key) if self.key is not None else report)
+    def submit(self, m: Measurement) -> ToaReport:
+        """Number, sign and queue a measurement (never blocks; safe from a sensor callback)."""
+        self.last_seq += 1
+        r = ToaReport.of(m, self.op, self.last_seq)
+        r = r.signed(self.key) if self.key is not None else r
+        self._pending.append(r)
         self._wake.set()
+        return r
 
     async def run(self) -> None:
         """Connect, publish the status, drain the buffer; reconnect on any broker error. Runs until cancelled."""
-        status = status_topic(self.team, self.vehicle)
-        will = aiomqtt.Will(status, b"offline", qos=1, retain=True)
+        will = aiomqtt.Will(self._status, status_payload("offline"), qos=1, retain=True)
         while True:
             try:
-                async with self.address.client(
-                    f"aoa-{self.team}-{self.vehicle}", clean_session=True, will=will
-                ) as c:
+                async with self.address.client(self.client_id, clean_session=True, will=will) as c:
                     self.connected = True
-                    await c.publish(status, b"online", qos=1, retain=True)
+                    self._announced = -1
+                    await self._announce(c)
                     await self._drain(c)
             except aiomqtt.MqttError as exc:
                 self.connected = False
@@ -69,20 +96,34 @@ class Reporter:
                 )
                 await asyncio.sleep(self.retry_s)
 
+    @property
+    def _status(self) -> str:
+        return status_topic(self.op, self.team, self.vehicle)
+
+    async def _announce(self, c: aiomqtt.Client) -> None:
+        if self._announced != self.last_seq:
+            seq = self.last_seq
+            await c.publish(self._status, status_payload("online", seq), qos=1, retain=True, timeout=5.0)
+            self._announced = seq
+
     async def _drain(self, c: aiomqtt.Client) -> None:
-        topic = toa_topic(self.team, self.vehicle)
+        topic = toa_topic(self.op, self.team, self.vehicle)
         while True:
             while self._pending:
-                await c.publish(topic, self._pending[0].to_json(), qos=1, timeout=5.0)
-                self._pending.popleft()
-                self.published += 1
+                batch = [self._pending[i] for i in range(min(self.window, len(self._pending)))]
+                await asyncio.gather(*(c.publish(topic, r.to_json(), qos=1, timeout=5.0) for r in batch))
+                for _ in batch:
+                    self._pending.popleft()
+                self.published += len(batch)
+            await self._announce(c)
             self._wake.clear()
-            await self._wake.wait()
+            if not self._pending:
+                await self._wake.wait()
 
     async def flush(self, timeout_s: float) -> bool:
-        """Wait until every report is acknowledged; False on timeout."""
+        """Wait until every report is acknowledged and announced; False on timeout."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
-        while self._pending and loop.time() < deadline:
+        while (self._pending or self._announced != self.last_seq) and loop.time() < deadline:
             await asyncio.sleep(0.02)
         return not self._pending

@@ -14,8 +14,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..bus.report import ToaReport
 from ..geodesy import enu_to_geodetic, geodetic_to_enu
+from ..report import ToaReport
 from ..scenario import Scenario, TeamConfig
 from .fix import BearingLine, Fix, SphericalTeam, refine_spherical, spherical_bearing, triangulate
 from .team import EstimateStatus, TeamEstimate, estimate_team, stacked, stop_data

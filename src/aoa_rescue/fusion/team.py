@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..bus.report import ToaReport
 from ..geodesy import geodetic_to_enu
+from ..report import ToaReport
 from ..scenario import FormationKind, LatLon, Role, TeamConfig
 from ..science.angles import phi_rad_to_bearing_deg
 from ..science.estimators import gls_design, mle_design

@@ -61,7 +61,10 @@ def parse_endpoint(url: str) -> Endpoint:
 def load_signing_key(path: str | Path | None = None, env: str = "AOA_MAVLINK_KEY") -> bytes | None:
     """A 32-byte signing key from a file (raw 32 bytes or 64 hex digits) or from ``$AOA_MAVLINK_KEY`` (hex)."""
     if path is not None:
-        raw = Path(path).read_bytes()
+        try:
+            raw = Path(path).read_bytes()
+        except OSError as exc:
+            raise LinkError(f"signing key file {path}: {exc.strerror or exc}") from None
         text = raw.strip()
         if len(raw) == 32:
             return raw

@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from ..errors import AoaRescueError
 from ..link.errors import LinkError
 from ..link.fleet import upload_all
 from ..link.policy import TransferPolicy
@@ -93,9 +94,13 @@ def _upload(ms: MissionSet, args: argparse.Namespace, console: Console) -> int:
 def cmd_plan(args: argparse.Namespace, console: Console) -> int:
     """Plan every team of the scenario, write its missions and, with ``--upload``, upload them."""
     scenario = load_scenario(args.scenario)
+    if args.upload:
+        load_signing_key(args.signing_key)  # a bad key file fails before anything is planned or written
     with console.status("designing trajectories and checking safety…"):
         ms = prepare(scenario)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise AoaRescueError(f"--out {out}: exists and is not a directory")
     rows = write_mission_set(ms, out)
     if args.json:
         print(json.dumps(summary_json(ms, rows, out)))

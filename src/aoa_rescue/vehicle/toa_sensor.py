@@ -16,9 +16,9 @@ from datetime import UTC, datetime, timedelta
 
 import numpy as np
 
-from ..bus.report import ToaReport
 from ..geodesy import enu_to_geodetic, geodetic_to_enu
 from ..planning import TeamPlan
+from ..report import Measurement, ToaReport
 from ..scenario import LatLon, SimulationConfig, TeamConfig, VehicleConfig
 
 __all__ = ["ToaSensor", "synthetic_reports", "toa_ps"]
@@ -40,10 +40,11 @@ def _distance_m(lat: float, lon: float, alt: float, emitter: LatLon) -> float:
 
 @dataclass
 class ToaSensor:
-    """Turns a vehicle's position stream into ToA reports, one per pulse heard while hovering at a stop.
+    """Turns a vehicle's position stream into ToA measurements, one per pulse heard while hovering at a stop.
 
     ``stop_of_seq`` maps the mission's hover waypoint sequence numbers to stop indices; the CR's single
-    hover point is stop 0. ``publish`` receives each report.
+    hover point is stop 0. ``publish`` receives each measurement. ``epoch_utc`` is the UTC time of
+    simulated time 0 (pulse 0), which stamps ``time_utc``.
     """
 
     team: str
@@ -51,11 +52,12 @@ class ToaSensor:
     emitter: LatLon
     sim: SimulationConfig
     stop_of_seq: dict[int, int]
-    publish: Callable[[ToaReport], None]
+    publish: Callable[[Measurement], object]
     rng: np.random.Generator
     gnss_sigma_m: float = 0.0
     clock_offset_m: float = 0.0
     sent: int = 0
+    epoch_utc: datetime = EPOCH
     _last_pulse: int = field(default=-1)
 
     def on_position(
@@ -81,7 +83,7 @@ class ToaSensor:
             self.publish(self._report(p, lat, lon, alt, self.stop_of_seq[hovering_seq]))
         self._last_pulse = pulse
 
-    def _report(self, pulse: int, lat: float, lon: float, alt: float, stop: int) -> ToaReport:
+    def _report(self, pulse: int, lat: float, lon: float, alt: float, stop: int) -> Measurement:
         t_emit = pulse * self.sim.pulse_period_s
         d = _distance_m(lat, lon, alt, self.emitter)
         toa = toa_ps(t_emit, d, float(self.rng.normal(0.0, self.sim.toa_sigma_m)), self.clock_offset_m)
@@ -90,8 +92,8 @@ class ToaSensor:
             la, lo, _ = enu_to_geodetic(de, dn, 0.0, lat, lon)
             lat, lon = float(la), float(lo)
         self.sent += 1
-        when = (EPOCH + timedelta(seconds=t_emit)).isoformat().replace("+00:00", "Z")
-        return ToaReport(
+        when = (self.epoch_utc + timedelta(seconds=t_emit)).isoformat().replace("+00:00", "Z")
+        return Measurement(
             self.team,
             self.vehicle.name,
             self.vehicle.role.value,
@@ -112,11 +114,13 @@ def synthetic_reports(
     sim: SimulationConfig,
     rng: np.random.Generator,
     skip_stops: frozenset[int] = frozenset(),
+    op: str = "synthetic",
 ) -> list[ToaReport]:
-    """Every report a team would send flying its plan exactly: pulses during each hover, CR throughout."""
+    """Every report a team would send flying its plan exactly: pulses during each hover, CR throughout
+    (unsigned, operation ``op``, numbered per vehicle in the order made)."""
     per_stop = max(1, int(team.hover_s // sim.pulse_period_s))
     c = team.center
-    reports: list[ToaReport] = []
+    reports: list[Measurement] = []
     cr = team.center_vehicle
     pulse = 0
     for k in range(plan.stops):
@@ -133,4 +137,9 @@ def synthetic_reports(
         s = ToaSensor(team.name, cr, emitter, sim, {0: 0}, reports.append, rng)
         for p in pulses:
             reports.append(s._report(p, c.lat_deg, c.lon_deg, team.altitude_m, 0))
-    return reports
+    seqs: dict[str, int] = {}
+    out = []
+    for meas in reports:
+        seqs[meas.vehicle] = seqs.get(meas.vehicle, 0) + 1
+        out.append(ToaReport.of(meas, op, seqs[meas.vehicle]))
+    return out
