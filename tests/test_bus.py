@@ -19,13 +19,13 @@ import pytest
 
 from aoa_rescue.bus.broker import BrokerAddress, EmbeddedBroker, free_tcp_port
 from aoa_rescue.bus.collector import Collector, Outcome
-from aoa_rescue.bus.report import ToaReport, estimate_topic, status_topic, toa_topic
 from aoa_rescue.bus.reporter import Reporter
+from aoa_rescue.report import ToaReport, estimate_topic, status_topic, toa_topic
 from aoa_rescue.errors import ScenarioError
 from aoa_rescue.planning import plan_scenario
 from aoa_rescue.scenario import Scenario, load_scenario, parse_scenario
 from aoa_rescue.store import Store
-from aoa_rescue.vehicle.toa_sensor import synthetic_reports
+from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
 
 from .brokers import MOSQUITTO, Mosquitto
 from .linkutil import ROOT
@@ -73,16 +73,34 @@ async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
         await asyncio.sleep(0.02)
 
 
+OP = "synthetic"  # the operation id of synthetic_reports
+T0 = EPOCH.timestamp()  # and the UTC time of its pulse 0
+
+
+def collector(
+    s: Scenario, store: Store, address: BrokerAddress, planned: dict[str, int], **kw: object
+) -> Collector:
+    """A collector for the synthetic operation (unsigned unless ``keys`` are given)."""
+    args: dict[str, object] = {
+        "op": OP,
+        "started_s": T0,
+        "keys": {},
+        "allow_unsigned": True,
+        "clock": lambda: T0 + 86_400,
+    }
+    return Collector(s, store, address, planned, **(args | kw))  # type: ignore[arg-type]
+
+
 def reporters_for(s: Scenario, address: BrokerAddress) -> dict[str, Reporter]:
     t = s.teams[0]
-    return {v.name: Reporter(address, t.name, v.name) for v in t.vehicles}
+    return {v.name: Reporter(address, OP, t.name, v.name) for v in t.vehicles}
 
 
 async def _deliver_all(
     s: Scenario, reports: list[ToaReport], planned: dict[str, int], address: BrokerAddress, db: Path
 ) -> Collector:
     with Store(db) as store:
-        col = Collector(s, store, address, planned, keys={})
+        col = collector(s, store, address, planned)
         async with running(col.run):
             await asyncio.wait_for(col.connected.wait(), 10)
             reps = reporters_for(s, address)
@@ -112,7 +130,7 @@ async def test_reports_flow_through_mosquitto(
         assert store.count() == len(reports) and store.estimates("alpha")
     # the estimate is retained on the broker: a late subscriber gets it
     async with mosquitto.address.client("late", clean_session=True) as c:
-        await c.subscribe(estimate_topic("alpha"), qos=1)
+        await c.subscribe(estimate_topic(OP, "alpha"), qos=1)
         async for m in c.messages:
             body = json.loads(m.payload)  # type: ignore[arg-type]
             assert body["team"] == "alpha" and body["stops_used"] == [0, 1, 2]
@@ -134,22 +152,22 @@ def test_collector_rejects_bad_input_by_reason_and_never_stops(
     s, reports, planned = trf
     good = next(r for r in reports if r.role == "explorer")
     cr = next(r for r in reports if r.role == "center" and r.pulse == good.pulse)
-    topic = toa_topic(good.team, good.vehicle)
+    topic = toa_topic(OP, good.team, good.vehicle)
     cases = {
         "rejected:malformed": (topic, b"{oops"),
         "rejected:wrong_version": (topic, json.dumps(asdict(good) | {"v": 7}).encode()),
-        "rejected:unknown_team": (toa_topic("zulu", "er1"), replace(good, team="zulu").to_json()),
-        "rejected:unknown_vehicle": (toa_topic("alpha", "er9"), replace(good, vehicle="er9").to_json()),
+        "rejected:unknown_team": (toa_topic(OP, "zulu", "er1"), replace(good, team="zulu").to_json()),
+        "rejected:unknown_vehicle": (toa_topic(OP, "alpha", "er9"), replace(good, vehicle="er9").to_json()),
         "rejected:stop_out_of_range": (topic, replace(good, stop=99, pulse=5000).to_json()),
-        "rejected:topic_mismatch": (toa_topic("alpha", "er2"), good.to_json()),
+        "rejected:topic_mismatch": (toa_topic(OP, "alpha", "er2"), good.to_json()),
         "rejected:impossible_toa": (
             topic,
             replace(good, pulse=cr.pulse, stop=good.stop, toa_ps=cr.toa_ps + 10**9, vehicle="er1").to_json(),
         ),
     }
     with Store(tmp_path / "r.db") as store:
-        col = Collector(s, store, BrokerAddress("127.0.0.1"), planned, keys={})
-        assert col.handle(toa_topic(cr.team, cr.vehicle), cr.to_json()) is Outcome.ACCEPTED
+        col = collector(s, store, BrokerAddress("127.0.0.1"), planned)
+        assert col.handle(toa_topic(OP, cr.team, cr.vehicle), cr.to_json()) is Outcome.ACCEPTED
         for t, p in cases.values():
             assert col.handle(t, p) is Outcome.REJECTED
         assert col.handle(topic, good.to_json()) is Outcome.ACCEPTED
@@ -160,15 +178,16 @@ def test_collector_rejects_bad_input_by_reason_and_never_stops(
 
 
 def test_signed_teams_reject_unsigned_and_bad_signatures(
-    trf: tuple[Scenario, list[ToaReport], dict[str, int]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    trf: tuple[Scenario, list[ToaReport], dict[str, int]], tmp_path: Path
 ) -> None:
     s, reports, planned = trf
     key = bytes(range(32))
-    monkeypatch.setenv("AOA_REPORT_KEY_ALPHA", key.hex())
     r = reports[0]
-    topic = toa_topic(r.team, r.vehicle)
+    topic = toa_topic(OP, r.team, r.vehicle)
     with Store(tmp_path / "k.db") as store:
-        col = Collector(s, store, BrokerAddress("127.0.0.1"), planned)
+        col = collector(
+            s, store, BrokerAddress("127.0.0.1"), planned, keys={"alpha": key}, allow_unsigned=False
+        )
         assert col.handle(topic, r.to_json()) is Outcome.REJECTED
         assert col.handle(topic, r.signed(b"\0" * 32).to_json()) is Outcome.REJECTED
         assert col.handle(topic, r.signed(key).to_json()) is Outcome.ACCEPTED
@@ -182,7 +201,7 @@ async def test_broker_restart_mid_mission_loses_nothing(
     s, reports, planned = trf
     half = len(reports) // 2
     with Store(tmp_path / "b.db") as store:
-        col = Collector(s, store, mosquitto.address, planned, keys={})
+        col = collector(s, store, mosquitto.address, planned)
         async with running(col.run):
             await asyncio.wait_for(col.connected.wait(), 10)
             reps = reporters_for(s, mosquitto.address)
@@ -217,7 +236,7 @@ async def test_collector_restart_resumes_from_the_store(
     tasks = [asyncio.create_task(r.run()) for r in reps.values()]
     try:
         with Store(db) as store:
-            col = Collector(s, store, mosquitto.address, planned, keys={})
+            col = collector(s, store, mosquitto.address, planned)
             async with running(col.run):
                 await asyncio.wait_for(col.connected.wait(), 10)
                 for r in reports[:half]:
@@ -227,9 +246,9 @@ async def test_collector_restart_resumes_from_the_store(
             reps[r.vehicle].submit(r)
         await until(lambda: all(r.pending == 0 for r in reps.values()))
         for r in reports[:5]:  # and some repeats
-            reps[r.vehicle].submit(r)
+            reps[r.vehicle].resend(r)
         with Store(db) as store:
-            col2 = Collector(s, store, mosquitto.address, planned, keys={})
+            col2 = collector(s, store, mosquitto.address, planned)
             assert col2.counts["resumed"] == half
             async with running(col2.run):
                 await until(lambda: col2.counts["accepted"] + half == len(reports), 20)
@@ -249,7 +268,7 @@ async def test_vehicle_lost_mid_mission(
     s, reports, planned = trf
     kept = [r for r in reports if not (r.vehicle == "er2" and r.stop >= 1)]
     with Store(tmp_path / "v.db") as store:
-        col = Collector(s, store, mosquitto.address, planned, keys={})
+        col = collector(s, store, mosquitto.address, planned)
         async with running(col.run):
             await asyncio.wait_for(col.connected.wait(), 10)
             reps = reporters_for(s, mosquitto.address)
@@ -261,7 +280,7 @@ async def test_vehicle_lost_mid_mission(
             reps["er2"]._pending.clear()
             client_task = tasks.pop("er2")
             # a crash: the connection ends without a DISCONNECT, so the broker sends the will
-            await _kill_connection(mosquitto, client_id="aoa-alpha-er2")
+            await _kill_connection(mosquitto, client_id=reps["er2"].client_id)
             await until(lambda: col.vehicle_status.get(("alpha", "er2")) == "offline", 20)
             client_task.cancel()
             for t in tasks.values():
@@ -289,14 +308,14 @@ async def test_status_topic_is_retained_with_a_will(
     trf: tuple[Scenario, list[ToaReport], dict[str, int]],  # noqa: ARG001 - module fixture keeps ports apart
 ) -> None:
     async with EmbeddedBroker() as broker:
-        rep = Reporter(broker.address, "alpha", "er1")
+        rep = Reporter(broker.address, OP, "alpha", "er1")
         async with running(rep.run):
             await until(lambda: rep.connected)
             await asyncio.sleep(0.2)
             async with broker.address.client("watch", clean_session=True) as c:
-                await c.subscribe(status_topic("alpha", "er1"), qos=1)
+                await c.subscribe(status_topic(OP, "alpha", "er1"), qos=1)
                 async for m in c.messages:
-                    assert m.payload == b"online" and m.retain
+                    assert json.loads(m.payload) == {"state": "online", "last_seq": 0} and m.retain  # type: ignore[arg-type]
                     break
 
 

@@ -210,7 +210,7 @@ class ToaReport(Measurement):
     @classmethod
     def of(cls, m: Measurement, op: str, seq: int) -> ToaReport:
         """The report that carries ``m`` as the vehicle's ``seq``-th of operation ``op`` (unsigned)."""
-        return cls(**asdict(m), op=op, seq=seq)
+        return cls(**{k: getattr(m, k) for k in Measurement.__dataclass_fields__}, op=op, seq=seq)
 
     @property
     def measurement(self) -> Measurement:

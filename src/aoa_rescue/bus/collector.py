@@ -419,11 +419,20 @@ class Collector:
                     finally:
                         fuser.cancel()
                         await asyncio.gather(fuser, return_exceptions=True)
+                        await self._step_down(c)
             except aiomqtt.MqttError as exc:
                 self.connected.clear()
                 self.counts["reconnects"] += 1
                 log.info("collector: broker unavailable (%s); retrying", exc)
                 await asyncio.sleep(0.2)
+
+    async def _step_down(self, c: aiomqtt.Client) -> None:
+        """Leaving on purpose (cancelled): say so, as the last will would have (best effort, bounded)."""
+        if self.read_only:
+            return
+        offline = json.dumps(self.claim | {"state": "offline"}).encode()
+        with contextlib.suppress(aiomqtt.MqttError, TimeoutError):
+            await c.publish(ground_status_topic(self.op), offline, qos=1, retain=True, timeout=2.0)
 
     async def _consume(self, c: aiomqtt.Client) -> None:
         batch: list[aiomqtt.Message] = []

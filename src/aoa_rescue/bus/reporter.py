@@ -74,6 +74,11 @@ class Reporter:
         self._wake.set()
         return r
 
+    def resend(self, r: ToaReport) -> None:
+        """Queue an already numbered report again (the ground asked for it, or it may not have arrived)."""
+        self._pending.append(r)
+        self._wake.set()
+
     async def run(self) -> None:
         """Connect, publish the status, drain the buffer; reconnect on any broker error. Runs until cancelled."""
         will = aiomqtt.Will(self._status, status_payload("offline"), qos=1, retain=True)
