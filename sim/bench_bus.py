@@ -22,14 +22,15 @@ import numpy as np
 
 from aoa_rescue.bus.broker import BrokerAddress, free_tcp_port
 from aoa_rescue.bus.collector import Collector
-from aoa_rescue.bus.report import ToaReport, toa_topic
 from aoa_rescue.planning import plan_scenario
+from aoa_rescue.report import ToaReport, toa_topic
 from aoa_rescue.scenario import Scenario, parse_scenario
 from aoa_rescue.store import Store
-from aoa_rescue.vehicle.toa_sensor import synthetic_reports
+from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
 
 ROOT = Path(__file__).resolve().parents[1]
 STOPS = 60
+KEY = bytes(range(32))
 
 
 def scenario() -> Scenario:
@@ -41,6 +42,23 @@ def scenario() -> Scenario:
     data = tomllib.loads(text)
     data["safety"] = {"geofence_radius_m": 5000.0, "endurance_s": 1e6}
     return parse_scenario(data, name="bench")
+
+
+def make_collector(
+    s: Scenario, store: Store, address: BrokerAddress, planned: dict[str, int], fuse_interval_s: float
+) -> Collector:
+    """The collector on the synthetic operation, signatures checked (the reports are signed with KEY)."""
+    return Collector(
+        s,
+        store,
+        address,
+        planned,
+        op="synthetic",
+        started_s=EPOCH.timestamp(),
+        keys={"alpha": KEY},
+        clock=lambda: EPOCH.timestamp() + 1e6,
+        fuse_interval_s=fuse_interval_s,
+    )
 
 
 def mosquitto(workdir: Path) -> tuple[subprocess.Popen[bytes], BrokerAddress]:
@@ -59,13 +77,16 @@ async def publish_all(address: BrokerAddress, reports: list[ToaReport]) -> None:
     async with address.client("bench-pub", clean_session=True) as c:
         for i in range(0, len(reports), 200):
             await asyncio.gather(
-                *(c.publish(toa_topic(r.team, r.vehicle), r.to_json(), qos=1) for r in reports[i : i + 200])
+                *(
+                    c.publish(toa_topic(r.op, r.team, r.vehicle), r.to_json(), qos=1)
+                    for r in reports[i : i + 200]
+                )
             )
 
 
 async def bare(address: BrokerAddress, reports: list[ToaReport]) -> float:
     async with address.client("bench-bare", clean_session=False) as c:
-        await c.subscribe("aoa/v1/+/+/toa", qos=1)
+        await c.subscribe("aoa/v2/+/+/+/toa", qos=1)
     await publish_all(address, reports)
     n = 0
     t0 = time.perf_counter()
@@ -80,14 +101,14 @@ async def bare(address: BrokerAddress, reports: list[ToaReport]) -> float:
 async def collector(address: BrokerAddress, s: Scenario, reports: list[ToaReport], db: Path) -> float:
     planned = {s.teams[0].name: STOPS}
     with Store(db) as store:
-        col = Collector(s, store, address, planned, keys={}, fuse_interval_s=0.1)
+        col = make_collector(s, store, address, planned, 0.1)
         task = asyncio.create_task(col.run())
         await asyncio.wait_for(col.connected.wait(), 10)
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
     await publish_all(address, reports)
     with Store(db) as store:
-        col = Collector(s, store, address, planned, keys={}, fuse_interval_s=0.1)
+        col = make_collector(s, store, address, planned, 0.1)
         t0 = time.perf_counter()
         task = asyncio.create_task(col.run())
         while col.counts["accepted"] < len(reports):
@@ -106,7 +127,7 @@ async def latency(address: BrokerAddress, s: Scenario, reports: list[ToaReport],
     cr = {r.pulse: r for r in by_stop.pop(-1)}
     lat: list[float] = []
     with Store(db) as store:
-        col = Collector(s, store, address, planned, keys={}, fuse_interval_s=0.02)
+        col = make_collector(s, store, address, planned, 0.02)
         seen: dict[int, float] = {}
 
         def on_est(est: object) -> None:
@@ -120,7 +141,7 @@ async def latency(address: BrokerAddress, s: Scenario, reports: list[ToaReport],
             for k in sorted(by_stop):
                 batch = by_stop[k] + [cr[r.pulse] for r in by_stop[k] if r.vehicle == "er1"]
                 await asyncio.gather(
-                    *(c.publish(toa_topic(r.team, r.vehicle), r.to_json(), qos=1) for r in batch)
+                    *(c.publish(toa_topic(r.op, r.team, r.vehicle), r.to_json(), qos=1) for r in batch)
                 )
                 t_last = time.perf_counter()
                 while k not in seen:
@@ -135,7 +156,8 @@ async def main() -> None:
     s = scenario()
     tp = plan_scenario(s).teams[0]
     assert s.simulation.emitter is not None
-    reports = synthetic_reports(tp.team, tp, s.simulation.emitter, s.simulation, np.random.default_rng(1))
+    made = synthetic_reports(tp.team, tp, s.simulation.emitter, s.simulation, np.random.default_rng(1))
+    reports = [r.signed(KEY) for r in made]
     with tempfile.TemporaryDirectory() as d:
         proc, address = mosquitto(Path(d))
         try:

@@ -18,14 +18,16 @@ MOSQUITTO = shutil.which("mosquitto") or (
 class Mosquitto:
     """A mosquitto process bound to 127.0.0.1 that can be stopped and restarted on the same port and store."""
 
-    def __init__(self, workdir: Path) -> None:
+    def __init__(self, workdir: Path, *, durable: bool = False) -> None:
         self.port = free_tcp_port()
         self.dir = workdir
         self.conf = workdir / "mosquitto.conf"
+        # durable: save after every change (autosave_on_changes), so a SIGKILL loses no acknowledged message
         self.conf.write_text(
             f"user root\nlistener {self.port} 127.0.0.1\nallow_anonymous true\npersistence true\n"
             f"persistence_location {workdir}/\nautosave_interval 1\nmax_queued_messages 100000\n"
-            "log_dest none\n"
+            + ("autosave_on_changes true\n" if durable else "")
+            + "log_dest none\n"
         )
         self.proc: subprocess.Popen[bytes] | None = None
 
@@ -48,6 +50,13 @@ class Mosquitto:
             except OSError:
                 time.sleep(0.05)
         raise RuntimeError("mosquitto did not start")
+
+    def kill(self) -> None:
+        """SIGKILL: no chance to save anything."""
+        if self.proc is not None:
+            self.proc.kill()
+            self.proc.wait(10)
+            self.proc = None
 
     def stop(self) -> None:
         """SIGTERM: mosquitto saves its sessions and queues to its persistence file."""

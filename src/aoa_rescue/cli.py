@@ -307,6 +307,51 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
     return 0
 
 
+def cmd_collect(args: argparse.Namespace, console: Console) -> int:
+    """The collector alone, as its own process: one operation's reports from a named broker into a store."""
+    import asyncio
+    import time
+
+    from .bus.broker import BrokerAddress
+    from .bus.collector import Collector
+    from .operation import remember
+    from .planning import plan_scenario
+    from .report import report_keys_from_env
+    from .scenario import load_scenario
+    from .store import Store
+
+    scenario = load_scenario(args.scenario)
+    url = args.broker or scenario.bus.broker
+    if not url:
+        raise UserError("collect needs a named broker (--broker mqtt://HOST:PORT or bus.broker)")
+    address = BrokerAddress.parse(url, scenario.bus.username, scenario.bus.tls_ca_file)
+    keys = report_keys_from_env([t.name for t in scenario.teams], required=not scenario.bus.allow_unsigned)
+    planned = {tp.team.name: tp.stops for tp in plan_scenario(scenario).teams}
+    with Store(args.db) as store:
+        op = store.meta("operation_id") or args.op
+        if op is None:
+            raise UserError(f"{args.db} names no operation: give --op")
+        if args.op and op != args.op:
+            raise UserError(f"{args.db} is the store of operation {op}, not {args.op}")
+        started = float(store.meta("operation_started_s") or args.started_s or time.time())
+        store.set_meta("operation_id", op)
+        store.set_meta("operation_started_s", repr(started))
+        remember(store, scenario, planned)
+        col = Collector(
+            scenario,
+            store,
+            address,
+            planned,
+            op=op,
+            started_s=started,
+            keys=keys,
+            allow_unsigned=scenario.bus.allow_unsigned,
+        )
+        console.print(f"collecting operation {op} from {address.url} into {args.db}", highlight=False)
+        asyncio.run(col.run())
+    return 0
+
+
 def _home(text: str) -> tuple[float, float]:
     try:
         lat_s, lon_s = text.split(",")
@@ -423,6 +468,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", help="directory for missions, store and exports (default out/<scenario>)")
     c.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
     c.set_defaults(func=cmd_console)
+
+    k = sub.add_parser("collect", help="the collector alone: one operation's reports into a store")
+    k.add_argument("scenario")
+    k.add_argument("--db", required=True, help="the operation's SQLite store")
+    k.add_argument("--op", help="the operation id (taken from the store when it has one)")
+    k.add_argument("--broker", help="mqtt://HOST[:PORT] (overrides the scenario's)")
+    k.add_argument("--started-s", type=float, help="when the operation started (Unix s; default now)")
+    k.set_defaults(func=cmd_collect)
 
     p2 = sub.add_parser("replay", help="recompute the estimates from an operation's store")
     p2.add_argument("db", help="the SQLite store (out/<scenario>/operation.db, or its directory)")

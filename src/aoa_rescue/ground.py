@@ -46,6 +46,7 @@ from .vehicle.toa_sensor import ToaSensor
 
 __all__ = ["LOST_AFTER_S", "Event", "Ground", "OperationFailedError", "VehicleState", "new_operation_id"]
 
+ATTACH_WAIT_S = 30.0  # --attach started with (or just before) the run: how long to wait for its store
 LOST_AFTER_S = 1.5  # heartbeats come every 1 s: highlighted within two periods of the last one
 
 
@@ -196,8 +197,7 @@ class Ground:
         if self.attached:
             # a private copy: the run's store is read, never written; then the live reports on the bus
             store = s.enter_context(Store(":memory:"))
-            if not self.db_path.is_file():
-                raise AoaRescueError(f"--attach: no operation store at {self.db_path} (is the run started?)")
+            await self._await_store(ATTACH_WAIT_S)
             with Store(self.db_path) as theirs:
                 for r in theirs.reports():
                     store.add_report(r)
@@ -264,15 +264,31 @@ class Ground:
             raise BusError(f"broker {address.url}: not reachable within 10 s")
         self.log("info", f"ground station up: operation {self.op}, {len(self.jobs)} vehicles, broker {address.url}")
 
+    async def _await_store(self, timeout_s: float) -> None:
+        """--attach: the run may be starting; wait (bounded) until its store names its operation."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while True:
+            if self.db_path.is_file():
+                with Store(self.db_path) as theirs:
+                    if theirs.meta("operation_id") and theirs.meta("planned_stops"):
+                        return
+            if loop.time() > deadline:
+                raise AoaRescueError(f"--attach: no operation store at {self.db_path} after {timeout_s:.0f} s")
+            await asyncio.sleep(0.2)
+
     def _report_keys(self, store: Store | None = None) -> dict[str, bytes]:
-        """Per-team report keys: generated for this run in simulation (kept in the store so a console can
-        attach), else from ``$AOA_REPORT_KEY_<TEAM>``, required unless the scenario allows unsigned reports."""
+        """Per-team report keys: in simulation those of ``$AOA_REPORT_KEY_<TEAM>`` when every team has one,
+        else generated for this run (kept in the store so a console can attach); otherwise from the environment, required unless the scenario allows unsigned reports."""
         teams = [t.name for t in self.scenario.teams]
         if self.simulate and store is not None:
             kept = store.meta("simulation_keys")
+            given = report_keys_from_env(teams, required=False)
             keys = (
                 {t: bytes.fromhex(k) for t, k in json.loads(kept).items()}
                 if kept
+                else given
+                if len(given) == len(teams)
                 else {t: secrets.token_bytes(32) for t in teams}
             )
             store.set_meta("simulation_keys", json.dumps({t: k.hex() for t, k in keys.items()}))

@@ -165,6 +165,8 @@ class Collector:
         for r in store.reports():
             self._remember(r)
         self._dirty = bool(self._reports)
+        self._version = 0  # accepted reports so far (this process): an estimate never replaces a newer one
+        self._estimate_version = -1
         self.counts["resumed"] = len(self._reports)
 
     def _pulse_cap(self, team: str, role: Role) -> int:
@@ -206,6 +208,7 @@ class Collector:
         if not self.store.add_report(r, payload=payload):
             raise AoaRescueError(f"store {self.store.path} and collector disagree on {r.key}")
         self._remember(r)
+        self._version += 1
         self.counts["accepted"] += 1
         self._dirty = True
         return Outcome.ACCEPTED
@@ -323,10 +326,12 @@ class Collector:
 
     def fuse_now(self) -> OperationEstimate:
         """Recompute every estimate from the accepted reports."""
-        return self._fused(fuse(self.scenario, list(self._reports.values()), self.planned))
+        return self._fused(fuse(self.scenario, list(self._reports.values()), self.planned), self._version)
 
-    def _fused(self, est: OperationEstimate) -> OperationEstimate:
-        self.estimate = est
+    def _fused(self, est: OperationEstimate, version: int) -> OperationEstimate:
+        if version < self._estimate_version and self.estimate is not None:
+            return self.estimate  # a slower fusion of fewer reports finished after a newer one
+        self.estimate, self._estimate_version = est, version
         if self.on_estimate is not None:
             self.on_estimate(est)
         return est
@@ -347,8 +352,10 @@ class Collector:
             if not self._dirty:
                 continue
             self._dirty = False
-            reports = list(self._reports.values())
-            est = self._fused(await asyncio.to_thread(fuse, self.scenario, reports, self.planned))
+            reports, version = list(self._reports.values()), self._version
+            est = self._fused(await asyncio.to_thread(fuse, self.scenario, reports, self.planned), version)
+            if est is not self.estimate or version < self._estimate_version:
+                continue
             if not self.read_only:
                 for team, body in self.record(est).items():
                     await c.publish(estimate_topic(self.op, team), json.dumps(body).encode(), qos=1, retain=True)

@@ -17,6 +17,7 @@ import json
 import logging
 import os
 import secrets
+from collections.abc import Callable
 
 import aiomqtt
 
@@ -48,9 +49,10 @@ class Reporter:
         key: bytes | None = None,
         retry_s: float = 0.2,
         window: int = 16,
+        on_acked: Callable[[ToaReport], None] | None = None,
     ) -> None:
         self.address, self.op, self.team, self.vehicle = address, op, team, vehicle
-        self.key, self.retry_s, self.window = key, retry_s, window
+        self.key, self.retry_s, self.window, self.on_acked = key, retry_s, window, on_acked
         self._pending: collections.deque[ToaReport] = collections.deque()
         self._wake = asyncio.Event()
         self.last_seq = 0
@@ -117,8 +119,10 @@ class Reporter:
             while self._pending:
                 batch = [self._pending[i] for i in range(min(self.window, len(self._pending)))]
                 await asyncio.gather(*(c.publish(topic, r.to_json(), qos=1, timeout=5.0) for r in batch))
-                for _ in batch:
+                for r in batch:
                     self._pending.popleft()
+                    if self.on_acked is not None:
+                        self.on_acked(r)
                 self.published += len(batch)
             await self._announce(c)
             self._wake.clear()

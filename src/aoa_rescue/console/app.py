@@ -117,10 +117,12 @@ class ConsoleApp(App[None]):
         except Exception as exc:  # anything else at start-up: one line, never a traceback
             self.query_one("#events", RichLog).write(Text(f"cannot start: {exc}", style="bold red"))
             self._ground_ready.set()
+        finally:  # cancelled before it was up: whoever waits must not wait forever
+            self._ground_ready.set()
 
-    async def wait_ready(self) -> None:
-        """For tests: until the ground station is up (or failed)."""
-        await self._ground_ready.wait()
+    async def wait_ready(self, timeout_s: float = 60.0) -> None:
+        """For tests: until the ground station is up (or failed); TimeoutError after ``timeout_s``."""
+        await asyncio.wait_for(self._ground_ready.wait(), timeout_s)
 
     # --- rendering -----------------------------------------------------------------------------------
 

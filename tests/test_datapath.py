@@ -1,0 +1,376 @@
+"""The data path as an attacker and a crash see it: every payload accepted or rejected with a reason,
+operations kept apart, acknowledged means stored (collector and mosquitto SIGKILLed mid-stream)."""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import json
+import os
+import random
+import re
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from aoa_rescue.bus.broker import BrokerAddress
+from aoa_rescue.bus.collector import MAX_STORED_REJECTIONS, Collector, GroundConflictError, Outcome
+from aoa_rescue.planning import plan_scenario
+from aoa_rescue.report import MAX_PAYLOAD_BYTES, ToaReport, toa_topic
+from aoa_rescue.scenario import Scenario, load_scenario
+from aoa_rescue.store import Store
+from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
+
+from .brokers import MOSQUITTO, Mosquitto
+from .linkutil import ROOT
+
+OP = "synthetic"
+T0 = EPOCH.timestamp()
+KEY = bytes(range(32))
+
+
+@pytest.fixture(scope="module")
+def trf() -> tuple[Scenario, list[ToaReport], dict[str, int]]:
+    s = load_scenario(ROOT / "missions" / "single-trf.toml")
+    tp = plan_scenario(s).teams[0]
+    assert s.simulation.emitter is not None
+    reports = synthetic_reports(tp.team, tp, s.simulation.emitter, s.simulation, np.random.default_rng(9))
+    return s, [r.signed(KEY) for r in reports], {tp.team.name: tp.stops}
+
+
+def make(
+    s: Scenario, store: Store, planned: dict[str, int], address: BrokerAddress | None = None
+) -> Collector:
+    return Collector(
+        s,
+        store,
+        address or BrokerAddress("127.0.0.1"),
+        planned,
+        op=OP,
+        started_s=T0,
+        keys={"alpha": KEY},
+        clock=lambda: T0 + 3600,
+    )
+
+
+def topic(r: ToaReport) -> str:
+    return toa_topic(r.op, r.team, r.vehicle)
+
+
+# --- one message never stops collection -------------------------------------------------------------
+
+
+def test_payloads_that_crashed_the_collector_are_rejected_with_a_reason(
+    trf: tuple[Scenario, list[ToaReport], dict[str, int]], tmp_path: Path
+) -> None:
+    s, reports, planned = trf
+    good = reports[0]
+    huge_pulse = json.dumps(asdict(good) | {"pulse": 2**63}).encode()
+    cases = {
+        b"[" * 1000 + b"]" * 1000: "rejected:malformed",  # RecursionError in json
+        huge_pulse: "rejected:stop_out_of_range",  # OverflowError in the SQLite insert
+        b"x" * (MAX_PAYLOAD_BYTES + 1): "rejected:too_large",
+        b'{"v": 2, "pulse": ' + b"9" * 5000 + b"}": "rejected:malformed",  # beyond int_max_str_digits
+        b"\xff\xfe": "rejected:malformed",
+    }
+    with Store(tmp_path / "s.db") as store:
+        col = make(s, store, planned)
+        for payload, reason in cases.items():
+            with store.transaction():
+                assert col.handle(topic(good), payload) is Outcome.REJECTED
+            assert col.counts[reason] >= 1, reason
+        assert col.handle(topic(good), good.to_json()) is Outcome.ACCEPTED
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.recursive(
+        st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+        lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=6),
+        max_leaves=30,
+    ),
+    st.sampled_from(["team", "pulse", "stop", "seq", "op", "time_utc", "toa_ps", "lat_deg", "sig", "v"]),
+)
+def test_any_field_value_is_accepted_or_rejected_never_raised(value: object, name: str) -> None:
+    s, r = _one_report()
+    with Store(":memory:") as store:
+        col = make(s, store, {"alpha": 3})
+        payload = json.dumps(asdict(r) | {name: value}).encode()
+        assert col.handle(topic(r), payload) in (Outcome.ACCEPTED, Outcome.REJECTED, Outcome.DUPLICATE)
+
+
+@functools.cache
+def _one_report() -> tuple[Scenario, ToaReport]:
+    s = load_scenario(ROOT / "missions" / "single-trf.toml")
+    tp = plan_scenario(s).teams[0]
+    assert s.simulation.emitter is not None
+    return s, synthetic_reports(tp.team, tp, s.simulation.emitter, s.simulation, np.random.default_rng(1))[
+        0
+    ].signed(KEY)
+
+
+def test_conflicts_other_operations_stale_times_and_floods_have_their_own_reasons(
+    trf: tuple[Scenario, list[ToaReport], dict[str, int]], tmp_path: Path
+) -> None:
+    s, reports, planned = trf
+    good = reports[0]
+    with Store(tmp_path / "c.db") as store:
+        col = make(s, store, planned)
+        assert col.handle(topic(good), good.to_json()) is Outcome.ACCEPTED
+        assert col.handle(topic(good), good.to_json()) is Outcome.DUPLICATE
+        conflict = replace(good, toa_ps=good.toa_ps + 1000).signed(KEY)
+        assert col.handle(topic(good), conflict.to_json()) is Outcome.REJECTED
+        same_seq = replace(good, pulse=good.pulse + 10_000).signed(KEY)
+        assert col.handle(topic(good), same_seq.to_json()) is Outcome.REJECTED
+        assert col.counts["rejected:conflicting_duplicate"] == 2
+        old = replace(reports[1], op="20251001-000000-aaaaaa").signed(KEY)  # a replay of another operation
+        assert col.handle(topic(good), old.to_json()) is Outcome.REJECTED  # on this operation's topic
+        assert col.handle(topic(old), old.to_json()) is Outcome.REJECTED  # on its own
+        assert col.counts["rejected:other_operation"] == 2
+        stale = replace(reports[1], time_utc="2025-06-01T00:00:00Z").signed(KEY)
+        future = replace(reports[1], time_utc="2027-06-01T00:00:00Z").signed(KEY)
+        for r in (stale, future):
+            assert col.handle(topic(r), r.to_json()) is Outcome.REJECTED
+        assert col.counts["rejected:outside_operation_time"] == 2
+        unsigned = replace(reports[1], sig=None)
+        assert col.handle(topic(unsigned), unsigned.to_json()) is Outcome.REJECTED
+        assert col.counts["rejected:unsigned"] == 1
+        assert col.handle(topic(reports[1]), reports[1].to_json(), qos=0) is Outcome.REJECTED
+        assert col.counts["rejected:qos0"] == 1
+        # a vehicle with a valid key cannot flood one stop: pulses beyond the cap are refused
+        er = next(r for r in reports if r.vehicle == "er1")
+        n = 0
+        for i in range(1, 400):
+            r = replace(er, pulse=er.pulse + 1000 * i, seq=10_000 + i).signed(KEY)
+            n += col.handle(topic(r), r.to_json()) is Outcome.ACCEPTED
+        assert col.counts["rejected:too_many_pulses"] > 0 and n < 100
+        assert store.count() == 1 + n
+
+
+def test_rejections_are_bounded_in_rows_bytes_and_log_lines(
+    trf: tuple[Scenario, list[ToaReport], dict[str, int]], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    s, reports, planned = trf
+    with Store(tmp_path / "f.db") as store:
+        col = make(s, store, planned)
+        junk = b"{" + b"a" * (MAX_PAYLOAD_BYTES - 10)
+        with store.transaction():
+            for _ in range(3000):
+                col.handle(topic(reports[0]), junk)
+        assert col.counts["rejected:malformed"] == 3000
+        rows = store.db.execute("SELECT COUNT(*), MAX(LENGTH(payload)), MAX(LENGTH(detail)) FROM rejections")
+        count, longest, detail = rows.fetchone()
+        assert count == MAX_STORED_REJECTIONS and longest <= 512 and detail <= 200
+    assert len([r for r in caplog.records if "rejected" in r.getMessage()]) <= 15
+    assert max(len(r.getMessage()) for r in caplog.records) < 400
+
+
+def test_status_of_vehicles_outside_the_scenario_is_not_kept(
+    trf: tuple[Scenario, list[ToaReport], dict[str, int]],
+) -> None:
+    s, _, planned = trf
+    with Store(":memory:") as store:
+        col = make(s, store, planned)
+        for i in range(2000):
+            col._on_message(f"aoa/v2/{OP}/alpha/x{i}/status", b'{"state": "online"}', 1)
+        col._on_message(f"aoa/v2/{OP}/alpha/er1/status", b'{"state": "online", "last_seq": 7}', 1)
+        assert list(col.vehicle_status) == [("alpha", "er1")] and col.announced_seq[("alpha", "er1")] == 7
+
+
+# --- against mosquitto, as processes ----------------------------------------------------------------
+
+needs_mosquitto = pytest.mark.skipif(
+    MOSQUITTO is None, reason="mosquitto not installed (.ci/run installs it)"
+)
+
+
+def _scenario_with_long_hovers(tmp_path: Path, port: int) -> Path:
+    text = (ROOT / "missions" / "single-trf.toml").read_text().replace("hover_s = 5", "hover_s = 60")
+    bus = f'[bus]\nbroker = "mqtt://127.0.0.1:{port}"\nallow_unsigned = true\n\n'
+    text = text.replace("[simulation]", bus + "[simulation]")
+    p = tmp_path / "long.toml"
+    p.write_text(text)
+    return p
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AOA_REPORT_KEY")}
+    return env | {"PYTHONPATH": f"{ROOT}:{ROOT / 'src'}"}
+
+
+def _collector(scenario: Path, db: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aoa_rescue.cli",
+            "collect",
+            str(scenario),
+            "--db",
+            str(db),
+            "--op",
+            OP,
+            "--started-s",
+            str(T0 - 60),
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+
+
+def _acked(path: Path) -> set[tuple[str, int]]:
+    out = set()
+    for line in path.read_text().splitlines():
+        if line != "done":
+            v, seq = line.split()
+            out.add((v, int(seq)))
+    return out
+
+
+def _stored(db: Path) -> list[tuple[str, int]]:
+    with sqlite3.connect(db) as c:
+        return [(v, int(s)) for v, s in c.execute("SELECT vehicle, seq FROM reports")]
+
+
+def _wait_for(cond: object, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():  # type: ignore[operator]
+            return True
+        time.sleep(0.1)
+    return False
+
+
+@needs_mosquitto
+def test_collector_sigkilled_at_20_moments_loses_nothing_acknowledged(tmp_path: Path) -> None:
+    """A stream of ~550 reports; the collector is SIGKILLed 20 times at random moments and restarted; at
+    the end every report the broker acknowledged to a vehicle is in the store exactly once."""
+    broker = Mosquitto(tmp_path, durable=True)
+    broker.start()
+    try:
+        scenario = _scenario_with_long_hovers(tmp_path, broker.port)
+        env = _env()
+        db, acked = tmp_path / "op.db", tmp_path / "acked.txt"
+        col = _collector(scenario, db, env)
+        assert _wait_for(lambda: db.exists(), 20)
+        time.sleep(1.0)  # subscribed: the persistent session exists from here on
+        pub = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tests.publisher",
+                str(scenario),
+                str(broker.port),
+                OP,
+                str(acked),
+                "--period-s",
+                "0.02",
+            ],
+            cwd=ROOT,
+            env=env,
+        )
+        rng = random.Random(20)
+        kills = 0
+        try:
+            for _ in range(20):
+                time.sleep(rng.uniform(0.1, 0.6))
+                col.send_signal(signal.SIGKILL)
+                col.wait(10)
+                kills += 1
+                time.sleep(rng.uniform(0.0, 0.3))
+                col = _collector(scenario, db, env)
+            assert pub.wait(120) == 0
+            sent = _acked(acked)
+            assert len(sent) > 500
+            assert _wait_for(lambda: set(_stored(db)) >= sent, 60), (
+                "acknowledged reports missing from the store"
+            )
+        finally:
+            col.terminate()
+            col.wait(10)
+            pub.kill()
+            pub.wait(10)
+        stored = _stored(db)
+        assert len(stored) == len(set(stored)) == len(sent) and kills == 20
+    finally:
+        broker.stop()
+
+
+@needs_mosquitto
+def test_mosquitto_sigkilled_with_a_queue_for_the_collector_loses_nothing(tmp_path: Path) -> None:
+    broker = Mosquitto(tmp_path, durable=True)
+    broker.start()
+    try:
+        scenario = _scenario_with_long_hovers(tmp_path, broker.port)
+        env = _env()
+        db, acked = tmp_path / "op.db", tmp_path / "acked.txt"
+        col = _collector(scenario, db, env)
+        assert _wait_for(lambda: db.exists(), 20)
+        time.sleep(1.0)
+        col.send_signal(signal.SIGKILL)  # the collector is away: the broker queues for its session
+        col.wait(10)
+        pub = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "tests.publisher",
+                str(scenario),
+                str(broker.port),
+                OP,
+                str(acked),
+                "--period-s",
+                "0",
+            ],
+            cwd=ROOT,
+            env=env,
+            timeout=120,
+            check=True,
+        )
+        assert pub.returncode == 0
+        sent = _acked(acked)
+        assert len(sent) > 500 and _stored(db) == []
+        broker.kill()  # SIGKILL while it holds the whole stream for the collector
+        broker.start()
+        col = _collector(scenario, db, env)
+        try:
+            got = _wait_for(lambda: set(_stored(db)) >= sent, 30)
+            assert got, f"the broker's queue was lost: {len(set(_stored(db)) & sent)} of {len(sent)} arrived"
+        finally:
+            col.terminate()
+            col.wait(10)
+        stored = _stored(db)
+        assert len(stored) == len(set(stored)) == len(sent)
+    finally:
+        broker.stop()
+
+
+@needs_mosquitto
+async def test_a_second_driving_ground_station_is_refused(
+    trf: tuple[Scenario, list[ToaReport], dict[str, int]], tmp_path: Path
+) -> None:
+    s, _, planned = trf
+    broker = Mosquitto(tmp_path)
+    broker.start()
+    try:
+        with Store(tmp_path / "a.db") as a, Store(tmp_path / "b.db") as b:
+            first = make(s, a, planned, broker.address)
+            task = asyncio.create_task(first.run())
+            await asyncio.wait_for(first.connected.wait(), 10)
+            second = make(s, b, planned, broker.address)
+            with pytest.raises(GroundConflictError, match=re.escape(f"operation {OP} is already driven")):
+                await asyncio.wait_for(second.run(), 10)
+            assert not task.done()  # the first one was not disturbed
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+    finally:
+        broker.stop()
