@@ -53,7 +53,10 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await pilot.pause(0.5)
         text = str(app.query_one("#estimate", Static).render())
         for t in ("alpha", "bravo", "charlie"):
-            assert re.search(rf"{t}\s+\d+\.\d\d°±0\.\d\d 4/4", text), (text, g.collector and g.collector.counts)
+            assert re.search(rf"{t}\s+\d+\.\d\d°±0\.\d\d 4/4", text), (
+                text,
+                g.collector and g.collector.counts,
+            )
         assert "fix 46.52" in text and "you→fix" in text and " plan " in text
         assert re.search(r" σ    (\d\.\d\d ){3}\d\.\d\d", text), text  # σ after each of the 4 stops
         await pilot.press("m")

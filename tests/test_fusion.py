@@ -13,7 +13,7 @@ from aoa_rescue.fusion.operation import fuse
 from aoa_rescue.fusion.team import EstimateStatus, estimate_team, stacked, stop_data
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.planning import ScenarioPlan, plan_scenario
-from aoa_rescue.scenario import LatLon, Scenario, load_scenario
+from aoa_rescue.scenario import LatLon, Scenario, TeamConfig, load_scenario
 from aoa_rescue.science import estimators as E
 from aoa_rescue.science.formation import trf
 from aoa_rescue.science.measurement import ToaNoise, covariance, noisy_delays_m
@@ -21,13 +21,16 @@ from aoa_rescue.vehicle.toa_sensor import synthetic_reports
 
 from .linkutil import ROOT
 
-N_OPS = 200
-
 
 @pytest.fixture(scope="module")
 def demo() -> tuple[Scenario, ScenarioPlan]:
     s = load_scenario(ROOT / "missions" / "demo.toml")
     return s, plan_scenario(s)
+
+
+def quiet(team: TeamConfig) -> TeamConfig:
+    """The team with (almost) no ToA noise."""
+    return replace(team, dtoa_sigma_m=1e-9)
 
 
 def truth_bearing(s: Scenario, team: str) -> float:
@@ -70,11 +73,13 @@ def test_stop_covariance_matches_brute_force(demo: tuple[Scenario, ScenarioPlan]
 def test_noise_free_operation_is_exact(demo: tuple[Scenario, ScenarioPlan]) -> None:
     """Without noise the spherical-model fix and the bearings at its range recover the truth."""
     s, plan = demo
-    sim = replace(s.simulation, toa_sigma_m=1e-9)
+    sim = s.simulation
     em = s.simulation.emitter
     assert em is not None
     reports = [
-        r for tp in plan.teams for r in synthetic_reports(tp.team, tp, em, sim, np.random.default_rng(1))
+        r
+        for tp in plan.teams
+        for r in synthetic_reports(quiet(tp.team), tp, em, sim, np.random.default_rng(1))
     ]
     op = fuse(s, reports, {tp.team.name: tp.stops for tp in plan.teams})
     assert op.fix is not None
@@ -90,68 +95,19 @@ def test_plane_wave_bias_falls_as_one_over_range() -> None:
     s = load_scenario(ROOT / "missions" / "single-drf.toml")
     tp = plan_scenario(s).teams[0]
     c = tp.team.center
-    sim = replace(s.simulation, toa_sigma_m=1e-9)
+    sim = s.simulation
     bias = []
     for r_m in (2e3, 4e3, 8e3):
         lat, lon, _ = enu_to_geodetic(r_m * math.sin(1.0), r_m * math.cos(1.0), 0.0, c.lat_deg, c.lon_deg)
         far = LatLon(float(lat), float(lon))
         est = estimate_team(
-            tp.team, synthetic_reports(tp.team, tp, far, sim, np.random.default_rng(1)), tp.stops
+            tp.team, synthetic_reports(quiet(tp.team), tp, far, sim, np.random.default_rng(1)), tp.stops
         )
         e, n, _ = geodetic_to_enu(far.lat_deg, far.lon_deg, 0.0, c.lat_deg, c.lon_deg)
         bias.append(math.remainder(est.bearing_deg - math.degrees(math.atan2(float(e), float(n))), 360.0))
     assert bias[0] / bias[1] == pytest.approx(2.0, rel=0.05) and bias[1] / bias[2] == pytest.approx(
         2.0, rel=0.05
     )
-
-
-@pytest.mark.parametrize("scenario", ["single-drf", "single-trf"])
-def test_plane_wave_estimate_is_calibrated_in_the_far_field(scenario: str) -> None:
-    """Where the paper's model holds (emitter 100 km away), (estimate − truth)/σ ~ N(0, 1)."""
-    s = load_scenario(ROOT / "missions" / f"{scenario}.toml")
-    tp = plan_scenario(s).teams[0]
-    c = tp.team.center
-    lat, lon, _ = enu_to_geodetic(1e5 * math.sin(0.7), 1e5 * math.cos(0.7), 0.0, c.lat_deg, c.lon_deg)
-    far = LatLon(float(lat), float(lon))
-    truth = math.degrees(0.7)
-    rng = np.random.default_rng(21)
-    z = []
-    for _ in range(N_OPS):
-        est = estimate_team(tp.team, synthetic_reports(tp.team, tp, far, s.simulation, rng), tp.stops)
-        z.append(math.remainder(est.bearing_deg - truth, 360.0) / est.std_deg)
-    z_arr = np.array(z)
-    assert 0.93 <= np.mean(np.abs(z_arr) < 1.96) <= 0.97
-    assert abs(z_arr.mean()) < 0.1 + 2 / math.sqrt(N_OPS)  # allowance: the sampling error of the mean
-
-
-def test_operation_bearings_and_fix_are_calibrated(demo: tuple[Scenario, ScenarioPlan]) -> None:
-    """Three teams 300–630 m from the emitter: each bearing (spherical model at the fix's range) and the fix."""
-    s, plan = demo
-    em = s.simulation.emitter
-    assert em is not None
-    K = {tp.team.name: tp.stops for tp in plan.teams}
-    truth = {t.name: truth_bearing(s, t.name) for t in s.teams}
-    ref = s.teams[0].center
-    ex, ny, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
-    rng = np.random.default_rng(5)
-    z: dict[str, list[float]] = {k: [] for k in truth}
-    plane: dict[str, list[float]] = {k: [] for k in truth}
-    m2 = []
-    for _ in range(N_OPS):
-        reports = [r for tp in plan.teams for r in synthetic_reports(tp.team, tp, em, s.simulation, rng)]
-        op = fuse(s, reports, K)
-        for te, pw in zip(op.teams, op.plane_wave, strict=True):
-            z[te.team].append(math.remainder(te.bearing_deg - truth[te.team], 360.0) / te.std_deg)
-            plane[te.team].append(math.remainder(pw.bearing_deg - truth[te.team], 360.0) / pw.std_deg)
-        assert op.fix is not None
-        m2.append(op.fix.mahalanobis2(float(ex), float(ny)))
-    for team, values in z.items():
-        v = np.array(values)
-        assert 0.93 <= np.mean(np.abs(v) < 1.96) <= 0.97, team
-        assert abs(v.mean()) < 0.1 + 2 / math.sqrt(N_OPS), team
-    # The plane-wave bearing alone is biased by several σ at these ranges: the reason for the spherical step.
-    assert max(abs(float(np.mean(v))) for v in plane.values()) > 3.0
-    assert 0.93 <= np.mean(np.array(m2) < 5.991) <= 0.97
 
 
 def test_missing_stops_and_no_data(demo: tuple[Scenario, ScenarioPlan]) -> None:
@@ -213,12 +169,11 @@ def test_sensor_clock_offset_and_gnss_error() -> None:
     s = load_scenario(ROOT / "missions" / "single-trf.toml")
     assert s.simulation.emitter is not None
     v = VehicleConfig("er1", Role.EXPLORER, 2, "udpout:127.0.0.1:1", s.teams[0].vehicles[1].autopilot)
-    sim = replace(s.simulation, toa_sigma_m=1e-12)
     out: list[object] = []
-    args = ("alpha", v, s.simulation.emitter, sim, {5: 0}, out.append)
-    plain = ToaSensor(*args, np.random.default_rng(1))  # type: ignore[arg-type]
-    offset = ToaSensor(*args, np.random.default_rng(1), clock_offset_m=2.99792458)  # type: ignore[arg-type]
-    gnss = ToaSensor(*args, np.random.default_rng(1), gnss_sigma_m=3.0)  # type: ignore[arg-type]
+    args = ("alpha", v, s.simulation.emitter, s.simulation, {5: 0}, out.append)
+    plain = ToaSensor(*args, np.random.default_rng(1), 1e-12)  # type: ignore[arg-type]
+    offset = ToaSensor(*args, np.random.default_rng(1), 1e-12, clock_offset_m=2.99792458)  # type: ignore[arg-type]
+    gnss = ToaSensor(*args, np.random.default_rng(1), 1e-12, gnss_sigma_m=3.0)  # type: ignore[arg-type]
     for sensor in (plain, offset, gnss):
         sensor.on_position(0.5, 46.519, 6.5669, 30.0, None)
         sensor.on_position(1.5, 46.519, 6.5669, 30.0, 5)

@@ -262,7 +262,9 @@ class Ground:
         self.check()
         if not self.collector.connected.is_set():
             raise BusError(f"broker {address.url}: not reachable within 10 s")
-        self.log("info", f"ground station up: operation {self.op}, {len(self.jobs)} vehicles, broker {address.url}")
+        self.log(
+            "info", f"ground station up: operation {self.op}, {len(self.jobs)} vehicles, broker {address.url}"
+        )
 
     async def _await_store(self, timeout_s: float) -> None:
         """--attach: the run may be starting; wait (bounded) until its store names its operation."""
@@ -274,7 +276,9 @@ class Ground:
                     if theirs.meta("operation_id") and theirs.meta("planned_stops"):
                         return
             if loop.time() > deadline:
-                raise AoaRescueError(f"--attach: no operation store at {self.db_path} after {timeout_s:.0f} s")
+                raise AoaRescueError(
+                    f"--attach: no operation store at {self.db_path} after {timeout_s:.0f} s"
+                )
             await asyncio.sleep(0.2)
 
     def _report_keys(self, store: Store | None = None) -> dict[str, bytes]:
@@ -321,7 +325,9 @@ class Ground:
         if self.failure is not None:
             if isinstance(self.failure, AoaRescueError):
                 raise self.failure
-            raise OperationFailedError(f"ground station failed: {type(self.failure).__name__}: {self.failure}")
+            raise OperationFailedError(
+                f"ground station failed: {type(self.failure).__name__}: {self.failure}"
+            )
 
     def _archive_previous(self) -> None:
         """A store from a finished operation, another scenario, or (``fresh``) any earlier run is moved aside
@@ -397,18 +403,14 @@ class Ground:
                 )
                 reporter = Reporter(address, self.op, tm.team.name, v.name, key=self.keys.get(tm.team.name))
                 stops = {seq: (k if v.role.value == "explorer" else 0) for k, seq in enumerate(m.stop_seqs())}
-                sensor = ToaSensor(
-                    tm.team.name,
+                sensor = ToaSensor.for_team(
+                    tm.team,
                     v,
                     sim.emitter,
                     sim,
                     stops,
                     reporter.submit,
                     np.random.default_rng(rng.integers(2**63)),
-                    gnss_sigma_m=sim.gnss_sigma_m,
-                    clock_offset_m=float(rng.normal(0.0, sim.clock_offset_sigma_m))
-                    if sim.clock_offset_sigma_m
-                    else 0.0,
                     epoch_utc=epoch_utc,
                 )
                 fake.add_position_listener(_feed(sensor))

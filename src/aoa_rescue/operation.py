@@ -159,7 +159,9 @@ async def run_operation(
 ) -> OperationResult:
     """The whole operation (module docstring). Raises :class:`AoaRescueError` subclasses for user errors."""
     progress = Progress()
-    async with Ground(scenario, out_dir, simulate=simulate, policy=policy, fresh=True, signing_key=signing_key) as g:
+    async with Ground(
+        scenario, out_dir, simulate=simulate, policy=policy, fresh=True, signing_key=signing_key
+    ) as g:
 
         def tick() -> None:
             progress.reached = {

@@ -301,7 +301,9 @@ def report_keys_from_env(
     for t in names:
         other = by_var.setdefault(key_variable(t), t)
         if other != t:
-            raise ReportKeyError(f"teams {other!r} and {t!r} would share the key ${key_variable(t)}: rename one")
+            raise ReportKeyError(
+                f"teams {other!r} and {t!r} would share the key ${key_variable(t)}: rename one"
+            )
     keys = {t: parse_key(key_variable(t), env[key_variable(t)]) for t in names if env.get(key_variable(t))}
     missing = [key_variable(t) for t in names if t not in keys]
     if required and missing:

@@ -97,6 +97,8 @@ class TeamConfig:
     start_bearing_deg: float
     center: LatLon
     vehicles: tuple[VehicleConfig, ...]
+    gnss_sigma_m: float = 0.0  # each reported horizontal position's error, per axis, independent per report
+    clock_offset_sigma_m: float = 0.0  # each receiver's constant clock offset (as a length), per operation
 
     @property
     def center_vehicle(self) -> VehicleConfig:
@@ -143,12 +145,9 @@ class SimulationConfig:
     """What the fake vehicles simulate: the emitter and the sensors."""
 
     emitter: LatLon | None
-    toa_sigma_m: float
     pulse_period_s: float
     speedup: float
     seed: int
-    gnss_sigma_m: float = 0.0
-    clock_offset_sigma_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -339,6 +338,8 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
     radius = r.number("radius_m", required=True, positive=True)
     step = r.number("step_m", required=True, positive=True)
     sigma = r.number("dtoa_sigma_m", required=True, positive=True)
+    gnss = r.number("gnss_sigma_m", 0.0, minimum=0.0) or 0.0
+    clock = r.number("clock_offset_sigma_m", 0.0, minimum=0.0) or 0.0
     altitude = r.number("altitude_m", required=True, positive=True)
     hover = r.number("hover_s", required=True, positive=True)
     speed = r.number("speed_m_s", 5.0, positive=True, maximum=30.0)
@@ -415,6 +416,8 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         start_bearing_deg=bearing,
         center=center,
         vehicles=tuple(vehicles),
+        gnss_sigma_m=gnss,
+        clock_offset_sigma_m=clock,
     )
 
 
@@ -440,7 +443,9 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
     for i, t in enumerate(teams):
         other = variables.setdefault(key_variable(t.name), t.name)
         if other != t.name:
-            problems.append(f"team[{i}].name: {t.name!r} and {other!r} would share the key ${key_variable(t.name)}")
+            problems.append(
+                f"team[{i}].name: {t.name!r} and {other!r} would share the key ${key_variable(t.name)}"
+            )
     bus_r = top.sub("bus")
     broker, username, ca_file, unsigned = "", None, None, False
     if bus_r is not None:
@@ -470,14 +475,20 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
     if sim_r is None:
         sim_r = _Reader(problems, "simulation", {})
     emitter = _latlon(sim_r.sub("emitter"))
+    for old, new in (
+        ("toa_sigma_m", "team[].dtoa_sigma_m (each robot's ToA error is dtoa_sigma_m / √2)"),
+        ("gnss_sigma_m", "team[].gnss_sigma_m"),
+        ("clock_offset_sigma_m", "team[].clock_offset_sigma_m"),
+    ):
+        if sim_r.raw(old, False) is not None:
+            sim_r.fail(
+                old, f"moved to {new}: one noise model serves the design, the simulation and the fusion"
+            )
     simulation = SimulationConfig(
         emitter=emitter,
-        toa_sigma_m=sim_r.number("toa_sigma_m", 0.38, positive=True) or 0.38,
         pulse_period_s=sim_r.number("pulse_period_s", 1.0, positive=True) or 1.0,
         speedup=sim_r.number("speedup", 1.0, positive=True, maximum=1000.0) or 1.0,
         seed=sim_r.integer("seed", 1, minimum=0) or 0,
-        gnss_sigma_m=sim_r.number("gnss_sigma_m", 0.0, minimum=0.0) or 0.0,
-        clock_offset_sigma_m=sim_r.number("clock_offset_sigma_m", 0.0, minimum=0.0) or 0.0,
     )
     sim_r.finish()
     top.finish()

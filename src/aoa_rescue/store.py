@@ -32,6 +32,7 @@ MAX_PAYLOAD = 512
 class StoreError(AoaRescueError):
     """A file that is not an operation store of this version, or cannot be opened."""
 
+
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS reports (
     team TEXT NOT NULL, vehicle TEXT NOT NULL, stop INTEGER NOT NULL, pulse INTEGER NOT NULL,

@@ -154,9 +154,7 @@ class Collector:
         self.connected = asyncio.Event()
         self._roles = {(t.name, v.name): v.role for t, v in scenario.all_vehicles()}
         self._teams = {t.name: t for t in scenario.teams}
-        self._cap = {
-            (t.name, v.name): self._pulse_cap(t.name, v.role) for t, v in scenario.all_vehicles()
-        }
+        self._cap = {(t.name, v.name): self._pulse_cap(t.name, v.role) for t, v in scenario.all_vehicles()}
         self._reports: dict[tuple[str, str, int, int], ToaReport] = {}
         self._by_seq: dict[tuple[str, str, int], ToaReport] = {}
         self._per_stop: collections.Counter[tuple[str, str, int]] = collections.Counter()
@@ -238,7 +236,9 @@ class Collector:
             raise ReportError(RejectReason.OTHER_OPERATION, f"topic {topic[:80]!r} is not this operation's")
         r = ToaReport.from_json(payload)
         if r.op != self.op:
-            raise ReportError(RejectReason.OTHER_OPERATION, f"report of operation {r.op!r}, this is {self.op!r}")
+            raise ReportError(
+                RejectReason.OTHER_OPERATION, f"report of operation {r.op!r}, this is {self.op!r}"
+            )
         if where[1:] != (r.team, r.vehicle):
             raise ReportError(RejectReason.TOPIC_MISMATCH, f"payload names {r.team}/{r.vehicle}")
         if r.team not in self.planned:
@@ -252,7 +252,9 @@ class Collector:
             raise ReportError(RejectReason.STOP_RANGE, f"stop {r.stop} outside 0…{self.planned[r.team] - 1}")
         key = self.keys.get(r.team)
         if key is None and not self.allow_unsigned:
-            raise ReportError(RejectReason.UNSIGNED, f"no key for team {r.team} and unsigned reports not allowed")
+            raise ReportError(
+                RejectReason.UNSIGNED, f"no key for team {r.team} and unsigned reports not allowed"
+            )
         r.check_signature(key)
         t = r.time_s
         now = self.clock()
@@ -277,7 +279,9 @@ class Collector:
             )
         cap = self._cap[(r.team, r.vehicle)]
         if self._per_stop[(r.team, r.vehicle, r.stop)] >= cap:
-            raise ReportError(RejectReason.TOO_MANY, f"{r.team}/{r.vehicle} stop {r.stop}: more than {cap} pulses")
+            raise ReportError(
+                RejectReason.TOO_MANY, f"{r.team}/{r.vehicle} stop {r.stop}: more than {cap} pulses"
+            )
         return False
 
     def _check_physics(self, r: ToaReport) -> None:
@@ -358,7 +362,9 @@ class Collector:
                 continue
             if not self.read_only:
                 for team, body in self.record(est).items():
-                    await c.publish(estimate_topic(self.op, team), json.dumps(body).encode(), qos=1, retain=True)
+                    await c.publish(
+                        estimate_topic(self.op, team), json.dumps(body).encode(), qos=1, retain=True
+                    )
 
     # --- the loop ------------------------------------------------------------------------------------
 
@@ -366,7 +372,9 @@ class Collector:
         """Raise :class:`GroundConflictError` if another live ground station holds this operation."""
         topic = ground_status_topic(self.op)
         got: dict[str, object] = {}
-        async with self.address.client(f"aoa-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True) as c:
+        async with self.address.client(
+            f"aoa-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True
+        ) as c:
             await c.subscribe(topic, qos=1)
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(1.0):

@@ -9,7 +9,7 @@ bearing reported. A team within ``NEAR_FIELD_BASELINES`` baselines of the fix ge
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -18,9 +18,9 @@ from ..geodesy import enu_to_geodetic, geodetic_to_enu
 from ..report import ToaReport
 from ..scenario import Scenario, TeamConfig
 from .fix import BearingLine, Fix, SphericalTeam, refine_spherical, spherical_bearing, triangulate
-from .team import EstimateStatus, TeamEstimate, estimate_team, stacked, stop_data
+from .team import EstimateStatus, StopData, TeamEstimate, estimate_stops, stacked, stop_data
 
-__all__ = ["NEAR_FIELD_BASELINES", "OperationEstimate", "fuse"]
+__all__ = ["NEAR_FIELD_BASELINES", "OperationEstimate", "fuse", "fuse_stops"]
 
 NEAR_FIELD_BASELINES = 20.0
 
@@ -73,7 +73,24 @@ def fuse(
     for r in reports:
         if r.team in by_team:
             by_team[r.team].append(r)
-    plane = tuple(estimate_team(t, by_team[t.name], planned_stops.get(t.name)) for t in scenario.teams)
+    ref = scenario.teams[0].center
+    return fuse_stops(
+        scenario,
+        {t.name: stop_data(t, by_team[t.name]) for t in scenario.teams},
+        lambda t: stop_data(t, by_team[t.name], ref),
+        planned_stops,
+    )
+
+
+def fuse_stops(
+    scenario: Scenario,
+    local: Mapping[str, list[StopData]],
+    common: Callable[[TeamConfig], list[StopData]],
+    planned_stops: Mapping[str, int],
+) -> OperationEstimate:
+    """:func:`fuse` from each team's averaged stops: ``local`` in its own frame, ``common(team)`` in East/North/Up
+    at the first team's centre (asked for only when there is a fix to make)."""
+    plane = tuple(estimate_stops(t, local[t.name], planned_stops.get(t.name)) for t in scenario.teams)
     ready = [
         (t, e) for t, e in zip(scenario.teams, plane, strict=True) if e.status is EstimateStatus.ESTIMATE
     ]
@@ -86,7 +103,7 @@ def fuse(
         first = triangulate(lines, ref)
         sph = []
         for t, _ in ready:
-            data = stop_data(t, by_team[t.name], ref)
+            data = common(t)
             _, y, C = stacked(t, data)
             sph.append(
                 SphericalTeam(

@@ -2,12 +2,17 @@
 
 At stop k, ER m's DToA for pulse p is c·(T_C,p − T_m,p) (metres; positive when the ER is nearer the
 emitter, the science convention). Pulses are averaged *as delays* over the set P_m(k) of pulses both
-heard. With each robot's ToA error σ_E, σ_C (``ToaNoise.matching(dtoa_sigma_m)``), the averaged DToAs of
-a stop have
+heard. The team's noise model (the scenario's, the one the design and the simulation use) has three
+parts: each robot's ToA error σ_E = σ_C = dtoa_sigma_m/√2 per pulse; the error σ_g of each reported
+horizontal position (per axis, independent per report), which enters a DToA as u·δp and so adds σ_g² to
+each robot's per-pulse variance; and each receiver's constant clock offset b (σ_b, one draw per
+operation), which adds b_C − b_m to every DToA of ER m at every stop. The averaged DToAs then have
 
-    var(d̄_m) = (σ_E² + σ_C²) / |P_m|,   cov(d̄_m, d̄_m') = σ_C² · |P_m ∩ P_m'| / (|P_m|·|P_m'|),
+    var(d̄_m) = (s_E² + s_C²) / |P_m| + 2σ_b²,
+    cov(d̄_m(k), d̄_m'(k')) = s_C² · |P_m ∩ P_m'| / (|P_m|·|P_m'|) [same stop] + σ_b² (1 + [m = m']),
 
-since every ER's DToA of a pulse shares that pulse's CR error. ER positions are the *reported* ones,
+with s² = σ² + σ_g², since every ER's DToA of a pulse shares that pulse's CR error and every DToA of a
+team shares the CR's clock. ER positions are the *reported* ones,
 relative to the CR's reported position, in East/North at the team's centre. The estimator: exact global
 ML for the DRF and for more than two ERs, GLS (the BLUE, eq. 10 generalised) for the TRF.
 """
@@ -29,7 +34,15 @@ from ..science.angles import phi_rad_to_bearing_deg
 from ..science.estimators import gls_design, mle_design
 from ..science.measurement import ToaNoise
 
-__all__ = ["EstimateStatus", "StopData", "TeamEstimate", "estimate_team", "stacked", "stop_data"]
+__all__ = [
+    "EstimateStatus",
+    "StopData",
+    "TeamEstimate",
+    "estimate_stops",
+    "estimate_team",
+    "stacked",
+    "stop_data",
+]
 
 C_M_PER_PS = 299_792_458.0e-12
 Z95 = 1.959963984540054
@@ -168,15 +181,18 @@ def stacked(team: TeamConfig, data: list[StopData]) -> tuple[np.ndarray, np.ndar
 
 def _stacked(team: TeamConfig, data: list[StopData]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     noise = ToaNoise.matching(team.dtoa_sigma_m)
-    se2, sc2 = noise.explorer_sigma_m**2, noise.center_sigma_m**2
+    g2 = team.gnss_sigma_m**2
+    se2, sc2 = noise.explorer_sigma_m**2 + g2, noise.center_sigma_m**2 + g2
     P = np.concatenate([d.positions_m for d in data])
     y = np.concatenate([d.dtoa_m for d in data])
-    C = np.zeros((len(y), len(y)))
+    names = np.array([n for d in data for n in d.explorers])
+    b2 = team.clock_offset_sigma_m**2
+    C = b2 * (1.0 + (names[:, None] == names[None, :]))
     i = 0
     for d in data:
         for a, pa in enumerate(d.pulses):
             for b, pb in enumerate(d.pulses):
-                C[i + a, i + b] = (
+                C[i + a, i + b] += (
                     (se2 + sc2) / len(pa) if a == b else sc2 * len(pa & pb) / (len(pa) * len(pb))
                 )
         i += len(d.pulses)
@@ -187,7 +203,11 @@ def estimate_team(
     team: TeamConfig, reports: Iterable[ToaReport], planned_stops: int | None = None
 ) -> TeamEstimate:
     """The team's estimate from every report so far."""
-    data = stop_data(team, reports)
+    return estimate_stops(team, stop_data(team, reports), planned_stops)
+
+
+def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | None = None) -> TeamEstimate:
+    """The team's estimate from its averaged stops (:func:`stop_data`, or a synthetic equivalent)."""
     K = planned_stops if planned_stops is not None else (team.stops or 0)
     used = tuple(d.stop for d in data)
     missing = tuple(k for k in range(K) if k not in used)

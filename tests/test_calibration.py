@@ -1,0 +1,186 @@
+"""Calibration as a property: thousands of seeded operations on the fast synthetic path, bands from quantiles.
+
+Each test draws n operations (``SyntheticStops``, the same statistics as the report path: see
+``test_synthetic_stops_match_the_report_path``) and checks, at a two-sided false-alarm rate of 0.1 % each:
+the coverage of the 95 % interval against the binomial(n, 0.95) band, the mean of z = (estimate − truth)/σ
+against ±3.29/√n, and var(z) against the χ²(n − 1)/(n − 1) band. The bands are narrow enough to fail a σ
+off by 12 % (checked below). Figures are in ``docs/reports.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from aoa_rescue.fusion.operation import fuse_stops
+from aoa_rescue.fusion.team import estimate_stops, stacked, stop_data
+from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
+from aoa_rescue.planning import TeamPlan, plan_scenario
+from aoa_rescue.scenario import LatLon, Scenario, load_scenario
+from aoa_rescue.vehicle.toa_sensor import SyntheticStops, synthetic_reports
+
+from .linkutil import ROOT
+
+ALPHA = 0.001  # per check, two-sided
+N_TEAM = 4000  # operations per team-level test
+N_OPERATION = 1500  # operations for the three-team test (each with a fix)
+
+
+@dataclass(frozen=True)
+class Band:
+    """Acceptance bands for n trials."""
+
+    n: int
+
+    @property
+    def coverage(self) -> tuple[float, float]:
+        lo, hi = stats.binom.ppf([ALPHA / 2, 1 - ALPHA / 2], self.n, 0.95)
+        return float(lo) / self.n, float(hi) / self.n
+
+    @property
+    def mean(self) -> float:
+        return float(stats.norm.ppf(1 - ALPHA / 2)) / math.sqrt(self.n)
+
+    @property
+    def var(self) -> tuple[float, float]:
+        lo, hi = stats.chi2.ppf([ALPHA / 2, 1 - ALPHA / 2], self.n - 1)
+        return float(lo) / (self.n - 1), float(hi) / (self.n - 1)
+
+    def problems(self, z: np.ndarray) -> list[str]:
+        """What is outside its band (empty: calibrated)."""
+        out = []
+        cov = float(np.mean(np.abs(z) < 1.959964))
+        lo, hi = self.coverage
+        if not lo <= cov <= hi:
+            out.append(f"coverage {cov:.4f} outside [{lo:.4f}, {hi:.4f}]")
+        if abs(float(z.mean())) > self.mean:
+            out.append(f"mean z {z.mean():+.4f} outside ±{self.mean:.4f}")
+        v = float(z.var(ddof=1))
+        vlo, vhi = self.var
+        if not vlo <= v <= vhi:
+            out.append(f"var z {v:.4f} outside [{vlo:.4f}, {vhi:.4f}]")
+        return out
+
+
+def far_field(name: str, **noise: float) -> tuple[TeamPlan, LatLon, Scenario, float]:
+    """A team and an emitter 100 km away (the paper's plane-wave model holds), with the team's noise model."""
+    s = load_scenario(ROOT / "missions" / f"{name}.toml")
+    tp = plan_scenario(s).teams[0]
+    tp = replace(tp, team=replace(tp.team, **noise))
+    c = tp.team.center
+    lat, lon, _ = enu_to_geodetic(1e5 * math.sin(0.7), 1e5 * math.cos(0.7), 0.0, c.lat_deg, c.lon_deg)
+    return tp, LatLon(float(lat), float(lon)), s, math.degrees(0.7)
+
+
+def team_z(tp: TeamPlan, emitter: LatLon, s: Scenario, truth_deg: float, n: int, seed: int) -> np.ndarray:
+    gen = SyntheticStops.of(tp.team, tp, emitter, s.simulation)
+    rng = np.random.default_rng(seed)
+    z = np.empty(n)
+    for i in range(n):
+        e = estimate_stops(tp.team, gen.draw(rng), tp.stops)
+        z[i] = math.remainder(e.bearing_deg - truth_deg, 360.0) / e.std_deg
+    return z
+
+
+@pytest.mark.parametrize("name", ["single-drf", "single-trf"])
+def test_far_field_bearings_are_calibrated(name: str) -> None:
+    tp, em, s, truth = far_field(name)
+    z = team_z(tp, em, s, truth, N_TEAM, seed=31)
+    assert Band(N_TEAM).problems(z) == []
+    # the bands have power: the same estimates with σ 12 % too large (or too small) are refused
+    assert Band(N_TEAM).problems(z / 1.12) and Band(N_TEAM).problems(z * 1.12)
+
+
+def test_gnss_error_and_clock_offsets_are_in_the_covariance() -> None:
+    """Reported positions off by 0.3 m per axis and clocks off by 0.3 m (as lengths): still calibrated; the
+    same data judged as if those errors were not there is not (the intervals would be too narrow)."""
+    noise = {"gnss_sigma_m": 0.3, "clock_offset_sigma_m": 0.3}
+    tp, em, s, truth = far_field("single-trf", **noise)
+    z = team_z(tp, em, s, truth, N_TEAM, seed=32)
+    assert Band(N_TEAM).problems(z) == []
+    naive = replace(tp.team, gnss_sigma_m=0.0, clock_offset_sigma_m=0.0)
+    gen, rng = SyntheticStops.of(tp.team, tp, em, s.simulation), np.random.default_rng(32)
+    zn = np.array(
+        [
+            math.remainder((e := estimate_stops(naive, gen.draw(rng), tp.stops)).bearing_deg - truth, 360.0)
+            / e.std_deg
+            for _ in range(N_TEAM)
+        ]
+    )
+    assert np.mean(np.abs(zn) < 1.96) < Band(N_TEAM).coverage[0]
+
+
+def _truth_bearing(s: Scenario, team: str) -> float:
+    t = next(t for t in s.teams if t.name == team)
+    em = s.simulation.emitter
+    assert em is not None
+    e, n, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, t.center.lat_deg, t.center.lon_deg)
+    return math.degrees(math.atan2(float(e), float(n))) % 360.0
+
+
+def test_operation_bearings_and_fix_are_calibrated_with_every_noise_on() -> None:
+    """The demo's three teams 300–630 m from the emitter, GNSS error and clock offsets on: each bearing
+    (spherical model at the fix's range) and the 95 % fix ellipse."""
+    s0 = load_scenario(ROOT / "missions" / "demo.toml")
+    s = replace(s0, teams=tuple(replace(t, gnss_sigma_m=0.2, clock_offset_sigma_m=0.2) for t in s0.teams))
+    plan = plan_scenario(s)
+    em = s.simulation.emitter
+    assert em is not None
+    K = {tp.team.name: tp.stops for tp in plan.teams}
+    ref = s.teams[0].center
+    local = {tp.team.name: SyntheticStops.of(tp.team, tp, em, s.simulation) for tp in plan.teams}
+    common = {tp.team.name: SyntheticStops.of(tp.team, tp, em, s.simulation, ref) for tp in plan.teams}
+    truth = {t.name: _truth_bearing(s, t.name) for t in s.teams}
+    ex, ny, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
+    rng = np.random.default_rng(33)
+    z: dict[str, list[float]] = {k: [] for k in truth}
+    m2 = []
+    for _ in range(N_OPERATION):
+        # one operation: the same draws seen in each team's frame and in the common one
+        seeds = rng.integers(2**63, size=len(local))
+        loc = {n: g.draw(np.random.default_rng(sd)) for (n, g), sd in zip(local.items(), seeds, strict=True)}
+        com = {n: common[n].draw(np.random.default_rng(sd)) for n, sd in zip(local, seeds, strict=True)}
+        op = fuse_stops(s, loc, lambda t, com=com: com[t.name], K)  # type: ignore[misc]
+        for te in op.teams:
+            z[te.team].append(math.remainder(te.bearing_deg - truth[te.team], 360.0) / te.std_deg)
+        assert op.fix is not None
+        m2.append(op.fix.mahalanobis2(float(ex), float(ny)))
+    band = Band(N_OPERATION)
+    for team, values in z.items():
+        assert band.problems(np.array(values)) == [], team
+    lo, hi = band.coverage
+    assert lo <= float(np.mean(np.array(m2) < stats.chi2.ppf(0.95, 2))) <= hi
+
+
+def test_synthetic_stops_match_the_report_path() -> None:
+    """The fast path is the report path without the reports: equal without noise, the same covariance with."""
+    s = load_scenario(ROOT / "missions" / "demo.toml")
+    tp = plan_scenario(s).teams[1]
+    em = s.simulation.emitter
+    assert em is not None
+    ref = s.teams[0].center
+    quiet = replace(tp.team, dtoa_sigma_m=1e-9)
+    a = stop_data(quiet, synthetic_reports(quiet, tp, em, s.simulation, np.random.default_rng(1)), ref)
+    b = SyntheticStops.of(quiet, tp, em, s.simulation, ref).draw(np.random.default_rng(1))
+    for x, y in zip(a, b, strict=True):
+        assert x.explorers == y.explorers and [len(p) for p in x.pulses] == [len(p) for p in y.pulses]
+        for f in ("dtoa_m", "positions_m", "er_enu_m", "cr_enu_m"):
+            assert np.allclose(getattr(x, f), getattr(y, f), atol=1e-3), f  # the wire rounds to 0.1 mm
+    noisy = replace(tp.team, gnss_sigma_m=0.3, clock_offset_sigma_m=0.3)
+    rng = np.random.default_rng(2)
+    ys_reports = [
+        stacked(noisy, stop_data(noisy, synthetic_reports(noisy, tp, em, s.simulation, rng)))[1]
+        for _ in range(1500)
+    ]
+    gen = SyntheticStops.of(noisy, tp, em, s.simulation)
+    ys_fast = [stacked(noisy, gen.draw(rng))[1] for _ in range(1500)]
+    C = stacked(noisy, gen.draw(rng))[2]
+    for ys in (ys_reports, ys_fast):
+        emp = np.cov(np.array(ys).T)
+        # the sample covariance of 1500 draws is within ~4 % (1σ) of C; 0.2·C[0, 0] is > 5σ
+        assert np.allclose(emp, C, atol=0.2 * C[0, 0])
+        assert emp[0, 2] == pytest.approx(C[0, 2], rel=0.35)  # the clock offsets correlate the stops
