@@ -420,12 +420,19 @@ def test_bus_options_in_the_scenario() -> None:
             text.replace(
                 "[simulation]",
                 '[bus]\nbroker = "mqtts://broker.local:8883"\n'
-                'username = "gcs"\ntls_ca_file = "ca.crt"\n\n[simulation]\n'
-                "gnss_sigma_m = 0.05\nclock_offset_sigma_m = 0.1",
-            )
+                'username = "gcs"\ntls_ca_file = "ca.crt"\nallow_unsigned = true\n\n[simulation]',
+            ).replace("hover_s = 5", "hover_s = 5\ngnss_sigma_m = 0.05\nclock_offset_sigma_m = 0.1"),
         )
     )
     assert (s.bus.username, s.bus.tls_ca_file) == ("gcs", "ca.crt")
-    assert (s.simulation.gnss_sigma_m, s.simulation.clock_offset_sigma_m) == (0.05, 0.1)
+    assert (s.teams[0].gnss_sigma_m, s.teams[0].clock_offset_sigma_m) == (0.05, 0.1) and s.bus.allow_unsigned
+    with pytest.raises(ScenarioError, match=r"simulation\.toa_sigma_m: moved to team\[\]\.dtoa_sigma_m"):
+        parse_scenario(tomllib.loads(text.replace("[simulation]", "[simulation]\ntoa_sigma_m = 0.38")))
+    with pytest.raises(ScenarioError, match=r"bus\.allow_unsigned: must be true or false"):
+        parse_scenario(tomllib.loads(text.replace("[simulation]", '[bus]\nallow_unsigned = "yes"\n\n[simulation]')))
+    with pytest.raises(ScenarioError, match=r"'a-b' and 'a_b' would share the key \$AOA_REPORT_KEY_A_B"):
+        block = "[[team]]" + text.split("[[team]]")[1].split("[simulation]")[0]
+        twin = text.replace(block, block.replace('"alpha"', '"a_b"') + block.replace('"alpha"', '"a-b"'))
+        parse_scenario(tomllib.loads(twin))
     with pytest.raises(ScenarioError, match=r"bus\.username: needs a named broker"):
         parse_scenario(tomllib.loads(text.replace("[simulation]", '[bus]\nusername = "x"\n\n[simulation]')))

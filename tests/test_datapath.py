@@ -228,6 +228,28 @@ def _collector(scenario: Path, db: Path, env: dict[str, str]) -> subprocess.Pope
     )
 
 
+def _wait_online(port: int, timeout_s: float = 60.0) -> None:
+    """Until the collector has claimed the operation (it subscribes first, then says so, retained)."""
+    import paho.mqtt.client as mqtt
+
+    state: list[str] = []
+    c = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=f"probe-{os.getpid()}")
+    c.on_message = lambda _c, _u, m: state.append(json.loads(m.payload).get("state"))
+    c.connect("127.0.0.1", port)
+    c.subscribe(f"aoa/v2/{OP}/ground/status", qos=1)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while "online" not in state:
+            assert time.monotonic() < deadline, "the collector did not come up"
+            c.loop(timeout=0.1)
+            if state and state[-1] != "online":  # a stale claim: resubscribe to see the next retained one
+                state.clear()
+                c.unsubscribe(f"aoa/v2/{OP}/ground/status")
+                c.subscribe(f"aoa/v2/{OP}/ground/status", qos=1)
+    finally:
+        c.disconnect()
+
+
 def _acked(path: Path) -> set[tuple[str, int]]:
     out = set()
     for line in path.read_text().splitlines():
@@ -262,8 +284,7 @@ def test_collector_sigkilled_at_20_moments_loses_nothing_acknowledged(tmp_path: 
         env = _env()
         db, acked = tmp_path / "op.db", tmp_path / "acked.txt"
         col = _collector(scenario, db, env)
-        assert _wait_for(lambda: db.exists(), 20)
-        time.sleep(1.0)  # subscribed: the persistent session exists from here on
+        _wait_online(broker.port)  # subscribed: the persistent session exists from here on
         pub = subprocess.Popen(
             [
                 sys.executable,
@@ -315,8 +336,7 @@ def test_mosquitto_sigkilled_with_a_queue_for_the_collector_loses_nothing(tmp_pa
         env = _env()
         db, acked = tmp_path / "op.db", tmp_path / "acked.txt"
         col = _collector(scenario, db, env)
-        assert _wait_for(lambda: db.exists(), 20)
-        time.sleep(1.0)
+        _wait_online(broker.port)
         col.send_signal(signal.SIGKILL)  # the collector is away: the broker queues for its session
         col.wait(10)
         pub = subprocess.run(
