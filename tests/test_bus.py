@@ -429,7 +429,9 @@ def test_bus_options_in_the_scenario() -> None:
     with pytest.raises(ScenarioError, match=r"simulation\.toa_sigma_m: moved to team\[\]\.dtoa_sigma_m"):
         parse_scenario(tomllib.loads(text.replace("[simulation]", "[simulation]\ntoa_sigma_m = 0.38")))
     with pytest.raises(ScenarioError, match=r"bus\.allow_unsigned: must be true or false"):
-        parse_scenario(tomllib.loads(text.replace("[simulation]", '[bus]\nallow_unsigned = "yes"\n\n[simulation]')))
+        parse_scenario(
+            tomllib.loads(text.replace("[simulation]", '[bus]\nallow_unsigned = "yes"\n\n[simulation]'))
+        )
     with pytest.raises(ScenarioError, match=r"'a-b' and 'a_b' would share the key \$AOA_REPORT_KEY_A_B"):
         block = "[[team]]" + text.split("[[team]]")[1].split("[simulation]")[0]
         twin = text.replace(block, block.replace('"alpha"', '"a_b"') + block.replace('"alpha"', '"a-b"'))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -47,6 +48,7 @@ _PX4_MODES = {
     FlightMode.RTL: (4, 5),
     FlightMode.LAND: (4, 6),
 }
+MAX_SIM_STEP_S = 0.25  # simulated seconds per physics sub-step, however late the loop wakes
 PHYSICS_PERIOD_S = 0.02
 
 
@@ -259,20 +261,28 @@ class FakeVehicle:
             await asyncio.sleep(PHYSICS_PERIOD_S)
             now = loop.time()
             dt = (now - last) * self.config.speedup
+            # a starved event loop must not let a vehicle fly through a whole hover in one step unseen
+            n = max(1, math.ceil(dt / MAX_SIM_STEP_S))
+            for i in range(1, n + 1):
+                self.flight.step(dt / n)
+                self.t_sim_s = (last + (now - last) * i / n - self._epoch) * self.config.speedup
+                self._notify()
             last = now
-            self.flight.step(dt)
-            self.t_sim_s = (now - self._epoch) * self.config.speedup
-            if self._listeners:
-                lat, lon, alt = self.geodetic()
-                f = self.flight
-                holding = f.mode is FlightMode.AUTO and f._hold_left_s is not None
-                hover = f.current_seq if holding else None
-                since = None
-                if holding and f._hold_left_s is not None:
-                    since = self.t_sim_s - (float(f.items[f.current_seq].param1) - f._hold_left_s)
-                pos = Position(self.t_sim_s, lat, lon, alt, hover, since)
-                for cb in self._listeners:
-                    cb(pos)
+
+    def _notify(self) -> None:
+        """Tell the position listeners (the simulated sensors) where the vehicle is and whether it holds."""
+        if not self._listeners:
+            return
+        lat, lon, alt = self.geodetic()
+        f = self.flight
+        holding = f.mode is FlightMode.AUTO and f._hold_left_s is not None
+        hover = f.current_seq if holding else None
+        since = None
+        if holding and f._hold_left_s is not None:
+            since = self.t_sim_s - (float(f.items[f.current_seq].param1) - f._hold_left_s)
+        pos = Position(self.t_sim_s, lat, lon, alt, hover, since)
+        for cb in self._listeners:
+            cb(pos)
 
     # --- receiving -----------------------------------------------------------------------------------
 
