@@ -432,9 +432,9 @@ def test_bus_options_in_the_scenario() -> None:
         parse_scenario(
             tomllib.loads(text.replace("[simulation]", '[bus]\nallow_unsigned = "yes"\n\n[simulation]'))
         )
+    block = "[[team]]" + text.split("[[team]]")[1].split("[simulation]")[0]
+    twin = text.replace(block, block.replace('"alpha"', '"a_b"') + block.replace('"alpha"', '"a-b"'))
     with pytest.raises(ScenarioError, match=r"'a-b' and 'a_b' would share the key \$AOA_REPORT_KEY_A_B"):
-        block = "[[team]]" + text.split("[[team]]")[1].split("[simulation]")[0]
-        twin = text.replace(block, block.replace('"alpha"', '"a_b"') + block.replace('"alpha"', '"a-b"'))
         parse_scenario(tomllib.loads(twin))
     with pytest.raises(ScenarioError, match=r"bus\.username: needs a named broker"):
         parse_scenario(tomllib.loads(text.replace("[simulation]", '[bus]\nusername = "x"\n\n[simulation]')))

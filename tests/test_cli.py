@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,9 +14,13 @@ import pytest
 BASE = ["--radius-m", "10.7", "--step-m", "10.7", "--dtoa-sigma-m", "0.538"]
 
 
+ENV = {k: v for k, v in os.environ.items() if not k.startswith("AOA_")}
+ROOT = Path(__file__).resolve().parents[1]
+
+
 def run(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "aoa_rescue.cli", *args], capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "aoa_rescue.cli", *args], capture_output=True, text=True, timeout=300, env=ENV
     )
 
 
@@ -148,3 +153,68 @@ def test_figures_write_png_and_csv(tmp_path: Path) -> None:
     assert len(rows) == 11 * 181
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["per_k"]["uniform-53.8"]["K"] == list(range(2, 13))
+
+
+def test_bad_files_and_keys_are_one_line_and_exit_2(tmp_path: Path) -> None:
+    """Each case a new user hit as a traceback: now one line naming the thing, exit 2, nothing on stdout."""
+    scenario = str(ROOT / "missions" / "single-trf.toml")
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    junk = tmp_path / "junk.db"
+    junk.write_bytes(b"not a database at all" * 50)
+    empty = tmp_path / "empty.db"
+    from aoa_rescue.store import Store
+
+    with Store(empty):
+        pass
+    missing = str(tmp_path / "no-such-key")
+    home = ["--home", "46.5,6.5"]
+    cases = [
+        (
+            [
+                "fake-vehicle",
+                "--sysid",
+                "1",
+                "--listen",
+                "udpin:127.0.0.1:1",
+                *home,
+                "--signing-key",
+                missing,
+            ],
+            "no-such-key",
+        ),
+        (["fake-vehicle", "--sysid", "1", "--listen", "tcp:nowhere", *home], "link 'tcp:nowhere'"),
+        (
+            ["run", scenario, "--simulate", "--signing-key", missing, "--out", str(tmp_path / "o")],
+            "no-such-key",
+        ),
+        (["replay", str(junk)], "not an aoa-rescue operation store"),
+        (["replay", str(tmp_path)], "operation.db: no such store"),
+        (["replay", str(empty)], "the store is empty"),
+        (["figures", "--out", str(afile)], "exists and is not a directory"),
+        (["run", scenario, "--out", str(tmp_path / "p")], "no report key in $AOA_REPORT_KEY_ALPHA"),
+    ]
+    for args, needle in cases:
+        p = run(*args)
+        assert p.returncode == 2, (args, p.stderr)
+        assert "Traceback" not in p.stderr and p.stdout == "", (args, p.stderr)
+        assert needle in p.stderr.strip().splitlines()[-1], (args, p.stderr)
+    for args, needle in (
+        (["--out", str(afile)], "exists and is not a directory"),
+        (["--out", str(tmp_path / "q"), "--upload", "--signing-key", missing], "no-such-key"),
+    ):
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                "import sys; from aoa_rescue.cli import plan_mission_main as m; sys.exit(m())",
+                scenario,
+                *args,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=ENV,
+        )
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        assert needle in p.stderr.strip().splitlines()[-1], p.stderr
