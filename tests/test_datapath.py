@@ -14,6 +14,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+import tomllib
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -24,9 +25,11 @@ from hypothesis import strategies as st
 
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.collector import MAX_STORED_REJECTIONS, Collector, GroundConflictError, Outcome
+from aoa_rescue.bus.reporter import Reporter
+from aoa_rescue.fusion.operation import fuse
 from aoa_rescue.planning import plan_scenario
 from aoa_rescue.report import MAX_PAYLOAD_BYTES, ToaReport, toa_topic
-from aoa_rescue.scenario import Scenario, load_scenario
+from aoa_rescue.scenario import Scenario, load_scenario, parse_scenario
 from aoa_rescue.store import Store
 from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
 
@@ -394,3 +397,75 @@ async def test_a_second_driving_ground_station_is_refused(
             await asyncio.gather(task, return_exceptions=True)
     finally:
         broker.stop()
+
+
+@needs_mosquitto
+async def test_a_flood_of_50k_forged_reports_changes_nothing(tmp_path: Path) -> None:
+    """While genuine signed reports stream in, another process floods the operation's topic with 50 000
+    forged ones: every genuine report is stored, the estimate equals the clean one, memory stays bounded."""
+    import resource
+
+    broker = Mosquitto(tmp_path)
+    broker.start()
+    try:
+        text = (ROOT / "missions" / "single-trf.toml").read_text().replace("hover_s = 5", "hover_s = 60")
+        s = parse_scenario(tomllib.loads(text))
+        tp = plan_scenario(s).teams[0]
+        assert s.simulation.emitter is not None
+        made = synthetic_reports(tp.team, tp, s.simulation.emitter, s.simulation, np.random.default_rng(5))
+        genuine = [r.signed(KEY) for r in made]
+        planned = {"alpha": tp.stops}
+        clean = fuse(s, genuine, planned).teams[0]
+        with Store(tmp_path / "flood.db") as store:
+            col = make(s, store, planned, broker.address)
+            task = asyncio.create_task(col.run())
+            await asyncio.wait_for(col.connected.wait(), 10)
+            rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+            flood = await asyncio.create_subprocess_exec(
+                sys.executable,
+                "-m",
+                "tests.flooder",
+                str(broker.port),
+                OP,
+                genuine[0].to_json().decode(),
+                "50000",
+                cwd=ROOT,
+                env=_env(),
+                stdout=asyncio.subprocess.PIPE,
+            )
+            reps = {v.name: Reporter(broker.address, OP, "alpha", v.name) for v in tp.team.vehicles}
+            tasks = [asyncio.create_task(r.run()) for r in reps.values()]
+            try:
+                for r in genuine:
+                    reps[r.vehicle].resend(r)
+                    await asyncio.sleep(0.005)
+                out, _ = await asyncio.wait_for(flood.communicate(), 150)
+                sent = int(out.decode().strip())
+                deadline = time.monotonic() + 90
+                while col.counts["accepted"] < len(genuine) or _rejected(col) < sent:
+                    assert time.monotonic() < deadline, dict(col.counts)
+                    await asyncio.sleep(0.1)
+            finally:
+                for t in [*tasks, task]:
+                    t.cancel()
+                await asyncio.gather(*tasks, task, return_exceptions=True)
+            grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+            rejected = {k: v for k, v in col.counts.items() if k.startswith("rejected:")}
+            print(
+                f"flood: {sent} sent, {sum(rejected.values())} rejected {rejected}; peak RSS +{grown_mb:.0f} MB"
+            )
+            assert sent == 50_000 and col.counts["accepted"] == len(genuine) and _rejected(col) == sent
+            assert {r.key for r in store.reports()} == {r.key for r in genuine}
+            est = col.fuse_now().teams[0]
+            assert est.bearing_deg == pytest.approx(clean.bearing_deg, abs=1e-9)
+            assert est.std_deg == pytest.approx(clean.std_deg, abs=1e-12)
+            assert (
+                store.db.execute("SELECT COUNT(*) FROM rejections").fetchone()[0] <= 8 * MAX_STORED_REJECTIONS
+            )
+            assert grown_mb < 200
+    finally:
+        broker.stop()
+
+
+def _rejected(col: Collector) -> int:
+    return sum(v for k, v in col.counts.items() if k.startswith("rejected:"))
