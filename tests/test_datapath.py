@@ -34,7 +34,7 @@ from aoa_rescue.store import Store
 from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
 
 from .brokers import MOSQUITTO, Mosquitto
-from .linkutil import ROOT
+from .linkutil import ROOT, free_udp_port
 
 OP = "synthetic"
 T0 = EPOCH.timestamp()
@@ -469,3 +469,118 @@ async def test_a_flood_of_50k_forged_reports_changes_nothing(tmp_path: Path) -> 
 
 def _rejected(col: Collector) -> int:
     return sum(v for k, v in col.counts.items() if k.startswith("rejected:"))
+
+
+# --- whole operations ---------------------------------------------------------------------------------
+
+
+def _operation_scenario(port: int | None, speedup: int = 50) -> Scenario:
+    text = (ROOT / "missions" / "single-trf.toml").read_text().replace("speedup = 50", f"speedup = {speedup}")
+    text = re.sub(r"udpout:127\.0\.0\.1:\d+", lambda _m: f"udpout:127.0.0.1:{free_udp_port()}", text)
+    if port is not None:
+        text = text.replace("[simulation]", f'[bus]\nbroker = "mqtt://127.0.0.1:{port}"\n\n[simulation]')
+    return parse_scenario(tomllib.loads(text), name="op")
+
+
+@needs_mosquitto
+async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The same team keys in two operations. Between them an attacker holds operation 1's reports; once
+    operation 2 starts (its id is on the bus) it replays them on operation 2's topics, as they are and with
+    the operation id rewritten. Operation 2 rejects every one and its fix is right."""
+    from aoa_rescue.operation import run_operation
+
+    monkeypatch.setenv("AOA_REPORT_KEY_ALPHA", "5a" * 32)
+    broker = Mosquitto(tmp_path)
+    broker.start()
+    try:
+        s = _operation_scenario(broker.port)
+        first = await run_operation(s, tmp_path / "one", simulate=True)
+        with Store(first.db_path) as old:
+            held = [(r, r.to_json()) for r in old.reports()]
+        assert first.complete and len(held) > 40
+
+        async def attacker() -> int:
+            sent = 0
+            async with broker.address.client("attacker", clean_session=True) as c:
+                await c.subscribe("aoa/v2/+/ground/status", qos=1)
+                async with asyncio.timeout(60):
+                    async for m in c.messages:
+                        op = str(m.topic).split("/")[2]
+                        if op != first.op and b'"online"' in bytes(m.payload):  # type: ignore[arg-type]
+                            break
+                for r, payload in held:
+                    rewritten = json.dumps(json.loads(payload) | {"op": op}).encode()
+                    for p in (payload, rewritten):
+                        await c.publish(toa_topic(op, r.team, r.vehicle), p, qos=1)
+                        sent += 1
+                    await c.publish(toa_topic(first.op, r.team, r.vehicle), payload, qos=1)  # nobody listens
+            return sent
+
+        s2 = _operation_scenario(broker.port)
+        second, sent = await asyncio.gather(run_operation(s2, tmp_path / "two", simulate=True), attacker())
+        assert sent == 2 * len(held)
+        assert second.counts["rejected:other_operation"] == len(held)
+        assert second.counts["rejected:bad_signature"] == len(held)
+        assert second.complete and second.fix_error_m is None  # one team: a bearing, no fix
+        (team,) = second.to_json()["teams"]  # type: ignore[misc]
+        assert abs(team["error_sigma"]) < 4.5 and team["stops_used"] == 3
+        with Store(second.db_path) as new:
+            assert {r.op for r in new.reports()} == {second.op} != {first.op}
+        # the first operation's broker session was ended: nothing was queued for it meanwhile
+        async with broker.address.client(f"aoa-ground-{first.op}", clean_session=False) as c:
+            await c.subscribe(f"aoa/v2/{first.op}/+/+/toa", qos=1)
+            with pytest.raises(TimeoutError):
+                async with asyncio.timeout(1.0):
+                    await anext(aiter(c.messages))
+    finally:
+        broker.stop()
+
+
+@needs_mosquitto
+async def test_a_broker_outage_longer_than_the_flight_is_an_incomplete_result(tmp_path: Path) -> None:
+    from aoa_rescue.cli import _say_incomplete
+    from aoa_rescue.operation import Progress, run_operation
+
+    broker = Mosquitto(tmp_path)
+    broker.start()
+    s = _operation_scenario(broker.port, speedup=10)
+
+    def on_progress(p: Progress) -> None:
+        if p.stage == "flying" and broker.proc is not None and p.reports > 0:
+            broker.kill()
+
+    result = await run_operation(s, tmp_path / "o", simulate=True, on_progress=on_progress)
+    assert broker.proc is None, "the broker was never stopped"
+    doc = result.to_json()
+    missing = doc["missing_by_vehicle"]
+    assert not result.complete and doc["complete"] is False
+    assert sum(missing.values()) > 0 and doc["gaps"]  # type: ignore[union-attr]
+    from rich.console import Console
+
+    console = Console(record=True, width=200)
+    assert _say_incomplete(result, console) is False
+    text = console.export_text()
+    assert "INCOMPLETE" in text and "never arrived" in text
+
+
+async def test_a_collector_that_cannot_store_takes_the_operation_down(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from aoa_rescue.errors import AoaRescueError
+    from aoa_rescue.operation import run_operation
+
+    real = Store.add_report
+    calls = {"n": 0}
+
+    def failing(self: Store, *args: object, **kw: object) -> bool:
+        calls["n"] += 1
+        if calls["n"] > 10:
+            raise sqlite3.OperationalError("database or disk is full")
+        return real(self, *args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Store, "add_report", failing)
+    s = _operation_scenario(None)
+    with pytest.raises(AoaRescueError, match="disk is full"):
+        await run_operation(s, tmp_path / "o", simulate=True)
