@@ -31,6 +31,7 @@ figures: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python sim/bench_montecarlo.py
 	$(BIN)/python sim/bench_link.py
+	$(BIN)/python sim/bench_bus.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -60,3 +60,29 @@ def test_a_second_run_starts_a_new_store(tmp_path: Path, capsys: pytest.CaptureF
         counts.append(json.loads(capsys.readouterr().out)["reports"])
     assert counts[1].get("resumed", 0) == 0 and counts[1]["accepted"] <= counts[0]["accepted"] + 10
     assert len(list(out.glob("operation-*.db"))) == 1
+
+
+def test_run_signs_its_mavlink_links(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`run --signing-key`: every link signed, and the fake vehicles (which then ignore unsigned commands)
+    get the same key; the operation completes. Without the key on our side the same vehicles would not
+    answer, which `tests/test_link.py` shows for the uploader."""
+    scenario = with_free_ports("single-trf", tmp_path)
+    key = tmp_path / "mav.key"
+    key.write_text("7e" * 32)
+    assert (
+        main(
+            [
+                "run",
+                str(scenario),
+                "--simulate",
+                "--json",
+                "--signing-key",
+                str(key),
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 0
+    )
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["complete"] and doc["teams"][0]["stops_used"] == 3 and doc["operation"]

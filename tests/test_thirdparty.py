@@ -121,17 +121,25 @@ def test_mavproxy_loads_our_waypoints_file_onto_the_fake(tmp_path: Path) -> None
             text=True,
             cwd=tmp_path,
         )
-        assert proc.stdin is not None
-        deadline = time.monotonic() + 30
+        assert proc.stdin is not None and proc.stdout is not None
+        lines: list[str] = []
+        reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)  # type: ignore[arg-type]
+        reader.start()
+        deadline = time.monotonic() + 60
         try:
-            time.sleep(3)
+            # MAVProxy says when it has heard the vehicle; loading before that would go nowhere
+            while not any("Detected vehicle" in ln for ln in lines):
+                assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
+                time.sleep(0.1)
             proc.stdin.write(f"wp load {wp}\n")
             proc.stdin.flush()
             while len(v.mission.items) != len(m.wire_items()) and time.monotonic() < deadline:
                 time.sleep(0.2)
             proc.stdin.write("exit\n")
-            proc.stdin.flush()
-            out = proc.communicate(timeout=15)[0]
+            proc.stdin.close()
+            proc.wait(15)
+            reader.join(5)
+            out = "".join(lines)
         finally:
             if proc.poll() is None:
                 proc.kill()

@@ -21,10 +21,11 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+import aiomqtt
 import numpy as np
 
 from .bus.broker import BrokerAddress, BusError, EmbeddedBroker
-from .bus.collector import Collector, VehicleGaps
+from .bus.collector import Collector, VehicleGaps, check_claim
 from .bus.reporter import Reporter
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
@@ -214,6 +215,7 @@ class Ground:
             )
         else:
             self._archive_previous()
+            await self._refuse_if_driven(address)
             store = s.enter_context(Store(self.db_path))
             self.op = store.meta("operation_id") or new_operation_id()
             started = float(store.meta("operation_started_s") or time.time())
@@ -265,6 +267,18 @@ class Ground:
         self.log(
             "info", f"ground station up: operation {self.op}, {len(self.jobs)} vehicles, broker {address.url}"
         )
+
+    async def _refuse_if_driven(self, address: BrokerAddress) -> None:
+        """Resuming an operation another live ground station drives: refuse before touching its store."""
+        if not self.db_path.is_file():
+            return
+        with Store(self.db_path) as peek:
+            op = peek.meta("operation_id")
+        if op:
+            try:
+                await check_claim(address, op)
+            except aiomqtt.MqttError as exc:
+                raise BusError(f"broker {address.url}: {exc}") from None
 
     async def _await_store(self, timeout_s: float) -> None:
         """--attach: the run may be starting; wait (bounded) until its store names its operation."""

@@ -54,7 +54,7 @@ from ..scenario import Role, Scenario
 from ..store import Store
 from .broker import BrokerAddress
 
-__all__ = ["Collector", "GroundConflictError", "Outcome", "VehicleGaps"]
+__all__ = ["Collector", "GroundConflictError", "Outcome", "VehicleGaps", "check_claim"]
 
 log = logging.getLogger(__name__)
 C_M_PER_PS = 299_792_458.0e-12
@@ -113,6 +113,32 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+async def check_claim(address: BrokerAddress, op: str, token: str = "") -> None:
+    """Raise :class:`GroundConflictError` if a live ground station other than ``token`` holds operation ``op``
+    (its retained status says ``online``). A claim by a process of this machine that no longer exists (its
+    last will never reached the broker, say because the broker was killed too) is stale and ignored."""
+    topic = ground_status_topic(op)
+    got: dict[str, object] = {}
+    async with address.client(f"aoa-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True) as c:
+        await c.subscribe(topic, qos=1)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(1.0):  # a retained message arrives at once, or there is none
+                async for m in c.messages:
+                    with contextlib.suppress(ValueError, TypeError, RecursionError):
+                        body = json.loads(_payload(m)[:MAX_PAYLOAD_BYTES])
+                        got = body if isinstance(body, dict) else {}
+                    break
+    if got.get("state") != "online" or (token and got.get("token") == token):
+        return
+    pid, host = got.get("pid"), got.get("host")
+    if host == socket.gethostname() and isinstance(pid, int) and not _pid_alive(pid):
+        return
+    raise GroundConflictError(
+        f"operation {op} is already driven by a ground station (pid {pid} on {host}); "
+        "watch it with --attach, or stop that one first"
+    )
 
 
 class Collector:
@@ -370,28 +396,7 @@ class Collector:
 
     async def check_claim(self) -> None:
         """Raise :class:`GroundConflictError` if another live ground station holds this operation."""
-        topic = ground_status_topic(self.op)
-        got: dict[str, object] = {}
-        async with self.address.client(
-            f"aoa-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True
-        ) as c:
-            await c.subscribe(topic, qos=1)
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(1.0):
-                    async for m in c.messages:
-                        with contextlib.suppress(ValueError, TypeError):
-                            body = json.loads(_payload(m))
-                            got = body if isinstance(body, dict) else {}
-                        break
-        if got.get("state") != "online" or got.get("token") == self.claim["token"]:
-            return
-        pid, host = got.get("pid"), got.get("host")
-        if host == self.claim["host"] and isinstance(pid, int) and not _pid_alive(pid):
-            return  # a ground station of this machine that died without its last will reaching the broker
-        raise GroundConflictError(
-            f"operation {self.op} is already driven by a ground station (pid {pid} on {host}); "
-            "watch it with --attach, or stop that one first"
-        )
+        await check_claim(self.address, self.op, str(self.claim["token"]))
 
     async def release(self) -> None:
         """End the operation's broker session (a clean connect with its id), so nothing more is queued for it;

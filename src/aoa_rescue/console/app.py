@@ -146,6 +146,8 @@ class ConsoleApp(App[None]):
         now = time.monotonic()
         reports = self._reports()
         roles = {(t.name, v.name): v.role for t, v in g.scenario.all_vehicles()}
+        # reports a vehicle made (its sequence numbers say so) that the ground has not got
+        missing = {(x.team, x.vehicle): x.missing for x in g.gaps()} if g.collector is not None else {}
         for label, v in g.vehicles.items():
             silent = v.silent_s(now)
             if silent is None:
@@ -170,6 +172,8 @@ class ConsoleApp(App[None]):
             else:
                 rep = Text(str(reports[(m.team, m.vehicle, 0)]))
                 stop = "hov" if reached else "–"
+            if missing.get((m.team, m.vehicle)):
+                rep.append(f"-{missing[(m.team, m.vehicle)]}", style="bold white on red")
             row = [
                 f"{m.team}/{m.vehicle}",
                 link,

@@ -1,6 +1,6 @@
 """The fake vehicle's side of the mission protocol, in either dialect.
 
-ArduPilot (as observed, ``shared/ardupilot-observed.md``): refuses uploads with NO_SPACE until it is
+ArduPilot (as observed on ArduCopter SITL): refuses uploads with NO_SPACE until it is
 ready (~2.4 s after boot); requests items with the legacy MISSION_REQUEST; stores seq 0 as home and
 answers a download with the actual home at seq 0; returns frames as their non-INT variants and the frame
 of commands without a position as 0. PX4: MISSION_REQUEST_INT, no home item, frames as uploaded.
