@@ -3,11 +3,18 @@
 The 4.x wheel runs MAVSDK in-process (no gRPC server). MissionRaw uploads items exactly as given, so for
 ArduPilot we send our seq 0 = home ourselves. MAVSDK calls block in a worker thread; run this on a real-time
 event loop, not a virtual clock.
+
+MAVSDK's asyncio layer runs each blocking call in the event loop's default executor. A call MAVSDK never
+answers (a transfer it gave up on, a vehicle gone) would then hold a pool thread for ever, and
+``asyncio.run`` (which joins the pool) and the interpreter's exit would hang after the result was printed.
+The backend therefore gives the loop a default executor of daemon threads for its lifetime.
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
+import threading
 from collections.abc import Callable, Sequence
 from types import TracebackType
 from typing import Any
@@ -50,6 +57,29 @@ def _ours(r: Any) -> MissionItem:
     )
 
 
+class DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
+    """One daemon thread per call: a call that never returns cannot keep the process alive (asyncio accepts
+    only a ThreadPoolExecutor as the default executor, hence the base class; its pool is never used)."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> concurrent.futures.Future[Any]:
+        """Run ``fn(*args, **kwargs)`` on a new daemon thread."""
+        fut: concurrent.futures.Future[Any] = concurrent.futures.Future()
+
+        def work() -> None:
+            if not fut.set_running_or_notify_cancel():
+                return
+            try:
+                fut.set_result(fn(*args, **kwargs))
+            except BaseException as exc:
+                fut.set_exception(exc)
+
+        threading.Thread(target=work, daemon=True, name="mavsdk call").start()
+        return fut
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Nothing to join: a stuck call dies with the process."""
+
+
 class MavsdkBackend:
     """One MAVSDK instance (a ground station) with connections to the vehicles' links."""
 
@@ -57,6 +87,7 @@ class MavsdkBackend:
         self._mavsdk: Mavsdk | None = None
 
     async def __aenter__(self) -> MavsdkBackend:
+        asyncio.get_running_loop().set_default_executor(DaemonExecutor())
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         return self
 
