@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress, free_tcp_port
 from aoa_rescue.bus.collector import Collector
 from aoa_rescue.planning import plan_scenario
@@ -104,8 +105,7 @@ async def collector(address: BrokerAddress, s: Scenario, reports: list[ToaReport
         col = make_collector(s, store, address, planned, 0.1)
         task = asyncio.create_task(col.run())
         await asyncio.wait_for(col.connected.wait(), 10)
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
+        await cancel_and_wait([task])
     await publish_all(address, reports)
     with Store(db) as store:
         col = make_collector(s, store, address, planned, 0.1)
@@ -114,8 +114,7 @@ async def collector(address: BrokerAddress, s: Scenario, reports: list[ToaReport
         while col.counts["accepted"] < len(reports):
             await asyncio.sleep(0.005)
         rate = len(reports) / (time.perf_counter() - t0)
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
+        await cancel_and_wait([task])
     return rate
 
 
@@ -147,8 +146,7 @@ async def latency(address: BrokerAddress, s: Scenario, reports: list[ToaReport],
                 while k not in seen:
                     await asyncio.sleep(0.001)
                 lat.append(seen[k] - t_last)
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
+        await cancel_and_wait([task])
     return lat
 
 

@@ -13,6 +13,7 @@ import os
 
 import numpy as np
 
+from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.reporter import Reporter
 from aoa_rescue.planning import plan_scenario
@@ -49,9 +50,7 @@ async def main() -> None:
         while any(r.pending for r in reps.values()):
             await asyncio.sleep(0.05)
         out.write("done\n")
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+        await cancel_and_wait([*tasks])
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import aiomqtt
 import numpy as np
 import pytest
 
+from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress, EmbeddedBroker, free_tcp_port
 from aoa_rescue.bus.collector import Collector, Outcome
 from aoa_rescue.bus.reporter import Reporter
@@ -60,8 +61,7 @@ async def running(coro_fn: Callable[[], object]) -> AsyncIterator[asyncio.Task[N
     try:
         yield task
     finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
+        await cancel_and_wait([task])
 
 
 async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
@@ -113,9 +113,7 @@ async def _deliver_all(
                     lambda: col.estimate is not None and col.estimate.teams[0].stops_used == (0, 1, 2), 5
                 )
             finally:
-                for t in tasks:
-                    t.cancel()
-                await asyncio.gather(*tasks, return_exceptions=True)
+                await cancel_and_wait([*tasks])
         return col
 
 
@@ -218,9 +216,7 @@ async def test_broker_restart_mid_mission_loses_nothing(
                 mosquitto.start()
                 await until(lambda: col.counts["accepted"] == len(reports), 30)
             finally:
-                for t in tasks:
-                    t.cancel()
-                await asyncio.gather(*tasks, return_exceptions=True)
+                await cancel_and_wait([*tasks])
         assert store.count() == len(reports) and col.counts["reconnects"] >= 1
 
 
@@ -255,9 +251,7 @@ async def test_collector_restart_resumes_from_the_store(
                 await until(lambda: col2.counts["duplicate"] == 5)
             assert store.count() == len(reports)
     finally:
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+        await cancel_and_wait([*tasks])
 
 
 @needs_mosquitto
@@ -282,10 +276,7 @@ async def test_vehicle_lost_mid_mission(
             # a crash: the connection ends without a DISCONNECT, so the broker sends the will
             await _kill_connection(mosquitto, client_id=reps["er2"].client_id)
             await until(lambda: col.vehicle_status.get(("alpha", "er2")) == "offline", 20)
-            client_task.cancel()
-            for t in tasks.values():
-                t.cancel()
-            await asyncio.gather(client_task, *tasks.values(), return_exceptions=True)
+            await cancel_and_wait([client_task, *tasks.values()])
             est = col.fuse_now().teams[0]
     assert est.stops_used == (0, 1, 2)  # er1 measured every stop; er2 only stop 1 (index 0)
     full = await _full_estimate(s, reports, planned)

@@ -23,6 +23,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.collector import MAX_STORED_REJECTIONS, Collector, GroundConflictError, Outcome
 from aoa_rescue.bus.reporter import Reporter
@@ -393,8 +394,7 @@ async def test_a_second_driving_ground_station_is_refused(
             with pytest.raises(GroundConflictError, match=re.escape(f"operation {OP} is already driven")):
                 await asyncio.wait_for(second.run(), 10)
             assert not task.done()  # the first one was not disturbed
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
+            await cancel_and_wait([task])
     finally:
         broker.stop()
 
@@ -446,9 +446,7 @@ async def test_a_flood_of_50k_forged_reports_changes_nothing(tmp_path: Path) -> 
                     assert time.monotonic() < deadline, dict(col.counts)
                     await asyncio.sleep(0.1)
             finally:
-                for t in [*tasks, task]:
-                    t.cancel()
-                await asyncio.gather(*tasks, task, return_exceptions=True)
+                await cancel_and_wait([*tasks, task])
             grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
             rejected = {k: v for k, v in col.counts.items() if k.startswith("rejected:")}
             print(

@@ -24,6 +24,7 @@ from typing import Any
 import aiomqtt
 import numpy as np
 
+from .aio import cancel_and_wait
 from .bus.broker import BrokerAddress, BusError, EmbeddedBroker
 from .bus.collector import Collector, VehicleGaps, check_claim
 from .bus.reporter import Reporter
@@ -376,8 +377,7 @@ class Ground:
             for task in self._tasks:
                 if task.get_name() == "collector":
                     task.remove_done_callback(self._ended)
-                    task.cancel()
-                    await asyncio.gather(task, return_exceptions=True)
+                    await cancel_and_wait([task])
             await self.collector.release()
 
     async def __aexit__(
@@ -385,8 +385,7 @@ class Ground:
     ) -> None:
         for task in self._tasks:
             task.remove_done_callback(self._ended)
-            task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await cancel_and_wait(self._tasks)
         self._tasks.clear()
         await self._stack.aclose()
 

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import aiomqtt
 
+from ..aio import cancel_and_wait
 from ..errors import AoaRescueError
 from ..fusion.operation import OperationEstimate, fuse
 from ..geodesy import geodetic_to_enu
@@ -437,8 +438,7 @@ class Collector:
                     try:
                         await self._consume(c)
                     finally:
-                        fuser.cancel()
-                        await asyncio.gather(fuser, return_exceptions=True)
+                        await cancel_and_wait([fuser])
                         await self._step_down(c)
             except aiomqtt.MqttError as exc:
                 self.connected.clear()
