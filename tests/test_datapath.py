@@ -112,6 +112,17 @@ def test_any_field_value_is_accepted_or_rejected_never_raised(value: object, nam
         assert col.handle(topic(r), payload) in (Outcome.ACCEPTED, Outcome.REJECTED, Outcome.DUPLICATE)
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=3000), st.sampled_from([0, 1]), st.text(max_size=60))
+def test_any_bytes_on_any_topic_are_rejected_never_raised(payload: bytes, qos: int, suffix: str) -> None:
+    s, r = _one_report()
+    with Store(":memory:") as store:
+        col = make(s, store, {"alpha": 3})
+        for t in (topic(r), f"aoa/v2/{OP}/{suffix}", suffix):
+            assert col.handle(t, payload, qos) is Outcome.REJECTED
+        assert sum(v for k, v in col.counts.items() if k.startswith("rejected:")) == 3
+
+
 @functools.cache
 def _one_report() -> tuple[Scenario, ToaReport]:
     s = load_scenario(ROOT / "missions" / "single-trf.toml")
