@@ -397,6 +397,7 @@ def test_commands_are_acknowledged_or_refused_with_the_result() -> None:
             ctl = VehicleControl(link, m.sysid, m.autopilot)
             with pytest.raises(CommandError) as info:
                 await ctl.command("MISSION_START", 0, 0)  # no mission yet
+            await asyncio.sleep(3.0)  # as ArduCopter, the fake arms only once it has a position (2.4 s)
             await ctl.set_mode("GUIDED")
             await ctl.arm()
             await ctl.command("NAV_TAKEOFF", 0, 0, 0, 0, 0, 0, 10.0)
@@ -464,3 +465,25 @@ def test_virtual_clock_really_is_virtual() -> None:
     wall = time.monotonic()
     assert vclock.run(main()) == pytest.approx(3600)
     assert time.monotonic() - wall < 5
+
+
+def test_an_arming_refusal_carries_the_autopilots_reason() -> None:
+    """Before it has a position estimate the ArduPilot fake refuses to arm, as ArduCopter does: FAILED in the
+    ACK and the reason in a STATUSTEXT, which the error carries. Once ready, arming works."""
+    m = er1()
+    port = free_udp_port()
+
+    async def main() -> tuple[str, bool]:
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", ready_after_s=20.0)) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}", heartbeat_s=1.0) as link,
+        ):
+            ctl = VehicleControl(link, m.sysid, m.autopilot)
+            with pytest.raises(CommandError) as info:
+                await ctl.arm()
+            await asyncio.sleep(21.0)
+            await ctl.arm()
+            return str(info.value), v.flight.armed
+
+    text, armed = vclock.run(main())
+    assert "MAV_CMD_ARM_DISARM on sysid 2: MAV_RESULT_FAILED (PreArm: Need Position Estimate)" in text and armed

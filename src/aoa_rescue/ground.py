@@ -503,6 +503,9 @@ class Ground:
             st.battery_pct = int(msg.battery_remaining)
         elif t == "MISSION_CURRENT":
             st.current_seq, st.mission_state = int(msg.seq), int(msg.mission_state)
+        elif t == "STATUSTEXT":  # the autopilot's own words: refusals' reasons, failsafes
+            text = str(msg.text).rstrip("\x00").strip()
+            self.log("warning" if int(msg.severity) <= 4 else "info", f"{st.label}: {text}")
         elif t == "MISSION_ITEM_REACHED" and int(msg.seq) not in st.reached:
             st.reached.append(int(msg.seq))
             self._changed()

@@ -41,6 +41,16 @@ class Progress:
     mission_state: int | None = None
 
 
+def _texts(q: asyncio.Queue[Message]) -> list[str]:
+    """The STATUSTEXTs queued so far, in order, without repeats."""
+    out: list[str] = []
+    while not q.empty():
+        text = str(q.get_nowait().text).rstrip("\x00").strip()
+        if text and text not in out:
+            out.append(text)
+    return out
+
+
 class VehicleControl:
     """Commands to one vehicle over a shared link."""
 
@@ -83,7 +93,11 @@ class VehicleControl:
                 m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == self.sysid and m.command == cmd
             )
 
-        with self.link.expect(match) as q:
+        def said(m: Message) -> bool:
+            return bool(m.get_type() == "STATUSTEXT" and m.get_srcSystem() == self.sysid)
+
+        # an autopilot gives a refusal's reason as STATUSTEXT (ArduPilot: "PreArm: …"), the ACK only a code
+        with self.link.expect(match) as q, self.link.expect(said) as texts:
             for confirmation in range(self.policy.retries):
                 self.link.send(
                     self.link.mav.command_long_encode(self.sysid, self.compid, cmd, confirmation, *p),
@@ -99,7 +113,9 @@ class VehicleControl:
                         deadline = loop.time() + self.policy.timeout_s
                         continue
                     if ack.result != MavResult.ACCEPTED:
-                        raise CommandError(self.sysid, f"MAV_CMD_{name}", int(ack.result))
+                        await asyncio.sleep(0.05)  # a STATUSTEXT sent just before the ACK may trail it
+                        reasons = _texts(texts)
+                        raise CommandError(self.sysid, f"MAV_CMD_{name}", int(ack.result), "; ".join(reasons))
                     return
         raise LinkTimeoutError(
             f"MAV_CMD_{name}", self.sysid, "COMMAND_ACK", self.policy.retries, self.policy.timeout_s

@@ -49,6 +49,7 @@ _PX4_MODES = {
     FlightMode.LAND: (4, 6),
 }
 MAX_SIM_STEP_S = 0.25  # simulated seconds per physics sub-step, however late the loop wakes
+MAV_SEVERITY_CRITICAL = 2
 PHYSICS_PERIOD_S = 0.02
 
 
@@ -209,6 +210,14 @@ class FakeVehicle:
             )
         )
 
+    def _ready(self) -> bool:
+        """Past the boot time it needs for a position estimate (``ready_after_s``)."""
+        return asyncio.get_running_loop().time() >= self.mission.ready_at_s
+
+    def statustext(self, severity: int, text: str) -> None:
+        """A STATUSTEXT to the ground station (at most 50 characters, as MAVLink carries)."""
+        self._send(self.link.mav.statustext_encode(severity, text[:50].encode()))
+
     def _status(self) -> None:
         f = self.flight
         total = len(f.items)
@@ -340,7 +349,11 @@ class FakeVehicle:
         result: int = MavResult.ACCEPTED
         f = self.flight
         if cmd == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
-            if p[0] >= 0.5:
+            if p[0] >= 0.5 and not f.armed and p[1] != 21196 and not self._ready():
+                # as ArduCopter: the reason goes out as STATUSTEXT, the ACK only says FAILED
+                self.statustext(MAV_SEVERITY_CRITICAL, "PreArm: Need Position Estimate")
+                result = MavResult.FAILED
+            elif p[0] >= 0.5:
                 f.armed = True
             elif f.landed or p[1] == 21196:  # 21196: forced disarm
                 f.armed = False
