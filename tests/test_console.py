@@ -227,3 +227,17 @@ async def test_a_safety_refusal_is_shown_in_the_event_log(tmp_path: Path) -> Non
         assert (
             "cannot start: safety: alpha/er1 (sysid 2) item 1: altitude 130 m (max_altitude_m = 120)" in text
         )
+
+
+async def test_start_is_refused_without_a_verified_upload(tmp_path: Path) -> None:
+    s = load_scenario(scenario_file("single-trf", tmp_path))
+    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", simulate=True))
+    async with app.run_test(size=(80, 24)) as pilot:
+        await app.wait_ready()
+        g = app.ground
+        assert g is not None
+        await pilot.press("s")
+        await until(
+            pilot, lambda: any(e.startswith("start refused: no verified upload") for e in events(app)), 10
+        )
+        assert not any(f.flight.armed for f in g.fakes.values())

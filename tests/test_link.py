@@ -486,4 +486,6 @@ def test_an_arming_refusal_carries_the_autopilots_reason() -> None:
             return str(info.value), v.flight.armed
 
     text, armed = vclock.run(main())
-    assert "MAV_CMD_ARM_DISARM on sysid 2: MAV_RESULT_FAILED (PreArm: Need Position Estimate)" in text and armed
+    assert (
+        "MAV_CMD_ARM_DISARM on sysid 2: MAV_RESULT_FAILED (PreArm: Need Position Estimate)" in text and armed
+    )

@@ -551,7 +551,12 @@ class Ground:
         return all(results)
 
     async def start(self) -> bool:
-        """Arm and start every vehicle's mission together."""
+        """Arm and start every vehicle's mission together; refused unless every vehicle holds a verified
+        upload of this plan (from this ground station: it cannot know what another one put there)."""
+        missing = [v.label for v in self.vehicles.values() if not v.uploaded]
+        if missing and not self.attached:
+            self.log("error", f"start refused: no verified upload of this plan on {', '.join(missing)} (press u)")
+            return False
         return await self._each("start", lambda c: c.start_mission())
 
     async def hold(self) -> bool:
