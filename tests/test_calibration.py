@@ -24,6 +24,7 @@ from aoa_rescue.scenario import LatLon, Scenario, load_scenario
 from aoa_rescue.vehicle.toa_sensor import SyntheticStops, synthetic_reports
 
 from .linkutil import ROOT
+from .test_fusion import truth_bearing
 
 ALPHA = 0.001  # per check, two-sided
 N_TEAM = 4000  # operations per team-level test
@@ -114,14 +115,6 @@ def test_gnss_error_and_clock_offsets_are_in_the_covariance() -> None:
     assert np.mean(np.abs(zn) < 1.96) < Band(N_TEAM).coverage[0]
 
 
-def _truth_bearing(s: Scenario, team: str) -> float:
-    t = next(t for t in s.teams if t.name == team)
-    em = s.simulation.emitter
-    assert em is not None
-    e, n, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, t.center.lat_deg, t.center.lon_deg)
-    return math.degrees(math.atan2(float(e), float(n))) % 360.0
-
-
 def test_operation_bearings_and_fix_are_calibrated_with_every_noise_on() -> None:
     """The demo's three teams 300–630 m from the emitter, GNSS error and clock offsets on: each bearing
     (spherical model at the fix's range) and the 95 % fix ellipse."""
@@ -134,7 +127,7 @@ def test_operation_bearings_and_fix_are_calibrated_with_every_noise_on() -> None
     ref = s.teams[0].center
     local = {tp.team.name: SyntheticStops.of(tp.team, tp, em, s.simulation) for tp in plan.teams}
     common = {tp.team.name: SyntheticStops.of(tp.team, tp, em, s.simulation, ref) for tp in plan.teams}
-    truth = {t.name: _truth_bearing(s, t.name) for t in s.teams}
+    truth = {t.name: truth_bearing(s, t.name) for t in s.teams}
     ex, ny, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
     rng = np.random.default_rng(33)
     z: dict[str, list[float]] = {k: [] for k in truth}

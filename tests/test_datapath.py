@@ -265,6 +265,21 @@ def _wait_online(port: int, timeout_s: float = 60.0) -> None:
         c.disconnect()
 
 
+def _publisher(scenario: Path, port: int, acked: Path, period_s: str) -> list[str]:
+    """The command line of the vehicle fleet process (``tests/publisher.py``)."""
+    return [
+        sys.executable,
+        "-m",
+        "tests.publisher",
+        str(scenario),
+        str(port),
+        OP,
+        str(acked),
+        "--period-s",
+        period_s,
+    ]
+
+
 def _acked(path: Path) -> set[tuple[str, int]]:
     out = set()
     for line in path.read_text().splitlines():
@@ -301,17 +316,7 @@ def test_collector_sigkilled_at_20_moments_loses_nothing_acknowledged(tmp_path: 
         col = _collector(scenario, db, env)
         _wait_online(broker.port)  # subscribed: the persistent session exists from here on
         pub = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "tests.publisher",
-                str(scenario),
-                str(broker.port),
-                OP,
-                str(acked),
-                "--period-s",
-                "0.02",
-            ],
+            _publisher(scenario, broker.port, acked, "0.02"),
             cwd=ROOT,
             env=env,
         )
@@ -355,17 +360,7 @@ def test_mosquitto_sigkilled_with_a_queue_for_the_collector_loses_nothing(tmp_pa
         col.send_signal(signal.SIGKILL)  # the collector is away: the broker queues for its session
         col.wait(10)
         pub = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "tests.publisher",
-                str(scenario),
-                str(broker.port),
-                OP,
-                str(acked),
-                "--period-s",
-                "0",
-            ],
+            _publisher(scenario, broker.port, acked, "0"),
             cwd=ROOT,
             env=env,
             timeout=120,

@@ -31,7 +31,7 @@ from .bus.reporter import Reporter
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
 from .fusion.team import estimate_team
-from .link.commands import AP_MODES, PX4_MODES, VehicleControl
+from .link.commands import AP_MODES, PX4_MODES, VehicleControl, statustext
 from .link.errors import LinkError
 from .link.fleet import UploadOutcome, upload_with
 from .link.mission import MissionClient
@@ -102,6 +102,11 @@ def new_operation_id(now_s: float | None = None) -> str:
     return f"{stamp}-{secrets.token_hex(3)}"
 
 
+def _decode_keys(text: str) -> dict[str, bytes]:
+    """Per-team keys as a store keeps them (JSON of hex strings)."""
+    return {t: bytes.fromhex(k) for t, k in json.loads(text).items()}
+
+
 def _mode_name(autopilot: Autopilot, custom: int) -> str:
     if autopilot is Autopilot.ARDUPILOT:
         return next((k for k, v in AP_MODES.items() if v == custom), str(custom))
@@ -170,6 +175,7 @@ class Ground:
         self.on_change: Callable[[], None] | None = None
         self._sigma_cache: dict[tuple[str, int], list[float | None]] = {}
         self.collector: Collector | None = None
+        self._collector_task: asyncio.Task[None] | None = None
         self.db_path = out_dir / "operation.db"
         self._stack = contextlib.AsyncExitStack()
         self._tasks: list[asyncio.Task[None]] = []
@@ -209,11 +215,7 @@ class Ground:
                 sim_clock = theirs.meta("simulation_clock")
             if not self.op:
                 raise AoaRescueError(f"--attach: {self.db_path} names no operation")
-            keys = (
-                {t: bytes.fromhex(k) for t, k in json.loads(sim_keys).items()}
-                if sim_keys
-                else self._report_keys()
-            )
+            keys = _decode_keys(sim_keys) if sim_keys else self._report_keys()
         else:
             self._archive_previous()
             await self._refuse_if_driven(address)
@@ -247,7 +249,7 @@ class Ground:
             read_only=self.attached,
         )
         self.collector.on_estimate = self._on_estimate
-        self._spawn(self.collector.run(), "collector")
+        self._collector_task = self._spawn(self.collector.run(), "collector")
         if self.simulate:
             await self._start_fakes(address)
         for _, url in self.jobs:
@@ -304,7 +306,7 @@ class Ground:
             kept = store.meta("simulation_keys")
             given = report_keys_from_env(teams, required=False)
             keys = (
-                {t: bytes.fromhex(k) for t, k in json.loads(kept).items()}
+                _decode_keys(kept)
                 if kept
                 else given
                 if len(given) == len(teams)
@@ -322,11 +324,12 @@ class Ground:
             return time.time()
         return self._sim_epoch_s + (time.time() - self._sim_epoch_s) * self._speedup
 
-    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> asyncio.Task[None]:
         """Run a background part; if it ends, the operation fails loudly (``check``)."""
         task = asyncio.create_task(coro, name=name)
         task.add_done_callback(self._ended)
         self._tasks.append(task)
+        return task
 
     def _ended(self, task: asyncio.Task[None]) -> None:
         if task.cancelled() or self.failure is not None:
@@ -374,10 +377,9 @@ class Ground:
         if self._store is not None:
             self._store.set_meta("finished", "1")
         if self.collector is not None:
-            for task in self._tasks:
-                if task.get_name() == "collector":
-                    task.remove_done_callback(self._ended)
-                    await cancel_and_wait([task])
+            if self._collector_task is not None:
+                self._collector_task.remove_done_callback(self._ended)
+                await cancel_and_wait([self._collector_task])
             await self.collector.release()
 
     async def __aexit__(
@@ -504,8 +506,7 @@ class Ground:
         elif t == "MISSION_CURRENT":
             st.current_seq, st.mission_state = int(msg.seq), int(msg.mission_state)
         elif t == "STATUSTEXT":  # the autopilot's own words: refusals' reasons, failsafes
-            text = str(msg.text).rstrip("\x00").strip()
-            self.log("warning" if int(msg.severity) <= 4 else "info", f"{st.label}: {text}")
+            self.log("warning" if int(msg.severity) <= 4 else "info", f"{st.label}: {statustext(msg)}")
         elif t == "MISSION_ITEM_REACHED" and int(msg.seq) not in st.reached:
             st.reached.append(int(msg.seq))
             self._changed()
@@ -555,7 +556,9 @@ class Ground:
         upload of this plan (from this ground station: it cannot know what another one put there)."""
         missing = [v.label for v in self.vehicles.values() if not v.uploaded]
         if missing and not self.attached:
-            self.log("error", f"start refused: no verified upload of this plan on {', '.join(missing)} (press u)")
+            self.log(
+                "error", f"start refused: no verified upload of this plan on {', '.join(missing)} (press u)"
+            )
             return False
         return await self._each("start", lambda c: c.start_mission())
 
@@ -607,7 +610,4 @@ class Ground:
         """Per vehicle, the reports it made that the ground has not stored. A simulated vehicle's count
         comes from its reporter (which the ground can see in-process); a real one's from its status."""
         assert self.collector is not None
-        for r in self.reporters:
-            key = (r.team, r.vehicle)
-            self.collector.announced_seq[key] = max(self.collector.announced_seq.get(key, 0), r.last_seq)
-        return self.collector.gaps()
+        return self.collector.gaps({(r.team, r.vehicle): r.last_seq for r in self.reporters})

@@ -32,7 +32,7 @@ import os
 import secrets
 import socket
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import aiomqtt
@@ -337,12 +337,16 @@ class Collector:
 
     # --- completeness --------------------------------------------------------------------------------
 
-    def gaps(self) -> list[VehicleGaps]:
-        """Per scenario vehicle: what it said it sent against what is stored, and where the holes are."""
+    def gaps(self, made: Mapping[tuple[str, str], int] | None = None) -> list[VehicleGaps]:
+        """Per scenario vehicle: what it said it made (its status, or ``made`` when larger) against what is
+        stored, and where the holes are. One pass over the stored sequence numbers."""
+        seqs: dict[tuple[str, str], list[tuple[int, int]]] = collections.defaultdict(list)
+        for (t, v, s), r in self._by_seq.items():
+            seqs[(t, v)].append((s, r.stop))
         out = []
-        for team, vehicle in self._roles:
-            mine = sorted((s, r.stop) for (t, v, s), r in self._by_seq.items() if (t, v) == (team, vehicle))
-            top = max(self.announced_seq.get((team, vehicle), 0), mine[-1][0] if mine else 0)
+        for key in self._roles:
+            mine = sorted(seqs.get(key, ()))
+            top = max(self.announced_seq.get(key, 0), (made or {}).get(key, 0), mine[-1][0] if mine else 0)
             ranges: list[tuple[int, int, int | None, int | None]] = []
             prev_seq: int = 0
             prev_stop: int | None = None
@@ -350,7 +354,7 @@ class Collector:
                 if s > prev_seq + 1:
                     ranges.append((prev_seq + 1, s - 1, prev_stop, stop))
                 prev_seq, prev_stop = s, stop
-            out.append(VehicleGaps(team, vehicle, top, len(mine), tuple(ranges)))
+            out.append(VehicleGaps(key[0], key[1], top, len(mine), tuple(ranges)))
         return out
 
     # --- fusion --------------------------------------------------------------------------------------

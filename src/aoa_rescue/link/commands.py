@@ -15,7 +15,7 @@ from .errors import CommandError, LinkTimeoutError, MavResult
 from .policy import DEFAULT_POLICY, TransferPolicy
 from .transport import MavEndpoint, Message
 
-__all__ = ["Progress", "VehicleControl"]
+__all__ = ["Progress", "VehicleControl", "statustext"]
 
 MAV_CMD = {
     "ARM_DISARM": 400,
@@ -41,11 +41,16 @@ class Progress:
     mission_state: int | None = None
 
 
+def statustext(msg: Message) -> str:
+    """A STATUSTEXT's text without its NUL padding."""
+    return str(msg.text).rstrip("\x00").strip()
+
+
 def _texts(q: asyncio.Queue[Message]) -> list[str]:
     """The STATUSTEXTs queued so far, in order, without repeats."""
     out: list[str] = []
     while not q.empty():
-        text = str(q.get_nowait().text).rstrip("\x00").strip()
+        text = statustext(q.get_nowait())
         if text and text not in out:
             out.append(text)
     return out
