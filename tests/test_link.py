@@ -26,9 +26,10 @@ from aoa_rescue.link.mission import MissionClient, items_equal
 from aoa_rescue.link.policy import TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint, load_signing_key, parse_endpoint
 from aoa_rescue.missions.items import Frame, MavCmd, Mission, MissionItem
+from aoa_rescue.missions.storage import stored_hold_s, stored_item
 from aoa_rescue.scenario import Autopilot
 from aoa_rescue.vehicle.fake import FakeVehicle
-from aoa_rescue.vehicle.flight import MissionState
+from aoa_rescue.vehicle.flight import FlightMode, MissionState
 
 from .linkutil import example_missions, fake_for, free_udp_port
 
@@ -60,7 +61,7 @@ def test_upload_and_verify_under_loss(loss: float, policy: TransferPolicy, seed:
             t0 = loop.time()
             got = await MissionClient(link, policy).upload_verified(m)
             assert len(got) == len(m.wire_items())
-            assert v.mission.items[1:] == [w.item for w in m.wire_items()[1:]]
+            assert v.mission.items[1:] == [stored_item(w.item, m.autopilot) for w in m.wire_items()[1:]]
             return loop.time() - t0, v.link.stats.dropped_in + v.link.stats.dropped_out
 
     elapsed, dropped = vclock.run(main())
@@ -290,18 +291,47 @@ def test_ardupilot_download_returns_home_and_float_frames() -> None:
     got = vclock.run(main())
     assert got[0].frame == Frame.GLOBAL and got[0].lat_e7 == m.home_lat_e7
     assert got[1].frame == Frame.GLOBAL_RELATIVE_ALT and got[-1].frame == 0  # RTL comes back in frame 0
-    assert all(items_equal(w.item, g) is None for w, g in zip(m.wire_items()[1:], got[1:], strict=True))
+    assert all(
+        items_equal(w.item, g, m.autopilot) is None for w, g in zip(m.wire_items()[1:], got[1:], strict=True)
+    )
 
 
 def test_items_equal_tolerates_only_what_vehicles_change() -> None:
     it = MissionItem(
         MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT_INT, 5.0, 1.0, 0.0, float("nan"), 1, 2, 30.0
     )
-    assert items_equal(it, replace(it, frame=Frame.GLOBAL_RELATIVE_ALT)) is None
-    assert items_equal(it, replace(it, param1=float(np.float32(5.0)))) is None
-    assert items_equal(it, replace(it, lat_e7=3)) is not None
-    assert items_equal(it, replace(it, param4=0.0)) == "param4 0.0 ≠ nan"
-    assert items_equal(it, replace(it, frame=Frame.GLOBAL_INT)) is not None
+    px4 = Autopilot.PX4
+    assert items_equal(it, replace(it, frame=Frame.GLOBAL_RELATIVE_ALT), px4) is None
+    assert items_equal(it, replace(it, param1=float(np.float32(5.0))), px4) is None
+    assert items_equal(it, replace(it, lat_e7=3), px4) is not None
+    assert items_equal(it, replace(it, param4=0.0), px4) == "param4 0.0 ≠ nan"
+    assert items_equal(it, replace(it, frame=Frame.GLOBAL_INT), px4) is not None
+
+
+def test_ardupilot_verify_compares_what_ap_mission_stores() -> None:
+    """As observed on ArduCopter: a 24.28 s hold comes back as 24.0 with params 2–4 zero; take-off's NaN
+    yaw as 0; RTL and DO_CHANGE_SPEED in frame 0. Anything else that differs still fails."""
+    ap = Autopilot.ARDUPILOT
+    wp = MissionItem(
+        MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT_INT, 24.28, 1.0, 0.0, float("nan"), 1, 2, 30.0
+    )
+    back = replace(wp, frame=Frame.GLOBAL_RELATIVE_ALT, param1=24.0, param2=0.0, param4=0.0)
+    assert items_equal(wp, back, ap) is None
+    assert items_equal(wp, replace(back, param1=24.28), ap) is not None  # not what AP_Mission keeps
+    assert items_equal(wp, replace(back, param1=25.0), ap) == "param1 25.0 ≠ 24.0"
+    assert items_equal(wp, replace(back, alt_m=31.0), ap) is not None
+    assert items_equal(wp, replace(back, lon_e7=3), ap) is not None
+    to = MissionItem(
+        MavCmd.NAV_TAKEOFF, Frame.GLOBAL_RELATIVE_ALT_INT, 0.0, 0.0, 0.0, float("nan"), 1, 2, 30.0
+    )
+    assert items_equal(to, replace(to, frame=Frame.GLOBAL_RELATIVE_ALT, param4=0.0), ap) is None
+    speed = MissionItem(MavCmd.DO_CHANGE_SPEED, Frame.MISSION, 1.0, 5.0, -1.0, 0.0)
+    assert items_equal(speed, replace(speed, frame=0), ap) is None
+    assert items_equal(speed, replace(speed, frame=0, param2=4.0), ap) is not None
+    rtl = MissionItem(MavCmd.NAV_RETURN_TO_LAUNCH, Frame.MISSION)
+    assert items_equal(rtl, replace(rtl, frame=0), ap) is None
+    assert stored_hold_s(24.28, ap) == 24.0
+    assert stored_hold_s(24.28, Autopilot.PX4) == pytest.approx(24.28)
 
 
 def test_signing_refuses_unsigned_and_accepts_signed() -> None:
@@ -342,7 +372,9 @@ def test_signing_key_sources(tmp_path: pytest.TempPathFactory, monkeypatch: pyte
 
 
 def test_flight_reaches_every_item_in_order_and_hovers() -> None:
-    """Upload, start; every item reached in order; within the acceptance radius for the whole hold."""
+    """Upload, start; every item reached in order, as ArduCopter reports them (DO_CHANGE_SPEED included,
+    RTL after landing and disarming); within the acceptance radius for the whole hold; after landing the
+    vehicle is disarmed and still in AUTO with its mission complete."""
     m = er1()
     port = free_udp_port()
 
@@ -368,11 +400,12 @@ def test_flight_reaches_every_item_in_order_and_hovers() -> None:
             await asyncio.wait_for(follow(), 300)
             while v.flight.armed:
                 await asyncio.sleep(1.0)
+            assert v.flight.mode is FlightMode.AUTO and v.flight.state is MissionState.COMPLETE
             return reached, track, v.reached
 
     reached, track, vehicle_reached = vclock.run(main())
-    nav = [w.seq for w in m.wire_items() if w.item.command != MavCmd.DO_CHANGE_SPEED and w.seq > 0]
-    assert reached == nav and vehicle_reached == nav
+    every = [w.seq for w in m.wire_items() if w.seq > 0]
+    assert reached == every and vehicle_reached == every
     for k, idx in enumerate(m.stop_items):
         seq = idx + 1
         it = m.items[idx]

@@ -17,7 +17,13 @@ from pymavlink import mavwp
 
 from aoa_rescue.errors import SafetyError
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
-from aoa_rescue.missions.builder import TeamMissions, build_scenario_missions, measuring_span_s
+from aoa_rescue.missions.builder import (
+    CR_HOLD_FACTOR,
+    TeamMissions,
+    build_scenario_missions,
+    cr_hold_bound_s,
+    measuring_span_s,
+)
 from aoa_rescue.missions.formats import (
     MissionFileError,
     plan_json,
@@ -28,6 +34,7 @@ from aoa_rescue.missions.formats import (
     write_waypoints,
 )
 from aoa_rescue.missions.items import Frame, MavCmd, Mission, e7
+from aoa_rescue.missions.kinematics import LegProfile, leg_time_s
 from aoa_rescue.missions.maps import team_geojson, team_kml
 from aoa_rescue.missions.output import prepare, write_mission_set
 from aoa_rescue.missions.safety import check
@@ -58,9 +65,8 @@ def test_item_structure(trf_set: tuple[Scenario, tuple[TeamMissions, ...]]) -> N
         assert m.items[0].command == MavCmd.NAV_TAKEOFF and m.items[0].alt_m == team.altitude_m
         assert m.items[-1].command == MavCmd.NAV_RETURN_TO_LAUNCH
         assert (m.home_lat_e7, m.home_lon_e7) == (m.items[0].lat_e7, m.items[0].lon_e7)
-    assert len(cr.stop_items) == 1 and cr.items[cr.stop_items[0]].param1 == pytest.approx(
-        measuring_span_s(team, 4) + team.hover_s
-    )
+    assert len(cr.stop_items) == 1 and cr.items[cr.stop_items[0]].param1 == cr_hold_bound_s(team, 4)
+    assert cr_hold_bound_s(team, 4) >= CR_HOLD_FACTOR * measuring_span_s(team, 4)
     for er in (er1, er2):
         assert er.items[1].command == MavCmd.DO_CHANGE_SPEED and er.items[1].param2 == team.speed_m_s
         stops = [er.items[i] for i in er.stop_items]
@@ -104,12 +110,26 @@ def test_schedule_is_synchronous(trf_set: tuple[Scenario, tuple[TeamMissions, ..
         assert cr_hover[0] <= a1[0] and a1[1] <= cr_hover[1]
         assert a1[1] - a1[0] == pytest.approx(team.hover_s)
     assert cr.at(np.array([cr_hover[0]]))[0] == pytest.approx([0.0, 0.0, team.altitude_m], abs=0.01)
+    climb = leg_time_s(0.0, team.altitude_m, kin)
+    home_m = float(np.hypot(*tm.plan.stops_en_m[-1, 0] - tm.plan.stops_en_m[0, 0]))
     assert er1.duration_s == pytest.approx(
-        2 * team.altitude_m / team.climb_rate_m_s
-        + measuring_span_s(team, 4)
-        + float(np.hypot(*tm.plan.stops_en_m[-1, 0] - tm.plan.stops_en_m[0, 0])) / team.speed_m_s,
-        rel=1e-3,
+        2 * climb + measuring_span_s(team, 4) + leg_time_s(home_m, 0.0, kin), rel=1e-3
     )
+
+
+def test_leg_times_match_arducopter() -> None:
+    """The S-curve model against what ArduCopter SITL flew: a 10.7 m leg at 5 m/s took about 7.5 s (distance
+    / speed says 2.1 s); a long leg tends to distance / speed plus the acceleration overhead."""
+    kin = Kinematics(5.0, 2.5)
+    assert leg_time_s(10.7, 0.0, kin) == pytest.approx(7.5, abs=0.1)
+    assert leg_time_s(500.0, 0.0, kin) == pytest.approx(100.0 + 2.0 + 2.5 + kin.settle_s, abs=0.5)
+    assert leg_time_s(0.0, 0.0, kin) == 0.0
+    prof = LegProfile.of(10.7, 5.0, 2.5, 1.0)
+    t = np.linspace(0.0, prof.duration_s, 400)
+    s = np.array([prof.distance_at(x) for x in t])
+    assert np.all(np.diff(s) >= -1e-12) and s[-1] == pytest.approx(10.7) and s[0] == 0.0
+    v = np.diff(s) / np.diff(t)
+    assert v.max() <= 5.0 + 1e-6 and np.abs(np.diff(v) / np.diff(t[1:])).max() <= 2.5 + 0.05
 
 
 def test_closest_approach_matches_dense_sampling(trf_set: tuple[Scenario, tuple[TeamMissions, ...]]) -> None:

@@ -148,7 +148,7 @@ def test_mavproxy_loads_our_waypoints_file_onto_the_fake(tmp_path: Path) -> None
     loaded = read_waypoints(wp)
     assert len(stored) == len(loaded.items) + 1
     for sent, got in zip(loaded.items, stored[1:], strict=True):
-        assert items_equal(sent, got) is None
+        assert items_equal(sent, got, m.autopilot) is None
 
 
 def _scenario_with_ports(tmp_path: Path, ports: list[int]) -> Path:

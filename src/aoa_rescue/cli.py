@@ -224,6 +224,11 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     for e in est.teams if est else ():
         for w in e.warnings:
             console.print(f"note ({e.team}): {w}", style="yellow", highlight=False)
+    landed = [label for label, ok, _ in result.landings if ok]
+    console.print(
+        f"{len(landed)} of {len(result.landings)} vehicles landed, disarmed, mission complete",
+        highlight=False,
+    )
     console.print(f"operation {result.op}: missions and store in {out}", highlight=False)
     return 0 if _say_incomplete(result, console) else 1
 

@@ -32,8 +32,9 @@ from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
 from .fusion.team import estimate_team
 from .link.commands import AP_MODES, PX4_MODES, VehicleControl, statustext
-from .link.errors import LinkError
+from .link.errors import LinkError, NotReadyError
 from .link.fleet import UploadOutcome, upload_with
+from .link.health import TELEMETRY, Readiness
 from .link.mission import MissionClient
 from .link.policy import TransferPolicy
 from .link.transport import MavEndpoint, Message, parse_endpoint
@@ -50,6 +51,9 @@ __all__ = ["LOST_AFTER_S", "Event", "Ground", "OperationFailedError", "VehicleSt
 
 ATTACH_WAIT_S = 30.0  # --attach started with (or just before) the run: how long to wait for its store
 LOST_AFTER_S = 1.5  # heartbeats come every 1 s: highlighted within two periods of the last one
+TELEMETRY_CHECK_S = 5.0  # after asking a vehicle for its telemetry, say what has not arrived by then
+READY_TIMEOUT_S = 90.0  # start: how long every vehicle may take to report a position estimate
+LANDED_ALT_M = 1.0  # below this (relative) altitude, disarmed, a vehicle counts as landed
 
 
 @dataclass
@@ -67,6 +71,10 @@ class VehicleState:
     reached: list[int] = field(default_factory=list)
     uploaded: bool = False
     lost: bool = False
+    readiness: Readiness = field(default_factory=Readiness)
+    seen_s: dict[str, float] = field(default_factory=dict)  # message type → when last heard (monotonic)
+    asked_s: float | None = None  # when its telemetry was last requested
+    missing_said: frozenset[str] = frozenset()
 
     @property
     def label(self) -> str:
@@ -77,6 +85,15 @@ class VehicleState:
         """Stops reached so far (1-based count of hover waypoints reached)."""
         stops = set(self.mission.stop_seqs())
         return sum(1 for s in set(self.reached) if s in stops)
+
+    def landed(self) -> bool:
+        """Disarmed, on the ground (relative altitude below ``LANDED_ALT_M``), mission complete."""
+        return (
+            not self.armed
+            and self.alt_m is not None
+            and self.alt_m < LANDED_ALT_M
+            and self.mission_state == MissionState.COMPLETE
+        )
 
     def silent_s(self, now_s: float) -> float | None:
         """Seconds since the last heartbeat (None: never heard)."""
@@ -182,6 +199,9 @@ class Ground:
         self._links: dict[str, MavEndpoint] = {}
         self._clients: dict[str, MissionClient] = {}
         self._store: Store | None = None
+        self._released: set[str] = set()  # teams whose CR's hold the ground station has ended
+        self._side: list[asyncio.Task[None]] = []  # one-shot actions (CR release): cancelled at exit
+        self._url_of = {m.sysid: u for m, u in self.jobs}
 
     # --- lifetime ------------------------------------------------------------------------------------
 
@@ -387,7 +407,7 @@ class Ground:
     ) -> None:
         for task in self._tasks:
             task.remove_done_callback(self._ended)
-        await cancel_and_wait(self._tasks)
+        await cancel_and_wait(self._tasks + self._side)
         self._tasks.clear()
         await self._stack.aclose()
 
@@ -410,6 +430,9 @@ class Ground:
                         speedup=sim.speedup,
                         speed_m_s=tm.team.speed_m_s,
                         climb_rate_m_s=tm.team.climb_rate_m_s,
+                        accel_m_s2=tm.team.accel_m_s2,
+                        accel_z_m_s2=tm.team.accel_z_m_s2,
+                        jerk_m_s3=tm.team.jerk_m_s3,
                         ready_after_s=0.0,
                         endurance_s=self.scenario.safety.endurance_s,
                         epoch_s=epoch,
@@ -435,7 +458,8 @@ class Ground:
                 self._spawn(reporter.run(), f"reporter {m.label}")
 
     async def _watch(self) -> None:
-        """Log a vehicle whose heartbeats stop for more than two periods (and again when it is back)."""
+        """Log a vehicle whose heartbeats stop for more than two periods (and again when it is back); say
+        which vehicle does not send the telemetry asked of it, and ask again."""
         while True:
             await asyncio.sleep(0.5)
             now = time.monotonic()
@@ -444,6 +468,31 @@ class Ground:
                 if silent is not None and silent > LOST_AFTER_S and not v.lost:
                     v.lost = True
                     self.log("error", f"{v.label}: no heartbeat for {silent:.1f} s")
+                self._check_telemetry(v, now)
+
+    def _ask_telemetry(self, v: VehicleState) -> None:
+        """Request ``health.TELEMETRY`` of a vehicle: when first heard, after a reconnect, when it stops."""
+        if self.attached:
+            return  # the driving ground station asks; a read-only console only listens
+        link = self._links.get(self._url_of[v.mission.sysid])
+        if link is None:
+            return
+        VehicleControl(link, v.mission.sysid, v.mission.autopilot).request_telemetry()
+        v.asked_s = time.monotonic()
+
+    def _check_telemetry(self, v: VehicleState, now: float) -> None:
+        if v.asked_s is None or v.lost or now - v.asked_s < TELEMETRY_CHECK_S:
+            return
+        missing = frozenset(
+            name for name in TELEMETRY if now - v.seen_s.get(name, -1e9) > TELEMETRY_CHECK_S
+        ) - ({"EKF_STATUS_REPORT"} if v.mission.autopilot is Autopilot.PX4 else set())
+        if missing and missing != v.missing_said:
+            self.log("warning", f"{v.label}: does not send {', '.join(sorted(missing))} (asked again)")
+        elif not missing and v.missing_said:
+            self.log("info", f"{v.label}: telemetry arriving")
+        v.missing_said = missing
+        if missing:
+            self._ask_telemetry(v)  # a reboot forgets what was asked
 
     # --- state ---------------------------------------------------------------------------------------
 
@@ -492,11 +541,18 @@ class Ground:
         if st is None:
             return
         t = msg.get_type()
+        if msg.get_srcComponent() == 1:
+            st.seen_s[t] = time.monotonic()
+            st.readiness.update(msg)
         if t == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            first = st.last_heartbeat_s is None
             if st.lost:
                 self.log("info", f"{st.label}: link back")
                 st.lost = False
+                first = True
             st.last_heartbeat_s = time.monotonic()
+            if first and self._links:
+                self._ask_telemetry(st)
             st.mode = _mode_name(st.mission.autopilot, int(msg.custom_mode))
             st.armed = bool(msg.base_mode & 128)
         elif t == "GLOBAL_POSITION_INT":
@@ -504,12 +560,59 @@ class Ground:
         elif t == "SYS_STATUS":
             st.battery_pct = int(msg.battery_remaining)
         elif t == "MISSION_CURRENT":
+            was = st.mission_state
             st.current_seq, st.mission_state = int(msg.seq), int(msg.mission_state)
+            self._release_if_done(st.mission.team)
+            if st.mission_state == MissionState.COMPLETE and was != MissionState.COMPLETE:
+                self._changed()
         elif t == "STATUSTEXT":  # the autopilot's own words: refusals' reasons, failsafes
             self.log("warning" if int(msg.severity) <= 4 else "info", f"{st.label}: {statustext(msg)}")
         elif t == "MISSION_ITEM_REACHED" and int(msg.seq) not in st.reached:
             st.reached.append(int(msg.seq))
+            self._release_if_done(st.mission.team)
             self._changed()
+
+    # --- the team stays together in time -------------------------------------------------------------
+
+    def _explorer_done(self, v: VehicleState) -> bool:
+        """An explorer has completed its last stop (reached after the hold, or moved past it)."""
+        last = v.mission.stop_seqs()[-1]
+        return (
+            last in v.reached
+            or v.mission_state == MissionState.COMPLETE
+            or (v.mission_state == MissionState.ACTIVE and v.current_seq > last)
+        )
+
+    def _release_if_done(self, team: str) -> None:
+        """Once every explorer of ``team`` has completed its last stop, end the CR's hold: its measurements
+        were needed until then, however long the legs took (``missions.builder``)."""
+        if team in self._released or self.attached or not self._links:
+            return
+        members = [v for v in self.vehicles.values() if v.mission.team == team]
+        cr = next((v for v in members if v.mission.vehicle == self._cr_name(team)), None)
+        ers = [v for v in members if v is not cr]
+        if cr is None or not ers or not all(self._explorer_done(v) for v in ers):
+            return
+        self._released.add(team)
+        self._side.append(
+            asyncio.get_running_loop().create_task(self._release(cr), name=f"release {cr.label}")
+        )
+
+    def _cr_name(self, team: str) -> str:
+        return next(t.center_vehicle.name for t in self.scenario.teams if t.name == team)
+
+    async def _release(self, cr: VehicleState) -> None:
+        """MISSION_SET_CURRENT to the CR's RTL item; on failure it still returns when its hold bound ends."""
+        m = cr.mission
+        rtl_seq = len(m.wire_items()) - 1
+        try:
+            await self._clients[self._url_of[m.sysid]].set_current(m.sysid, rtl_seq)
+        except LinkError as exc:
+            self.log(
+                "error", f"{cr.label}: could not end its hold ({exc}); it returns when its hold bound ends"
+            )
+            return
+        self.log("info", f"{cr.label}: every explorer of {m.team} has completed its last stop; CR returning")
 
     # --- actions -------------------------------------------------------------------------------------
 
@@ -560,7 +663,33 @@ class Ground:
                 "error", f"start refused: no verified upload of this plan on {', '.join(missing)} (press u)"
             )
             return False
-        return await self._each("start", lambda c: c.start_mission())
+        if not await self.wait_ready():
+            return False
+        return await self._each("start", lambda c: c.start_mission(READY_TIMEOUT_S))
+
+    async def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> bool:
+        """Until every vehicle reports a position estimate, a 3D fix and passing pre-arm checks
+        (``link.health``); logs what each one is still missing, and False after ``timeout_s``."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        said: dict[str, tuple[str, ...]] = {}
+        while True:
+            waiting = {
+                v.label: tuple(v.readiness.missing()) for v in self.vehicles.values() if not v.readiness.ready
+            }
+            if not waiting:
+                return True
+            for label, missing in waiting.items():
+                if said.get(label) != missing:
+                    self.log("info", f"{label}: waiting to be ready: {'; '.join(missing)}")
+                    said[label] = missing
+            if loop.time() > deadline:
+                for label, missing in waiting.items():
+                    err = NotReadyError(self.vehicles[label].mission.sysid, timeout_s, list(missing))
+                    self.log("error", f"{label}: start refused: {err}")
+                return False
+            self.check()
+            await asyncio.sleep(0.2)
 
     async def hold(self) -> bool:
         """Every vehicle stops and hovers where it is."""
@@ -571,8 +700,20 @@ class Ground:
         return await self._each("return to launch", lambda c: c.rtl())
 
     def complete(self) -> bool:
-        """True once every vehicle reports its mission complete."""
-        return all(v.mission_state == MissionState.COMPLETE for v in self.vehicles.values())
+        """True once every vehicle reports its mission complete and has landed and disarmed (ArduCopter
+        stays in AUTO after landing; the mission state and the disarm say it is over)."""
+        return all(v.landed() for v in self.vehicles.values())
+
+    def landing_report(self) -> list[tuple[str, bool, str]]:
+        """Per vehicle: label, landed and complete, and what it last reported (for the end of a run)."""
+        out = []
+        for v in self.vehicles.values():
+            known = v.mission_state in {int(m) for m in MissionState}
+            state = MissionState(v.mission_state).name.lower() if known else "?"
+            alt = "?" if v.alt_m is None else f"{v.alt_m:.1f} m"
+            text = f"{'disarmed' if not v.armed else 'ARMED'}, altitude {alt}, mission {state}, mode {v.mode}"
+            out.append((v.label, v.landed(), text))
+        return out
 
     async def wait_complete(self, timeout_s: float) -> None:
         """Until every mission is complete (LinkError after ``timeout_s``)."""
@@ -581,7 +722,7 @@ class Ground:
         while not self.complete():
             self.check()
             if loop.time() > deadline:
-                late = [v.label for v in self.vehicles.values() if v.mission_state != MissionState.COMPLETE]
+                late = [v.label for v in self.vehicles.values() if not v.landed()]
                 raise LinkError(f"missions not complete after {timeout_s:.0f} s: {', '.join(late)}")
             await asyncio.sleep(0.05)
 

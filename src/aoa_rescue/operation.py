@@ -55,6 +55,7 @@ class OperationResult:
     op: str = ""
     gaps: tuple[VehicleGaps, ...] = ()
     lost: tuple[str, ...] = ()
+    landings: tuple[tuple[str, bool, str], ...] = ()  # per vehicle: label, landed and complete, its state
 
     @property
     def incomplete(self) -> list[VehicleGaps]:
@@ -99,6 +100,7 @@ class OperationResult:
             "missing_by_vehicle": {f"{g.team}/{g.vehicle}": g.missing for g in self.gaps},
             "gaps": [g.to_json() for g in self.gaps if g.missing],
             "lost": list(self.lost),
+            "landed": {label: {"landed": ok, "state": text} for label, ok, text in self.landings},
             "db": str(self.db_path),
         }
 
@@ -184,6 +186,9 @@ async def run_operation(
         progress.stage = "flying"
         tick()
         await g.wait_complete(g.flight_timeout_s())
+        landings = tuple(g.landing_report())
+        for label, _, text in landings:
+            g.log("info", f"{label}: landed and complete ({text})")
         progress.stage = "collecting"
         tick()
         estimate = await g.drain()
@@ -205,4 +210,4 @@ async def run_operation(
     err = None
     if em_en is not None and estimate.fix is not None:
         err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
-    return OperationResult(ms, estimate, counts, truth, err, db_path, op, gaps, lost)
+    return OperationResult(ms, estimate, counts, truth, err, db_path, op, gaps, lost, landings)

@@ -99,6 +99,9 @@ class TeamConfig:
     vehicles: tuple[VehicleConfig, ...]
     gnss_sigma_m: float = 0.0  # each reported horizontal position's error, per axis, independent per report
     clock_offset_sigma_m: float = 0.0  # each receiver's constant clock offset (as a length), per operation
+    accel_m_s2: float = 2.5  # horizontal acceleration limit (ArduCopter WPNAV_ACCEL, 250 cm/s²)
+    accel_z_m_s2: float = 1.0  # vertical acceleration limit (WPNAV_ACCEL_Z, 100 cm/s²)
+    jerk_m_s3: float = 1.0  # jerk limit of the S-curve legs (WPNAV_JERK)
 
     @property
     def center_vehicle(self) -> VehicleConfig:
@@ -345,6 +348,9 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
     speed = r.number("speed_m_s", 5.0, positive=True, maximum=30.0)
     climb = r.number("climb_rate_m_s", 2.5, positive=True, maximum=10.0)
     accept = r.number("acceptance_radius_m", 1.0, positive=True)
+    accel = r.number("accel_m_s2", 2.5, positive=True, maximum=20.0) or 2.5
+    accel_z = r.number("accel_z_m_s2", 1.0, positive=True, maximum=20.0) or 1.0
+    jerk = r.number("jerk_m_s3", 1.0, positive=True, maximum=50.0) or 1.0
     bearing = r.number("start_bearing_deg", 90.0, minimum=0.0, maximum=360.0)
     autopilot = r.choice("autopilot", Autopilot, Autopilot.ARDUPILOT)
     center = _latlon(r.sub("center", required=True))
@@ -418,6 +424,9 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         vehicles=tuple(vehicles),
         gnss_sigma_m=gnss,
         clock_offset_sigma_m=clock,
+        accel_m_s2=accel,
+        accel_z_m_s2=accel_z,
+        jerk_m_s3=jerk,
     )
 
 

@@ -71,7 +71,7 @@ class BrokerAddress:
     ) -> aiomqtt.Client:
         """An aiomqtt client for this broker (MQTT 3.1.1, which amqtt and mosquitto both speak)."""
         tls = aiomqtt.TLSParameters(ca_certs=self.ca_file, cert_reqs=ssl.CERT_REQUIRED) if self.tls else None
-        return aiomqtt.Client(
+        client = aiomqtt.Client(
             self.host,
             self.port,
             identifier=identifier,
@@ -83,6 +83,9 @@ class BrokerAddress:
             timeout=timeout,
             keepalive=10,
         )
+        # our reporters keep a window of reports in flight on purpose; aiomqtt warns above 10 by default
+        client.pending_calls_threshold = 64
+        return client
 
 
 class EmbeddedBroker:

@@ -11,7 +11,8 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
 from ..scenario import Autopilot
-from .errors import CommandError, LinkTimeoutError, MavResult
+from .errors import CommandError, LinkTimeoutError, MavResult, NotReadyError
+from .health import STREAMS, TELEMETRY, Readiness
 from .policy import DEFAULT_POLICY, TransferPolicy
 from .transport import MavEndpoint, Message
 
@@ -25,6 +26,7 @@ MAV_CMD = {
     "NAV_RETURN_TO_LAUNCH": 20,
     "NAV_LAND": 21,
     "OVERRIDE_GOTO": 252,
+    "SET_MESSAGE_INTERVAL": 511,
 }
 AP_MODES = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 PX4_MODES = {"AUTO": (4, 4), "LOITER": (4, 3), "RTL": (4, 5), "LAND": (4, 6), "TAKEOFF": (4, 2)}
@@ -138,13 +140,63 @@ class VehicleControl:
         """Arm the motors."""
         await self.command("ARM_DISARM", 1)
 
-    async def wait_position(self, timeout_s: float = 60.0) -> Message:
-        """Wait for a position fix (GLOBAL_POSITION_INT): arming before it is refused on ArduPilot."""
-        return await self.wait_for("GLOBAL_POSITION_INT", timeout_s)
+    def request_telemetry(self) -> None:
+        """Ask for the messages the ground station needs (``health.TELEMETRY``): MAV_CMD_SET_MESSAGE_INTERVAL
+        for each, and REQUEST_DATA_STREAM for firmware that predates it. Fire and forget: whoever needs
+        them checks that they arrive and asks again (ArduCopter sends none until asked, and forgets on
+        reboot)."""
+        mav = self.link.mav
+        for msg_id, period_s in TELEMETRY.values():
+            self.link.send(
+                mav.command_long_encode(
+                    self.sysid,
+                    self.compid,
+                    MAV_CMD["SET_MESSAGE_INTERVAL"],
+                    0,
+                    msg_id,
+                    period_s * 1e6,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                ),
+                self.sysid,
+            )
+        for stream, rate_hz in STREAMS.items():
+            self.link.send(
+                mav.request_data_stream_encode(self.sysid, self.compid, stream, rate_hz, 1), self.sysid
+            )
 
-    async def start_mission(self) -> None:
-        """Take off and fly the uploaded mission."""
-        await self.wait_position()
+    async def wait_ready(self, timeout_s: float = 90.0) -> Readiness:
+        """Until the vehicle reports a position estimate, a 3D fix and passing pre-arm checks
+        (``health.Readiness``), asking for its telemetry on the way; :class:`NotReadyError` naming what is
+        still missing after ``timeout_s``."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        state = Readiness()
+        with self.link.expect(
+            lambda m: m.get_srcSystem() == self.sysid and m.get_srcComponent() == self.compid
+        ) as q:
+            self.request_telemetry()
+            asked = loop.time()
+            while not state.ready:
+                left = deadline - loop.time()
+                try:
+                    if left <= 0:
+                        raise TimeoutError
+                    state.update(await asyncio.wait_for(q.get(), min(left, 1.0)))
+                except TimeoutError:
+                    if left <= 1.0:  # the deadline itself (not "now < deadline": a clock may not move)
+                        raise NotReadyError(self.sysid, timeout_s, state.missing()) from None
+                if loop.time() - asked > 3.0 and (state.position is None or state.fix_type is None):
+                    self.request_telemetry()  # lost, or the vehicle rebooted: ask again
+                    asked = loop.time()
+        return state
+
+    async def start_mission(self, ready_timeout_s: float = 90.0) -> None:
+        """Wait until ready (bounded), then take off and fly the uploaded mission."""
+        await self.wait_ready(ready_timeout_s)
         if self.autopilot is Autopilot.ARDUPILOT:
             await self.set_mode("GUIDED")
             await self.arm()

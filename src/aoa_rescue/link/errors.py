@@ -13,6 +13,7 @@ __all__ = [
     "MavMissionResult",
     "MavResult",
     "MissionAckError",
+    "NotReadyError",
     "VerifyError",
     "describe",
 ]
@@ -101,3 +102,11 @@ class CommandError(LinkError):
         self.sysid, self.command, self.result = sysid, command, result
         extra = f" ({detail})" if detail else ""
         super().__init__(f"{command} on sysid {sysid}: {describe(MavResult, result)}{extra}")
+
+
+class NotReadyError(LinkError):
+    """A vehicle did not become ready to arm within the bound; ``missing`` says what it still lacks."""
+
+    def __init__(self, sysid: int, timeout_s: float, missing: list[str]) -> None:
+        self.sysid, self.timeout_s, self.missing = sysid, timeout_s, list(missing)
+        super().__init__(f"sysid {sysid} not ready after {timeout_s:.0f} s: {'; '.join(missing)}")

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..missions.items import FLOAT_FRAME, Mission, MissionItem, WireItem
+from ..missions.storage import stored_item
 from ..scenario import Autopilot
 from .codec import encode_item, item_of
 from .errors import LinkError, LinkTimeoutError, MavMissionResult, MissionAckError, VerifyError
@@ -38,9 +39,10 @@ def _f32(x: float) -> float | None:
     return None if math.isnan(x) else float(np.float32(x))
 
 
-def items_equal(sent: MissionItem, got: MissionItem) -> str | None:
-    """None if ``got`` is ``sent`` as a vehicle stores it (float32 params, INT and float frames alike,
-    frame ignored for commands without a position); else what differs."""
+def items_equal(sent: MissionItem, got: MissionItem, autopilot: Autopilot) -> str | None:
+    """None if ``got`` is ``sent`` as ``autopilot`` stores it (``missions.storage``: its fields, float32
+    params, INT and float frames alike, frame ignored for commands without a position); else what differs."""
+    sent = stored_item(sent, autopilot)
     if int(sent.command) != int(got.command):
         return f"command {got.command} ≠ {sent.command}"
     if sent.has_position and FLOAT_FRAME.get(sent.frame, sent.frame) != FLOAT_FRAME.get(got.frame, got.frame):
@@ -55,14 +57,14 @@ def items_equal(sent: MissionItem, got: MissionItem) -> str | None:
 
 
 def check_download(mission: Mission, got: list[MissionItem]) -> None:
-    """Raise :class:`VerifyError` unless ``got`` is ``mission`` as its vehicle stores it (ArduPilot's seq 0,
-    the actual home, is not compared)."""
+    """Raise :class:`VerifyError` unless ``got`` is ``mission`` as its vehicle stores it (its autopilot's
+    storage rules; ArduPilot's seq 0, the actual home, is not compared)."""
     wire = mission.wire_items()
     if len(got) != len(wire):
         raise VerifyError(mission.sysid, None, f"{len(got)} items, expected {len(wire)}")
     skip = 1 if mission.autopilot is Autopilot.ARDUPILOT else 0
     for w, g in list(zip(wire, got, strict=True))[skip:]:
-        diff = items_equal(w.item, g)
+        diff = items_equal(w.item, g, mission.autopilot)
         if diff is not None:
             raise VerifyError(mission.sysid, w.seq, diff)
 

@@ -2,11 +2,17 @@
 
 Each vehicle takes off vertically from the ground point beneath its first position (the CR under its
 hover point, each ER under its first stop), so every vehicle reaches its first stop at the same moment
-``altitude / climb rate`` after a common start. The ERs then fly their stops with the team hover time
-(param1) and acceptance radius (param2), at the team speed set by one ``DO_CHANGE_SPEED``; the steps of
-all ERs of a formation have the same length, so they stay synchronous stop by stop. The CR holds one
-waypoint over its point for the whole measuring span plus one hover time of margin, then every vehicle
-returns to launch.
+time after a common start. The ERs then fly their stops with the team's hold (param1: the hover time,
+in whole seconds, rounded up, when any vehicle of the team is an ArduPilot, which keeps only whole
+seconds) and acceptance radius (param2), at the team speed set by one ``DO_CHANGE_SPEED``; the steps of
+all ERs of a formation have the same length, so they stay synchronous stop by stop.
+
+The CR holds one waypoint over its point. Its measurements are needed until the last explorer stop is
+done, however long the legs take in the air, so the ground station ends the CR's hold (MISSION_SET_CURRENT
+to its RTL) once every explorer of the team has completed its last stop. The hold written into the
+mission is only the bound that brings the CR home if the link to the ground is lost:
+``CR_HOLD_FACTOR`` × the predicted measuring span (S-curve legs, ``missions.kinematics``) + one hold,
+and the endurance and separation checks fly that worst case.
 """
 
 from __future__ import annotations
@@ -18,10 +24,21 @@ import numpy as np
 
 from ..geodesy import enu_to_geodetic
 from ..planning import ScenarioPlan, TeamPlan
-from ..scenario import TeamConfig, VehicleConfig
+from ..scenario import Autopilot, TeamConfig, VehicleConfig
 from .items import Frame, MavCmd, Mission, MissionItem, e7
+from .kinematics import Kinematics, leg_time_s
 
-__all__ = ["TeamMissions", "build_scenario_missions", "build_team_missions", "measuring_span_s"]
+__all__ = [
+    "CR_HOLD_FACTOR",
+    "TeamMissions",
+    "build_scenario_missions",
+    "build_team_missions",
+    "cr_hold_bound_s",
+    "hold_s",
+    "measuring_span_s",
+]
+
+CR_HOLD_FACTOR = 2.0  # the CR's hold bound, in predicted measuring spans (the ground ends it earlier)
 
 
 @dataclass(frozen=True)
@@ -37,9 +54,23 @@ class TeamMissions:
         return self.plan.team
 
 
+def hold_s(team: TeamConfig) -> float:
+    """The hold each explorer flies at a stop: the hover time, rounded up to whole seconds when any
+    vehicle of the team is an ArduPilot (AP_Mission keeps a waypoint's hold as whole seconds)."""
+    if any(v.autopilot is Autopilot.ARDUPILOT for v in team.vehicles):
+        return float(math.ceil(team.hover_s - 1e-9))
+    return team.hover_s
+
+
 def measuring_span_s(team: TeamConfig, stops: int) -> float:
-    """Time from an ER's arrival at stop 0 to its departure from stop K − 1: K holds and K − 1 legs."""
-    return stops * team.hover_s + (stops - 1) * team.step_m / team.speed_m_s
+    """Time from an ER's arrival at stop 0 to its departure from stop K − 1: K holds and K − 1 legs
+    (S-curve legs with settling, as the schedule flies them)."""
+    return stops * hold_s(team) + (stops - 1) * leg_time_s(team.step_m, 0.0, Kinematics.of(team))
+
+
+def cr_hold_bound_s(team: TeamConfig, stops: int) -> float:
+    """The CR's hold as written into its mission: the bound if the ground never ends it (whole seconds)."""
+    return float(math.ceil(CR_HOLD_FACTOR * measuring_span_s(team, stops) + hold_s(team)))
 
 
 def _takeoff(lat_e7: int, lon_e7: int, alt_m: float) -> MissionItem:
@@ -107,7 +138,7 @@ def build_team_missions(plan: TeamPlan) -> TeamMissions:
     """The CR's and every ER's mission for one team plan."""
     team = plan.team
     K = plan.stops
-    cr_hold = measuring_span_s(team, K) + team.hover_s
+    cr_hold = cr_hold_bound_s(team, K)
     center = _mission(
         team,
         team.center_vehicle,
@@ -118,7 +149,7 @@ def build_team_missions(plan: TeamPlan) -> TeamMissions:
     missions = [center]
     for m, er in enumerate(team.explorers):
         pts = _to_e7(team, plan.stops_en_m[:, m, 0], plan.stops_en_m[:, m, 1])
-        missions.append(_mission(team, er, pts, [team.hover_s] * K, speed=True))
+        missions.append(_mission(team, er, pts, [hold_s(team)] * K, speed=True))
     return TeamMissions(plan, tuple(missions))
 
 

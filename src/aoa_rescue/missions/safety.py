@@ -43,7 +43,7 @@ def fly_scenario(teams: Sequence[TeamMissions]) -> tuple[tuple[Mission, Track], 
     ref = teams[0].team.center
     out = []
     for tm in teams:
-        kin = Kinematics(tm.team.speed_m_s, tm.team.climb_rate_m_s)
+        kin = Kinematics.of(tm.team)
         out += [(m, fly(m, kin, ref.lat_deg, ref.lon_deg)) for m in tm.missions]
     return tuple(out)
 

@@ -1,13 +1,15 @@
 """When each vehicle is where: piecewise-linear tracks flown from the mission items themselves.
 
-The kinematic model is the one the fake vehicle flies: take-off straight up at the climb rate; a waypoint
-leg in a straight line, taking the longer of horizontal distance / speed and height change / climb rate;
-a hold of param1 seconds at each waypoint; ``DO_CHANGE_SPEED`` sets the horizontal speed; RTL flies home
-at the current altitude and then descends at the climb rate; land descends where it is. Acceleration is
-ignored, which the CR's one-hover margin in the builder absorbs. All vehicles start at t = 0.
+The kinematic model is the one the fake vehicle flies (``missions.kinematics``): every leg is a straight
+line flown as a jerk-limited S-curve from rest to rest, the slower of its horizontal and vertical
+profiles setting the pace, then a settle; take-off goes straight up; a hold of param1 seconds (as the
+vehicle stores it) at each waypoint; ``DO_CHANGE_SPEED`` sets the horizontal speed; RTL flies home at
+the current altitude and then descends; land descends where it is. All vehicles start at t = 0.
 
-Because the tracks are linear between breakpoints, the closest approach of two vehicles is exact:
-on every interval between the union of both breakpoints the relative position is linear in time.
+Each leg is sampled at ``SAMPLES_PER_LEG`` instants of its profile and the track is linear between
+those breakpoints; the closest approach of two such tracks is exact for the sampled tracks (on every
+interval between the union of both breakpoints the relative position is linear in time), and the
+sampled track is within a few centimetres of the S-curve on our legs.
 """
 
 from __future__ import annotations
@@ -20,18 +22,12 @@ from numpy.typing import NDArray
 
 from ..geodesy import geodetic_to_enu
 from .items import MavCmd, Mission
+from .kinematics import Kinematics, Leg
 
-__all__ = ["Approach", "Kinematics", "Track", "closest_approach", "fly"]
+__all__ = ["SAMPLES_PER_LEG", "Approach", "Kinematics", "Track", "closest_approach", "fly"]
 
 Array = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class Kinematics:
-    """How fast a vehicle moves: horizontal cruise speed (until a DO_CHANGE_SPEED) and climb/descent rate."""
-
-    speed_m_s: float
-    climb_rate_m_s: float
+SAMPLES_PER_LEG = 12
 
 
 @dataclass(frozen=True)
@@ -81,7 +77,6 @@ def fly(mission: Mission, kin: Kinematics, ref_lat_deg: float, ref_lon_deg: floa
     home = np.array([e[0], n[0], 0.0])
     pos = home.copy()
     speed = kin.speed_m_s
-    climb = kin.climb_rate_m_s
     times, points, items = [0.0], [pos.copy()], []
     reached: dict[int, tuple[float, float]] = {}
 
@@ -91,13 +86,19 @@ def fly(mission: Mission, kin: Kinematics, ref_lat_deg: float, ref_lon_deg: floa
             go(np.array([target[0], target[1], pos[2]]), index)
             go(target, index)
             return
-        h = math.hypot(target[0] - pos[0], target[1] - pos[1])
-        v = abs(target[2] - pos[2])
-        dt = max(h / speed, v / climb)
-        items.append(index)
-        times.append(times[-1] + dt)
+        start = pos.copy()
+        leg = Leg.of(math.hypot(target[0] - pos[0], target[1] - pos[1]), target[2] - pos[2], kin, speed)
+        if leg.duration_s <= 0.0:
+            return
+        t0, motion = times[-1], leg.pace.duration_s
+        for t in np.linspace(motion / SAMPLES_PER_LEG, motion, SAMPLES_PER_LEG) if motion > 0 else []:
+            items.append(index)
+            times.append(t0 + float(t))
+            points.append(start + leg.fraction_at(float(t)) * (np.asarray(target) - start))
         pos = np.array(target, dtype=np.float64)
-        points.append(pos.copy())
+        points[-1] = pos.copy()
+        if leg.settle_s > 0:
+            _hold(times, points, items, pos, leg.settle_s, index)
 
     for i, it in enumerate(mission.items):
         cmd = it.command

@@ -1,8 +1,13 @@
 """The built-in fake vehicle: a MAVLink 2 autopilot (ArduPilot or PX4 dialect) that flies kinematically.
 
-It sends HEARTBEAT (component 1) at 1 Hz, GLOBAL_POSITION_INT at 5 Hz, MISSION_CURRENT and SYS_STATUS at
-1 Hz, answers AUTOPILOT_VERSION (with the MISSION_INT capability), HOME_POSITION, the mission protocol,
-arming, modes, MISSION_START, take-off, RTL and land. It ignores messages addressed to other systems.
+It sends HEARTBEAT (component 1) at 1 Hz and, as ArduCopter does, no telemetry stream until a ground
+station asks (MAV_CMD_SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM; the PX4 dialect streams by default):
+SYS_STATUS, GPS_RAW_INT, GLOBAL_POSITION_INT, MISSION_CURRENT, EKF_STATUS_REPORT, EXTENDED_SYS_STATE,
+SYSTEM_TIME. Until ``ready_after_s`` it has no position estimate: GLOBAL_POSITION_INT at 0,0, no GPS
+fix, EKF flags without a position, pre-arm checks failing; arming and the modes that need a position
+are refused, with the reason as STATUSTEXT. It answers AUTOPILOT_VERSION (with the MISSION_INT
+capability), HOME_POSITION, the mission protocol, arming, modes, MISSION_START, MISSION_SET_CURRENT,
+take-off, RTL and land, and ignores messages addressed to other systems.
 All timing is the event loop's clock, so a test may run it on a virtual clock (``aoa_rescue.vclock``);
 ``speedup`` runs the flight that much faster than the loop's time. Faults: ``loss`` drops datagrams both
 ways; :attr:`FakeVehicle.answering` = False makes it fall silent; with a signing key it drops unsigned or
@@ -14,12 +19,14 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from ..geodesy import enu_to_geodetic
 from ..link.errors import MavResult
+from ..link.health import EKF_CONST_POS_MODE, EKF_NEEDED, PREARM_CHECK, TELEMETRY
 from ..link.transport import MavEndpoint, Message
 from ..missions.items import MAV_AUTOPILOT, Frame, MavCmd, MissionItem, e7
 from ..scenario import Autopilot
@@ -49,6 +56,11 @@ _PX4_MODES = {
     FlightMode.LAND: (4, 6),
 }
 MAX_SIM_STEP_S = 0.25  # simulated seconds per physics sub-step, however late the loop wakes
+SYSTEM_TIME_ID = 2
+# REQUEST_DATA_STREAM groups (ArduPilot's): MAV_DATA_STREAM id → the message ids it turns on
+_STREAM_GROUPS = {2: (1, 24, 42, 245), 6: (33,), 12: (2, 193)}
+_ALL_STREAMED = tuple(sorted({i for ids in _STREAM_GROUPS.values() for i in ids}))
+_NEEDS_POSITION = {FlightMode.AUTO, FlightMode.GUIDED, FlightMode.LOITER, FlightMode.RTL}
 MAV_SEVERITY_CRITICAL = 2
 PHYSICS_PERIOD_S = 0.02
 
@@ -69,6 +81,9 @@ class FakeVehicleConfig:
     ready_after_s: float | None = None  # None: 2.4 s for ArduPilot (as observed), 0 for PX4
     speed_m_s: float = 5.0
     climb_rate_m_s: float = 2.5
+    accel_m_s2: float = 2.5
+    accel_z_m_s2: float = 1.0
+    jerk_m_s3: float = 1.0
     endurance_s: float = 1200.0
     epoch_s: float | None = None  # loop time of simulated t = 0, shared by a team's vehicles (pulse timing)
 
@@ -109,6 +124,10 @@ class FakeVehicle:
             config.climb_rate_m_s,
             first_seq=1 if config.autopilot is Autopilot.ARDUPILOT else 0,
             on_reached=self._reached,
+            accel_m_s2=config.accel_m_s2,
+            accel_z_m_s2=config.accel_z_m_s2,
+            jerk_m_s3=config.jerk_m_s3,
+            rtl_in_auto=config.autopilot is Autopilot.ARDUPILOT,
         )
         self.mission = MissionServer(
             self._send, self.link.mav, config.autopilot, self._home_item, self.flight.load
@@ -120,6 +139,11 @@ class FakeVehicle:
         self._tasks: list[asyncio.Task[None]] = []
         self._t0 = 0.0
         self._epoch = 0.0
+        # message id → period (s); ArduPilot streams nothing until asked, PX4 streams by default
+        self.intervals: dict[int, float] = (
+            {} if self.ardupilot else dict(TELEMETRY.values()) | {SYSTEM_TIME_ID: 1.0}
+        )
+        self._due: dict[int, float] = {}
 
     @property
     def sysid(self) -> int:
@@ -147,8 +171,7 @@ class FakeVehicle:
         self.link.add_handler(self._on_message)
         for name, coro in (
             ("heartbeat", self._every(1.0, self._heartbeat)),
-            ("telemetry", self._every(0.2, self._position)),
-            ("status", self._every(1.0, self._status)),
+            ("telemetry", self._every(0.05, self._streams)),
             ("physics", self._physics()),
         ):
             self._tasks.append(loop.create_task(coro, name=f"fake vehicle {self.sysid} {name}"))
@@ -204,11 +227,79 @@ class FakeVehicle:
 
     def _position(self) -> None:
         lat, lon, alt = self.geodetic()
+        la, lo = (e7(lat), e7(lon)) if self._ready() else (0, 0)  # as ArduCopter: 0,0 before the EKF has one
         self._send(
             self.link.mav.global_position_int_encode(
-                self._boot_ms(), e7(lat), e7(lon), int(alt * 1000), int(alt * 1000), 0, 0, 0, 65535
+                self._boot_ms(), la, lo, int(alt * 1000), int(alt * 1000), 0, 0, 0, 65535
             )
         )
+
+    def _gps_raw(self) -> None:
+        lat, lon, alt = self.geodetic()
+        fix = 3 if self._ready() else 1
+        self._send(
+            self.link.mav.gps_raw_int_encode(
+                int(time.time() * 1e6),
+                fix,
+                e7(lat),
+                e7(lon),
+                int(alt * 1000),
+                80,
+                120,
+                0,
+                65535,
+                12 if fix == 3 else 0,
+            )
+        )
+
+    def _ekf_status(self) -> None:
+        flags = EKF_NEEDED | 4 | 8 if self._ready() else 1 | EKF_CONST_POS_MODE
+        self._send(self.link.mav.ekf_status_report_encode(flags, 0.1, 0.1, 0.1, 0.1, 0.0))
+
+    def _extended_sys_state(self) -> None:
+        landed = 1 if self.flight.landed else 2  # MAV_LANDED_STATE_ON_GROUND, _IN_AIR
+        self._send(self.link.mav.extended_sys_state_encode(0, landed))
+
+    def _system_time(self) -> None:
+        self._send(self.link.mav.system_time_encode(int(time.time() * 1e6), self._boot_ms()))
+
+    def _streams(self) -> None:
+        """Send each message whose interval has come round (``intervals``: what the ground asked for)."""
+        now = asyncio.get_running_loop().time()
+        senders: dict[int, Callable[[], None]] = {
+            1: self._sys_status,
+            2: self._system_time,
+            24: self._gps_raw,
+            33: self._position,
+            42: self._mission_current,
+            193: self._ekf_status,
+            245: self._extended_sys_state,
+        }
+        for msg_id, period in list(self.intervals.items()):
+            if now >= self._due.get(msg_id, 0.0):
+                self._due[msg_id] = now + period
+                senders.get(msg_id, lambda: None)()
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: −1 stops, 0 the default rate, else the period in µs."""
+        if msg_id not in _ALL_STREAMED:
+            return MavResult.UNSUPPORTED
+        if interval_us < 0:
+            self.intervals.pop(msg_id, None)
+        else:
+            default = next((p for i, p in TELEMETRY.values() if i == msg_id), 1.0)
+            self.intervals[msg_id] = default if interval_us == 0 else max(interval_us / 1e6, 0.01)
+        return MavResult.ACCEPTED
+
+    def _request_data_stream(self, msg: Message) -> None:
+        """REQUEST_DATA_STREAM (the older way): a group of messages at a rate, or stopped."""
+        stream, rate, start = int(msg.req_stream_id), int(msg.req_message_rate), int(msg.start_stop)
+        ids = _ALL_STREAMED if stream == 0 else _STREAM_GROUPS.get(stream, ())
+        for i in ids:
+            if start and rate > 0:
+                self.intervals[i] = 1.0 / rate
+            else:
+                self.intervals.pop(i, None)
 
     def _ready(self) -> bool:
         """Past the boot time it needs for a position estimate (``ready_after_s``)."""
@@ -218,15 +309,18 @@ class FakeVehicle:
         """A STATUSTEXT to the ground station (at most 50 characters, as MAVLink carries)."""
         self._send(self.link.mav.statustext_encode(severity, text[:50].encode()))
 
-    def _status(self) -> None:
+    def _mission_current(self) -> None:
         f = self.flight
-        total = len(f.items)
-        self._send(self.link.mav.mission_current_encode(f.current_seq, total, int(f.state), 0))
+        self._send(self.link.mav.mission_current_encode(f.current_seq, len(f.items), int(f.state), 0))
+
+    def _sys_status(self) -> None:
+        f = self.flight
         remaining = max(0, 100 - int(100 * f.flight_time_s / self.config.endurance_s))
-        sensors = 0x20 | 0x8 | 0x1
+        sensors = 0x20 | 0x8 | 0x1 | PREARM_CHECK
+        health = sensors if self._ready() else sensors & ~PREARM_CHECK
         self._send(
             self.link.mav.sys_status_encode(
-                sensors, sensors, sensors, 200, 12600 - remaining * 10, -1, remaining, 0, 0, 0, 0, 0, 0
+                sensors, sensors, health, 200, 12600 - remaining * 10, -1, remaining, 0, 0, 0, 0, 0, 0
             )
         )
 
@@ -306,12 +400,14 @@ class FakeVehicle:
         if t.startswith("MISSION_") and self.mission.handle(msg):
             return
         if t == "MISSION_SET_CURRENT":
-            self.flight.current_seq = int(msg.seq)
-            self._status()
+            self.flight.set_current(int(msg.seq))
+            self._mission_current()
         elif t in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(msg)
         elif t == "SET_MODE":
             self._set_mode_custom(int(msg.custom_mode))
+        elif t == "REQUEST_DATA_STREAM":
+            self._request_data_stream(msg)
 
     def _command_ack(self, msg: Message, result: int) -> None:
         self._send(
@@ -333,6 +429,9 @@ class FakeVehicle:
         mode = self._mode_of(custom, sub)
         if mode is None:
             return MavResult.UNSUPPORTED
+        if mode in _NEEDS_POSITION and not self._ready() and self.ardupilot:
+            self.statustext(MAV_SEVERITY_CRITICAL, f"Mode change to {mode.name} failed: requires position")
+            return MavResult.FAILED
         if mode is FlightMode.AUTO:
             if not self.flight.items:
                 return MavResult.DENIED
@@ -383,11 +482,18 @@ class FakeVehicle:
         elif cmd in (512, 520):  # MAV_CMD_REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES
             self._command_ack(msg, MavResult.ACCEPTED)
             wanted = int(p[0]) if cmd == 512 else 148
-            {148: self._autopilot_version, 242: self._home_position, 0: self._heartbeat}.get(
-                wanted, lambda: None
-            )()
+            {
+                148: self._autopilot_version,
+                242: self._home_position,
+                0: self._heartbeat,
+                33: self._position,
+                42: self._mission_current,
+                1: self._sys_status,
+            }.get(wanted, lambda: None)()
             return
-        elif cmd in (511, 519, 410):  # SET_MESSAGE_INTERVAL, REQUEST_PROTOCOL_VERSION, GET_HOME_POSITION
+        elif cmd == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
+            result = self._set_interval(int(p[0]), float(p[1]))
+        elif cmd in (519, 410):  # REQUEST_PROTOCOL_VERSION, GET_HOME_POSITION
             if cmd == 410:
                 self._home_position()
         else:

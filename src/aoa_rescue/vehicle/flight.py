@@ -1,9 +1,14 @@
 """Kinematic flight of the fake vehicle: modes, mission execution, take-off, hover, RTL and land.
 
-The model is the one the planner's schedule assumes (``missions.schedule``): straight legs at the set
-horizontal speed, limited by the climb rate vertically; holds of param1 seconds; RTL flies home at the
-current altitude and descends. :meth:`Flight.step` advances by simulated seconds and carries what is left
-of a step into the next item, so a coarse step (a large speed-up) loses no time.
+The model is the one the planner's schedule assumes (``missions.schedule``): straight legs flown as
+jerk-limited S-curves from rest to rest with a settle at the end (``missions.kinematics``); holds of
+param1 seconds, begun after the settle; RTL flies home at the current altitude and descends.
+MISSION_ITEM_REACHED is sent when an item *completes*, as ArduCopter does: a hover waypoint after its
+hold, ``DO_CHANGE_SPEED`` at once, take-off at its altitude. With ``rtl_in_auto`` (ArduPilot) a mission's
+RTL is flown inside AUTO and reported reached after landing and disarming, and the vehicle stays in
+AUTO; otherwise (PX4) it switches to RTL mode. :meth:`Flight.step` advances by simulated seconds and
+carries what is left of a step into the next leg or item, so a coarse step (a large speed-up) loses no
+time.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from numpy.typing import NDArray
 
 from ..geodesy import geodetic_to_enu
 from ..missions.items import MavCmd, MissionItem
+from ..missions.kinematics import Kinematics, Leg
 
 __all__ = ["Flight", "FlightMode", "MissionState"]
 
@@ -62,6 +68,10 @@ class Flight:
     items: list[MissionItem] = field(default_factory=list)
     first_seq: int = 1
     on_reached: Callable[[int], None] | None = None
+    accel_m_s2: float = 2.5
+    accel_z_m_s2: float = 1.0
+    jerk_m_s3: float = 1.0
+    rtl_in_auto: bool = True
     pos_m: Array = field(default_factory=lambda: np.zeros(3))
     armed: bool = False
     mode: FlightMode = FlightMode.STABILIZE
@@ -71,6 +81,8 @@ class Flight:
     _hold_left_s: float | None = None
     _guided_target: Array | None = None
     _targets: dict[int, Array] = field(default_factory=dict)
+    _leg: tuple[Array, Array, Leg, float] | None = None  # start, target, profile, time flown on it
+    _legs_done: int = 0
 
     def load(self, items: list[MissionItem]) -> None:
         """A new mission (replaces the old; restarts from its first item)."""
@@ -79,6 +91,7 @@ class Flight:
         self.state = MissionState.NOT_STARTED if items else MissionState.NO_MISSION
         self._targets = {}
         self._hold_left_s = None
+        self._leg = None
         for seq, it in enumerate(self.items):
             if it.has_position and seq >= self.first_seq:
                 e, n, _ = geodetic_to_enu(it.lat_deg, it.lon_deg, 0.0, self.home_lat_deg, self.home_lon_deg)
@@ -98,22 +111,47 @@ class Flight:
         self.mode = FlightMode.AUTO
         self.state = MissionState.ACTIVE
         self._hold_left_s = None
+        self._leg = None
+
+    def set_current(self, seq: int) -> None:
+        """MISSION_SET_CURRENT: in AUTO the vehicle starts flying item ``seq`` at once (ArduPilot's
+        ``set_current_cmd``); otherwise it starts from there."""
+        if not self.first_seq <= seq < len(self.items):
+            return
+        self.current_seq = seq
+        self._hold_left_s = None
+        self._leg = None
+        if self.state is MissionState.COMPLETE:
+            self.state = MissionState.NOT_STARTED
 
     def takeoff(self, alt_m: float) -> None:
         """GUIDED take-off to ``alt_m`` above home."""
         self.mode = FlightMode.GUIDED
         self._guided_target = np.array([self.pos_m[0], self.pos_m[1], alt_m])
 
-    def _move(self, target: Array, dt: float) -> float:
-        """Move toward ``target``; return the time left over after arriving (0 if still travelling)."""
-        d = target - self.pos_m
-        h = math.hypot(d[0], d[1])
-        need = max(h / self.speed_m_s, abs(float(d[2])) / self.climb_rate_m_s)
-        if need <= dt:
-            self.pos_m = target.copy()
-            return float(dt - need)
-        self.pos_m = self.pos_m + d * (dt / need)
-        return 0.0
+    def _kinematics(self) -> Kinematics:
+        return Kinematics(
+            self.speed_m_s, self.climb_rate_m_s, self.accel_m_s2, self.accel_z_m_s2, self.jerk_m_s3
+        )
+
+    def _move(self, target: Array, dt: float) -> float | None:
+        """Fly the leg to ``target`` (an S-curve from rest, started when the target changes) for up to dt;
+        return the time left over once the leg (settle included) is done, None while still on it."""
+        leg = self._leg
+        if leg is None or not np.array_equal(leg[1], target):
+            d = target - self.pos_m
+            profile = Leg.of(math.hypot(d[0], d[1]), float(d[2]), self._kinematics(), self.speed_m_s)
+            leg = (self.pos_m.copy(), target.copy(), profile, 0.0)
+        start, end, profile, flown = leg
+        flown += dt
+        if flown >= profile.duration_s:
+            self.pos_m = end.copy()
+            self._leg = None
+            self._legs_done += 1
+            return float(flown - profile.duration_s)
+        self.pos_m = start + profile.fraction_at(flown) * (end - start)
+        self._leg = (start, end, profile, flown)
+        return None
 
     def _advance_item(self) -> None:
         self.current_seq += 1
@@ -135,41 +173,58 @@ class Flight:
         it = self.items[seq]
         cmd = it.command
         if cmd == MavCmd.NAV_TAKEOFF:
-            target = np.array([self.pos_m[0], self.pos_m[1], it.alt_m])
-            left = self._move(target, dt)
-            if np.linalg.norm(target - self.pos_m) <= _EPS_M:
-                self._reached(seq)
-                self._advance_item()
+            left = self._move(np.array([self.pos_m[0], self.pos_m[1], it.alt_m]), dt)
+            if left is None:
+                return 0.0
+            self._reached(seq)
+            self._advance_item()
             return left
         if cmd == MavCmd.NAV_WAYPOINT:
             if self._hold_left_s is None:
-                left = self._move(self._targets[seq], dt)
-                if left <= 0 and np.linalg.norm(self._targets[seq] - self.pos_m) > _EPS_M:
+                arrived = self._move(self._targets[seq], dt)
+                if arrived is None:
                     return 0.0
-                self._reached(seq)
-                self._hold_left_s = max(float(it.param1), 0.0)
-                dt = left
+                self._hold_left_s = max(float(it.param1), 0.0)  # the hold begins once settled
+                dt = arrived
             used = min(dt, self._hold_left_s)
             self._hold_left_s -= used
             if self._hold_left_s <= 0:
+                self._reached(seq)  # completed: after the hold, as ArduCopter reports it
                 self._advance_item()
                 return dt - used
             return 0.0
         if cmd == MavCmd.DO_CHANGE_SPEED:
             if it.param2 > 0:
                 self.speed_m_s = float(it.param2)
+            self._reached(seq)
             self._advance_item()
             return dt
         if cmd == MavCmd.NAV_RETURN_TO_LAUNCH:
-            self._reached(seq)
-            self.mode = FlightMode.RTL
-            return dt
+            if not self.rtl_in_auto:
+                self._reached(seq)
+                self.mode = FlightMode.RTL
+                return dt
+            return self._rtl_in_auto(seq, dt)
         if cmd == MavCmd.NAV_LAND:
             self._reached(seq)
             self.mode = FlightMode.LAND
             return dt
         self._advance_item()  # an item we do not fly: skip it, as autopilots skip unknown DO commands
         return dt
+
+    def _rtl_in_auto(self, seq: int, dt: float) -> float:
+        """ArduCopter's mission RTL: home at the current altitude, descend, land and disarm, then the item
+        is reached and the mission complete; the mode stays AUTO."""
+        if math.hypot(self.pos_m[0], self.pos_m[1]) > _EPS_M:
+            left = self._move(np.array([0.0, 0.0, self.pos_m[2]]), dt)
+            return 0.0 if left is None else left
+        left = self._move(np.array([0.0, 0.0, 0.0]), dt)
+        if left is None:
+            return 0.0
+        self.armed = False
+        self._reached(seq)
+        self.state = MissionState.COMPLETE
+        return 0.0
 
     def step(self, dt_s: float) -> None:
         """Advance the simulation by ``dt_s`` simulated seconds."""
@@ -180,21 +235,22 @@ class Flight:
             if left <= 0 or not self.armed:
                 break
             if self.mode is FlightMode.AUTO:
-                before = (self.current_seq, self.mode, self._hold_left_s)
+                before = (self.current_seq, self.mode, self._hold_left_s, self._legs_done)
                 left = self._auto(left)
-                if (self.current_seq, self.mode, self._hold_left_s) == before and left > 0:
+                if (self.current_seq, self.mode, self._hold_left_s, self._legs_done) == before and left > 0:
                     break
             elif self.mode is FlightMode.GUIDED and self._guided_target is not None:
-                left = self._move(self._guided_target, left)
+                self._move(self._guided_target, left)
                 break
             elif self.mode is FlightMode.RTL:
                 if math.hypot(self.pos_m[0], self.pos_m[1]) > _EPS_M:
-                    left = self._move(np.array([0.0, 0.0, self.pos_m[2]]), left)
+                    moved = self._move(np.array([0.0, 0.0, self.pos_m[2]]), left)
+                    left = 0.0 if moved is None else moved
                 else:
                     self.mode = FlightMode.LAND
             elif self.mode is FlightMode.LAND:
-                left = self._move(np.array([self.pos_m[0], self.pos_m[1], 0.0]), left)
-                if self.landed:
+                moved = self._move(np.array([self.pos_m[0], self.pos_m[1], 0.0]), left)
+                if moved is not None and self.landed:
                     self.armed = False
                     if self.state is MissionState.ACTIVE:
                         self.state = MissionState.COMPLETE

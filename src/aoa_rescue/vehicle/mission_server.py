@@ -2,8 +2,9 @@
 
 ArduPilot (as observed on ArduCopter SITL): refuses uploads with NO_SPACE until it is
 ready (~2.4 s after boot); requests items with the legacy MISSION_REQUEST; stores seq 0 as home and
-answers a download with the actual home at seq 0; returns frames as their non-INT variants and the frame
-of commands without a position as 0. PX4: MISSION_REQUEST_INT, no home item, frames as uploaded.
+answers a download with the actual home at seq 0; keeps of each item only what AP_Mission stores
+(``missions.storage``: a waypoint's hold in whole seconds and nothing else of params 2–4, frames as
+their non-INT variants, 0 for commands without a position), and flies what it kept. PX4: MISSION_REQUEST_INT, no home item, frames as uploaded.
 The vehicle drives an upload: it re-requests an item every ``rerequest_s`` until it arrives, and cancels
 the transfer after ``max_rerequests`` silent periods.
 """
@@ -20,6 +21,7 @@ from ..link.codec import encode_item, item_of
 from ..link.errors import MavMissionResult
 from ..link.transport import Message
 from ..missions.items import FLOAT_FRAME, Frame, MavCmd, MissionItem
+from ..missions.storage import stored_item
 from ..scenario import Autopilot
 
 __all__ = ["MissionServer"]
@@ -189,7 +191,7 @@ class MissionServer:
             self._cancel_upload()
             self._ack(msg, MavMissionResult.UNSUPPORTED_FRAME)
             return
-        up.items.append(item_of(msg))
+        up.items.append(stored_item(item_of(msg), self.autopilot))  # only what the autopilot keeps
         up.progress += 1
         if len(up.items) < up.count:
             self._request(partner, len(up.items))

@@ -1,0 +1,222 @@
+"""What a real ArduCopter does, and the ground station coping with it: telemetry only when asked, readiness
+with its reasons, MISSION_SET_CURRENT in AUTO, and a team whose CR measures every explorer stop however
+long the legs take (against the fake vehicle's ArduPilot dialect, which follows the observed behaviour)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from aoa_rescue import ground, vclock
+from aoa_rescue.ground import Ground
+from aoa_rescue.link.commands import VehicleControl
+from aoa_rescue.link.errors import CommandError, NotReadyError
+from aoa_rescue.link.mission import MissionClient
+from aoa_rescue.link.transport import MavEndpoint, Message
+from aoa_rescue.missions import builder
+from aoa_rescue.missions.items import Mission
+from aoa_rescue.scenario import Autopilot, load_scenario
+from aoa_rescue.vehicle.fake import FakeVehicle
+
+from .linkutil import example_missions, fake_for, free_udp_port
+from .test_run import with_free_ports
+
+
+def er1(autopilot: Autopilot = Autopilot.ARDUPILOT) -> Mission:
+    m = example_missions()[0].missions[1]
+    return replace(m, autopilot=autopilot)
+
+
+async def _types_heard(link: MavEndpoint, sysid: int, seconds: float) -> dict[str, int]:
+    counts: dict[str, int] = {}
+
+    def seen(m: Message) -> bool:
+        return bool(m.get_srcSystem() == sysid)
+
+    with link.expect(seen) as q:
+        await asyncio.sleep(seconds)
+        while not q.empty():
+            t = q.get_nowait().get_type()
+            counts[t] = counts.get(t, 0) + 1
+    return counts
+
+
+def test_arducopter_streams_nothing_until_asked() -> None:
+    """HEARTBEAT only; then SET_MESSAGE_INTERVAL turns on one message at its period, REQUEST_DATA_STREAM a
+    group; the PX4 dialect streams from the start."""
+    port = free_udp_port()
+    m = er1()
+
+    async def main() -> tuple[dict[str, int], dict[str, int], dict[str, int]]:
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}")),
+            MavEndpoint(f"udpout:127.0.0.1:{port}", heartbeat_s=1.0) as link,
+        ):
+            silent = await _types_heard(link, m.sysid, 5.0)
+            link.send(link.mav.command_long_encode(m.sysid, 1, 511, 0, 33, 200_000, 0, 0, 0, 0, 0), m.sysid)
+            one = await _types_heard(link, m.sysid, 5.0)
+            link.send(link.mav.request_data_stream_encode(m.sysid, 1, 2, 1, 1), m.sysid)
+            group = await _types_heard(link, m.sysid, 5.0)
+            return silent, one, group
+
+    silent, one, group = vclock.run(main())
+    assert set(silent) == {"HEARTBEAT"}, silent
+    assert 20 <= one["GLOBAL_POSITION_INT"] <= 30 and "SYS_STATUS" not in one  # 5 Hz for 5 s
+    assert {"SYS_STATUS", "MISSION_CURRENT", "GPS_RAW_INT", "EXTENDED_SYS_STATE"} <= set(group)
+
+    port = free_udp_port()
+    px4 = er1(Autopilot.PX4)
+
+    async def px4_main() -> dict[str, int]:
+        async with (
+            FakeVehicle(fake_for(px4, f"udpin:127.0.0.1:{port}")),
+            MavEndpoint(f"udpout:127.0.0.1:{port}", heartbeat_s=1.0) as link,
+        ):
+            return await _types_heard(link, px4.sysid, 3.0)
+
+    assert {"GLOBAL_POSITION_INT", "MISSION_CURRENT", "SYS_STATUS"} <= set(vclock.run(px4_main()))
+
+
+def test_readiness_is_not_the_first_position_and_refusals_carry_reasons() -> None:
+    """Before its position estimate the vehicle sends 0,0, no fix, EKF flags without a position and failing
+    pre-arm checks: wait_ready names each; a mode that needs a position is refused with the autopilot's
+    words; once ready (20 s of virtual time), wait_ready returns."""
+    port = free_udp_port()
+    m = er1()
+
+    async def main() -> tuple[NotReadyError, CommandError, float]:
+        loop = asyncio.get_running_loop()
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", ready_after_s=20.0)),
+            MavEndpoint(f"udpout:127.0.0.1:{port}", heartbeat_s=1.0) as link,
+        ):
+            ctl = VehicleControl(link, m.sysid, m.autopilot)
+            with pytest.raises(NotReadyError) as early:
+                await ctl.wait_ready(timeout_s=5.0)
+            with pytest.raises(CommandError) as mode:
+                await ctl.set_mode("AUTO")
+            await ctl.wait_ready(timeout_s=60.0)
+            return early.value, mode.value, loop.time()
+
+    early, mode, t = vclock.run(main())
+    text = str(early)
+    for words in (
+        "position 0,0",
+        "GPS fix type 1",
+        "EKF not using an absolute position",
+        "pre-arm checks failing",
+    ):
+        assert words in text, text
+    assert "requires position" in str(mode)
+    assert t >= 20.0
+
+
+def test_set_current_in_auto_flies_that_item_at_once() -> None:
+    """MISSION_SET_CURRENT during a hold ends it (ArduPilot's set_current_cmd): how the ground ends the CR's."""
+    port = free_udp_port()
+    cr = example_missions()[0].missions[0]
+
+    async def main() -> tuple[float, float]:
+        loop = asyncio.get_running_loop()
+        async with (
+            FakeVehicle(fake_for(cr, f"udpin:127.0.0.1:{port}", ready_after_s=0.0)) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}", heartbeat_s=1.0) as link,
+        ):
+            client = MissionClient(link)
+            await client.upload_verified(cr)
+            await VehicleControl(link, cr.sysid, cr.autopilot).start_mission()
+            while v.flight.current_seq != cr.stop_seqs()[0] or v.flight._hold_left_s is None:
+                await asyncio.sleep(0.5)
+            t_hold = loop.time()
+            rtl = len(cr.wire_items()) - 1
+            await client.set_current(cr.sysid, rtl)
+            while v.flight.armed:
+                await asyncio.sleep(0.5)
+            return t_hold, loop.time()
+
+    t_hold, t_landed = vclock.run(main())
+    hold = cr.items[cr.stop_items[0]].param1
+    assert t_landed - t_hold < 60.0 < hold  # home long before the hold bound would have ended
+
+
+def _slow_explorers(monkeypatch: pytest.MonkeyPatch, jerk_m_s3: float) -> None:
+    """The explorers fly their legs much slower than the plan assumes (a heavier or windier day)."""
+    made = ground.FakeVehicleConfig
+
+    def config(**kw: Any) -> Any:
+        if kw["sysid"] != 1:
+            kw["jerk_m_s3"] = jerk_m_s3
+        return made(**kw)
+
+    monkeypatch.setattr(ground, "FakeVehicleConfig", config)
+
+
+async def _fly(path: Path, out: Path) -> tuple[Ground, Any]:
+    sc = load_scenario(path)
+    async with Ground(sc, out, simulate=True, fresh=True) as g:
+        assert all(o.ok for o in await g.upload())
+        assert await g.start()
+        await g.wait_complete(g.flight_timeout_s())
+        est = await g.drain()
+        await g.finish()
+    return g, est
+
+
+def test_cr_measures_every_explorer_stop_however_long_the_legs_take(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Explorer legs take ~1.7× the planned time: the ground ends the CR's hold only once both explorers
+    have completed their last stop, so every stop has CR measurements; the CR is home long before its hold
+    bound. Control: with the ground's release switched off and the bound at one predicted span (the old
+    schedule), the CR leaves first and the last stops lose their CR measurements."""
+    _slow_explorers(monkeypatch, 0.2)
+    g, est = asyncio.run(_fly(with_free_ports("single-trf", tmp_path), tmp_path / "a"))
+    (team,) = est.teams
+    k = g.planned["alpha"]
+    assert len(team.stops_used) == k and not team.missing_stops
+    assert any("CR returning" in e.text for e in g.events)
+    cr_label = next(label for label in g.vehicles if "/cr " in label)
+    cr_mission = g.vehicles[cr_label].mission
+    bound_track = g.missions.check.track_of(cr_mission).duration_s
+    assert g.fakes[cr_label].flight.flight_time_s < bound_track - 10.0
+
+    monkeypatch.setattr(builder, "CR_HOLD_FACTOR", 1.0)
+    monkeypatch.setattr(Ground, "_release_if_done", lambda _self, _team: None)  # the link to the CR is lost
+    _, control = asyncio.run(_fly(with_free_ports("single-trf", tmp_path), tmp_path / "b"))
+    (team,) = control.teams
+    assert len(team.stops_used) < k or not math.isfinite(team.std_rad)
+
+
+def test_ground_says_which_vehicle_sends_no_telemetry(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A vehicle that ignores the requests (old firmware, a bad radio): named in the event log within the
+    check period, and asked again."""
+    deaf = {2}
+    set_interval, data_stream = FakeVehicle._set_interval, FakeVehicle._request_data_stream
+
+    def maybe_interval(self: FakeVehicle, msg_id: int, interval_us: float) -> int:
+        return 0 if self.sysid in deaf else set_interval(self, msg_id, interval_us)
+
+    def maybe_stream(self: FakeVehicle, msg: Message) -> None:
+        if self.sysid not in deaf:
+            data_stream(self, msg)
+
+    monkeypatch.setattr(FakeVehicle, "_set_interval", maybe_interval)
+    monkeypatch.setattr(FakeVehicle, "_request_data_stream", maybe_stream)
+
+    async def main() -> list[str]:
+        sc = load_scenario(with_free_ports("single-drf", tmp_path))
+        async with Ground(sc, tmp_path / "o", simulate=True, fresh=True) as g:
+            await asyncio.sleep(ground.TELEMETRY_CHECK_S + 2.5)
+            return [e.text for e in g.events]
+
+    texts = asyncio.run(main())
+    said = [t for t in texts if "does not send" in t]
+    assert said and all("sysid 2" in t for t in said), texts
+    assert "GLOBAL_POSITION_INT" in said[0] and "MISSION_CURRENT" in said[0]
