@@ -95,11 +95,20 @@ def test_defaults_and_types() -> None:
         ),
         ("team[0].vehicles[2].sysid", 2, "team[0].vehicles[2].sysid: 2 is already used by team[0]"),
         ("team[0].vehicles[1].sysid", 0, "team[0].vehicles[1].sysid: must be ≥ 1 and ≤ 255, got 0"),
-        ("team[0].vehicles[1].link", "serial:/dev/ttyUSB0", "team[0].vehicles[1].link: must look like"),
+        (
+            "team[0].vehicles[1].link",
+            "serial:/dev/ttyUSB0",
+            "team[0].vehicles[1].link: link 'serial:/dev/ttyUSB0': expected",
+        ),
         (
             "team[0].vehicles[1].link",
             "udpout:127.0.0.1:70000",
-            "team[0].vehicles[1].link: port must be 1–65535",
+            "team[0].vehicles[1].link: link 'udpout:127.0.0.1:70000': expected",
+        ),
+        (
+            "team[0].vehicles[1].link",
+            "/dev/ttyUSB0:57601",
+            "team[0].vehicles[1].link: link '/dev/ttyUSB0:57601': baud rate 57601 is not one of",
         ),
         (
             "team[0].vehicles[0].role",

@@ -132,9 +132,13 @@ def _mode_name(autopilot: Autopilot, custom: int) -> str:
 
 
 def _fake_link(url: str) -> str:
-    """The fake vehicle listens where the ground station writes (and vice versa)."""
+    """The fake vehicle listens where the ground station writes (and vice versa); a TCP client's vehicle is
+    a TCP server, as SITL's ports are. A serial port has no other end to simulate."""
     e = parse_endpoint(url)
-    return f"{'udpin' if e.mode == 'udpout' else 'udpout'}:{e.host}:{e.port}"
+    other = {"udpout": "udpin", "udpin": "udpout", "tcp": "tcpin", "tcpin": "tcp"}.get(e.mode)
+    if other is None:
+        raise AoaRescueError(f"link {url}: --simulate needs UDP or TCP links (a serial port has no fake end)")
+    return f"{other}:{e.host}:{e.port}"
 
 
 def _feed(sensor: ToaSensor) -> Callable[[Position], None]:

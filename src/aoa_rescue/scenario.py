@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ScenarioError
+from .link.endpoints import parse_endpoint
+from .link.errors import LinkError
 from .report import key_variable
 
 __all__ = [
@@ -173,7 +175,6 @@ class Scenario:
 
 
 _NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,31}$")
-_LINK = re.compile(r"^(udpin|udpout|tcp|tcpin):([0-9A-Za-z.\-]+):(\d{1,5})$")
 
 
 class _Reader:
@@ -311,10 +312,11 @@ def _vehicle(r: _Reader, counts: dict[Role, int], team_autopilot: Autopilot) -> 
     sysid = r.integer("sysid", required=True, minimum=1, maximum=255)
     link = r.string("link", required=True)
     autopilot = r.choice("autopilot", Autopilot, team_autopilot)
-    if link is not None and not _LINK.match(link):
-        r.fail("link", f"must look like udpout:HOST:PORT (udpin, udpout, tcp, tcpin), got {link!r}")
-    elif link is not None and not 1 <= int(link.rsplit(":", 1)[1]) <= 65535:
-        r.fail("link", f"port must be 1–65535, got {link!r}")
+    if link is not None:
+        try:
+            parse_endpoint(link)
+        except LinkError as exc:
+            r.fail("link", str(exc))
     if role is None:
         r.finish()
         return None

@@ -99,11 +99,13 @@ class MavsdkBackend:
             self._mavsdk = None
 
     async def connect(self, url: str) -> None:
-        """Add a link; ``udpout:HOST:PORT`` (we write to a listening vehicle) or ``udpin:HOST:PORT``."""
+        """Add a link in MAVSDK's spelling: ``udpin://``, ``udpout://``, ``tcpout://`` (our ``tcp:``),
+        ``tcpin://``, ``serial://DEVICE:BAUD``."""
         if self._mavsdk is None:
             raise LinkError("MAVSDK backend used outside its context")
         e = parse_endpoint(url)
-        await self._mavsdk.add_any_connection(f"{e.mode}://{e.host}:{e.port}")
+        scheme = {"tcp": "tcpout"}.get(e.mode, e.mode)
+        await self._mavsdk.add_any_connection(f"{scheme}://{e.host}:{e.port}")
 
     async def _system(self, sysid: int, timeout_s: float) -> Any:
         assert self._mavsdk is not None

@@ -1,8 +1,17 @@
-"""One MAVLink 2 endpoint on one UDP socket (asyncio), shared by the ground station and the fake vehicle.
+"""One MAVLink 2 endpoint on one link (asyncio), shared by the ground station and the fake vehicle.
 
-``udpin:HOST:PORT`` binds and answers whoever has written to it; ``udpout:HOST:PORT`` sends to that
-address from an ephemeral port. Several vehicles may share one endpoint: the address each system id last
-wrote from is remembered, and a message for a known system goes only there.
+Links, as MAVProxy and QGroundControl name them:
+
+- ``udpin:HOST:PORT`` binds and answers whoever has written to it; ``udpout:HOST:PORT`` sends to that
+  address from an ephemeral port. The address each system id last wrote from is remembered, and a
+  message for a known system goes only there.
+- ``tcp:HOST:PORT`` connects to a TCP server (ArduPilot SITL's serial ports, a telemetry bridge) and
+  connects again, with a bounded back-off, whenever the connection drops; ``tcpin:HOST:PORT`` is such
+  a server (one client at a time, as SITL's ports are; a new client replaces the old).
+- ``serial:DEVICE:BAUD`` or just ``DEVICE:BAUD`` (``/dev/ttyUSB0:57600``, ``/dev/ttyAMA0:921600``): a
+  serial port, e.g. a telemetry radio that may carry several vehicles (system ids) at once.
+
+Several vehicles may share one endpoint whatever the link.
 
 Replies are awaited with :meth:`MavEndpoint.expect`, a context manager that registers its matcher *before*
 the caller sends and always removes it. All time is the event loop's, so tests can run a whole endpoint on
@@ -17,7 +26,6 @@ import contextlib
 import logging
 import os
 import random
-import re
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -26,6 +34,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from .endpoints import Endpoint, parse_endpoint
 from .errors import LinkError
 
 __all__ = ["Endpoint", "MavEndpoint", "Message", "load_signing_key", "parse_endpoint"]
@@ -35,27 +44,7 @@ log = logging.getLogger(__name__)
 Message = Any  # a pymavlink MAVLink_message; the generated classes carry no useful static types
 Address = tuple[str, int]
 SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units from 2015-01-01 UTC
-_URL = re.compile(r"^(udpin|udpout):([0-9A-Za-z.\-]+):(\d{1,5})$")
-
-
-@dataclass(frozen=True)
-class Endpoint:
-    """A parsed ``udpin:HOST:PORT`` or ``udpout:HOST:PORT``."""
-
-    mode: str
-    host: str
-    port: int
-
-    def __str__(self) -> str:
-        return f"{self.mode}:{self.host}:{self.port}"
-
-
-def parse_endpoint(url: str) -> Endpoint:
-    """Parse a link URL; raise :class:`LinkError` naming it if it is not ``udpin:`` / ``udpout:``."""
-    m = _URL.match(url)
-    if not m or not 0 < int(m.group(3)) < 65536:
-        raise LinkError(f"link {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
-    return Endpoint(m.group(1), m.group(2), int(m.group(3)))
+TCP_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)  # reconnect delays, the last repeated while the endpoint is open
 
 
 def load_signing_key(path: str | Path | None = None, env: str = "AOA_MAVLINK_KEY") -> bytes | None:
@@ -116,6 +105,29 @@ class _Protocol(asyncio.DatagramProtocol):
         log.debug("%s: socket error %s", self.owner.url, exc)
 
 
+class _StreamProtocol(asyncio.Protocol):
+    """One TCP connection: bytes in to the owner's parser; the owner writes to the newest connection."""
+
+    def __init__(self, owner: MavEndpoint) -> None:
+        self.owner = owner
+        self.lost = asyncio.get_running_loop().create_future()
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        self.owner._connected(self)
+
+    def data_received(self, data: bytes) -> None:
+        self.owner._received(data, ("stream", 0))
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        log.info("%s: connection closed%s", self.owner.url, f" ({exc})" if exc else "")
+        if not self.lost.done():
+            self.lost.set_result(None)
+        self.owner._disconnected(self)
+
+
 class MavEndpoint:
     """A MAVLink 2 endpoint with its own system/component id (see the module docstring).
 
@@ -144,6 +156,10 @@ class MavEndpoint:
         self._rng = random.Random(seed)
         self.stats = LinkStats()
         self._transport: asyncio.DatagramTransport | None = None
+        self._stream: _StreamProtocol | None = None  # tcp / tcpin: the connection we write to
+        self._server: asyncio.Server | None = None
+        self._serial: Any = None  # serial.Serial for serial links
+        self._opened = False
         self._peers: dict[Address, None] = {}
         self._addr_of: dict[int, Address] = {}
         self._waiters: list[_Waiter] = []
@@ -151,6 +167,7 @@ class MavEndpoint:
         self._closed = False
         self.heartbeat_s = heartbeat_s
         self._beat: asyncio.Task[None] | None = None
+        self._keeper: asyncio.Task[None] | None = None
         if signing_key is not None:
             self._setup_signing(signing_key)
 
@@ -171,17 +188,37 @@ class MavEndpoint:
     @property
     def local_address(self) -> Address:
         """The bound address (useful with port 0)."""
+        if self._server is not None:
+            host, port = self._server.sockets[0].getsockname()[:2]
+            return str(host), int(port)
         if self._transport is None:
             raise LinkError(f"{self.url}: not open")
         host, port = self._transport.get_extra_info("sockname")[:2]
         return str(host), int(port)
 
+    @property
+    def connected(self) -> bool:
+        """A stream link has a live connection (datagram links are always "connected" once open)."""
+        return self._stream is not None or self._transport is not None or self._serial is not None
+
     async def open(self) -> MavEndpoint:
-        """Bind (udpin) or connect (udpout) the socket."""
-        if self._transport is not None:
+        """Bind (udpin, tcpin), connect (udpout, tcp) or open the serial port."""
+        if self._opened:
             raise LinkError(f"{self.url}: already open")
         if self._closed:
             raise LinkError(f"{self.url}: closed endpoints cannot be reopened")
+        loop = asyncio.get_running_loop()
+        e = self.endpoint
+        if e.stream:
+            await self._open_stream()
+        else:
+            await self._open_udp()
+        self._opened = True
+        if self.heartbeat_s:
+            self._beat = loop.create_task(self._heartbeats(self.heartbeat_s), name=f"{self.url} heartbeat")
+        return self
+
+    async def _open_udp(self) -> None:
         loop = asyncio.get_running_loop()
         e = self.endpoint
         try:
@@ -198,9 +235,75 @@ class MavEndpoint:
         except OSError as exc:
             raise LinkError(f"{self.url}: cannot open: {exc.strerror or exc}") from None
         self._transport = transport
-        if self.heartbeat_s:
-            self._beat = loop.create_task(self._heartbeats(self.heartbeat_s), name=f"{self.url} heartbeat")
-        return self
+
+    async def _open_stream(self) -> None:
+        loop = asyncio.get_running_loop()
+        e = self.endpoint
+        try:
+            if e.mode == "tcpin":
+                self._server = await loop.create_server(lambda: _StreamProtocol(self), e.host, e.port)
+            elif e.mode == "tcp":
+                proto = await self._connect_tcp()
+                self._keeper = loop.create_task(self._keep_connected(proto), name=f"{self.url} reconnect")
+            else:
+                self._open_serial()
+        except OSError as exc:
+            raise LinkError(f"{self.url}: cannot open: {exc.strerror or exc}") from None
+
+    async def _connect_tcp(self) -> _StreamProtocol:
+        loop = asyncio.get_running_loop()
+        e = self.endpoint
+        _, proto = await asyncio.wait_for(
+            loop.create_connection(lambda: _StreamProtocol(self), e.host, e.port), 5.0
+        )
+        return proto
+
+    async def _keep_connected(self, proto: _StreamProtocol) -> None:
+        """tcp: when the connection drops (the vehicle rebooted, the bridge restarted), connect again."""
+        attempt = 0
+        while not self._closed:
+            await proto.lost
+            while not self._closed:
+                await asyncio.sleep(TCP_BACKOFF_S[min(attempt, len(TCP_BACKOFF_S) - 1)])
+                attempt += 1
+                try:
+                    proto = await self._connect_tcp()
+                except (OSError, TimeoutError) as exc:
+                    log.info("%s: reconnect failed: %s", self.url, exc)
+                    continue
+                log.info("%s: reconnected", self.url)
+                attempt = 0
+                break
+
+    def _open_serial(self) -> None:
+        import serial  # pyserial
+
+        e = self.endpoint
+        try:
+            port = serial.Serial(e.host, e.port, timeout=0, write_timeout=0, exclusive=True)
+        except (serial.SerialException, ValueError) as exc:
+            raise LinkError(f"{self.url}: cannot open: {exc}") from None
+        self._serial = port
+        asyncio.get_running_loop().add_reader(port.fileno(), self._serial_readable)
+
+    def _serial_readable(self) -> None:
+        try:
+            data = self._serial.read(self._serial.in_waiting or 1)
+        except Exception as exc:  # a USB radio unplugged: say so once, keep the endpoint for the operator
+            log.warning("%s: serial read failed: %s", self.url, exc)
+            asyncio.get_running_loop().remove_reader(self._serial.fileno())
+            return
+        if data:
+            self._received(data, ("serial", 0))
+
+    def _connected(self, proto: _StreamProtocol) -> None:
+        if self._stream is not None and self._stream is not proto and self._stream.transport is not None:
+            self._stream.transport.close()  # tcpin: a new client replaces the old, as on SITL
+        self._stream = proto
+
+    def _disconnected(self, proto: _StreamProtocol) -> None:
+        if self._stream is proto:
+            self._stream = None
 
     async def _heartbeats(self, period_s: float) -> None:
         """A ground station's HEARTBEAT (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID): vehicles learn where we are."""
@@ -209,14 +312,26 @@ class MavEndpoint:
             await asyncio.sleep(period_s)
 
     def close(self) -> None:
-        """Close the socket and fail every pending waiter's queue with nothing more to come. Idempotent."""
+        """Close the socket, connection or port. Idempotent."""
         self._closed = True
-        if self._beat is not None:
-            self._beat.cancel()
-            self._beat = None
+        for task in (self._beat, self._keeper):
+            if task is not None:
+                task.cancel()
+        self._beat = self._keeper = None
         if self._transport is not None:
             self._transport.close()
             self._transport = None
+        if self._stream is not None and self._stream.transport is not None:
+            self._stream.transport.close()
+        self._stream = None
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+        if self._serial is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(self._serial.fileno())
+            self._serial.close()
+            self._serial = None
 
     async def __aenter__(self) -> MavEndpoint:
         return await self.open()
@@ -269,11 +384,16 @@ class MavEndpoint:
     # --- sending -----------------------------------------------------------------------------------
 
     def send(self, msg: Message, target_sysid: int | None = None) -> None:
-        """Pack and send ``msg``: to the address of ``target_sysid`` if known, else to every peer."""
-        if self._transport is None:
+        """Pack and send ``msg``: to the address of ``target_sysid`` if known, else to every peer (a stream
+        link has one peer; with no connection at the moment the message is counted as dropped)."""
+        if not self._opened or self._closed:
             raise LinkError(f"{self.url}: not open")
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
+        if self.endpoint.stream:
+            self._send_stream(buf)
+            return
+        assert self._transport is not None
         addr = self._addr_of.get(target_sysid) if target_sysid else None
         for a in [addr] if addr is not None else list(self._peers):
             if self.loss and self._rng.random() < self.loss:
@@ -281,3 +401,21 @@ class MavEndpoint:
                 continue
             self.stats.sent += 1
             self._transport.sendto(buf, a)
+
+    def _send_stream(self, buf: bytes) -> None:
+        if self.loss and self._rng.random() < self.loss:
+            self.stats.dropped_out += 1
+            return
+        if self._serial is not None:
+            try:
+                self._serial.write(buf)
+            except Exception as exc:  # a full radio buffer (write_timeout 0) or a vanished device
+                self.stats.dropped_out += 1
+                log.debug("%s: serial write failed: %s", self.url, exc)
+                return
+        elif self._stream is not None and self._stream.transport is not None:
+            self._stream.transport.write(buf)
+        else:
+            self.stats.dropped_out += 1
+            return
+        self.stats.sent += 1
