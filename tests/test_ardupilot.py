@@ -116,6 +116,34 @@ def test_readiness_is_not_the_first_position_and_refusals_carry_reasons() -> Non
     assert t >= 20.0
 
 
+def test_an_armed_copter_that_does_not_take_off_disarms_itself() -> None:
+    """As ArduCopter (DISARM_DELAY 10 s): armed in GUIDED on the ground, no take-off: disarmed, and said."""
+    port = free_udp_port()
+    m = er1()
+
+    async def main() -> tuple[bool, bool, list[str]]:
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", ready_after_s=0.0)) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}", heartbeat_s=1.0) as link,
+        ):
+            ctl = VehicleControl(link, m.sysid, m.autopilot)
+            await ctl.wait_ready(10.0)
+            await ctl.set_mode("GUIDED")
+            texts: list[str] = []
+            with link.expect(lambda x: x.get_type() == "STATUSTEXT") as q:
+                await ctl.arm()
+                await asyncio.sleep(5.0)
+                armed_at_5 = v.flight.armed
+                await asyncio.sleep(7.0)
+                while not q.empty():
+                    texts.append(str(q.get_nowait().text))
+            return armed_at_5, v.flight.armed, texts
+
+    at_5, at_12, texts = vclock.run(main())
+    assert at_5 and not at_12
+    assert any("Disarming" in t for t in texts)
+
+
 def test_set_current_in_auto_flies_that_item_at_once() -> None:
     """MISSION_SET_CURRENT during a hold ends it (ArduPilot's set_current_cmd): how the ground ends the CR's."""
     port = free_udp_port()
@@ -220,3 +248,27 @@ def test_ground_says_which_vehicle_sends_no_telemetry(
     said = [t for t in texts if "does not send" in t]
     assert said and all("sysid 2" in t for t in said), texts
     assert "GLOBAL_POSITION_INT" in said[0] and "MISSION_CURRENT" in said[0]
+
+
+def test_ground_asks_again_after_a_vehicle_reboot(tmp_path: Path) -> None:
+    """A reboot forgets what was asked (every stream back to 0): the ground notices the silence, names the
+    vehicle, asks again, and the telemetry comes back."""
+
+    async def main() -> tuple[list[str], float]:
+        sc = load_scenario(with_free_ports("single-drf", tmp_path))
+        async with Ground(sc, tmp_path / "o", simulate=True, fresh=True) as g:
+            er = next(label for label in g.vehicles if "/er1 " in label)
+            await asyncio.sleep(2.0)
+            assert "GLOBAL_POSITION_INT" in g.vehicles[er].seen_s
+            g.fakes[er].intervals.clear()  # the reboot
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            while not any("telemetry arriving" in e.text for e in g.events):
+                assert loop.time() - t0 < 3 * ground.TELEMETRY_CHECK_S, [e.text for e in g.events]
+                await asyncio.sleep(0.2)
+            return [e.text for e in g.events], loop.time() - t0
+
+    texts, took = asyncio.run(main())
+    said = [t for t in texts if "does not send" in t]
+    assert said and "er1" in said[0]
+    assert took < 3 * ground.TELEMETRY_CHECK_S

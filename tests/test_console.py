@@ -39,10 +39,9 @@ async def until(pilot: object, cond: object, timeout_s: float = 30.0) -> None:
 
 
 async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
-    # at 10× (not the demo's 50×) a loaded machine's scheduling delays stay small against the schedule:
-    # the team's timing does not yet survive vehicles started seconds apart (an open issue)
+    # at the demo's 50×: vehicles started a moment apart on a loaded machine stay together, because the
+    # ground ends each CR's hold only once its explorers are done
     path = scenario_file("demo", tmp_path)
-    path.write_text(path.read_text().replace("speedup = 50", "speedup = 10"))
     s = load_scenario(path)
     out = tmp_path / "out"
     app = ConsoleApp(lambda: Ground(s, out, simulate=True))

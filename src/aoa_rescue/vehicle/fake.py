@@ -57,6 +57,7 @@ _PX4_MODES = {
 }
 MAX_SIM_STEP_S = 0.25  # simulated seconds per physics sub-step, however late the loop wakes
 SYSTEM_TIME_ID = 2
+DISARM_DELAY_S = 10.0  # ArduCopter's DISARM_DELAY: armed on the ground without taking off
 # REQUEST_DATA_STREAM groups (ArduPilot's): MAV_DATA_STREAM id → the message ids it turns on
 _STREAM_GROUPS = {2: (1, 24, 42, 245), 6: (33,), 12: (2, 193)}
 _ALL_STREAMED = tuple(sorted({i for ids in _STREAM_GROUPS.values() for i in ids}))
@@ -144,6 +145,7 @@ class FakeVehicle:
             {} if self.ardupilot else dict(TELEMETRY.values()) | {SYSTEM_TIME_ID: 1.0}
         )
         self._due: dict[int, float] = {}
+        self._idle_armed_s = 0.0
 
     @property
     def sysid(self) -> int:
@@ -368,9 +370,25 @@ class FakeVehicle:
             n = max(1, math.ceil(dt / MAX_SIM_STEP_S))
             for i in range(1, n + 1):
                 self.flight.step(dt / n)
+                self._disarm_if_idle(dt / n)
                 self.t_sim_s = (last + (now - last) * i / n - self._epoch) * self.config.speedup
                 self._notify()
             last = now
+
+    def _disarm_if_idle(self, dt_s: float) -> None:
+        """ArduCopter disarms an armed copter that has not taken off within ``DISARM_DELAY`` (10 s)."""
+        f = self.flight
+        taking_off = (f.mode is FlightMode.AUTO and f.state is MissionState.ACTIVE) or (
+            f.mode is FlightMode.GUIDED and f._guided_target is not None and f._guided_target[2] > 0
+        )
+        if not (self.ardupilot and f.armed and f.landed and not taking_off):
+            self._idle_armed_s = 0.0
+            return
+        self._idle_armed_s += dt_s
+        if self._idle_armed_s >= DISARM_DELAY_S:
+            f.armed = False
+            self._idle_armed_s = 0.0
+            self.statustext(6, "Disarming: not flying")
 
     def _notify(self) -> None:
         """Tell the position listeners (the simulated sensors) where the vehicle is and whether it holds."""
