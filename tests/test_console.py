@@ -52,6 +52,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await pilot.press("u")
         await until(pilot, lambda: all(v.uploaded for v in g.vehicles.values()))
         await pilot.press("s")
+        await pilot.press("y")  # "Arm and launch ALL vehicles?"
         await until(pilot, g.complete, 60)
         await g.drain()
         await pilot.pause(0.5)
@@ -236,6 +237,12 @@ async def test_start_is_refused_without_a_verified_upload(tmp_path: Path) -> Non
         g = app.ground
         assert g is not None
         await pilot.press("s")
+        await pilot.pause(0.3)
+        await pilot.press("n")  # a "no" launches nothing and says nothing
+        await pilot.pause(0.5)
+        assert not any(e.startswith("start") for e in events(app))
+        await pilot.press("s")
+        await pilot.press("y")
         await until(
             pilot, lambda: any(e.startswith("start refused: no verified upload") for e in events(app)), 10
         )

@@ -251,6 +251,12 @@ def _say_incomplete(result: object, console: Console) -> bool:
             style="yellow" if lost else "bold red",
             highlight=False,
         )
+    for label in result.silent:
+        console.print(
+            f"INCOMPLETE: {label} flew, and the ground received no report from it",
+            style="bold red",
+            highlight=False,
+        )
     if not result.complete:
         console.print(
             "INCOMPLETE RESULT: the estimates above rest on fewer reports than were measured",

@@ -31,6 +31,7 @@ from .bus.reporter import Reporter
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
 from .fusion.team import estimate_team
+from .geodesy import geodetic_to_enu
 from .link.commands import AP_MODES, PX4_MODES, VehicleControl, statustext
 from .link.errors import LinkError, NotReadyError
 from .link.fleet import UploadOutcome, upload_with
@@ -54,6 +55,7 @@ LOST_AFTER_S = 1.5  # heartbeats come every 1 s: highlighted within two periods 
 TELEMETRY_CHECK_S = 5.0  # after asking a vehicle for its telemetry, say what has not arrived by then
 READY_TIMEOUT_S = 90.0  # start: how long every vehicle may take to report a position estimate
 LANDED_ALT_M = 1.0  # below this (relative) altitude, disarmed, a vehicle counts as landed
+STOP_REPORT_GRACE_S = 2.0  # after an explorer completes a stop, reports of it may still be on the way
 
 
 @dataclass
@@ -171,6 +173,11 @@ class Ground:
             raise AoaRescueError(
                 "--attach needs a named broker (an embedded one lives inside the other process)"
             )
+        if not simulate and not attach and not (broker or scenario.bus.broker):
+            raise AoaRescueError(
+                "the scenario names no broker ([bus].broker or --broker): real vehicles cannot reach the "
+                "embedded one, which listens on 127.0.0.1 only"
+            )
         self.attached = attach
         self.fresh = fresh
         self.signing_key = signing_key  # MAVLink 2 signing of every link (and of the fake vehicles)
@@ -204,6 +211,7 @@ class Ground:
         self._clients: dict[str, MissionClient] = {}
         self._store: Store | None = None
         self._released: set[str] = set()  # teams whose CR's hold the ground station has ended
+        self._cr_counts: dict[tuple[str, str], int] = {}  # (team, explorer) → CR reports at its last stop
         self._side: list[asyncio.Task[None]] = []  # one-shot actions (CR release): cancelled at exit
         self._url_of = {m.sysid: u for m, u in self.jobs}
 
@@ -294,6 +302,10 @@ class Ground:
         self.log(
             "info", f"ground station up: operation {self.op}, {len(self.jobs)} vehicles, broker {address.url}"
         )
+        for m, _ in self.jobs:
+            self.log(
+                "info", f"{m.label}: take-off point {m.home_lat_e7 / 1e7:.7f}, {m.home_lon_e7 / 1e7:.7f}"
+            )
 
     async def _refuse_if_driven(self, address: BrokerAddress) -> None:
         """Resuming an operation another live ground station drives: refuse before touching its store."""
@@ -574,7 +586,28 @@ class Ground:
         elif t == "MISSION_ITEM_REACHED" and int(msg.seq) not in st.reached:
             st.reached.append(int(msg.seq))
             self._release_if_done(st.mission.team)
+            if int(msg.seq) in st.mission.stop_seqs() and len(st.mission.stop_items) > 1:
+                k = st.mission.stop_seqs().index(int(msg.seq))
+                self._side.append(asyncio.get_running_loop().create_task(self._heard_stop(st, k)))
             self._changed()
+
+    async def _heard_stop(self, er: VehicleState, k: int) -> None:
+        """An explorer has completed stop k: say so at once, while it flies, if the ground has no report of
+        that stop from it or none from its team's CR since the previous stop (a sensor, agent or bus
+        failure must not wait for the end of the flight to show)."""
+        await asyncio.sleep(STOP_REPORT_GRACE_S)
+        if self.collector is None:
+            return
+        team = er.mission.team
+        cr = self._cr_name(team)
+        have = {(r.vehicle, r.stop) for r in self.collector.reports if r.team == team}
+        if (er.mission.vehicle, k) not in have:
+            self.log("error", f"{er.label}: no reports for stop {k + 1} (the whole hover)")
+        cr_count = sum(1 for r in self.collector.reports if r.team == team and r.vehicle == cr)
+        before = self._cr_counts.get((team, er.mission.vehicle), 0)
+        self._cr_counts[(team, er.mission.vehicle)] = cr_count
+        if cr_count == before:
+            self.log("error", f"{team}/{cr}: no reports during stop {k + 1} of {er.mission.vehicle}")
 
     # --- the team stays together in time -------------------------------------------------------------
 
@@ -667,9 +700,37 @@ class Ground:
                 "error", f"start refused: no verified upload of this plan on {', '.join(missing)} (press u)"
             )
             return False
-        if not await self.wait_ready():
+        if not await self.wait_ready() or not self._at_takeoff_points():
             return False
         return await self._each("start", lambda c: c.start_mission(READY_TIMEOUT_S))
+
+    def takeoff_offsets_m(self) -> dict[str, float | None]:
+        """Per vehicle, the horizontal distance of its reported position from its planned take-off point
+        (None before a position has arrived)."""
+        out: dict[str, float | None] = {}
+        for v in self.vehicles.values():
+            pos = v.readiness.position
+            if pos is None or pos == (0, 0):
+                out[v.label] = None
+                continue
+            m = v.mission
+            e, n, _ = geodetic_to_enu(
+                pos[0] / 1e7, pos[1] / 1e7, 0.0, m.home_lat_e7 / 1e7, m.home_lon_e7 / 1e7
+            )
+            out[v.label] = float(np.hypot(e, n))
+        return out
+
+    def _at_takeoff_points(self) -> bool:
+        """Before arming: every vehicle within ``safety.takeoff_tolerance_m`` of its planned take-off point
+        (the plan's separation and geofence assume it); a refusal gives the distance."""
+        tol = self.scenario.safety.takeoff_tolerance_m
+        off = {k: d for k, d in self.takeoff_offsets_m().items() if d is None or d > tol}
+        for label, d in off.items():
+            where = "no position" if d is None else f"{d:.1f} m from its planned take-off point"
+            self.log(
+                "error", f"{label}: start refused: {where} (tolerance {tol:g} m, safety.takeoff_tolerance_m)"
+            )
+        return not off
 
     async def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> bool:
         """Until every vehicle reports a position estimate, a 3D fix and passing pre-arm checks

@@ -63,9 +63,20 @@ class OperationResult:
         return [g for g in self.gaps if g.missing and f"{g.team}/{g.vehicle}" not in self.lost]
 
     @property
+    def silent(self) -> list[str]:
+        """Vehicles, not lost, from which the ground received no report at all (nothing may have said how
+        many it made: a vehicle whose sensor or agent never reached the bus)."""
+        return [
+            f"{g.team}/{g.vehicle}"
+            for g in self.gaps
+            if g.received == 0 and f"{g.team}/{g.vehicle}" not in self.lost
+        ]
+
+    @property
     def complete(self) -> bool:
-        """True when every vehicle that was not lost delivered every report it made."""
-        return not self.incomplete
+        """True when every vehicle that was not lost delivered every report it made, and each delivered
+        some."""
+        return not self.incomplete and not self.silent
 
     def to_json(self) -> dict[str, object]:
         """``aoa-rescue run --json``."""
@@ -98,6 +109,7 @@ class OperationResult:
             "fix": fix,
             "reports": self.counts,
             "missing_by_vehicle": {f"{g.team}/{g.vehicle}": g.missing for g in self.gaps},
+            "silent": self.silent,
             "gaps": [g.to_json() for g in self.gaps if g.missing],
             "lost": list(self.lost),
             "landed": {label: {"landed": ok, "state": text} for label, ok, text in self.landings},

@@ -143,6 +143,7 @@ class SafetyConfig:
     geofence_radius_m: float
     min_separation_m: float
     endurance_s: float
+    takeoff_tolerance_m: float = 10.0  # before arming: a vehicle's position against its planned take-off
 
 
 @dataclass(frozen=True)
@@ -480,6 +481,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         geofence_radius_m=s_r.number("geofence_radius_m", 500.0, positive=True) or 500.0,
         min_separation_m=s_r.number("min_separation_m", 5.0, minimum=0.0) or 0.0,
         endurance_s=s_r.number("endurance_s", 1200.0, positive=True) or 1200.0,
+        takeoff_tolerance_m=s_r.number("takeoff_tolerance_m", 10.0, positive=True) or 10.0,
     )
     s_r.finish()
     sim_r = top.sub("simulation")

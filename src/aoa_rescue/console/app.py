@@ -2,7 +2,7 @@
 
 It drives a :class:`~aoa_rescue.ground.Ground`, the same service ``aoa-rescue run`` uses, and only
 renders its state. Laid out for 80×24 and the keyboard alone: u upload, s start, h hold, r return to
-launch (both with a confirmation), m toggles the right panel between the estimates (bearing ± σ, the
+launch (the last three with a confirmation), m toggles the right panel between the estimates (bearing ± σ, the
 95 % interval, σ after each stop against the plan's) and the map, x exports the fix, q quits.
 """
 
@@ -274,8 +274,11 @@ class ConsoleApp(App[None]):
         self._run("upload", lambda g: g.upload())
 
     def action_start(self) -> None:
-        """Start every vehicle's mission."""
-        self._run("start", lambda g: g.start())
+        """Arm and start every vehicle's mission, after a confirmation (it launches every drone)."""
+        self.push_screen(
+            Confirm("Arm and launch ALL vehicles?"),
+            lambda yes: self._run("start", lambda g: g.start()) if yes else None,
+        )
 
     def action_hold(self) -> None:
         """Hold every vehicle, after a confirmation."""

@@ -120,6 +120,9 @@ def cmd_plan(args: argparse.Namespace, console: Console) -> int:
             f"{sigma[r.team]:.2f}°",
         )
     console.print(t)
+    console.print("take-off points (put each drone here before start):", highlight=False)
+    for _, m in ms.missions():
+        console.print(f"  {m.label}: {m.home_lat_e7 / 1e7:.7f}, {m.home_lon_e7 / 1e7:.7f}", highlight=False)
     return _upload(ms, args, console) if args.upload else 0
 
 

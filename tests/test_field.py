@@ -1,0 +1,90 @@
+"""The ground side in the field: no broker the drones can reach is refused, a vehicle that delivers nothing
+is said while it flies and at the end, a drone away from its take-off point is not armed."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from aoa_rescue import ground
+from aoa_rescue.bus.reporter import Reporter
+from aoa_rescue.cli import main
+from aoa_rescue.ground import Ground
+from aoa_rescue.report import Measurement
+from aoa_rescue.scenario import load_scenario
+
+from .test_run import with_free_ports
+
+
+def test_run_without_a_reachable_broker_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Real vehicles and no [bus].broker: the embedded broker would listen on 127.0.0.1, which no drone can
+    reach; `run` refuses before touching a vehicle."""
+    scenario = with_free_ports("single-drf", tmp_path)
+    assert main(["run", str(scenario), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "names no broker" in err and "127.0.0.1" in err and "Traceback" not in err
+
+
+def test_a_vehicle_that_delivers_nothing_is_said_in_flight_and_fails_the_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """er1's sensor path is dead (nothing reaches the bus, so nothing says how many it made either): each of
+    its stops is named in the event log while it flies, and the run ends INCOMPLETE with exit 1."""
+    submit = Reporter.submit
+
+    def dead_er1(self: Reporter, m: Measurement) -> Any:
+        return None if self.vehicle == "er1" else submit(self, m)
+
+    monkeypatch.setattr(Reporter, "submit", dead_er1)
+    said: list[str] = []
+    log = Ground.log
+
+    def keep(self: Ground, level: str, text: str) -> None:
+        said.append(text)
+        log(self, level, text)
+
+    monkeypatch.setattr(Ground, "log", keep)
+    scenario = with_free_ports("single-drf", tmp_path)
+    assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "o")]) == 1
+    out = capsys.readouterr()
+    doc = json.loads(out.out)
+    assert doc["complete"] is False and doc["silent"] == ["alpha/er1"]
+    assert "INCOMPLETE: alpha/er1 flew, and the ground received no report from it" in out.err
+    stops = [t for t in said if "alpha/er1 (sysid 2): no reports for stop" in t]
+    assert len(stops) >= 2 and "stop 1 " in stops[0]
+    landed = [t for t in said if "landed and complete" in t]
+    assert len(landed) == 2
+
+
+def test_a_drone_away_from_its_takeoff_point_is_not_armed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """er1 stands 30 m from where its mission takes off: start is refused with the distance, nothing arms."""
+    made = ground.FakeVehicleConfig
+
+    def config(**kw: Any) -> Any:
+        if kw["sysid"] == 2:
+            kw["home_lat_deg"] += 30.0 / 111_320.0
+        return made(**kw)
+
+    monkeypatch.setattr(ground, "FakeVehicleConfig", config)
+
+    async def run() -> tuple[bool, list[str], bool]:
+        sc = load_scenario(with_free_ports("single-drf", tmp_path))
+        async with Ground(sc, tmp_path / "o", simulate=True, fresh=True) as g:
+            assert all(o.ok for o in await g.upload())
+            started = await g.start()
+            return started, [e.text for e in g.events], any(f.flight.armed for f in g.fakes.values())
+
+    started, texts, armed = asyncio.run(run())
+    assert not started and not armed
+    refusal = [t for t in texts if "start refused" in t]
+    assert len(refusal) == 1 and "alpha/er1 (sysid 2)" in refusal[0]
+    assert "30." in refusal[0] and "m from its planned take-off point" in refusal[0]
+    assert any("alpha/cr (sysid 1): take-off point 46." in t for t in texts)
