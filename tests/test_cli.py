@@ -192,7 +192,32 @@ def test_bad_files_and_keys_are_one_line_and_exit_2(tmp_path: Path) -> None:
         (["replay", str(tmp_path)], "operation.db: no such store"),
         (["replay", str(empty)], "the store is empty"),
         (["figures", "--out", str(afile)], "exists and is not a directory"),
-        (["run", scenario, "--out", str(tmp_path / "p")], "no report key in $AOA_REPORT_KEY_ALPHA"),
+        (["run", scenario, "--out", str(tmp_path / "p")], "the scenario names no broker"),
+        (
+            [
+                "collect",
+                scenario,
+                "--db",
+                str(tmp_path / "k.db"),
+                "--op",
+                "x",
+                "--broker",
+                "mqtt://127.0.0.1:9",
+            ],
+            "no report key in $AOA_REPORT_KEY_ALPHA",
+        ),
+        (
+            ["onboard", scenario, "--team", "zulu", "--vehicle", "cr", "--link", "udpout:127.0.0.1:9"],
+            "--team 'zulu'",
+        ),
+        (
+            ["onboard", scenario, "--team", "alpha", "--vehicle", "cr", "--link", "/dev/ttyX:9"],
+            "link '/dev/ttyX:9'",
+        ),
+        (
+            ["onboard", scenario, "--team", "alpha", "--vehicle", "cr", "--link", "udpout:127.0.0.1:9"],
+            "onboard needs a named broker",
+        ),
     ]
     for args, needle in cases:
         p = run(*args)

@@ -476,8 +476,14 @@ class Ground:
     async def _watch(self) -> None:
         """Log a vehicle whose heartbeats stop for more than two periods (and again when it is back); say
         which vehicle does not send the telemetry asked of it, and ask again."""
+        rounds = 0
         while True:
             await asyncio.sleep(0.5)
+            rounds += 1
+            if rounds % 10 == 0 and self.collector is not None and not self.attached:
+                missing = [g for g in self.gaps() if g.missing]
+                if missing:  # in flight: ask the agents now, not only at the end
+                    await self.collector.request_resend(missing)
             now = time.monotonic()
             for v in self.vehicles.values():
                 silent = v.silent_s(now)
@@ -804,8 +810,12 @@ class Ground:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
         await asyncio.gather(*(r.flush(timeout_s) for r in self.reporters))
+        asked = -1.0
         while any(g.missing for g in self.gaps()) and loop.time() < deadline:
             self.check()
+            if loop.time() - asked >= 1.0:  # onboard agents send again what the ground misses
+                await c.request_resend([g for g in self.gaps() if g.missing])
+                asked = loop.time()
             await asyncio.sleep(0.05)
         self.check()
         est = c.fuse_now()

@@ -42,6 +42,7 @@ __all__ = [
     "key_variable",
     "parse_toa_topic",
     "report_keys_from_env",
+    "resend_topic",
     "status_topic",
     "toa_topic",
 ]
@@ -99,6 +100,12 @@ def toa_topic(op: str, team: str, vehicle: str) -> str:
 def status_topic(op: str, team: str, vehicle: str) -> str:
     """``aoa/v2/<op>/<team>/<vehicle>/status`` (retained; last-will ``offline``)."""
     return f"{PREFIX}/{op}/{team}/{vehicle}/status"
+
+
+def resend_topic(op: str, team: str, vehicle: str) -> str:
+    """``aoa/v2/<op>/<team>/<vehicle>/resend``: the ground asks the vehicle's agent for reports again,
+    ``{"first": SEQ, "last": SEQ}`` (QoS 1)."""
+    return f"{PREFIX}/{op}/{team}/{vehicle}/resend"
 
 
 def estimate_topic(op: str, team: str) -> str:

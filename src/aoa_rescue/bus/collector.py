@@ -50,6 +50,7 @@ from ..report import (
     estimate_topic,
     ground_status_topic,
     parse_toa_topic,
+    resend_topic,
 )
 from ..scenario import Role, Scenario
 from ..store import Store
@@ -173,9 +174,17 @@ class Collector:
         self.read_only = read_only
         token = secrets.token_hex(4)
         self.client_id = f"aoa-watch-{os.getpid()}-{token}" if read_only else f"aoa-ground-{op}"
-        self.claim = {"state": "online", "pid": os.getpid(), "host": socket.gethostname(), "token": token}
+        self.claim = {
+            "state": "online",
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "token": token,
+            "started_s": started_s,  # the onboard agents' time base (``onboard``)
+        }
         self.counts: collections.Counter[str] = collections.Counter()
         self.vehicle_status: dict[tuple[str, str], str] = {}
+        self.vehicle_health: dict[tuple[str, str], str] = {}
+        self._live: aiomqtt.Client | None = None
         self.announced_seq: dict[tuple[str, str], int] = {}
         self.estimate: OperationEstimate | None = None
         self.connected = asyncio.Event()
@@ -399,6 +408,22 @@ class Collector:
 
     # --- the loop ------------------------------------------------------------------------------------
 
+    async def request_resend(self, gaps: list[VehicleGaps], max_ranges: int = 20) -> int:
+        """Ask each vehicle's onboard agent for the reports the ground misses (``resend_topic``); the agent
+        sends them again from its outbox. Returns the ranges asked for (0 when not connected)."""
+        c = self._live
+        if c is None or self.read_only:
+            return 0
+        asked = 0
+        for g in gaps:
+            for first, last, _, _ in g.ranges[:max_ranges]:
+                body = json.dumps({"first": first, "last": last}).encode()
+                with contextlib.suppress(aiomqtt.MqttError):
+                    await c.publish(resend_topic(self.op, g.team, g.vehicle), body, qos=1, timeout=2.0)
+                    asked += 1
+        self.counts["resend_requests"] += asked
+        return asked
+
     async def check_claim(self) -> None:
         """Raise :class:`GroundConflictError` if another live ground station holds this operation."""
         await check_claim(self.address, self.op, str(self.claim["token"]))
@@ -438,10 +463,12 @@ class Collector:
                         claim = json.dumps(self.claim).encode()
                         await c.publish(ground_status_topic(self.op), claim, qos=1, retain=True)
                     self.connected.set()
+                    self._live = c
                     fuser = asyncio.create_task(self._fuser(c), name="collector fusion")
                     try:
                         await self._consume(c)
                     finally:
+                        self._live = None
                         await cancel_and_wait([fuser])
                         await self._step_down(c)
             except aiomqtt.MqttError as exc:
@@ -494,6 +521,13 @@ class Collector:
             if self.on_event is not None:
                 self.on_event("error" if state == "offline" else "info", f"{key[0]}/{key[1]} is {state}")
         self.vehicle_status[key] = state
+        health = body.get("health") if isinstance(body, dict) else None
+        if isinstance(health, dict):
+            text = ", ".join(f"{str(k)[:20]}: {str(v)[:60]}" for k, v in sorted(health.items())[:5])
+            if self.vehicle_health.get(key) != text and self.on_event is not None:
+                bad = any(str(v) != "ok" for v in health.values())
+                self.on_event("warning" if bad else "info", f"{key[0]}/{key[1]} {text}")
+            self.vehicle_health[key] = text
 
 
 def _payload(m: aiomqtt.Message) -> bytes:

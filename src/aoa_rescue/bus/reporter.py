@@ -29,11 +29,13 @@ __all__ = ["Reporter", "status_payload"]
 log = logging.getLogger(__name__)
 
 
-def status_payload(state: str, last_seq: int | None = None) -> bytes:
-    """The JSON of a vehicle's status topic."""
+def status_payload(state: str, last_seq: int | None = None, health: dict[str, str] | None = None) -> bytes:
+    """The JSON of a vehicle's status topic (``health``: the onboard agent's sensor and time source)."""
     body: dict[str, object] = {"state": state}
     if last_seq is not None:
         body["last_seq"] = last_seq
+    if health:
+        body["health"] = dict(health)
     return json.dumps(body, sort_keys=True).encode()
 
 
@@ -59,7 +61,8 @@ class Reporter:
         self.published = 0
         self.reconnects = 0
         self.connected = False
-        self._announced = -1
+        self._announced: tuple[int, str] | None = None
+        self.health: dict[str, str] = {}
         self.client_id = f"aoa-{op}-{team}-{vehicle}-{os.getpid()}-{secrets.token_hex(2)}"
 
     @property
@@ -76,6 +79,16 @@ class Reporter:
         self._wake.set()
         return r
 
+    def send_numbered(self, r: ToaReport) -> None:
+        """Queue a report numbered (and signed) elsewhere, by a durable outbox; it counts as made."""
+        self.last_seq = max(self.last_seq, r.seq)
+        self.resend(r)
+
+    def set_health(self, **health: str) -> None:
+        """Update the health fields of the retained status (announced on the next drain)."""
+        self.health.update(health)
+        self._wake.set()
+
     def resend(self, r: ToaReport) -> None:
         """Queue an already numbered report again (the ground asked for it, or it may not have arrived)."""
         self._pending.append(r)
@@ -88,7 +101,7 @@ class Reporter:
             try:
                 async with self.address.client(self.client_id, clean_session=True, will=will) as c:
                     self.connected = True
-                    self._announced = -1
+                    self._announced = None
                     await self._announce(c)
                     await self._drain(c)
             except aiomqtt.MqttError as exc:
@@ -108,10 +121,11 @@ class Reporter:
         return status_topic(self.op, self.team, self.vehicle)
 
     async def _announce(self, c: aiomqtt.Client) -> None:
-        if self._announced != self.last_seq:
-            seq = self.last_seq
-            await c.publish(self._status, status_payload("online", seq), qos=1, retain=True, timeout=5.0)
-            self._announced = seq
+        now = (self.last_seq, json.dumps(self.health, sort_keys=True))
+        if self._announced != now:
+            body = status_payload("online", now[0], self.health)
+            await c.publish(self._status, body, qos=1, retain=True, timeout=5.0)
+            self._announced = now
 
     async def _drain(self, c: aiomqtt.Client) -> None:
         topic = toa_topic(self.op, self.team, self.vehicle)
@@ -133,6 +147,6 @@ class Reporter:
         """Wait until every report is acknowledged and announced; False on timeout."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
-        while (self._pending or self._announced != self.last_seq) and loop.time() < deadline:
+        while (self._pending or (self._announced or (-1, ""))[0] != self.last_seq) and loop.time() < deadline:
             await asyncio.sleep(0.02)
         return not self._pending

@@ -402,6 +402,21 @@ class MavEndpoint:
             self.stats.sent += 1
             self._transport.sendto(buf, a)
 
+    def forward(self, msg: Message) -> None:
+        """Send a received message on, unchanged (its own sender's ids and signature), to every peer but the
+        one it came from: routing, as an autopilot routes a companion computer's messages."""
+        if not self._opened or self._closed:
+            return
+        buf = msg.get_msgbuf()
+        came_from = self._addr_of.get(msg.get_srcSystem())
+        if self.endpoint.stream:
+            return  # one peer: the sender itself
+        assert self._transport is not None
+        for a in list(self._peers):
+            if a != came_from:
+                self.stats.sent += 1
+                self._transport.sendto(buf, a)
+
     def _send_stream(self, buf: bytes) -> None:
         if self.loss and self._rng.random() < self.loss:
             self.stats.dropped_out += 1

@@ -146,6 +146,8 @@ class FakeVehicle:
         )
         self._due: dict[int, float] = {}
         self._idle_armed_s = 0.0
+        self._vel_enu = (0.0, 0.0, 0.0)
+        self._utc_at_boot_s = 0.0
 
     @property
     def sysid(self) -> int:
@@ -167,6 +169,7 @@ class FakeVehicle:
         await self.link.open()
         loop = asyncio.get_running_loop()
         self._t0 = loop.time()
+        self._utc_at_boot_s = time.time()
         self._epoch = self.config.epoch_s if self.config.epoch_s is not None else self._t0
         ready = self.config.ready_after_s
         self.mission.ready_at_s = self._t0 + (ready if ready is not None else 2.4 if self.ardupilot else 0.0)
@@ -197,8 +200,16 @@ class FakeVehicle:
         if self.answering:
             self.link.send(msg, to_sysid)
 
+    def _sim_since_boot_s(self) -> float:
+        """Simulated seconds since this vehicle started (its boot clock runs at the speed-up)."""
+        return (asyncio.get_running_loop().time() - self._t0) * self.config.speedup
+
     def _boot_ms(self) -> int:
-        return int((asyncio.get_running_loop().time() - self._t0) * 1000) & 0xFFFFFFFF
+        return int(self._sim_since_boot_s() * 1000) & 0xFFFFFFFF
+
+    def _unix_us(self) -> int:
+        """GNSS time as the vehicle knows it: the wall clock at boot plus simulated time since."""
+        return int((self._utc_at_boot_s + self._sim_since_boot_s()) * 1e6)
 
     def _custom_mode(self) -> int:
         if self.ardupilot:
@@ -232,7 +243,13 @@ class FakeVehicle:
         la, lo = (e7(lat), e7(lon)) if self._ready() else (0, 0)  # as ArduCopter: 0,0 before the EKF has one
         self._send(
             self.link.mav.global_position_int_encode(
-                self._boot_ms(), la, lo, int(alt * 1000), int(alt * 1000), 0, 0, 0, 65535
+                self._boot_ms(),
+                la,
+                lo,
+                int(alt * 1000),
+                int(alt * 1000),
+                *(round(v * 100) for v in self._velocity_ned()),
+                65535,
             )
         )
 
@@ -241,7 +258,7 @@ class FakeVehicle:
         fix = 3 if self._ready() else 1
         self._send(
             self.link.mav.gps_raw_int_encode(
-                int(time.time() * 1e6),
+                self._unix_us(),
                 fix,
                 e7(lat),
                 e7(lon),
@@ -263,7 +280,12 @@ class FakeVehicle:
         self._send(self.link.mav.extended_sys_state_encode(0, landed))
 
     def _system_time(self) -> None:
-        self._send(self.link.mav.system_time_encode(int(time.time() * 1e6), self._boot_ms()))
+        self._send(self.link.mav.system_time_encode(self._unix_us(), self._boot_ms()))
+
+    def _velocity_ned(self) -> tuple[float, float, float]:
+        """North, East, Down velocity (m/s) over the last physics step."""
+        ve, vn, vu = self._vel_enu
+        return float(vn), float(ve), float(-vu)
 
     def _streams(self) -> None:
         """Send each message whose interval has come round (``intervals``: what the ground asked for)."""
@@ -369,7 +391,11 @@ class FakeVehicle:
             # a starved event loop must not let a vehicle fly through a whole hover in one step unseen
             n = max(1, math.ceil(dt / MAX_SIM_STEP_S))
             for i in range(1, n + 1):
+                before = self.flight.pos_m.copy()
                 self.flight.step(dt / n)
+                if dt > 0:
+                    d = (self.flight.pos_m - before) / (dt / n)
+                    self._vel_enu = (float(d[0]), float(d[1]), float(d[2]))
                 self._disarm_if_idle(dt / n)
                 self.t_sim_s = (last + (now - last) * i / n - self._epoch) * self.config.speedup
                 self._notify()
@@ -410,6 +436,11 @@ class FakeVehicle:
     def _on_message(self, msg: Message) -> None:
         if not self.answering:
             return
+        own = msg.get_srcSystem() == self.sysid and msg.get_srcComponent() != 1
+        if own and msg.get_type() in ("HEARTBEAT", "STATUSTEXT"):
+            # a companion computer of ours (the onboard agent): route its heartbeat and STATUSTEXT to the
+            # ground stations, as ArduPilot routes between its ports
+            self.link.forward(msg)
         if getattr(msg, "target_system", 0) not in (0, self.sysid):
             return
         if getattr(msg, "target_component", 0) not in (0, 1):

@@ -1,0 +1,458 @@
+"""``aoa-rescue onboard``: one vehicle's agent on its companion computer.
+
+What it does, in order of the data:
+
+1. Finds its operation: ``--op``, or the one the driving ground station claims on the bus (the retained
+   ``aoa/v2/<op>/ground/status`` with ``state: online``); its ``started_s`` is the base of every ToA.
+2. Talks to its own autopilot as a MAVLink component of its own (the vehicle's system id, component 191
+   ``MAV_COMP_ID_ONBOARD_COMPUTER``, heartbeat 1 Hz as ``MAV_TYPE_ONBOARD_CONTROLLER``): asks for
+   GLOBAL_POSITION_INT (20 Hz), SYSTEM_TIME, MISSION_CURRENT; downloads the mission to learn its stops
+   (the hover waypoints, in order; the CR's one is stop 0).
+3. Measures only while the hover is steady: the autopilot flies a stop's waypoint, the interpolated
+   position is within the acceptance radius and the speed under ``STEADY_M_S``.
+4. Stamps every arrival in GNSS time and takes the position interpolated to that instant
+   (:mod:`~aoa_rescue.onboard.track`).
+5. Numbers, signs and commits each measurement to the durable outbox before publishing it (several in
+   flight); re-sends what the ground asks for again (``resend_topic``).
+6. Says how it is: the retained status (last will ``offline``) with its receiver's and time source's
+   health, and a STATUSTEXT to the ground station (routed by the autopilot) when one fails.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import secrets
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import aiomqtt
+import numpy as np
+
+from ..aio import cancel_and_wait
+from ..bus.broker import BrokerAddress
+from ..bus.reporter import Reporter
+from ..geodesy import geodetic_to_enu
+from ..link.commands import VehicleControl
+from ..link.errors import LinkError
+from ..link.mission import MissionClient
+from ..link.transport import MavEndpoint, Message
+from ..missions.items import MavCmd, MissionItem
+from ..report import MAX_PAYLOAD_BYTES, PREFIX, Measurement, resend_topic
+from ..scenario import Scenario, TeamConfig, VehicleConfig
+from .outbox import Outbox
+from .sensors import Arrival, ReplayReceiver, SerialReceiver, SimulatedReceiver
+from .track import PositionTrack, Sample, TimeBase
+
+__all__ = ["Agent", "AgentConfig", "find_operation"]
+
+log = logging.getLogger(__name__)
+
+COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+STEADY_M_S = 0.3  # a hover is steady below this speed
+POSITION_HZ = 20.0
+TIME_LOST_S = 5.0  # no SYSTEM_TIME with GNSS time for this long: the time source has failed
+MAV_SEVERITY_WARNING = 4
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """What one agent needs (``aoa-rescue onboard`` flags)."""
+
+    scenario: Scenario
+    team: TeamConfig
+    vehicle: VehicleConfig
+    link: str
+    broker: BrokerAddress
+    data_dir: Path
+    key: bytes | None
+    op: str | None = None
+    receiver: str = "simulated"  # "simulated" | "replay:FILE" | "serial:DEVICE:BAUD"
+    signing_key: bytes | None = None
+    seed: int = 0
+
+
+async def find_operation(
+    broker: BrokerAddress, op: str | None, timeout_s: float | None = None
+) -> tuple[str, float]:
+    """The operation to report to and its base time: ``op`` if given (its claim must carry ``started_s``),
+    else the live one the ground station claims; waits for a claim (bounded by ``timeout_s`` if given)."""
+    topic = f"{PREFIX}/{op or '+'}/ground/status"
+    loop = asyncio.get_running_loop()
+    deadline = None if timeout_s is None else loop.time() + timeout_s
+    async with broker.client(
+        f"aoa-agent-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True
+    ) as c:
+        await c.subscribe(topic, qos=1)
+        async for m in c.messages:
+            with contextlib.suppress(ValueError, TypeError, RecursionError, AttributeError):
+                payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload).encode()
+                body = json.loads(bytes(payload)[:MAX_PAYLOAD_BYTES])
+                found = str(m.topic).split("/")[2]
+                if body.get("state") == "online" and isinstance(body.get("started_s"), (int, float)):
+                    return found, float(body["started_s"])
+            if deadline is not None and loop.time() > deadline:
+                break
+    raise TimeoutError(f"no ground station claims an operation on {broker.url}")
+
+
+@dataclass
+class _Mission:
+    stops: dict[int, int]  # wire seq → stop index
+    items: list[MissionItem]
+
+
+@dataclass
+class AgentState:
+    """What the agent knows now (for tests and its status)."""
+
+    mission: _Mission | None = None
+    current_seq: int | None = None
+    mission_total: int | None = None
+    measured: int = 0
+    not_steady: int = 0
+    uncovered: int = 0
+    health: dict[str, str] = field(default_factory=lambda: {"receiver": "ok", "time": "waiting"})
+
+
+class Agent:
+    """One vehicle's onboard agent (module docstring); ``await Agent(cfg).run()``."""
+
+    def __init__(self, cfg: AgentConfig) -> None:
+        self.cfg = cfg
+        self.track = PositionTrack()
+        self.time = TimeBase()
+        self.state = AgentState()
+        self.op = ""
+        self.base_s = 0.0
+        self.outbox: Outbox | None = None
+        self.reporter: Reporter | None = None
+        self.link: MavEndpoint | None = None
+        self._heard_until: float | None = None
+        self._pending: list[Arrival] = []
+        self._last_time_s = time.monotonic()
+        self._downloading = False
+        self._tasks: list[asyncio.Task[None]] = []
+        self.on_measured: Callable[[Measurement], None] | None = None
+        self.simulated: SimulatedReceiver | None = None
+
+    @property
+    def stop_of(self) -> Callable[[int], int | None]:
+        """Stop index of a wire sequence number (None: not a stop)."""
+        m = self.state.mission
+        return (lambda _seq: None) if m is None else m.stops.get
+
+    async def run(self) -> None:
+        """Find the operation, open the outbox, the link and the publisher; run until cancelled."""
+        cfg = self.cfg
+        self.op, self.base_s = await find_operation(cfg.broker, cfg.op)
+        log.info("%s/%s: reporting to operation %s", cfg.team.name, cfg.vehicle.name, self.op)
+        path = cfg.data_dir / f"outbox-{self.op}-{cfg.team.name}-{cfg.vehicle.name}.db"
+        with Outbox(path, self.op, cfg.team.name, cfg.vehicle.name, cfg.key) as outbox:
+            self.outbox = outbox
+            self.reporter = Reporter(
+                cfg.broker,
+                self.op,
+                cfg.team.name,
+                cfg.vehicle.name,
+                key=cfg.key,
+                on_acked=lambda r: outbox.acked(r.seq),
+            )
+            self.reporter.last_seq = outbox.last_seq
+            for r in outbox.unacked():  # measured before a restart, never acknowledged: send again
+                self.reporter.resend(r)
+            self._make_receiver()
+            async with MavEndpoint(
+                cfg.link, sysid=cfg.vehicle.sysid, compid=COMPID, signing_key=cfg.signing_key
+            ) as link:
+                self.link = link
+                link.add_handler(self._on_message)
+                loop = asyncio.get_running_loop()
+                self._tasks = [
+                    loop.create_task(self.reporter.run(), name="reporter"),
+                    loop.create_task(self._heartbeat(), name="heartbeat"),
+                    loop.create_task(self._resends(), name="resend requests"),
+                    loop.create_task(self._health(), name="health"),
+                ]
+                if cfg.receiver.startswith("replay:"):
+                    self._tasks.append(loop.create_task(self._replay(Path(cfg.receiver[7:])), name="replay"))
+                elif cfg.receiver.startswith("serial:"):
+                    self._tasks.append(loop.create_task(self._serial(cfg.receiver[7:]), name="receiver"))
+                try:
+                    await asyncio.gather(*self._tasks)
+                finally:
+                    await cancel_and_wait(self._tasks)
+
+    def _make_receiver(self) -> None:
+        cfg = self.cfg
+        if cfg.receiver != "simulated":
+            return
+        sim = cfg.scenario.simulation
+        if sim.emitter is None:
+            raise ValueError("the simulated receiver needs [simulation].emitter in the scenario")
+        rng = np.random.default_rng([cfg.seed, cfg.vehicle.sysid])
+        self.simulated = SimulatedReceiver(
+            sim.emitter,
+            sim.pulse_period_s,
+            self.base_s,
+            cfg.team.dtoa_sigma_m / math.sqrt(2.0),
+            cfg.team.clock_offset_sigma_m,
+            rng,
+        )
+
+    # --- MAVLink -------------------------------------------------------------------------------------
+
+    async def _heartbeat(self) -> None:
+        assert self.link is not None
+        ctl = VehicleControl(self.link, self.cfg.vehicle.sysid, self.cfg.vehicle.autopilot)
+        beats = 0
+        while True:
+            self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, 8, 0, 0, 4))
+            if beats % 5 == 0:  # ask (again: a reboot forgets) for what we need, at our rates
+                ctl.request_telemetry()
+                self._ask(33, 1.0 / POSITION_HZ)
+                self._ask(2, 1.0)
+            beats += 1
+            await asyncio.sleep(1.0)
+
+    def _ask(self, msg_id: int, period_s: float) -> None:
+        assert self.link is not None
+        sysid = self.cfg.vehicle.sysid
+        self.link.send(
+            self.link.mav.command_long_encode(sysid, 1, 511, 0, msg_id, period_s * 1e6, 0, 0, 0, 0, 0), sysid
+        )
+
+    def statustext(self, text: str, severity: int = MAV_SEVERITY_WARNING) -> None:
+        """A STATUSTEXT from the agent (the autopilot routes it to the ground station)."""
+        if self.link is not None:
+            self.link.send(
+                self.link.mav.statustext_encode(
+                    severity, f"AOA {self.cfg.vehicle.name}: {text}"[:50].encode()
+                )
+            )
+
+    def _on_message(self, msg: Message) -> None:
+        if msg.get_srcSystem() != self.cfg.vehicle.sysid or msg.get_srcComponent() != 1:
+            return
+        t = msg.get_type()
+        if t == "SYSTEM_TIME":
+            if int(msg.time_unix_usec) > 0:
+                self._last_time_s = time.monotonic()
+            self.time.update(int(msg.time_unix_usec), int(msg.time_boot_ms))
+        elif t == "GLOBAL_POSITION_INT":
+            if (int(msg.lat), int(msg.lon)) == (0, 0):
+                return  # no position estimate yet
+            self.track.add(
+                Sample(
+                    int(msg.time_boot_ms),
+                    msg.lat / 1e7,
+                    msg.lon / 1e7,
+                    msg.relative_alt / 1000.0,
+                    msg.vx / 100.0,
+                    msg.vy / 100.0,
+                    msg.vz / 100.0,
+                )
+            )
+            self._process()
+        elif t == "MISSION_CURRENT":
+            self.state.current_seq = int(msg.seq)
+            total = int(msg.total)
+            if (self.state.mission is None or total != self.state.mission_total) and not self._downloading:
+                self.state.mission_total = total
+                self._downloading = True
+                asyncio.get_running_loop().create_task(self._download())
+
+    async def _download(self) -> None:
+        """The mission from the autopilot: its hover waypoints (hold > 0), in order, are the stops."""
+        assert self.link is not None
+        try:
+            items = await MissionClient(self.link).download(self.cfg.vehicle.sysid)
+        except LinkError as exc:
+            log.warning("mission download failed: %s", exc)
+            self.state.mission_total = None
+            return
+        finally:
+            self._downloading = False
+        stops: dict[int, int] = {}
+        for seq, it in enumerate(items):
+            if seq == 0 and self.cfg.vehicle.autopilot.value == "ardupilot":
+                continue  # home
+            if it.command == MavCmd.NAV_WAYPOINT and it.param1 > 0:
+                stops[seq] = len(stops)
+        if self.cfg.vehicle.role.value == "center":
+            stops = dict.fromkeys(stops, 0)
+        self.state.mission = _Mission(stops, items)
+        self.state.mission_total = len(items)
+        log.info("mission of %d items, %d stops", len(items), len(set(stops.values())))
+
+    # --- measuring -----------------------------------------------------------------------------------
+
+    def _steady_stop(self, where: Sample) -> int | None:
+        """The stop this sample hovers steadily at, or None."""
+        m, seq = self.state.mission, self.state.current_seq
+        if m is None or seq is None or seq not in m.stops or where.speed_m_s > STEADY_M_S:
+            return None
+        wp = m.items[seq]
+        e, n, _ = geodetic_to_enu(where.lat_deg, where.lon_deg, 0.0, wp.lat_deg, wp.lon_deg)
+        radius = max(self.cfg.team.acceptance_radius_m, 0.5)
+        if math.hypot(float(e), float(n)) > radius or abs(where.alt_m - wp.alt_m) > max(radius, 1.0):
+            return None
+        return m.stops[seq]
+
+    def _process(self) -> None:
+        """New position sample: the simulated receiver hears the pulses emitted up to it; arrivals from a
+        real receiver wait here until the track covers their instant."""
+        newest = self.track.newest_ms
+        if newest is None or not self.time.valid:
+            return
+        now = self.time.unix_s(newest)
+        if self.simulated is not None:
+            start = now if self._heard_until is None else self._heard_until
+            for p in self.simulated.pulses_between(start, now):
+                where = self.track.at(self.time.boot_ms(self.simulated.emitted_s(p)))
+                if where is None:
+                    self.state.uncovered += 1
+                    continue
+                self._measure(self.simulated.hear(p, where), where)
+            self._heard_until = now
+        waiting = []
+        for a in self._pending:
+            where = self.track.at(self.time.boot_ms(a.unix_s))
+            if where is not None:
+                self._measure(a, where)
+            elif self.time.boot_ms(a.unix_s) > newest:
+                waiting.append(a)  # not covered yet
+            else:
+                self.state.uncovered += 1
+        self._pending = waiting
+
+    def hear(self, a: Arrival) -> None:
+        """An arrival from a receiver driver (replay, serial); measured once the track covers it."""
+        self._pending.append(a)
+        self._process()
+
+    def _measure(self, a: Arrival, where: Sample) -> None:
+        stop = self._steady_stop(where)
+        if stop is None:
+            self.state.not_steady += 1
+            return
+        cfg = self.cfg
+        when = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(a.unix_s)) + f".{int(a.unix_s % 1 * 1e6):06d}Z"
+        m = Measurement(
+            cfg.team.name,
+            cfg.vehicle.name,
+            cfg.vehicle.role.value,
+            stop,
+            a.pulse,
+            a.toa_ps,
+            round(where.lat_deg, 9),
+            round(where.lon_deg, 9),
+            round(where.alt_m, 3),
+            when,
+        )
+        assert self.outbox is not None and self.reporter is not None
+        r = self.outbox.add(m)  # committed before it is published
+        self.reporter.send_numbered(r)
+        self.state.measured += 1
+        if self.on_measured is not None:
+            self.on_measured(m)
+
+    async def _serial(self, spec: str) -> None:
+        """The UWB receiver on a serial port (``DEVICE:BAUD``), its line protocol (``SerialReceiver``);
+        a port that fails is said (status, STATUSTEXT) and opened again."""
+        import serial  # pyserial
+
+        device, _, baud = spec.rpartition(":")
+        parser = SerialReceiver(self.base_s)
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                port = serial.Serial(device, int(baud), timeout=0)
+            except (serial.SerialException, ValueError) as exc:
+                self._receiver_health(f"cannot open {device}: {exc}"[:60])
+                await asyncio.sleep(2.0)
+                continue
+            self._receiver_health("ok")
+            buf = b""
+            ready = asyncio.Event()
+            loop.add_reader(port.fileno(), ready.set)
+            try:
+                while True:
+                    await ready.wait()
+                    ready.clear()
+                    try:
+                        buf += port.read(port.in_waiting or 1)
+                    except serial.SerialException as exc:
+                        self._receiver_health(f"read failed: {exc}"[:60])
+                        break
+                    *lines, buf = buf.split(b"\n")
+                    buf = buf[-4096:]
+                    for line in lines:
+                        a = parser.feed(line.decode("ascii", "replace"))
+                        if a is not None:
+                            self.hear(a)
+            finally:
+                loop.remove_reader(port.fileno())
+                port.close()
+            await asyncio.sleep(1.0)
+
+    def _receiver_health(self, state: str) -> None:
+        if state != self.state.health.get("receiver"):
+            if state != "ok":
+                self.statustext(f"receiver: {state}")
+            self.state.health["receiver"] = state
+            if self.reporter is not None:
+                self.reporter.set_health(**self.state.health)
+
+    async def _replay(self, path: Path) -> None:
+        """Feed recorded arrivals as the track covers them (a field log replayed against a flight)."""
+        for a in ReplayReceiver(path).arrivals():
+            self.hear(a)
+            await asyncio.sleep(0)
+
+    # --- the bus -------------------------------------------------------------------------------------
+
+    async def _resends(self) -> None:
+        """Serve the ground's requests for reports again, from the outbox (bounded per request)."""
+        cfg = self.cfg
+        topic = resend_topic(self.op, cfg.team.name, cfg.vehicle.name)
+        client_id = f"aoa-agent-{self.op}-{cfg.team.name}-{cfg.vehicle.name}-resend"
+        while True:
+            try:
+                async with cfg.broker.client(client_id, clean_session=True) as c:
+                    await c.subscribe(topic, qos=1)
+                    async for m in c.messages:
+                        self._resend(m.payload)
+            except aiomqtt.MqttError:
+                await asyncio.sleep(0.5)
+
+    def _resend(self, payload: object) -> None:
+        assert self.outbox is not None and self.reporter is not None
+        try:
+            raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
+            body = json.loads(bytes(raw)[:200])
+            first, last = int(body["first"]), int(body["last"])
+        except (ValueError, TypeError, KeyError, RecursionError, AttributeError):
+            return
+        for r in self.outbox.range(max(first, 1), min(last, first + 10_000)):
+            self.reporter.resend(r)
+
+    async def _health(self) -> None:
+        """The time source's health into the status and, when it changes for the worse, a STATUSTEXT."""
+        while True:
+            await asyncio.sleep(1.0)
+            ok = self.time.valid and time.monotonic() - self._last_time_s < TIME_LOST_S
+            state = "ok" if ok else ("no GNSS time" if self.time.valid else "waiting")
+            if state != self.state.health.get("time"):
+                if state == "no GNSS time":
+                    self.statustext("no GNSS time: not measuring")
+                self.state.health["time"] = state
+                if self.reporter is not None:
+                    self.reporter.set_health(**self.state.health)

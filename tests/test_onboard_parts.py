@@ -1,0 +1,171 @@
+"""The onboard agent's parts without processes: interpolation against a known trajectory, the time base,
+the durable outbox across a restart, and the serial receiver's tick wrap and clock ratio through a
+pseudo-terminal with a fake receiver."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import os
+import threading
+import time
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aoa_rescue.onboard.outbox import Outbox
+from aoa_rescue.onboard.sensors import DW1000_TICK_PS, T0_PS, SerialReceiver, TickClock
+from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
+from aoa_rescue.report import Measurement
+
+
+def test_interpolated_position_follows_a_known_trajectory() -> None:
+    """A vehicle on a circle at 5 m/s sampled at 5 Hz: the interpolated position at instants between samples
+    is within the chord error (< 2 cm), where the latest sample is up to a metre off."""
+    r, v = 50.0, 5.0
+    w = v / r
+    lat0 = 46.5
+
+    def truth(t: float) -> tuple[float, float]:
+        north, east = r * np.sin(w * t), r * np.cos(w * t)
+        return lat0 + north / 111_132.0, 6.5 + east / (111_320.0 * np.cos(np.radians(lat0)))
+
+    track = PositionTrack()
+    for k in range(100):
+        t = k * 0.2
+        la, lo = truth(t)
+        track.add(Sample(round(t * 1000), la, lo, 30.0))
+    rng = np.random.default_rng(1)
+    worst_interp = worst_latest = 0.0
+    for t in rng.uniform(0.5, 19.5, 500):
+        got = track.at(t * 1000)
+        assert got is not None
+        la, lo = truth(t)
+        err = np.hypot(
+            (got.lat_deg - la) * 111_132.0, (got.lon_deg - lo) * 111_320.0 * np.cos(np.radians(lat0))
+        )
+        worst_interp = max(worst_interp, float(err))
+        la_prev, lo_prev = truth(np.floor(t / 0.2) * 0.2)
+        late = np.hypot((la_prev - la) * 111_132.0, (lo_prev - lo) * 111_320.0 * np.cos(np.radians(lat0)))
+        worst_latest = max(worst_latest, float(late))
+    assert worst_interp < 0.02 and worst_latest > 0.9
+    assert track.at(-1.0) is None and track.at(19_900.0) is None  # not bracketed: no guess
+
+
+def test_time_base_pairs_boot_and_gnss_time() -> None:
+    tb = TimeBase()
+    assert not tb.valid
+    tb.update(0, 1000)  # no GNSS time yet
+    assert not tb.valid
+    tb.update(1_700_000_000_000_000, 5000)
+    assert tb.unix_s(6000) == pytest.approx(1_700_000_001.0)
+    assert tb.boot_ms(1_700_000_002.0) == pytest.approx(7000.0)
+    tb.update(1_700_000_100_000_000, 1000)  # the autopilot rebooted: a new pairing
+    assert tb.resets == 1 and tb.unix_s(1000) == pytest.approx(1_700_000_100.0)
+
+
+def _m(pulse: int) -> Measurement:
+    return Measurement(
+        "alpha", "er1", "explorer", 0, pulse, 10**12 + pulse, 46.5, 6.5, 30.0, "2026-12-16T18:00:00Z"
+    )
+
+
+def test_outbox_survives_a_restart(tmp_path: Path) -> None:
+    """Numbering continues after the highest stored seq; what was never acknowledged comes back; any range
+    can be read again; another operation's outbox is refused."""
+    path = tmp_path / "o.db"
+    key = b"k" * 32
+    with Outbox(path, "20261216-180000-abcdef", "alpha", "er1", key) as ob:
+        rs = [ob.add(_m(p)) for p in range(5)]
+        for r in rs[:3]:
+            ob.acked(r.seq)
+    with Outbox(path, "20261216-180000-abcdef", "alpha", "er1", key) as ob:
+        assert ob.last_seq == 5
+        assert [r.seq for r in ob.unacked()] == [4, 5]
+        assert ob.add(_m(9)).seq == 6
+        assert [r.pulse for r in ob.range(2, 4)] == [1, 2, 3]
+        ob.range(1, 1)[0].check_signature(key)
+    with pytest.raises(ValueError, match="outbox of op"):
+        Outbox(path, "20261216-190000-abcdef", "alpha", "er1", key)
+
+
+def test_tick_clock_unwraps_and_measures_the_clock_ratio() -> None:
+    """A 40-bit counter at 15.65 ps wraps every 17.2 s; a receiver clock 20 ppm fast: unwrapped ticks stay
+    monotonic across three wraps, the ratio is measured from two PPS syncs, and an arrival mid-way maps to
+    its GNSS time within a picosecond's rounding."""
+    clock = TickClock()
+    mod = 1 << 40
+    rate = (1 + 20e-6) * 1e12 / DW1000_TICK_PS  # ticks per GNSS second
+    start = mod - 1000
+    raw = [(start + round(rate * s)) % mod for s in range(0, 60)]
+    unwrapped = [clock.unwrap(x) for x in raw]
+    assert all(b > a for a, b in itertools.pairwise(unwrapped))
+    assert unwrapped[-1] - unwrapped[0] == round(rate * 59)
+    clock.sync(unwrapped[10], 1_800_000_010)
+    clock.sync(unwrapped[11], 1_800_000_011)
+    assert clock.ready and clock.ratio == pytest.approx(1 + 20e-6, abs=1e-9)
+    mid = unwrapped[10] + round(rate * 0.25)
+    assert float(clock.unix_of(mid) - Fraction(1_800_000_010)) == pytest.approx(0.25, abs=1e-11)
+    with pytest.raises(ValueError):
+        clock.unwrap(mod)
+
+
+def test_serial_receiver_through_a_pseudo_terminal() -> None:
+    """A fake DW1000-class receiver writes SYNC and RX lines to a pseudo-terminal, its 40-bit counter
+    wrapping mid-way; the agent's parser (reading the other end as a serial port) gives every pulse its
+    GNSS time to the picosecond, and counts the lines it does not understand."""
+    import serial
+
+    master, slave = os.openpty()
+    path = os.ttyname(slave)
+    mod, rate = 1 << 40, (1 - 5e-6) * 1e12 / DW1000_TICK_PS
+    base = 1_800_000_000
+    t0 = mod - round(rate * 3.3)  # wraps 3.3 s in
+    pulses = [(p, 0.1 + 0.5 * p + 1e-6 * p) for p in range(20)]  # (pulse, seconds after base)
+
+    def receiver() -> None:
+        lines = ["hello from the receiver"]
+        for s in range(0, 12):
+            lines.append(f"SYNC {(t0 + round(rate * s)) % mod} {base + s}")
+            for p, t in pulses:
+                if s <= t < s + 1:
+                    lines.append(f"RX {p} {(t0 + round(rate * t)) % mod}")
+        for line in lines:
+            os.write(master, (line + "\n").encode())
+            time.sleep(0.001)
+
+    port = serial.Serial(path, 921600, timeout=0.2)  # opened first: opening flushes the input
+    feeder = threading.Thread(target=receiver)
+    feeder.start()
+    parser = SerialReceiver(base_unix_s=base)
+    got = []
+    buf = b""
+    deadline = time.monotonic() + 10
+    while len(got) < len(pulses) - 2 and time.monotonic() < deadline:
+        buf += port.read(4096)
+        *lines, buf = buf.split(b"\n")
+        for line in lines:
+            a = parser.feed(line.decode())
+            if a is not None:
+                got.append(a)
+    feeder.join(5)
+    port.close()
+    os.close(master)
+    os.close(slave)
+    assert parser.ignored == 1
+    assert parser.unsynced == 2  # the RX lines before the second SYNC (no rate yet)
+    by = {a.pulse: a for a in got}
+    for p, t in pulses:
+        if p in by:
+            want = T0_PS + round(t * 1e12)
+            assert abs(by[p].toa_ps - want) <= 20, (p, by[p].toa_ps - want)  # one 15.65 ps tick of rounding
+    assert len(by) >= len(pulses) - 2
+
+
+def test_the_agent_module_imports_without_io() -> None:
+    """The parts are usable on their own (the agent is a thin loop around them)."""
+    from aoa_rescue.onboard import agent
+
+    assert agent.COMPID == 191 and asyncio.iscoroutinefunction(agent.Agent.run)
