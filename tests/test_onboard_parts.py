@@ -108,7 +108,7 @@ def test_tick_clock_unwraps_and_measures_the_clock_ratio() -> None:
     assert clock.ready and clock.ratio == pytest.approx(1 + 20e-6, abs=1e-9)
     mid = unwrapped[10] + round(rate * 0.25)
     assert float(clock.unix_of(mid) - Fraction(1_800_000_010)) == pytest.approx(0.25, abs=1e-11)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="outside the 40-bit counter"):
         clock.unwrap(mod)
 
 
