@@ -1,0 +1,241 @@
+"""The field's processes, on loopback: a fake-vehicle process per drone, an onboard-agent process per drone
+(simulated receiver fed by the position the autopilot reports over MAVLink), mosquitto, and `aoa-rescue
+run` without --simulate. Then the faults: an agent SIGKILLed mid-stop and restarted, and the broker gone
+for a whole stop and back without its store."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from aoa_rescue.missions.output import prepare
+from aoa_rescue.scenario import load_scenario
+from aoa_rescue.store import Store
+
+from .brokers import MOSQUITTO, Mosquitto
+from .linkutil import free_udp_port
+
+pytestmark = pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto is not installed")
+
+KEY = "5a" * 32
+SPEEDUP = 2.0  # the fake vehicles fly twice as fast as the wall clock (GNSS time runs with them)
+
+
+def scenario_text(broker_port: int, ports: list[int]) -> str:
+    return f"""
+[[team]]
+name = "alpha"
+formation = "drf"
+stops = 3
+radius_m = 8.0
+step_m = 8.0
+dtoa_sigma_m = 0.538
+altitude_m = 10
+hover_s = 3
+center = {{ lat_deg = 46.5190, lon_deg = 6.5668 }}
+vehicles = [
+  {{ role = "center",   sysid = 1, link = "udpout:127.0.0.1:{ports[0]}" }},
+  {{ role = "explorer", sysid = 2, link = "udpout:127.0.0.1:{ports[1]}" }},
+]
+
+[bus]
+broker = "mqtt://127.0.0.1:{broker_port}"
+
+[simulation]
+pulse_period_s = 0.5
+emitter = {{ lat_deg = 46.5210, lon_deg = 6.5700 }}
+"""
+
+
+@dataclass
+class Field:
+    scenario: Path
+    broker: Mosquitto
+    ports: list[int]
+    env: dict[str, str]
+    data: Path
+    vehicles: list[subprocess.Popen[bytes]] = field(default_factory=list)
+    agents: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+
+    def agent(self, name: str, port: int) -> None:
+        self.agents[name] = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "aoa_rescue.cli",
+                "onboard",
+                str(self.scenario),
+                "--team",
+                "alpha",
+                "--vehicle",
+                name,
+                "--link",
+                f"udpout:127.0.0.1:{port}",
+                "--data-dir",
+                str(self.data / name),
+                "--seed",
+                "3",
+            ],
+            env=self.env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+
+    def outbox_count(self, name: str) -> int:
+        files = list((self.data / name).glob("outbox-*.db"))
+        if not files:
+            return 0
+        with sqlite3.connect(files[0]) as db:
+            return int(db.execute("SELECT COUNT(*) FROM reports").fetchone()[0])
+
+    def run(self, out: Path) -> subprocess.Popen[str]:
+        return subprocess.Popen(
+            [sys.executable, "-m", "aoa_rescue.cli", "run", str(self.scenario), "--json", "--out", str(out)],
+            env=self.env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+
+@contextmanager
+def field_of(tmp_path: Path) -> Iterator[Field]:
+    """mosquitto, two fake-vehicle processes where their missions take off, two agents."""
+    broker = Mosquitto(tmp_path)
+    broker.start()
+    ports = [free_udp_port(), free_udp_port()]
+    path = tmp_path / "field.toml"
+    path.write_text(scenario_text(broker.port, ports))
+    env = os.environ | {
+        "AOA_REPORT_KEY_ALPHA": KEY,
+        "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src"),
+    }
+    f = Field(path, broker, ports, env, tmp_path / "onboard")
+    missions = {m.vehicle: m for _, m in prepare(load_scenario(path)).missions()}
+    try:
+        for name, port in zip(("cr", "er1"), ports, strict=True):
+            m = missions[name]
+            f.vehicles.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "aoa_rescue.cli",
+                        "fake-vehicle",
+                        "--sysid",
+                        str(m.sysid),
+                        "--listen",
+                        f"udpin:127.0.0.1:{port}",
+                        "--home",
+                        f"{m.home_lat_e7 / 1e7},{m.home_lon_e7 / 1e7}",
+                        "--speedup",
+                        str(SPEEDUP),
+                    ],
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
+            f.agent(name, port)
+        yield f
+    finally:
+        for p in [*f.vehicles, *f.agents.values()]:
+            if p.poll() is None:
+                p.kill()
+                p.wait(10)
+        broker.stop()
+
+
+def _truth_bearing(path: Path) -> float:
+    from aoa_rescue.geodesy import geodetic_to_enu
+
+    s = load_scenario(path)
+    em, c = s.simulation.emitter, s.teams[0].center
+    assert em is not None
+    e, n, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, c.lat_deg, c.lon_deg)
+    return math.degrees(math.atan2(float(e), float(n))) % 360.0
+
+
+def _finish(f: Field, run: subprocess.Popen[str], timeout_s: float = 150.0) -> dict[str, object]:
+    out, err = run.communicate(timeout=timeout_s)
+    assert run.returncode == 0, err[-3000:]
+    doc: dict[str, object] = json.loads(out)
+    (team,) = doc["teams"]  # type: ignore[misc]
+    truth = _truth_bearing(f.scenario)
+    err_sigma = math.remainder(team["bearing_deg"] - truth, 360.0) / team["std_deg"]
+    assert abs(err_sigma) < 4.0, (team, truth)
+    assert team["stops_used"] == 3
+    assert doc["complete"] is True and doc["silent"] == []
+    return doc
+
+
+def _stored(out: Path, vehicle: str) -> list[int]:
+    with Store(out / "operation.db") as s:
+        return sorted(r.seq for r in s.reports() if r.vehicle == vehicle)
+
+
+def test_field_processes_end_to_end(tmp_path: Path) -> None:
+    """Agents + fake vehicles + mosquitto + run (not --simulate): the bearing within 4 σ of the truth, every
+    report the agents committed is in the ground's store exactly once."""
+    with field_of(tmp_path) as f:
+        run = f.run(tmp_path / "out")
+        _finish(f, run)
+        for name in ("cr", "er1"):
+            seqs = _stored(tmp_path / "out", name)
+            assert seqs == list(range(1, f.outbox_count(name) + 1)) and seqs, name
+
+
+def test_agent_sigkilled_mid_stop_and_restarted_loses_nothing(tmp_path: Path) -> None:
+    """SIGKILL er1's agent once it has measured a few pulses of its stops, restart it on the same outbox:
+    numbering continues, what was never acknowledged is sent again, nothing is stored twice."""
+    with field_of(tmp_path) as f:
+        run = f.run(tmp_path / "out")
+        deadline = time.monotonic() + 120
+        while f.outbox_count("er1") < 4:
+            assert time.monotonic() < deadline and run.poll() is None
+            time.sleep(0.05)
+        f.agents["er1"].kill()
+        f.agents["er1"].wait(10)
+        before = f.outbox_count("er1")
+        f.agent("er1", f.ports[1])
+        _finish(f, run)
+        seqs = _stored(tmp_path / "out", "er1")
+        assert seqs == list(range(1, f.outbox_count("er1") + 1))
+        assert f.outbox_count("er1") > before  # it went on measuring after the restart
+
+
+def test_broker_gone_for_a_stop_and_back_without_its_store(tmp_path: Path) -> None:
+    """mosquitto killed for about one hover and restarted empty (its sessions and queues gone): the agents
+    buffer, publish their backlog when it returns, and whatever reached nobody (the ground was not yet
+    subscribed again) is asked for again and sent from the outboxes; the result is complete."""
+    with field_of(tmp_path) as f:
+        run = f.run(tmp_path / "out")
+        deadline = time.monotonic() + 120
+        while f.outbox_count("er1") < 3:
+            assert time.monotonic() < deadline and run.poll() is None
+            time.sleep(0.05)
+        f.broker.kill()
+        for p in f.broker.dir.glob("mosquitto.db*"):
+            p.unlink()
+        time.sleep(3.0 / SPEEDUP + 0.5)  # a whole hover of the simulated flight
+        f.broker.start()
+        doc = _finish(f, run)
+        for name in ("cr", "er1"):
+            assert _stored(tmp_path / "out", name) == list(range(1, f.outbox_count(name) + 1))
+        reports = doc["reports"]
+        assert isinstance(reports, dict)
+        assert reports.get("reconnects", 0) >= 1
+        # the ground re-subscribes only after its claim check (a 1 s wait for a retained claim the empty
+        # broker no longer has), the agents publish their backlog within 0.2 s: that backlog reached nobody
+        assert reports.get("resend_requests", 0) >= 1
