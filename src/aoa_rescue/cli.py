@@ -325,7 +325,7 @@ def cmd_collect(args: argparse.Namespace, console: Console) -> int:
 
     from .bus.broker import BrokerAddress
     from .bus.collector import Collector
-    from .operation import remember
+    from .ground import remember
     from .planning import plan_scenario
     from .report import report_keys_from_env
     from .scenario import load_scenario

@@ -48,7 +48,15 @@ from .vehicle.fake import FakeVehicle, FakeVehicleConfig, Position
 from .vehicle.flight import MissionState
 from .vehicle.toa_sensor import ToaSensor
 
-__all__ = ["LOST_AFTER_S", "Event", "Ground", "OperationFailedError", "VehicleState", "new_operation_id"]
+__all__ = [
+    "LOST_AFTER_S",
+    "Event",
+    "Ground",
+    "OperationFailedError",
+    "VehicleState",
+    "new_operation_id",
+    "remember",
+]
 
 ATTACH_WAIT_S = 30.0  # --attach started with (or just before) the run: how long to wait for its store
 LOST_AFTER_S = 1.5  # heartbeats come every 1 s: highlighted within two periods of the last one
@@ -119,6 +127,14 @@ def new_operation_id(now_s: float | None = None) -> str:
     """``YYYYMMDD-HHMMSS-xxxxxx`` (UTC, then 24 random bits): chosen when an operation starts."""
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(time.time() if now_s is None else now_s))
     return f"{stamp}-{secrets.token_hex(3)}"
+
+
+def remember(store: Store, scenario: Scenario, planned: dict[str, int]) -> None:
+    """Keep what replay needs: the scenario file's text and the planned K per team."""
+    if scenario.source_text:
+        store.set_meta("scenario_toml", scenario.source_text)
+        store.set_meta("scenario_name", scenario.name)
+    store.set_meta("planned_stops", json.dumps(planned, sort_keys=True))
 
 
 def _decode_keys(text: str) -> dict[str, bytes]:
@@ -226,8 +242,6 @@ class Ground:
         return self
 
     async def _start(self) -> None:
-        from .operation import remember
-
         s = self._stack
         address = (
             BrokerAddress.parse(self.broker_url, self.scenario.bus.username, self.scenario.bus.tls_ca_file)

@@ -26,7 +26,7 @@ from .missions.output import MissionSet
 from .scenario import Scenario, parse_scenario
 from .store import Store
 
-__all__ = ["OperationResult", "Progress", "remember", "replay", "run_operation"]
+__all__ = ["OperationResult", "Progress", "replay", "run_operation"]
 
 
 @dataclass
@@ -115,14 +115,6 @@ class OperationResult:
             "landed": {label: {"landed": ok, "state": text} for label, ok, text in self.landings},
             "db": str(self.db_path),
         }
-
-
-def remember(store: Store, scenario: Scenario, planned: dict[str, int]) -> None:
-    """Keep what replay needs: the scenario file's text and the planned K per team."""
-    if scenario.source_text:
-        store.set_meta("scenario_toml", scenario.source_text)
-        store.set_meta("scenario_name", scenario.name)
-    store.set_meta("planned_stops", json.dumps(planned, sort_keys=True))
 
 
 def replay(db_path: Path) -> tuple[OperationEstimate, list[dict[str, object]]]:
