@@ -1,12 +1,14 @@
-"""Benchmark: the vectorised DRF MLE Monte Carlo against a naive per-trial scipy reference.
+"""Benchmark: the DRF MLE Monte Carlo against two references measured in the same process.
 
-Prints the trials per second of ``montecarlo.evaluate`` at K = 7 (ψ = 36°, φ0 uniform, and fixed), the
-same for a naive reference measured in the same process (per trial: draw the K DToAs, evaluate eq. 3 on a
-coarse 10° grid, refine with scipy's bounded scalar minimiser), their ratio, the wall time of the whole
-Fig. 2 sweep (K = 2..12, ψ = −90..90° in 1° steps, 1e5 trials a point) and how far ψ_opt moves between
-two seeds. The last line is machine-readable:
+The fair reference is the vectorised brute force (``montecarlo.evaluate_direct``: every trial's full
+measurement vector through the exact estimator, numpy throughout), against which ``evaluate``'s sufficient-
+statistic shortcut is measured: vectorised against vectorised. The naive per-trial scipy loop (per trial:
+draw the K DToAs, eq. 3 on a coarse 10° grid, refined with a bounded scalar minimiser) is printed too, as
+what an obvious implementation costs; that ratio mostly measures Python against numpy. Also the wall time
+of the whole Fig. 2 sweep (K = 2..12, ψ = −90..90° in 1° steps, 1e5 trials a point) and how far ψ_opt
+moves between two seeds. The last line is machine-readable:
 
-    trials_per_s=<N> naive_trials_per_s=<N> ratio=<R> sweep_s=<T>
+    trials_per_s=<N> direct_trials_per_s=<N> fair_ratio=<R> naive_trials_per_s=<N> naive_ratio=<R> sweep_s=<T>
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from aoa_rescue.reproduction import PAPER, sweep
 from aoa_rescue.science.angles import wrap_pi
 from aoa_rescue.science.formation import Formation, drf
 from aoa_rescue.science.measurement import DtoaNoise, noisy_delays_m
-from aoa_rescue.science.montecarlo import evaluate
+from aoa_rescue.science.montecarlo import evaluate, evaluate_direct
 
 
 def naive_variance_deg2(form: Formation, noise: DtoaNoise, trials: int, seed: int) -> float:
@@ -68,13 +70,20 @@ def main() -> None:
     form = drf(PAPER.radius_m, PAPER.step_m, 7, math.radians(36.0))
     fast = rate(lambda: evaluate(form, noise, trials=args.trials, rng=1), args.trials)
     fast_fixed = rate(lambda: evaluate(form, noise, trials=args.trials, rng=1, phi0_rad=0.0), args.trials)
+    direct_trials = max(args.trials // 8, 10_000)  # the brute force holds every trial's vector in memory
+    direct = rate(lambda: evaluate_direct(form, noise, trials=direct_trials, rng=1), direct_trials)
     naive = rate(lambda: naive_variance_deg2(form, noise, args.naive_trials, 1), args.naive_trials, repeats=1)
     v_fast = evaluate(form, noise, trials=args.trials, rng=1)
     v_naive = naive_variance_deg2(form, noise, 20_000, 3)
     print(f"K=7 ψ=36°: fast {fast:,.0f} trials/s (φ0 uniform), {fast_fixed:,.0f} trials/s (φ0 fixed)")
+    v_direct = evaluate_direct(form, noise, trials=direct_trials, rng=1)
     print(
-        f"           naive {naive:,.0f} trials/s; variance fast {v_fast.var_deg2:.4f} ± {v_fast.var_se_deg2:.4f},"
-        f" naive (2e4 trials) {v_naive:.4f} deg²"
+        f"           vectorised brute force {direct:,.0f} trials/s: fair ratio {fast / direct:.2f}; variance"
+        f" {v_direct.var_deg2:.4f} ± {v_direct.var_se_deg2:.4f} deg² ({direct_trials:,} trials)"
+    )
+    print(
+        f"           naive per-trial loop {naive:,.0f} trials/s (ratio {fast / naive:.0f}, Python against numpy);"
+        f" variance fast {v_fast.var_deg2:.4f} ± {v_fast.var_se_deg2:.4f}, naive (2e4 trials) {v_naive:.4f} deg²"
     )
 
     t = time.perf_counter()
@@ -88,7 +97,8 @@ def main() -> None:
         f"Fig. 2 sweep: {len(s1.ks)} K × {s1.psi_deg.size} ψ × {args.sweep_trials:,} trials in {sweep_s:.1f} s"
     )
     print(
-        f"trials_per_s={fast:.0f} naive_trials_per_s={naive:.0f} ratio={fast / naive:.0f} sweep_s={sweep_s:.1f}"
+        f"trials_per_s={fast:.0f} direct_trials_per_s={direct:.0f} fair_ratio={fast / direct:.2f} "
+        f"naive_trials_per_s={naive:.0f} naive_ratio={fast / naive:.0f} sweep_s={sweep_s:.1f}"
     )
 
 

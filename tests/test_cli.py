@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BASE = ["--radius-m", "10.7", "--step-m", "10.7", "--dtoa-sigma-m", "0.538"]
@@ -153,6 +154,35 @@ def test_figures_write_png_and_csv(tmp_path: Path) -> None:
     assert len(rows) == 11 * 181
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["per_k"]["uniform-53.8"]["K"] == list(range(2, 13))
+    # not a terminal: a plain line per step, not silence until the end
+    lines = [x for x in p.stdout.splitlines() if x.startswith("sweeps: ")]
+    assert len(lines) == 44 and lines[-1].startswith("sweeps: 44/44 rows")
+
+
+def test_parallel_sweeps_equal_the_serial_sweep() -> None:
+    """Each (sweep, K) job draws from its own seed: two processes give the serial result bit for bit."""
+    from aoa_rescue.reproduction import PAPER, sweep, sweeps_parallel
+
+    ks = (3, 5)
+    par = sweeps_parallel(
+        {"a": (PAPER.sigma_m, None), "b": (PAPER.sigma_m, 0.0)}, ks=ks, trials=3000, workers=2
+    )
+    assert np.array_equal(par["a"].var_deg2, sweep(PAPER.sigma_m, ks=ks, trials=3000).var_deg2)
+    assert np.array_equal(par["b"].var_deg2, sweep(PAPER.sigma_m, ks=ks, trials=3000, phi0_deg=0.0).var_deg2)
+
+
+def test_claims_table_reads_the_committed_summary() -> None:
+    """The table `figures` ends with, from docs/figures/summary.json: the verdicts docs/reproduction.md
+    states (K differs from the paper's 7 and 9, ξ_opt agrees, the TRF does not beat the optimised DRF)."""
+    from aoa_rescue.reproduction import claims_table
+
+    summary = json.loads((ROOT / "docs" / "figures" / "summary.json").read_text())
+    rows = {claim: (paper, ours, verdict) for claim, paper, ours, verdict in claims_table(summary)}
+    assert rows["K for var < 1 deg², c·σn = 53.8 cm"][2] == "differs"
+    assert rows["K for var < 1 deg², c·σn = 53.8 cm"][1].startswith("5 (uniform φ0)")
+    assert rows["OP-2: ξ_opt = ±90°"][2] == "agrees"
+    assert rows["TRF better than DRF at equal measurements (Fig. 3a)"][2] == "differs"
+    assert rows["var[Â0] = 2c²σn²/ΣL²(k) for the TRF (eq. 10)"][2] == "agrees"
 
 
 def test_bad_files_and_keys_are_one_line_and_exit_2(tmp_path: Path) -> None:

@@ -42,6 +42,9 @@ def test_run_table_output_and_errors(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert main(["run", str(scenario), "--simulate", "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out
     assert "final estimates" in out and "alpha" in out
+    # not a terminal: a line per stage and per stop as they happen, and no cell cut off with "…"
+    assert "flying" in out.splitlines() and "alpha/er1 (sysid 2): stop 1/" in out
+    assert "…" not in out and "vehicles landed, disarmed, mission complete" in out
     no_emitter = tmp_path / "x.toml"
     no_emitter.write_text(scenario.read_text().split("[simulation]")[0])
     assert main(["run", str(no_emitter), "--simulate", "--out", str(tmp_path / "p")]) == 2

@@ -120,24 +120,44 @@ def _progress(console: Console) -> Progress:
 
 
 def cmd_figures(args: argparse.Namespace, console: Console) -> int:
-    """Write the paper's Fig. 2, 3(a), 3(b) and the claims summary to ``--out``."""
-    from .reproduction import write_figures
+    """Write the paper's Fig. 2, 3(a), 3(b) and the claims summary to ``--out``; end with the claims table."""
+    import contextlib
+    import time
+
+    from .reproduction import claims_table, write_figures
 
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise UserError(f"--out {args.out}: exists and is not a directory")
-    with _progress(console) as bar:
-        task = bar.add_task("sweeps (K × ψ)", total=4 * 11)
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers must be ≥ 1, got {args.workers}")
+    total, done, t0 = 4 * 11, 0, time.monotonic()
+    with _progress(console) if console.is_terminal else contextlib.nullcontext() as bar:
+        task = bar.add_task("sweeps (K × ψ)", total=total) if bar is not None else None
 
         def tick(n: int) -> None:
-            bar.advance(task, n)
+            nonlocal done
+            done += n
+            if bar is not None and task is not None:
+                bar.advance(task, n)
+            else:  # not a terminal (a log, CI): one plain line per step
+                print(f"sweeps: {done}/{total} rows, {time.monotonic() - t0:.0f} s", flush=True)
 
         summary = write_figures(
-            Path(args.out), trials=args.trials, seed=args.seed, progress=tick, with_claims=not args.no_claims
+            Path(args.out),
+            trials=args.trials,
+            seed=args.seed,
+            progress=tick,
+            with_claims=not args.no_claims,
+            workers=args.workers,
         )
-    claims = summary.get("claims")
-    if isinstance(claims, dict):
-        console.print_json(json.dumps(claims["k_for_var_below_1"]))
-    console.print(f"wrote figures, CSV and summary.json to {args.out}")
+    if "claims" in summary:
+        t = Table(title="the paper's claims beside ours", show_lines=True)
+        for col in ("claim", "paper", "ours", "verdict"):
+            t.add_column(col, overflow="fold")
+        for claim, paper, ours, verdict in claims_table(summary):
+            t.add_row(claim, paper, ours, verdict, style=None if verdict == "agrees" else "yellow")
+        console.print(t)
+    console.print(f"wrote figures, CSV and summary.json to {args.out} in {time.monotonic() - t0:.0f} s")
     return 0
 
 
@@ -147,7 +167,7 @@ def _live_table(p: object) -> Table:
     assert isinstance(p, OpProgress)
     t = Table(title=f"aoa-rescue: {p.stage}, {p.reports} reports", title_justify="left")
     for col in ("vehicle", "item", "team", "bearing", "σ", "stops"):
-        t.add_column(col)
+        t.add_column(col, overflow="fold")
     est = {e.team: e for e in p.estimate.teams} if p.estimate else {}
     for label, total in p.totals.items():
         team = label.split("/")[0]
@@ -162,6 +182,25 @@ def _live_table(p: object) -> Table:
             str(len(e.stops_used)) if e else "0",
         )
     return t
+
+
+def _progress_lines() -> Callable[[object], None]:
+    """An ``on_progress`` that prints one line per new stage and per stop a vehicle completes."""
+    from .operation import Progress as OpProgress
+
+    said: dict[str, object] = {}
+
+    def line(p: object) -> None:
+        assert isinstance(p, OpProgress)
+        if said.get("") != p.stage:
+            said[""] = p.stage
+            print(f"{p.stage}", flush=True)
+        for label, (done, planned) in p.stops.items():
+            if done and said.get(label) != done:
+                said[label] = done
+                print(f"{label}: stop {done}/{planned} done, {p.reports} reports accepted", flush=True)
+
+    return line
 
 
 def cmd_run(args: argparse.Namespace, console: Console) -> int:
@@ -182,14 +221,21 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         print(json.dumps(result.to_json()))
         _say_incomplete(result, Console(stderr=True))
         return 0 if result.complete else 1
-    with Live(console=console, refresh_per_second=8, transient=True) as live:
+    if console.is_terminal:
+        with Live(console=console, refresh_per_second=8, transient=True) as live:
+            result = asyncio.run(
+                run_operation(
+                    scenario,
+                    out,
+                    simulate=args.simulate,
+                    on_progress=lambda p: live.update(_live_table(p)),
+                    signing_key=key,
+                )
+            )
+    else:  # a log or a pipe: a plain line per stage and per stop, as it happens
         result = asyncio.run(
             run_operation(
-                scenario,
-                out,
-                simulate=args.simulate,
-                on_progress=lambda p: live.update(_live_table(p)),
-                signing_key=key,
+                scenario, out, simulate=args.simulate, on_progress=_progress_lines(), signing_key=key
             )
         )
     t = Table(
@@ -197,7 +243,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         f"{sum(v for k, v in result.counts.items() if k.startswith('rejected'))} rejected)"
     )
     for col in ("team", "bearing", "σ", "95 % interval", "stops", "true bearing", "error / σ"):
-        t.add_column(col, justify="right")
+        t.add_column(col, justify="right", overflow="fold")
     teams: list[dict[str, Any]] = result.to_json()["teams"]  # type: ignore[assignment]
     for d in teams:
         ci = d.get("ci95_deg")
@@ -496,6 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--trials", type=int, default=100_000, help="trials per (K, ψ) point")
     f.add_argument("--seed", type=int, default=2)
     f.add_argument("--no-claims", action="store_true", help="skip the claims checks")
+    f.add_argument("--workers", type=int, help="processes for the sweeps (default: every core)")
     f.set_defaults(func=cmd_figures)
 
     v = sub.add_parser("fake-vehicle", help="a simulated autopilot speaking MAVLink over UDP")
@@ -571,7 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
 def run(argv: Sequence[str] | None, parser: argparse.ArgumentParser, prog: str) -> int:
     """Parse, dispatch, and turn every user error into one line with exit status 2."""
     args = parser.parse_args(argv)
-    console = Console(stderr=False)
+    console = Console(stderr=False, width=None if sys.stdout.isatty() else 120)  # a log: no 80-column cut
     func: Callable[[argparse.Namespace, Console], int] = args.func
     try:
         return func(args, console)

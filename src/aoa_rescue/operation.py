@@ -36,6 +36,7 @@ class Progress:
     stage: str = "planning"
     reached: dict[str, int] = field(default_factory=dict)
     totals: dict[str, int] = field(default_factory=dict)
+    stops: dict[str, tuple[int, int]] = field(default_factory=dict)  # label → (stops done, stops planned)
     estimate: OperationEstimate | None = None
     reports: int = 0
 
@@ -173,6 +174,7 @@ async def run_operation(
             progress.reached = {
                 label: (max(v.reached) if v.reached else 0) for label, v in g.vehicles.items()
             }
+            progress.stops = {label: (v.stop(), len(v.mission.stop_items)) for label, v in g.vehicles.items()}
             progress.estimate = g.estimate
             progress.reports = g.collector.counts["accepted"] if g.collector else 0
             if on_progress is not None:

@@ -9,9 +9,12 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,7 +24,16 @@ from .science.formation import drf
 from .science.measurement import DtoaNoise, ToaNoise
 from .science.montecarlo import Estimator, evaluate, evaluate_many
 
-__all__ = ["PAPER", "Sweep", "claims", "sweep", "trf_vs_drf", "write_figures"]
+__all__ = [
+    "PAPER",
+    "Sweep",
+    "claims",
+    "claims_table",
+    "sweep",
+    "sweeps_parallel",
+    "trf_vs_drf",
+    "write_figures",
+]
 
 
 @dataclass(frozen=True)
@@ -94,6 +106,51 @@ def sweep(
         if progress is not None:
             progress(1)
     return Sweep(sigma_m, phi0_deg, k_list, psi, var, se, trials, seed)
+
+
+def _sweep_row(
+    sigma_m: float, K: int, psi: NDArray[np.float64], trials: int, seed: int, phi0_deg: float | None
+) -> tuple[list[float], list[float]]:
+    """One K of a sweep (one process's job): the variance and its standard error at each ψ."""
+    noise = DtoaNoise(sigma_m)
+    phi0 = None if phi0_deg is None else math.radians(phi0_deg)
+    forms = [drf(PAPER.radius_m, PAPER.step_m, K, math.radians(p)) for p in psi]
+    res = evaluate_many(forms, noise, trials=trials, rng=seed, phi0_rad=phi0)
+    return [r.var_deg2 for r in res], [r.var_se_deg2 for r in res]
+
+
+def sweeps_parallel(
+    specs: dict[str, tuple[float, float | None]],
+    *,
+    ks: Iterable[int] = range(2, 13),
+    trials: int = 100_000,
+    seed: int = 2,
+    progress: Progress | None = None,
+    workers: int | None = None,
+) -> dict[str, Sweep]:
+    """Several sweeps (name → (σ, φ0 or None)), one (sweep, K) per job on ``workers`` processes (default:
+    every core). Each job draws from its own seed exactly as :func:`sweep` does, so the result is the
+    same, bit for bit, whatever the number of workers."""
+    psi = np.arange(-90.0, 90.5, 1.0)
+    k_list = tuple(ks)
+    var = {name: np.empty((len(k_list), psi.size)) for name in specs}
+    se = {name: np.empty((len(k_list), psi.size)) for name in specs}
+    n = workers or os.cpu_count() or 1
+    with ProcessPoolExecutor(max_workers=n) as pool:
+        jobs = {
+            pool.submit(_sweep_row, sigma, K, psi, trials, seed, phi0): (name, i)
+            for name, (sigma, phi0) in specs.items()
+            for i, K in enumerate(k_list)
+        }
+        for done in as_completed(jobs):
+            name, i = jobs[done]
+            var[name][i], se[name][i] = done.result()
+            if progress is not None:
+                progress(1)
+    return {
+        name: Sweep(sigma, phi0, k_list, psi, var[name], se[name], trials, seed)
+        for name, (sigma, phi0) in specs.items()
+    }
 
 
 @dataclass(frozen=True)
@@ -258,15 +315,23 @@ def write_figures(
     seed: int = 2,
     progress: Progress | None = None,
     with_claims: bool = True,
+    workers: int | None = None,
 ) -> dict[str, object]:
-    """Write Fig. 2, Fig. 3(a), Fig. 3(b) (PNG + CSV), the fixed-φ0 variants, and summary.json."""
+    """Write Fig. 2, Fig. 3(a), Fig. 3(b) (PNG + CSV), the fixed-φ0 variants, and summary.json (with the
+    claims table when ``with_claims``). The 44 sweep rows run on ``workers`` processes (every core)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    sweeps = {
-        "uniform-53.8": sweep(PAPER.sigma_m, trials=trials, seed=seed, progress=progress),
-        "uniform-107.6": sweep(PAPER.sigma_high_m, trials=trials, seed=seed, progress=progress),
-        "phi0=0-53.8": sweep(PAPER.sigma_m, trials=trials, seed=seed, phi0_deg=0.0, progress=progress),
-        "phi0=0-107.6": sweep(PAPER.sigma_high_m, trials=trials, seed=seed, phi0_deg=0.0, progress=progress),
-    }
+    sweeps = sweeps_parallel(
+        {
+            "uniform-53.8": (PAPER.sigma_m, None),
+            "uniform-107.6": (PAPER.sigma_high_m, None),
+            "phi0=0-53.8": (PAPER.sigma_m, 0.0),
+            "phi0=0-107.6": (PAPER.sigma_high_m, 0.0),
+        },
+        trials=trials,
+        seed=seed,
+        progress=progress,
+        workers=workers,
+    )
     files = {
         "fig2": ("uniform-53.8", "Fig. 2"),
         "fig3b": ("uniform-107.6", "Fig. 3(b)"),
@@ -299,5 +364,72 @@ def write_figures(
     }
     if with_claims:
         summary["claims"] = claims(sweeps)
+        summary["claims_table"] = [list(r) for r in claims_table(summary)]
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def claims_table(summary: dict[str, object]) -> list[tuple[str, str, str, str]]:
+    """(claim, paper, ours, verdict) rows from a :func:`write_figures` summary, as docs/reproduction.md
+    reads them; a verdict is "agrees" or "differs", never softened."""
+    c: Any = summary["claims"]
+    rows: list[tuple[str, str, str, str]] = []
+    k = c["k_for_var_below_1"]
+    for sigma, paper in (("53.8", 7), ("107.6", 9)):
+        ours, fixed = k[f"uniform-{sigma}"]["k"], k[f"phi0=0-{sigma}"]["k"]
+        verdict = "agrees" if ours == paper else "differs"
+        rows.append(
+            (
+                f"K for var < 1 deg², c·σn = {sigma} cm",
+                str(paper),
+                f"{ours} (uniform φ0); {fixed} (φ0 = 0°)",
+                verdict,
+            )
+        )
+    xi = float(c["xi_opt_deg"])
+    rows.append(
+        ("OP-2: ξ_opt = ±90°", "90°", f"{xi:.1f}°", "agrees" if abs(abs(xi) - 90.0) <= 2.0 else "differs")
+    )
+    fig3a: Any = summary["fig3a"]
+    better = [r["p"] for r in fig3a if r["p"] >= 2 and r["trf_var_deg2"] < r["drf_opt_var_deg2"]]
+    p3 = next(r for r in fig3a if r["p"] == 3)
+    rows.append(
+        (
+            "TRF better than DRF at equal measurements (Fig. 3a)",
+            "significantly better",
+            f"p = 3: TRF {p3['trf_var_deg2']:.3f} vs DRF(ψ_opt) {p3['drf_opt_var_deg2']:.3f} deg²; "
+            + (
+                f"the TRF wins at p = {', '.join(map(str, better))}" if better else "the TRF wins at no p ≥ 2"
+            ),
+            "agrees" if len(better) == len([r for r in fig3a if r["p"] >= 2]) else "differs",
+        )
+    )
+    gain = c["gain_psi_opt_over_psi0_uniform_53.8"]
+    rows.append(
+        (
+            "ψ_opt has significantly lower variance than ψ = 0",
+            "yes",
+            f"var(ψ=0)/var(ψ_opt): ×{gain['4']:.2f} (K=4), ×{gain['7']:.2f} (K=7), ×{gain['12']:.2f} (K=12)",
+            "agrees" if all(gain[str(K)] > 1.1 for K in range(4, 13)) else "differs",
+        )
+    )
+    k7 = [v["psi_opt_deg"] for name, v in c["op1_scaling_k7"].items() if not name.startswith("K=3")]
+    spread = max(k7) - min(k7)
+    rows.append(
+        (
+            "OP-1 depends only on d/L0 (σ fixed)",
+            "yes",
+            f"ψ_opt at K = 7 over L0 = d = 10.7…42.8 m: spread {spread:.1f}°",
+            "agrees" if spread <= 1.0 else "differs",
+        )
+    )
+    rel = [abs(r["trf_var_deg2"] / r["trf_analytic_deg2"] - 1.0) for r in fig3a if r["p"] >= 2]
+    rows.append(
+        (
+            "var[Â0] = 2c²σn²/ΣL²(k) for the TRF (eq. 10)",
+            "yes",
+            f"MC vs analytic within {100 * max(rel):.1f} % for p ≥ 2",
+            "agrees" if max(rel) <= 0.02 else "differs",
+        )
+    )
+    return rows

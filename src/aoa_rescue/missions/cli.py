@@ -108,7 +108,7 @@ def cmd_plan(args: argparse.Namespace, console: Console) -> int:
     sigma = {tp.team.name: tp.predicted_std_deg for tp in ms.plan.teams}
     t = Table(title=f"{scenario.name}: missions written to {out}")
     for col in ("team", "vehicle", "sysid", "items", "path (m)", "flight (s)", "predicted AoA σ"):
-        t.add_column(col, justify="right" if col not in ("team", "vehicle") else "left")
+        t.add_column(col, justify="right" if col not in ("team", "vehicle") else "left", overflow="fold")
     for r in rows:
         t.add_row(
             r.team,
