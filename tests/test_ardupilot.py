@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from aoa_rescue import ground, vclock
+from aoa_rescue import ground, simfleet, vclock
 from aoa_rescue.ground import Ground
 from aoa_rescue.link.commands import VehicleControl
 from aoa_rescue.link.errors import CommandError, NotReadyError
@@ -21,6 +21,7 @@ from aoa_rescue.link.transport import MavEndpoint, Message
 from aoa_rescue.missions import builder
 from aoa_rescue.missions.items import Mission
 from aoa_rescue.scenario import Autopilot, load_scenario
+from aoa_rescue.simfleet import SimulatedFleet
 from aoa_rescue.vehicle.fake import FakeVehicle
 
 from .linkutil import example_missions, fake_for, free_udp_port
@@ -174,19 +175,19 @@ def test_set_current_in_auto_flies_that_item_at_once() -> None:
 
 def _slow_explorers(monkeypatch: pytest.MonkeyPatch, jerk_m_s3: float) -> None:
     """The explorers fly their legs much slower than the plan assumes (a heavier or windier day)."""
-    made = ground.FakeVehicleConfig
+    made = simfleet.FakeVehicleConfig
 
     def config(**kw: Any) -> Any:
         if kw["sysid"] != 1:
             kw["jerk_m_s3"] = jerk_m_s3
         return made(**kw)
 
-    monkeypatch.setattr(ground, "FakeVehicleConfig", config)
+    monkeypatch.setattr(simfleet, "FakeVehicleConfig", config)
 
 
 async def _fly(path: Path, out: Path) -> tuple[Ground, Any]:
     sc = load_scenario(path)
-    async with Ground(sc, out, simulate=True, fresh=True) as g:
+    async with Ground(sc, out, fleet=SimulatedFleet(sc), fresh=True) as g:
         assert all(o.ok for o in await g.upload())
         assert await g.start()
         await g.wait_complete(g.flight_timeout_s())
@@ -211,7 +212,7 @@ def test_cr_measures_every_explorer_stop_however_long_the_legs_take(
     cr_label = next(label for label in g.vehicles if "/cr " in label)
     cr_mission = g.vehicles[cr_label].mission
     bound_track = g.missions.check.track_of(cr_mission).duration_s
-    assert g.fakes[cr_label].flight.flight_time_s < bound_track - 10.0
+    assert g.fleet.fakes[cr_label].flight.flight_time_s < bound_track - 10.0
 
     monkeypatch.setattr(builder, "CR_HOLD_FACTOR", 1.0)
     monkeypatch.setattr(Ground, "_release_if_done", lambda _self, _team: None)  # the link to the CR is lost
@@ -240,7 +241,7 @@ def test_ground_says_which_vehicle_sends_no_telemetry(
 
     async def main() -> list[str]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
-        async with Ground(sc, tmp_path / "o", simulate=True, fresh=True) as g:
+        async with Ground(sc, tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
             await asyncio.sleep(ground.TELEMETRY_CHECK_S + 2.5)
             return [e.text for e in g.events]
 
@@ -250,17 +251,20 @@ def test_ground_says_which_vehicle_sends_no_telemetry(
     assert "GLOBAL_POSITION_INT" in said[0] and "MISSION_CURRENT" in said[0]
 
 
-def test_ground_asks_again_after_a_vehicle_reboot(tmp_path: Path) -> None:
+def test_ground_asks_again_after_a_vehicle_reboot(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A reboot forgets what was asked (every stream back to 0): the ground notices the silence, names the
-    vehicle, asks again, and the telemetry comes back."""
+    vehicle, asks again, and the telemetry comes back (the onboard agents, which ask too, are kept quiet)."""
+    from aoa_rescue.onboard.agent import Agent
+
+    monkeypatch.setattr(Agent, "_request_streams", lambda _self: None)
 
     async def main() -> tuple[list[str], float]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
-        async with Ground(sc, tmp_path / "o", simulate=True, fresh=True) as g:
+        async with Ground(sc, tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
             er = next(label for label in g.vehicles if "/er1 " in label)
             await asyncio.sleep(2.0)
             assert "GLOBAL_POSITION_INT" in g.vehicles[er].seen_s
-            g.fakes[er].intervals.clear()  # the reboot
+            g.fleet.fakes[er].intervals.clear()  # the reboot
             loop = asyncio.get_running_loop()
             t0 = loop.time()
             while not any("telemetry arriving" in e.text for e in g.events):

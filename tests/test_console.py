@@ -14,6 +14,7 @@ from textual.widgets import DataTable, RichLog, Static
 from aoa_rescue.console.app import Confirm, ConsoleApp
 from aoa_rescue.ground import Ground
 from aoa_rescue.scenario import load_scenario
+from aoa_rescue.simfleet import SimulatedFleet
 
 from .linkutil import ROOT, free_udp_port
 
@@ -31,6 +32,10 @@ def events(app: ConsoleApp) -> list[str]:
     return [e.text for e in app.ground.events]
 
 
+def events_text(app: ConsoleApp) -> str:
+    return " | ".join(str(line.text) for line in app.query_one("#events", RichLog).lines)
+
+
 async def until(pilot: object, cond: object, timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not cond():  # type: ignore[operator]
@@ -44,7 +49,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
     path = scenario_file("demo", tmp_path)
     s = load_scenario(path)
     out = tmp_path / "out"
-    app = ConsoleApp(lambda: Ground(s, out, simulate=True))
+    app = ConsoleApp(lambda: Ground(s, out, fleet=SimulatedFleet(s)))
     async with app.run_test(size=(80, 24)) as pilot:
         await app.wait_ready()
         g = app.ground
@@ -105,13 +110,13 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
 
 async def test_a_vehicle_going_offline_is_highlighted_within_two_heartbeats(tmp_path: Path) -> None:
     s = load_scenario(scenario_file("single-trf", tmp_path))
-    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", simulate=True))
+    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", fleet=SimulatedFleet(s)))
     async with app.run_test(size=(80, 24)) as pilot:
         await app.wait_ready()
         g = app.ground
         assert g is not None
         await until(pilot, lambda: all(v.last_heartbeat_s is not None for v in g.vehicles.values()), 10)
-        fake = g.fakes["alpha/er2 (sysid 3)"]
+        fake = g.fleet.fakes["alpha/er2 (sysid 3)"]
         fake.answering = False
         t0 = time.monotonic()
         table = app.query_one("#vehicles", DataTable)
@@ -132,7 +137,9 @@ async def test_a_vehicle_going_offline_is_highlighted_within_two_heartbeats(tmp_
 
 async def test_console_shows_a_start_up_error_instead_of_a_traceback(tmp_path: Path) -> None:
     s = load_scenario(scenario_file("single-trf", tmp_path))
-    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", simulate=True, broker="mqtt://127.0.0.1:1"))
+    app = ConsoleApp(
+        lambda: Ground(s, tmp_path / "out", fleet=SimulatedFleet(s), broker="mqtt://127.0.0.1:1")
+    )
     async with app.run_test(size=(80, 24)) as pilot:
         await asyncio.wait_for(app.wait_ready(), 30)
         await pilot.pause(0.2)
@@ -180,17 +187,17 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
             text=True,
         )
         s = load_scenario(path)
-        app = ConsoleApp(lambda: Ground(s, out, simulate=False, attach=True))
+        app = ConsoleApp(lambda: Ground(s, out, attach=True))
         async with app.run_test(size=(80, 24)) as pilot:
             await app.wait_ready()
             g = app.ground
-            assert g is not None
+            assert g is not None, events_text(app)
             await until(pilot, lambda: all(v.last_heartbeat_s is not None for v in g.vehicles.values()), 30)
             # a second *driving* ground station on the same operation (a console without --attach) is refused
             from aoa_rescue.bus.collector import GroundConflictError
 
             with pytest.raises(GroundConflictError, match="is already driven by a ground station"):
-                async with Ground(s, out, simulate=False):
+                async with Ground(s, out):
                     pass
             await until(pilot, lambda: proc.poll() is not None, 90)
             assert proc.returncode == 0, proc.stderr.read() if proc.stderr else ""
@@ -202,7 +209,7 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
         final = json.loads(proc.stdout.read() if proc.stdout else "{}")
         bearing = final["teams"][0]["bearing_deg"]
         # a new console after the run: the picture comes back from the store
-        again = ConsoleApp(lambda: Ground(s, out, simulate=False, attach=True))
+        again = ConsoleApp(lambda: Ground(s, out, attach=True))
         async with again.run_test(size=(80, 24)) as pilot:
             await again.wait_ready()
             g2 = again.ground
@@ -219,7 +226,7 @@ async def test_a_safety_refusal_is_shown_in_the_event_log(tmp_path: Path) -> Non
     path = scenario_file("single-trf", tmp_path)
     path.write_text(path.read_text().replace("altitude_m = 30", "altitude_m = 130"))
     s = load_scenario(path)
-    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", simulate=True))
+    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", fleet=SimulatedFleet(s)))
     async with app.run_test(size=(80, 24)) as pilot:
         await asyncio.wait_for(app.wait_ready(), 30)
         await pilot.pause(0.2)
@@ -231,7 +238,7 @@ async def test_a_safety_refusal_is_shown_in_the_event_log(tmp_path: Path) -> Non
 
 async def test_start_is_refused_without_a_verified_upload(tmp_path: Path) -> None:
     s = load_scenario(scenario_file("single-trf", tmp_path))
-    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", simulate=True))
+    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", fleet=SimulatedFleet(s)))
     async with app.run_test(size=(80, 24)) as pilot:
         await app.wait_ready()
         g = app.ground
@@ -246,4 +253,4 @@ async def test_start_is_refused_without_a_verified_upload(tmp_path: Path) -> Non
         await until(
             pilot, lambda: any(e.startswith("start refused: no verified upload") for e in events(app)), 10
         )
-        assert not any(f.flight.armed for f in g.fakes.values())
+        assert not any(f.flight.armed for f in g.fleet.fakes.values())

@@ -31,6 +31,7 @@ from aoa_rescue.fusion.operation import fuse
 from aoa_rescue.planning import plan_scenario
 from aoa_rescue.report import MAX_PAYLOAD_BYTES, ToaReport, toa_topic
 from aoa_rescue.scenario import Scenario, load_scenario, parse_scenario
+from aoa_rescue.simfleet import SimulatedFleet
 from aoa_rescue.store import Store
 from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
 
@@ -500,7 +501,7 @@ async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
     broker.start()
     try:
         s = _operation_scenario(broker.port)
-        first = await run_operation(s, tmp_path / "one", simulate=True)
+        first = await run_operation(s, tmp_path / "one", fleet=SimulatedFleet(s))
         with Store(first.db_path) as old:
             held = [(r, r.to_json()) for r in old.reports()]
         assert first.complete and len(held) > 40
@@ -523,7 +524,9 @@ async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
             return sent
 
         s2 = _operation_scenario(broker.port)
-        second, sent = await asyncio.gather(run_operation(s2, tmp_path / "two", simulate=True), attacker())
+        second, sent = await asyncio.gather(
+            run_operation(s2, tmp_path / "two", fleet=SimulatedFleet(s2)), attacker()
+        )
         assert sent == 2 * len(held)
         assert second.counts["rejected:other_operation"] == len(held)
         assert second.counts["rejected:bad_signature"] == len(held)
@@ -555,18 +558,17 @@ async def test_a_broker_outage_longer_than_the_flight_is_an_incomplete_result(tm
         if p.stage == "flying" and broker.proc is not None and p.reports > 0:
             broker.kill()
 
-    result = await run_operation(s, tmp_path / "o", simulate=True, on_progress=on_progress)
+    result = await run_operation(s, tmp_path / "o", fleet=SimulatedFleet(s), on_progress=on_progress)
     assert broker.proc is None, "the broker was never stopped"
     doc = result.to_json()
-    missing = doc["missing_by_vehicle"]
-    assert not result.complete and doc["complete"] is False
-    assert sum(missing.values()) > 0 and doc["gaps"]  # type: ignore[union-attr]
+    # the vehicles' counts live on the bus: with the broker still gone nothing can vouch for the result
+    assert not result.complete and doc["complete"] is False and doc["bus_down_at_end"] is True
     from rich.console import Console
 
     console = Console(record=True, width=200)
     assert _say_incomplete(result, console) is False
     text = console.export_text()
-    assert "INCOMPLETE" in text and "never arrived" in text
+    assert "INCOMPLETE" in text and "broker was unreachable when the flight ended" in text
 
 
 async def test_a_collector_that_cannot_store_takes_the_operation_down(
@@ -587,4 +589,4 @@ async def test_a_collector_that_cannot_store_takes_the_operation_down(
     monkeypatch.setattr(Store, "add_report", failing)
     s = _operation_scenario(None)
     with pytest.raises(AoaRescueError, match="disk is full"):
-        await run_operation(s, tmp_path / "o", simulate=True)
+        await run_operation(s, tmp_path / "o", fleet=SimulatedFleet(s))

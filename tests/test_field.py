@@ -10,12 +10,13 @@ from typing import Any
 
 import pytest
 
-from aoa_rescue import ground
+from aoa_rescue import simfleet
 from aoa_rescue.bus.reporter import Reporter
 from aoa_rescue.cli import main
 from aoa_rescue.ground import Ground
-from aoa_rescue.report import Measurement
+from aoa_rescue.report import ToaReport
 from aoa_rescue.scenario import load_scenario
+from aoa_rescue.simfleet import SimulatedFleet
 
 from .test_run import with_free_ports
 
@@ -36,12 +37,12 @@ def test_a_vehicle_that_delivers_nothing_is_said_in_flight_and_fails_the_run(
 ) -> None:
     """er1's sensor path is dead (nothing reaches the bus, so nothing says how many it made either): each of
     its stops is named in the event log while it flies, and the run ends INCOMPLETE with exit 1."""
-    submit = Reporter.submit
+    send = Reporter.send_numbered
 
-    def dead_er1(self: Reporter, m: Measurement) -> Any:
-        return None if self.vehicle == "er1" else submit(self, m)
+    def dead_er1(self: Reporter, r: ToaReport) -> Any:
+        return None if self.vehicle == "er1" else send(self, r)
 
-    monkeypatch.setattr(Reporter, "submit", dead_er1)
+    monkeypatch.setattr(Reporter, "send_numbered", dead_er1)
     said: list[str] = []
     log = Ground.log
 
@@ -66,21 +67,21 @@ def test_a_drone_away_from_its_takeoff_point_is_not_armed(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """er1 stands 30 m from where its mission takes off: start is refused with the distance, nothing arms."""
-    made = ground.FakeVehicleConfig
+    made = simfleet.FakeVehicleConfig
 
     def config(**kw: Any) -> Any:
         if kw["sysid"] == 2:
             kw["home_lat_deg"] += 30.0 / 111_320.0
         return made(**kw)
 
-    monkeypatch.setattr(ground, "FakeVehicleConfig", config)
+    monkeypatch.setattr(simfleet, "FakeVehicleConfig", config)
 
     async def run() -> tuple[bool, list[str], bool]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
-        async with Ground(sc, tmp_path / "o", simulate=True, fresh=True) as g:
+        async with Ground(sc, tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
             assert all(o.ok for o in await g.upload())
             started = await g.start()
-            return started, [e.text for e in g.events], any(f.flight.armed for f in g.fakes.values())
+            return started, [e.text for e in g.events], any(f.flight.armed for f in g.fleet.fakes.values())
 
     started, texts, armed = asyncio.run(run())
     assert not started and not armed

@@ -184,6 +184,13 @@ def _live_table(p: object) -> Table:
     return t
 
 
+def _fleet(args: argparse.Namespace, scenario: Any) -> Any:
+    """``--simulate``: fake vehicles with their onboard agents, on the field's path (``simfleet``)."""
+    from .simfleet import SimulatedFleet
+
+    return SimulatedFleet(scenario) if args.simulate else None
+
+
 def _progress_lines() -> Callable[[object], None]:
     """An ``on_progress`` that prints one line per new stage and per stop a vehicle completes."""
     from .operation import Progress as OpProgress
@@ -217,7 +224,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     out = Path(args.out or f"out/{scenario.name}")
     key = load_signing_key(args.signing_key)
     if args.json:
-        result = asyncio.run(run_operation(scenario, out, simulate=args.simulate, signing_key=key))
+        result = asyncio.run(run_operation(scenario, out, fleet=_fleet(args, scenario), signing_key=key))
         print(json.dumps(result.to_json()))
         _say_incomplete(result, Console(stderr=True))
         return 0 if result.complete else 1
@@ -227,7 +234,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
                 run_operation(
                     scenario,
                     out,
-                    simulate=args.simulate,
+                    fleet=_fleet(args, scenario),
                     on_progress=lambda p: live.update(_live_table(p)),
                     signing_key=key,
                 )
@@ -235,7 +242,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     else:  # a log or a pipe: a plain line per stage and per stop, as it happens
         result = asyncio.run(
             run_operation(
-                scenario, out, simulate=args.simulate, on_progress=_progress_lines(), signing_key=key
+                scenario, out, fleet=_fleet(args, scenario), on_progress=_progress_lines(), signing_key=key
             )
         )
     t = Table(
@@ -297,6 +304,13 @@ def _say_incomplete(result: object, console: Console) -> bool:
             style="yellow" if lost else "bold red",
             highlight=False,
         )
+    if result.bus_down_at_end:
+        console.print(
+            "INCOMPLETE: the broker was unreachable when the flight ended: what the vehicles measured "
+            "meanwhile is not here, and their counts could not be checked",
+            style="bold red",
+            highlight=False,
+        )
     for label in result.silent:
         console.print(
             f"INCOMPLETE: {label} flew, and the ground received no report from it",
@@ -346,6 +360,7 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
     from .ground import Ground
     from .link.transport import load_signing_key
     from .scenario import LatLon, load_scenario
+    from .simfleet import SimulatedFleet
 
     scenario = load_scenario(args.scenario)
     key = load_signing_key(args.signing_key)
@@ -356,9 +371,8 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
         operator = LatLon(lat, lon)
 
     def ground() -> Ground:
-        return Ground(
-            scenario, out, simulate=args.simulate, broker=args.broker, attach=args.attach, signing_key=key
-        )
+        fleet = SimulatedFleet(scenario) if args.simulate else None
+        return Ground(scenario, out, fleet=fleet, broker=args.broker, attach=args.attach, signing_key=key)
 
     ConsoleApp(ground, operator).run()  # a safety refusal or broker error is shown in the event log
     return 0

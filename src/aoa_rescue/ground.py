@@ -1,9 +1,10 @@
-"""The ground station as one service: missions, links, telemetry, collector, and (simulation) fake vehicles.
+"""The ground station as one service: missions, links, telemetry, collector.
 
 ``aoa-rescue run`` and the console both drive a :class:`Ground`; neither has a copy of its logic. Inside:
 one MAVLink endpoint per scenario link (with a ground-station heartbeat) shared by the uploader, the
 commands and a telemetry monitor; the collector on the broker (the embedded one when the scenario names
-none); and with ``simulate`` a fake vehicle per scenario vehicle with its ToA sensor and reporter.
+none). It holds no simulation: a :class:`Fleet` it is given (``simfleet.SimulatedFleet``) is started at the
+right moment and then reached only as real drones are, over MAVLink and the bus.
 """
 
 from __future__ import annotations
@@ -16,10 +17,9 @@ import secrets
 import time
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Protocol
 
 import aiomqtt
 import numpy as np
@@ -27,7 +27,6 @@ import numpy as np
 from .aio import cancel_and_wait
 from .bus.broker import BrokerAddress, BusError, EmbeddedBroker
 from .bus.collector import Collector, VehicleGaps, check_claim
-from .bus.reporter import Reporter
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
 from .fusion.team import estimate_team
@@ -38,15 +37,13 @@ from .link.fleet import UploadOutcome, upload_with
 from .link.health import TELEMETRY, Readiness
 from .link.mission import MissionClient
 from .link.policy import TransferPolicy
-from .link.transport import MavEndpoint, Message, parse_endpoint
+from .link.transport import MavEndpoint, Message
 from .missions.items import Mission
 from .missions.output import MissionSet, prepare, write_mission_set
 from .report import report_keys_from_env
 from .scenario import Autopilot, Scenario
 from .store import Store
-from .vehicle.fake import FakeVehicle, FakeVehicleConfig, Position
 from .vehicle.flight import MissionState
-from .vehicle.toa_sensor import ToaSensor
 
 __all__ = [
     "LOST_AFTER_S",
@@ -63,6 +60,7 @@ LOST_AFTER_S = 1.5  # heartbeats come every 1 s: highlighted within two periods 
 TELEMETRY_CHECK_S = 5.0  # after asking a vehicle for its telemetry, say what has not arrived by then
 READY_TIMEOUT_S = 90.0  # start: how long every vehicle may take to report a position estimate
 LANDED_ALT_M = 1.0  # below this (relative) altitude, disarmed, a vehicle counts as landed
+QUIET_S = 1.0  # the end of an operation: no report nor status for this long means none is on its way
 STOP_REPORT_GRACE_S = 2.0  # after an explorer completes a stop, reports of it may still be on the way
 
 
@@ -149,21 +147,36 @@ def _mode_name(autopilot: Autopilot, custom: int) -> str:
     return next((k for k, v in PX4_MODES.items() if v == (main, sub)), f"{main}.{sub}")
 
 
-def _fake_link(url: str) -> str:
-    """The fake vehicle listens where the ground station writes (and vice versa); a TCP client's vehicle is
-    a TCP server, as SITL's ports are. A serial port has no other end to simulate."""
-    e = parse_endpoint(url)
-    other = {"udpout": "udpin", "udpin": "udpout", "tcp": "tcpin", "tcpin": "tcp"}.get(e.mode)
-    if other is None:
-        raise AoaRescueError(f"link {url}: --simulate needs UDP or TCP links (a serial port has no fake end)")
-    return f"{other}:{e.host}:{e.port}"
+@dataclass(frozen=True)
+class FleetContext:
+    """What a fleet the ground station starts needs from it: the operation, the broker, the keys, the
+    shared simulated clock (loop time and GNSS time of its epoch), the MAVLink key, where to keep files."""
+
+    op: str
+    broker: BrokerAddress
+    keys: dict[str, bytes]
+    epoch_loop_s: float
+    epoch_utc_s: float
+    signing_key: bytes | None
+    out_dir: Path
 
 
-def _feed(sensor: ToaSensor) -> Callable[[Position], None]:
-    def on_position(p: Position) -> None:
-        sensor.on_position(p.t_sim_s, p.lat_deg, p.lon_deg, p.alt_m, p.hovering_seq, p.hover_since_s)
+class Fleet(Protocol):
+    """Vehicles the ground station starts itself (a simulation). ``links`` maps each scenario link to the
+    one the ground uses; ``tasks`` are supervised like the ground's own; ``flush`` waits until every report
+    made is on the bus."""
 
-    return on_position
+    links: dict[str, str]
+    speedup: float
+
+    async def start(self, ctx: FleetContext, missions: MissionSet) -> None: ...
+
+    async def stop(self) -> None: ...
+
+    async def flush(self, timeout_s: float) -> None: ...
+
+    @property
+    def tasks(self) -> list[asyncio.Task[None]]: ...
 
 
 class Ground:
@@ -174,15 +187,14 @@ class Ground:
         scenario: Scenario,
         out_dir: Path,
         *,
-        simulate: bool,
+        fleet: Fleet | None = None,
         policy: TransferPolicy | None = None,
         broker: str | None = None,
         attach: bool = False,
         fresh: bool = False,
         signing_key: bytes | None = None,
     ) -> None:
-        if simulate and scenario.simulation.emitter is None:
-            raise AoaRescueError("--simulate needs [simulation].emitter in the scenario")
+        simulate = fleet is not None
         if attach and simulate:
             raise AoaRescueError("--attach watches an operation another process runs: it cannot --simulate")
         if attach and not (broker or scenario.bus.broker):
@@ -200,6 +212,7 @@ class Ground:
         self.op = ""
         self.failure: BaseException | None = None
         self.scenario, self.out_dir, self.simulate = scenario, out_dir, simulate
+        self.fleet = fleet
         self.policy = policy or TransferPolicy()
         self.broker_url = broker if broker is not None else scenario.bus.broker
         self.missions: MissionSet = prepare(scenario)
@@ -213,8 +226,6 @@ class Ground:
             v.mission.sysid: v for v in self.vehicles.values()
         }  # sysids are unique per scenario
         self.events: collections.deque[Event] = collections.deque(maxlen=500)
-        self.fakes: dict[str, FakeVehicle] = {}
-        self.reporters: list[Reporter] = []
         self.keys: dict[str, bytes] = {}
         self.on_change: Callable[[], None] | None = None
         self._sigma_cache: dict[tuple[str, int], list[float | None]] = {}
@@ -259,9 +270,12 @@ class Ground:
                 started = float(theirs.meta("operation_started_s") or time.time())
                 sim_keys = theirs.meta("simulation_keys")
                 sim_clock = theirs.meta("simulation_clock")
+                links = theirs.meta("links")
             if not self.op:
                 raise AoaRescueError(f"--attach: {self.db_path} names no operation")
             keys = _decode_keys(sim_keys) if sim_keys else self._report_keys()
+            if links:
+                self._use_links(json.loads(links))
         else:
             self._archive_previous()
             await self._refuse_if_driven(address)
@@ -273,10 +287,12 @@ class Ground:
             store.set_meta("operation_started_s", repr(started))
             remember(store, self.scenario, self.planned)
             self._store = store
-            sim_clock = store.meta("simulation_clock") if self.simulate else None
-            if self.simulate and sim_clock is None:
-                sim_clock = json.dumps({"epoch_s": time.time(), "speedup": self.scenario.simulation.speedup})
+            sim_clock = None
+            if self.fleet is not None:  # a fresh clock: the fleet's vehicles start now
+                sim_clock = json.dumps({"epoch_s": time.time(), "speedup": self.fleet.speedup})
                 store.set_meta("simulation_clock", sim_clock)
+                store.set_meta("links", json.dumps(self.fleet.links))
+                self._use_links(self.fleet.links)
         clock = json.loads(sim_clock) if sim_clock else {"epoch_s": time.time(), "speedup": 1.0}
         self._sim_epoch_s, self._speedup = float(clock["epoch_s"]), float(clock["speedup"])
         self._sim_epoch_loop = asyncio.get_running_loop().time() - (time.time() - self._sim_epoch_s)
@@ -296,8 +312,21 @@ class Ground:
         )
         self.collector.on_estimate = self._on_estimate
         self._collector_task = self._spawn(self.collector.run(), "collector")
-        if self.simulate:
-            await self._start_fakes(address)
+        if self.fleet is not None:
+            ctx = FleetContext(
+                self.op,
+                address,
+                keys,
+                self._sim_epoch_loop,
+                self._sim_epoch_s,
+                self.signing_key,
+                self.out_dir,
+            )
+            s.push_async_callback(self.fleet.stop)
+            await self.fleet.start(ctx, self.missions)
+            for task in self.fleet.tasks:
+                task.add_done_callback(self._ended)
+                self._tasks.append(task)
         for _, url in self.jobs:
             if url not in self._links:
                 link = await s.enter_async_context(
@@ -320,6 +349,11 @@ class Ground:
             self.log(
                 "info", f"{m.label}: take-off point {m.home_lat_e7 / 1e7:.7f}, {m.home_lon_e7 / 1e7:.7f}"
             )
+
+    def _use_links(self, links: dict[str, str]) -> None:
+        """Reach the vehicles on other links than the scenario's (a simulated fleet's free ports)."""
+        self.jobs = [(m, links.get(u, u)) for m, u in self.jobs]
+        self._url_of = {m.sysid: u for m, u in self.jobs}
 
     async def _refuse_if_driven(self, address: BrokerAddress) -> None:
         """Resuming an operation another live ground station drives: refuse before touching its store."""
@@ -440,52 +474,6 @@ class Ground:
         await cancel_and_wait(self._tasks + self._side)
         self._tasks.clear()
         await self._stack.aclose()
-
-    async def _start_fakes(self, address: BrokerAddress) -> None:
-        sim = self.scenario.simulation
-        assert sim.emitter is not None
-        rng = np.random.default_rng(sim.seed)
-        epoch = self._sim_epoch_loop
-        epoch_utc = datetime.fromtimestamp(self._sim_epoch_s, UTC)
-        for tm in self.missions.teams:
-            for m in tm.missions:
-                v = next(v for v in tm.team.vehicles if v.name == m.vehicle)
-                fake = FakeVehicle(
-                    FakeVehicleConfig(
-                        sysid=m.sysid,
-                        link=_fake_link(v.link),
-                        home_lat_deg=m.home_lat_e7 / 1e7,
-                        home_lon_deg=m.home_lon_e7 / 1e7,
-                        autopilot=m.autopilot,
-                        speedup=sim.speedup,
-                        speed_m_s=tm.team.speed_m_s,
-                        climb_rate_m_s=tm.team.climb_rate_m_s,
-                        accel_m_s2=tm.team.accel_m_s2,
-                        accel_z_m_s2=tm.team.accel_z_m_s2,
-                        jerk_m_s3=tm.team.jerk_m_s3,
-                        ready_after_s=0.0,
-                        endurance_s=self.scenario.safety.endurance_s,
-                        epoch_s=epoch,
-                        signing_key=self.signing_key,
-                    )
-                )
-                reporter = Reporter(address, self.op, tm.team.name, v.name, key=self.keys.get(tm.team.name))
-                stops = {seq: (k if v.role.value == "explorer" else 0) for k, seq in enumerate(m.stop_seqs())}
-                sensor = ToaSensor.for_team(
-                    tm.team,
-                    v,
-                    sim.emitter,
-                    sim,
-                    stops,
-                    reporter.submit,
-                    np.random.default_rng(rng.integers(2**63)),
-                    epoch_utc=epoch_utc,
-                )
-                fake.add_position_listener(_feed(sensor))
-                await self._stack.enter_async_context(fake)
-                self.fakes[m.label] = fake
-                self.reporters.append(reporter)
-                self._spawn(reporter.run(), f"reporter {m.label}")
 
     async def _watch(self) -> None:
         """Log a vehicle whose heartbeats stop for more than two periods (and again when it is back); say
@@ -814,18 +802,26 @@ class Ground:
     def flight_timeout_s(self) -> float:
         """A generous bound on the flight: 3 × the planned schedule at the simulation's speed-up, + 60 s."""
         duration = max(self.missions.check.track_of(m).duration_s for m, _ in self.jobs)
-        speed = self.scenario.simulation.speedup if self.simulate else 1.0
+        speed = self.fleet.speedup if self.fleet is not None else 1.0
         return 3 * duration / speed + 60.0
 
-    async def drain(self, timeout_s: float = 10.0) -> OperationEstimate:
-        """Flush the vehicles' reporters, wait for the collector to have everything, fuse and record."""
+    async def drain(self, timeout_s: float = 30.0) -> OperationEstimate:
+        """Wait (bounded) until the collector has every report the vehicles say they made and the bus has
+        been quiet for ``QUIET_S`` (a count still on its way would otherwise look complete), asking the
+        agents for what is missing; then fuse and record."""
         assert self.collector is not None
         c = self.collector
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
-        await asyncio.gather(*(r.flush(timeout_s) for r in self.reporters))
+        if self.fleet is not None:
+            await self.fleet.flush(timeout_s)
+
+        def waiting() -> bool:
+            quiet = time.monotonic() - c.last_message_s >= QUIET_S
+            return not quiet or any(g.missing for g in self.gaps())
+
         asked = -1.0
-        while any(g.missing for g in self.gaps()) and loop.time() < deadline:
+        while waiting() and loop.time() < deadline:
             self.check()
             if loop.time() - asked >= 1.0:  # onboard agents send again what the ground misses
                 await c.request_resend([g for g in self.gaps() if g.missing])
@@ -837,7 +833,6 @@ class Ground:
         return est
 
     def gaps(self) -> list[VehicleGaps]:
-        """Per vehicle, the reports it made that the ground has not stored. A simulated vehicle's count
-        comes from its reporter (which the ground can see in-process); a real one's from its status."""
+        """Per vehicle, the reports it made (as its status says) that the ground has not stored."""
         assert self.collector is not None
-        return self.collector.gaps({(r.team, r.vehicle): r.last_seq for r in self.reporters})
+        return self.collector.gaps()

@@ -19,7 +19,7 @@ from .bus.collector import VehicleGaps
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate, fuse
 from .geodesy import geodetic_to_enu
-from .ground import Ground
+from .ground import Fleet, Ground
 from .link.errors import LinkError
 from .link.policy import TransferPolicy
 from .missions.output import MissionSet
@@ -57,6 +57,7 @@ class OperationResult:
     gaps: tuple[VehicleGaps, ...] = ()
     lost: tuple[str, ...] = ()
     landings: tuple[tuple[str, bool, str], ...] = ()  # per vehicle: label, landed and complete, its state
+    bus_down_at_end: bool = False  # the broker was unreachable when the flight ended: counts unverifiable
 
     @property
     def incomplete(self) -> list[VehicleGaps]:
@@ -76,8 +77,9 @@ class OperationResult:
     @property
     def complete(self) -> bool:
         """True when every vehicle that was not lost delivered every report it made, and each delivered
-        some."""
-        return not self.incomplete and not self.silent
+        some. Only the vehicles' own counts (their status on the bus) can say so: with the broker
+        unreachable at the end nothing can, and the result is not complete."""
+        return not self.incomplete and not self.silent and not self.bus_down_at_end
 
     def to_json(self) -> dict[str, object]:
         """``aoa-rescue run --json``."""
@@ -111,6 +113,7 @@ class OperationResult:
             "reports": self.counts,
             "missing_by_vehicle": {f"{g.team}/{g.vehicle}": g.missing for g in self.gaps},
             "silent": self.silent,
+            "bus_down_at_end": self.bus_down_at_end,
             "gaps": [g.to_json() for g in self.gaps if g.missing],
             "lost": list(self.lost),
             "landed": {label: {"landed": ok, "state": text} for label, ok, text in self.landings},
@@ -159,15 +162,17 @@ async def run_operation(
     scenario: Scenario,
     out_dir: Path,
     *,
-    simulate: bool,
+    fleet: Fleet | None = None,
     on_progress: Callable[[Progress], None] | None = None,
     policy: TransferPolicy | None = None,
     signing_key: bytes | None = None,
 ) -> OperationResult:
-    """The whole operation (module docstring). Raises :class:`AoaRescueError` subclasses for user errors."""
+    """The whole operation (module docstring); ``fleet``: vehicles to start first (``simfleet``). Raises
+    :class:`AoaRescueError` subclasses for user errors."""
     progress = Progress()
+    simulate = fleet is not None
     async with Ground(
-        scenario, out_dir, simulate=simulate, policy=policy, fresh=True, signing_key=signing_key
+        scenario, out_dir, fleet=fleet, policy=policy, fresh=True, signing_key=signing_key
     ) as g:
 
         def tick() -> None:
@@ -198,6 +203,7 @@ async def run_operation(
         progress.stage = "collecting"
         tick()
         estimate = await g.drain()
+        bus_down = g.collector is None or not g.collector.connected.is_set()
         gaps = tuple(g.gaps())
         status = g.collector.vehicle_status if g.collector else {}
         lost = tuple(
@@ -216,4 +222,4 @@ async def run_operation(
     err = None
     if em_en is not None and estimate.fix is not None:
         err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
-    return OperationResult(ms, estimate, counts, truth, err, db_path, op, gaps, lost, landings)
+    return OperationResult(ms, estimate, counts, truth, err, db_path, op, gaps, lost, landings, bus_down)

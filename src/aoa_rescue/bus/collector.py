@@ -185,6 +185,7 @@ class Collector:
         self.vehicle_status: dict[tuple[str, str], str] = {}
         self.vehicle_health: dict[tuple[str, str], str] = {}
         self._live: aiomqtt.Client | None = None
+        self.last_message_s = time.monotonic()  # when the bus last brought anything (reports, statuses)
         self.announced_seq: dict[tuple[str, str], int] = {}
         self.estimate: OperationEstimate | None = None
         self.connected = asyncio.Event()
@@ -488,6 +489,7 @@ class Collector:
     async def _consume(self, c: aiomqtt.Client) -> None:
         batch: list[aiomqtt.Message] = []
         async for m in c.messages:
+            self.last_message_s = time.monotonic()
             batch.append(m)
             if len(c.messages) and len(batch) < BATCH:
                 continue

@@ -18,7 +18,7 @@ _ARROWS = "↑↗→↘↓↙←↖"
 
 def compass(bearing_deg: float | None, std_deg: float | None) -> str:
     """One line: the first team's bearing as an arrow, with its σ."""
-    if bearing_deg is None or std_deg is None:
+    if bearing_deg is None or std_deg is None or not math.isfinite(bearing_deg) or not math.isfinite(std_deg):
         return "compass: –"
     arrow = _ARROWS[round(bearing_deg / 45.0) % 8]
     return f"compass N {arrow} {bearing_deg:.1f}° ± {std_deg:.2f}°"

@@ -230,6 +230,14 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
     if missing and planned_stops is not None and len(used) < K:
         warnings.append(f"no data yet for stop(s) {', '.join(str(k + 1) for k in missing)}")
     pulses = sum(len(p) for d in data for p in d.pulses)
+    if not (math.isfinite(float(est.phi_rad)) and math.isfinite(float(est.std_rad))):
+        # one stop of one explorer fixes no bearing: say there is none rather than print a NaN or an ∞
+        return TeamEstimate(
+            team.name,
+            EstimateStatus.NO_DATA,
+            missing_stops=missing,
+            warnings=(*warnings, "not enough stops yet to fix a bearing"),
+        )
     return TeamEstimate(
         team.name,
         EstimateStatus.ESTIMATE,

@@ -83,10 +83,26 @@ async def find_operation(
     broker: BrokerAddress, op: str | None, timeout_s: float | None = None
 ) -> tuple[str, float]:
     """The operation to report to and its base time: ``op`` if given (its claim must carry ``started_s``),
-    else the live one the ground station claims; waits for a claim (bounded by ``timeout_s`` if given)."""
-    topic = f"{PREFIX}/{op or '+'}/ground/status"
+    else the live one the ground station claims. Waits for a claim, and for the broker itself (an agent
+    boots before the ground station, or the broker): bounded by ``timeout_s`` when given."""
     loop = asyncio.get_running_loop()
     deadline = None if timeout_s is None else loop.time() + timeout_s
+    while True:
+        try:
+            async with asyncio.timeout(None if deadline is None else max(deadline - loop.time(), 0.01)):
+                return await _claimed(broker, op)
+        except aiomqtt.MqttError as exc:
+            log.info("broker %s: %s; trying again", broker.url, exc)
+        except TimeoutError:
+            break
+        if deadline is not None and loop.time() > deadline:
+            break
+        await asyncio.sleep(1.0)
+    raise TimeoutError(f"no ground station claims an operation on {broker.url}")
+
+
+async def _claimed(broker: BrokerAddress, op: str | None) -> tuple[str, float]:
+    topic = f"{PREFIX}/{op or '+'}/ground/status"
     async with broker.client(
         f"aoa-agent-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True
     ) as c:
@@ -98,9 +114,7 @@ async def find_operation(
                 found = str(m.topic).split("/")[2]
                 if body.get("state") == "online" and isinstance(body.get("started_s"), (int, float)):
                     return found, float(body["started_s"])
-            if deadline is not None and loop.time() > deadline:
-                break
-    raise TimeoutError(f"no ground station claims an operation on {broker.url}")
+    raise aiomqtt.MqttError("subscription ended")
 
 
 @dataclass
@@ -211,16 +225,19 @@ class Agent:
 
     async def _heartbeat(self) -> None:
         assert self.link is not None
-        ctl = VehicleControl(self.link, self.cfg.vehicle.sysid, self.cfg.vehicle.autopilot)
         beats = 0
         while True:
             self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, 8, 0, 0, 4))
             if beats % 5 == 0:  # ask (again: a reboot forgets) for what we need, at our rates
-                ctl.request_telemetry()
-                self._ask(33, 1.0 / POSITION_HZ)
-                self._ask(2, 1.0)
+                self._request_streams()
             beats += 1
             await asyncio.sleep(1.0)
+
+    def _request_streams(self) -> None:
+        assert self.link is not None
+        VehicleControl(self.link, self.cfg.vehicle.sysid, self.cfg.vehicle.autopilot).request_telemetry()
+        self._ask(33, 1.0 / POSITION_HZ)
+        self._ask(2, 1.0)
 
     def _ask(self, msg_id: int, period_s: float) -> None:
         assert self.link is not None

@@ -104,7 +104,7 @@ def crlb(formation: Formation, noise: NoiseModel, phi0_rad: ArrayLike) -> NDArra
     S = fisher_matrix(formation, noise)
     phi = np.asarray(phi0_rad, dtype=np.float64)
     up = np.stack([-np.sin(phi), np.cos(phi)], axis=-1)
-    info = np.einsum("...i,ij,...j->...", up, S, up)
+    info = np.maximum(np.einsum("...i,ij,...j->...", up, S, up), 0.0)  # ≥ 0 but for rounding
     with np.errstate(divide="ignore"):
         return np.asarray(1.0 / info)
 
@@ -135,7 +135,7 @@ def _angle_from_eig(
 
 def _std_at(S: NDArray[np.float64], phi: NDArray[np.float64]) -> NDArray[np.float64]:
     up = np.stack([-np.sin(phi), np.cos(phi)], axis=-1)
-    info = np.einsum("...i,ij,...j->...", up, S, up)
+    info = np.maximum(np.einsum("...i,ij,...j->...", up, S, up), 0.0)  # ≥ 0 but for rounding
     with np.errstate(divide="ignore"):
         return np.asarray(np.sqrt(1.0 / info))
 

@@ -33,7 +33,7 @@ from ..scenario import Autopilot
 from .flight import Flight, FlightMode, MissionState
 from .mission_server import MissionServer
 
-__all__ = ["FakeVehicle", "FakeVehicleConfig", "Position"]
+__all__ = ["FakeVehicle", "FakeVehicleConfig", "Position", "SimClock"]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +57,8 @@ _PX4_MODES = {
 }
 MAX_SIM_STEP_S = 0.25  # simulated seconds per physics sub-step, however late the loop wakes
 SYSTEM_TIME_ID = 2
+# shortest real period of a stream when a speed-up shortens it: position and mission progress, the rest
+FAST_STREAM_FLOOR_S, SLOW_STREAM_FLOOR_S = 0.02, 0.25
 DISARM_DELAY_S = 10.0  # ArduCopter's DISARM_DELAY: armed on the ground without taking off
 # REQUEST_DATA_STREAM groups (ArduPilot's): MAV_DATA_STREAM id → the message ids it turns on
 _STREAM_GROUPS = {2: (1, 24, 42, 245), 6: (33,), 12: (2, 193)}
@@ -64,6 +66,31 @@ _ALL_STREAMED = tuple(sorted({i for ids in _STREAM_GROUPS.values() for i in ids}
 _NEEDS_POSITION = {FlightMode.AUTO, FlightMode.GUIDED, FlightMode.LOITER, FlightMode.RTL}
 MAV_SEVERITY_CRITICAL = 2
 PHYSICS_PERIOD_S = 0.02
+
+
+class SimClock:
+    """One simulated clock for a fleet of fake vehicles, stepped by the fleet: ``speedup`` × the loop time
+    elapsed, but at most ``max_tick_s`` simulated seconds a tick, so a starved event loop slows the whole
+    simulation down (every vehicle alike) instead of letting a vehicle fly through a hover between two
+    position reports. Its time is also the vehicles' GNSS time (``utc_epoch_s`` + simulated seconds)."""
+
+    def __init__(self, speedup: float, utc_epoch_s: float, max_tick_s: float = 1.0) -> None:
+        self.speedup, self.utc_epoch_s, self.max_tick_s = speedup, utc_epoch_s, max_tick_s
+        self.t_s = 0.0
+        self.slowed_s = 0.0  # simulated time the loop could not honour (the simulation ran slower)
+
+    def advance(self, loop_dt_s: float) -> float:
+        """Step by the loop time elapsed; return the simulated seconds stepped."""
+        want = max(loop_dt_s, 0.0) * self.speedup
+        dt = min(want, self.max_tick_s)
+        self.slowed_s += want - dt
+        self.t_s += dt
+        return dt
+
+    @property
+    def unix_s(self) -> float:
+        """The simulated GNSS time now."""
+        return self.utc_epoch_s + self.t_s
 
 
 @dataclass(frozen=True)
@@ -86,7 +113,11 @@ class FakeVehicleConfig:
     accel_z_m_s2: float = 1.0
     jerk_m_s3: float = 1.0
     endurance_s: float = 1200.0
-    epoch_s: float | None = None  # loop time of simulated t = 0, shared by a team's vehicles (pulse timing)
+    epoch_s: float | None = None  # loop time of simulated t = 0, shared by a fleet's vehicles
+    utc_epoch_s: float | None = None  # GNSS (Unix) time at epoch_s: a fleet shares one simulated GNSS clock
+    clock: SimClock | None = (
+        None  # a fleet's shared clock: the fleet steps the physics (``FakeVehicle.step``)
+    )
 
 
 @dataclass(frozen=True)
@@ -174,11 +205,14 @@ class FakeVehicle:
         ready = self.config.ready_after_s
         self.mission.ready_at_s = self._t0 + (ready if ready is not None else 2.4 if self.ardupilot else 0.0)
         self.link.add_handler(self._on_message)
-        for name, coro in (
+        self._boot_sim_s = self.config.clock.t_s if self.config.clock is not None else 0.0
+        parts: list[tuple[str, Any]] = [
             ("heartbeat", self._every(1.0, self._heartbeat)),
-            ("telemetry", self._every(0.05, self._streams)),
-            ("physics", self._physics()),
-        ):
+            ("telemetry", self._every(0.02, self._streams)),
+        ]
+        if self.config.clock is None:
+            parts.append(("physics", self._physics()))
+        for name, coro in parts:
             self._tasks.append(loop.create_task(coro, name=f"fake vehicle {self.sysid} {name}"))
         return self
 
@@ -202,13 +236,22 @@ class FakeVehicle:
 
     def _sim_since_boot_s(self) -> float:
         """Simulated seconds since this vehicle started (its boot clock runs at the speed-up)."""
+        if self.config.clock is not None:
+            return self.config.clock.t_s - self._boot_sim_s
         return (asyncio.get_running_loop().time() - self._t0) * self.config.speedup
 
     def _boot_ms(self) -> int:
         return int(self._sim_since_boot_s() * 1000) & 0xFFFFFFFF
 
     def _unix_us(self) -> int:
-        """GNSS time as the vehicle knows it: the wall clock at boot plus simulated time since."""
+        """GNSS time as the vehicle knows it: the fleet's simulated clock (``utc_epoch_s`` + speed-up × the
+        loop time since ``epoch_s``), or alone the wall clock at boot plus simulated time since."""
+        cfg = self.config
+        if cfg.clock is not None:
+            return int(cfg.clock.unix_s * 1e6)
+        if cfg.utc_epoch_s is not None and cfg.epoch_s is not None:
+            now = asyncio.get_running_loop().time()
+            return int((cfg.utc_epoch_s + (now - cfg.epoch_s) * cfg.speedup) * 1e6)
         return int((self._utc_at_boot_s + self._sim_since_boot_s()) * 1e6)
 
     def _custom_mode(self) -> int:
@@ -301,7 +344,9 @@ class FakeVehicle:
         }
         for msg_id, period in list(self.intervals.items()):
             if now >= self._due.get(msg_id, 0.0):
-                self._due[msg_id] = now + period
+                # periods are in the vehicle's (simulated) time, within what the loop can send
+                floor = FAST_STREAM_FLOOR_S if msg_id in (33, 42) else SLOW_STREAM_FLOOR_S
+                self._due[msg_id] = now + max(period / self.config.speedup, min(period, floor))
                 senders.get(msg_id, lambda: None)()
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
@@ -387,19 +432,25 @@ class FakeVehicle:
         while True:
             await asyncio.sleep(PHYSICS_PERIOD_S)
             now = loop.time()
-            dt = (now - last) * self.config.speedup
-            # a starved event loop must not let a vehicle fly through a whole hover in one step unseen
-            n = max(1, math.ceil(dt / MAX_SIM_STEP_S))
-            for i in range(1, n + 1):
-                before = self.flight.pos_m.copy()
-                self.flight.step(dt / n)
-                if dt > 0:
-                    d = (self.flight.pos_m - before) / (dt / n)
-                    self._vel_enu = (float(d[0]), float(d[1]), float(d[2]))
-                self._disarm_if_idle(dt / n)
-                self.t_sim_s = (last + (now - last) * i / n - self._epoch) * self.config.speedup
-                self._notify()
+            self.step((now - last) * self.config.speedup, t_end_s=(now - self._epoch) * self.config.speedup)
             last = now
+
+    def step(self, dt_s: float, t_end_s: float | None = None) -> None:
+        """Advance the physics by ``dt_s`` simulated seconds, in sub-steps of at most ``MAX_SIM_STEP_S`` (a
+        starved event loop must not let a vehicle fly through a whole hover in one step unseen); ``t_end_s``
+        is the simulated time reached (default: the fleet clock's)."""
+        if t_end_s is None:
+            t_end_s = self.config.clock.t_s if self.config.clock is not None else self.t_sim_s + dt_s
+        n = max(1, math.ceil(dt_s / MAX_SIM_STEP_S))
+        for i in range(1, n + 1):
+            before = self.flight.pos_m.copy()
+            self.flight.step(dt_s / n)
+            if dt_s > 0:
+                d = (self.flight.pos_m - before) / (dt_s / n)
+                self._vel_enu = (float(d[0]), float(d[1]), float(d[2]))
+            self._disarm_if_idle(dt_s / n)
+            self.t_sim_s = t_end_s - dt_s * (n - i) / n
+            self._notify()
 
     def _disarm_if_idle(self, dt_s: float) -> None:
         """ArduCopter disarms an armed copter that has not taken off within ``DISARM_DELAY`` (10 s)."""

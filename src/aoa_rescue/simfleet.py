@@ -1,0 +1,157 @@
+"""A simulated fleet, on the field's path: per scenario vehicle a fake autopilot and an onboard agent with
+the simulated receiver, joined only by a MAVLink socket and the bus, as on a real drone.
+
+The ground station (``ground.Ground``) starts it through the small :class:`~aoa_rescue.ground.Fleet`
+interface and then talks to it exactly as to real drones: it uploads over MAVLink, the agents find the
+operation on the bus, download their missions from their autopilots, measure while hovering and publish
+from their durable outboxes. Nothing calls from a fake vehicle into a sensor.
+
+Every vehicle listens on a free loopback port (two simulations on one machine never collide); the map
+from the scenario's links to those ports goes back to the ground station. All fake vehicles share one
+simulated clock (:class:`~aoa_rescue.vehicle.fake.SimClock`: ``speedup`` × the wall, stepped for every
+vehicle at once, and slowed rather than skipped when the event loop falls behind), which is also their
+GNSS time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+from collections.abc import Mapping
+
+from .aio import cancel_and_wait
+from .errors import AoaRescueError
+from .ground import FleetContext
+from .link.endpoints import parse_endpoint
+from .missions.output import MissionSet
+from .onboard.agent import Agent, AgentConfig
+from .scenario import Scenario
+from .vehicle.fake import PHYSICS_PERIOD_S, FakeVehicle, FakeVehicleConfig, SimClock
+
+__all__ = ["SimulatedFleet"]
+
+
+def _free_port(tcp: bool) -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM if tcp else socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _fake_and_ground(url: str) -> tuple[str, str]:
+    """The fake vehicle's end and the ground station's end of a fresh loopback link of the same kind (a TCP
+    client's vehicle is a TCP server, as SITL's ports are); a serial port has no fake end."""
+    e = parse_endpoint(url)
+    if e.mode == "serial":
+        raise AoaRescueError(f"link {url}: --simulate needs UDP or TCP links (a serial port has no fake end)")
+    port = _free_port(e.mode.startswith("tcp"))
+    if e.mode.startswith("tcp"):
+        return f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}"
+    return f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}"
+
+
+class SimulatedFleet:
+    """Fake vehicles and their onboard agents (module docstring); hand it to ``Ground(fleet=…)``."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        if scenario.simulation.emitter is None:
+            raise AoaRescueError("--simulate needs [simulation].emitter in the scenario")
+        self.scenario = scenario
+        self.speedup = scenario.simulation.speedup
+        self.links: dict[str, str] = {}
+        self._fake_links: dict[str, str] = {}
+        for _, v in scenario.all_vehicles():
+            if v.link not in self.links:
+                self._fake_links[v.link], self.links[v.link] = _fake_and_ground(v.link)
+        self.fakes: dict[str, FakeVehicle] = {}
+        self.agents: dict[str, Agent] = {}
+        self._stack = contextlib.AsyncExitStack()
+        self._tasks: list[asyncio.Task[None]] = []
+        self.clock: SimClock | None = None
+
+    async def _tick(self) -> None:
+        """Step the shared clock and every vehicle's physics, every ``PHYSICS_PERIOD_S`` of loop time."""
+        assert self.clock is not None
+        loop = asyncio.get_running_loop()
+        last = loop.time()
+        while True:
+            await asyncio.sleep(PHYSICS_PERIOD_S)
+            now = loop.time()
+            dt = self.clock.advance(now - last)
+            last = now
+            for fake in self.fakes.values():
+                fake.step(dt)
+
+    async def start(self, ctx: FleetContext, missions: MissionSet) -> None:
+        """Start every fake vehicle where its mission takes off, then its agent."""
+        sc = self.scenario
+        self.clock = SimClock(self.speedup, ctx.epoch_utc_s)
+        for tm in missions.teams:
+            for m in tm.missions:
+                v = next(x for x in tm.team.vehicles if x.name == m.vehicle)
+                fake = FakeVehicle(
+                    FakeVehicleConfig(
+                        sysid=m.sysid,
+                        link=self._fake_links[v.link],
+                        home_lat_deg=m.home_lat_e7 / 1e7,
+                        home_lon_deg=m.home_lon_e7 / 1e7,
+                        autopilot=m.autopilot,
+                        speedup=self.speedup,
+                        speed_m_s=tm.team.speed_m_s,
+                        climb_rate_m_s=tm.team.climb_rate_m_s,
+                        accel_m_s2=tm.team.accel_m_s2,
+                        accel_z_m_s2=tm.team.accel_z_m_s2,
+                        jerk_m_s3=tm.team.jerk_m_s3,
+                        ready_after_s=0.0,
+                        endurance_s=sc.safety.endurance_s,
+                        clock=self.clock,
+                        signing_key=ctx.signing_key,
+                    )
+                )
+                await self._stack.enter_async_context(fake)
+                self.fakes[m.label] = fake
+        self._tasks.append(asyncio.get_running_loop().create_task(self._tick(), name="fleet physics"))
+        for tm in missions.teams:
+            for m in tm.missions:
+                v = next(x for x in tm.team.vehicles if x.name == m.vehicle)
+                agent = Agent(
+                    AgentConfig(
+                        scenario=sc,
+                        team=tm.team,
+                        vehicle=v,
+                        link=self.links[v.link],
+                        broker=ctx.broker,
+                        data_dir=ctx.out_dir / "onboard",
+                        key=ctx.keys.get(tm.team.name),
+                        op=ctx.op,
+                        signing_key=ctx.signing_key,
+                        seed=sc.simulation.seed,
+                    )
+                )
+                self.agents[m.label] = agent
+                self._tasks.append(
+                    asyncio.get_running_loop().create_task(agent.run(), name=f"agent {m.label}")
+                )
+
+    @property
+    def tasks(self) -> list[asyncio.Task[None]]:
+        """The agents' tasks (the ground station supervises them: one that ends fails the operation)."""
+        return list(self._tasks)
+
+    async def flush(self, timeout_s: float) -> None:
+        """Until every agent's reports are acknowledged by the broker and its count announced (bounded)."""
+        reporters = [a.reporter for a in self.agents.values() if a.reporter is not None]
+        await asyncio.gather(*(r.flush(timeout_s) for r in reporters))
+
+    async def stop(self) -> None:
+        """Agents first (their last will says offline), then the vehicles."""
+        await cancel_and_wait(self._tasks, 5.0)
+        self._tasks.clear()
+        await self._stack.aclose()
+
+    def made(self) -> Mapping[tuple[str, str], int]:
+        """Reports each agent has made (for a test; the ground counts from the vehicles' status)."""
+        return {
+            (a.cfg.team.name, a.cfg.vehicle.name): (a.outbox.last_seq if a.outbox else 0)
+            for a in self.agents.values()
+        }
