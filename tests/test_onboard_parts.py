@@ -169,3 +169,27 @@ def test_the_agent_module_imports_without_io() -> None:
     from aoa_rescue.onboard import agent
 
     assert agent.COMPID == 191 and asyncio.iscoroutinefunction(agent.Agent.run)
+
+
+def test_simulated_receiver_noise_is_per_pulse_and_honest() -> None:
+    """A pulse heard gets the same noise whatever was heard before it (so the speed-up, which changes
+    which pulses a hover catches, does not reshuffle the noise of the others), and the noise has the
+    team's σ: 4000 pulses, sample σ within its band at α = 0.001 (1 ± 3.29/√(2·3999) = ±3.7 %)."""
+    from aoa_rescue.onboard.sensors import C_M_S, SimulatedReceiver
+    from aoa_rescue.scenario import LatLon
+
+    em = LatLon(46.52, 6.57)
+    where = Sample(0, 46.5190, 6.5668, 30.0)
+
+    def rx() -> SimulatedReceiver:
+        return SimulatedReceiver(em, 1.0, 1_800_000_000.0, 0.38, 0.0, (7, 2))
+
+    a, b = rx(), rx()
+    forward = {p: a.hear(p, where).toa_ps for p in range(4000)}
+    backward = {p: b.hear(p, where).toa_ps for p in reversed(range(0, 4000, 3))}
+    assert all(forward[p] == backward[p] for p in backward)
+    base = np.array([T0_PS + round(p * 1e12) for p in range(4000)], dtype=np.float64)
+    err_m = (np.array([forward[p] for p in range(4000)], dtype=np.float64) - base) * C_M_S * 1e-12
+    err_m -= err_m.mean()  # the range itself
+    ratio = float(err_m.std(ddof=1)) / 0.38
+    assert 0.963 < ratio < 1.037, ratio

@@ -31,7 +31,7 @@ from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
 from .fusion.team import estimate_team
 from .geodesy import geodetic_to_enu
-from .link.commands import AP_MODES, PX4_MODES, VehicleControl, statustext
+from .link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
 from .link.errors import LinkError, NotReadyError
 from .link.fleet import UploadOutcome, upload_with
 from .link.health import TELEMETRY, Readiness
@@ -43,7 +43,6 @@ from .missions.output import MissionSet, prepare, write_mission_set
 from .report import report_keys_from_env
 from .scenario import Autopilot, Scenario
 from .store import Store
-from .vehicle.flight import MissionState
 
 __all__ = [
     "LOST_AFTER_S",

@@ -7,6 +7,7 @@ puts it in its mission mode). A refusal is a :class:`CommandError` with the MAV_
 from __future__ import annotations
 
 import asyncio
+import enum
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
@@ -16,7 +17,7 @@ from .health import STREAMS, TELEMETRY, Readiness
 from .policy import DEFAULT_POLICY, TransferPolicy
 from .transport import MavEndpoint, Message
 
-__all__ = ["Progress", "VehicleControl", "statustext"]
+__all__ = ["MissionState", "Progress", "VehicleControl", "statustext"]
 
 MAV_CMD = {
     "ARM_DISARM": 400,
@@ -30,6 +31,17 @@ MAV_CMD = {
 }
 AP_MODES = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 PX4_MODES = {"AUTO": (4, 4), "LOITER": (4, 3), "RTL": (4, 5), "LAND": (4, 6), "TAKEOFF": (4, 2)}
+
+
+class MissionState(enum.IntEnum):
+    """MAVLink's MISSION_STATE, as MISSION_CURRENT reports it."""
+
+    UNKNOWN = 0
+    NO_MISSION = 1
+    NOT_STARTED = 2
+    ACTIVE = 3
+    PAUSED = 4
+    COMPLETE = 5
 
 
 @dataclass(frozen=True)

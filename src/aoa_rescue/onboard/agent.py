@@ -33,7 +33,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import aiomqtt
-import numpy as np
 
 from ..aio import cancel_and_wait
 from ..bus.broker import BrokerAddress
@@ -211,14 +210,13 @@ class Agent:
         sim = cfg.scenario.simulation
         if sim.emitter is None:
             raise ValueError("the simulated receiver needs [simulation].emitter in the scenario")
-        rng = np.random.default_rng([cfg.seed, cfg.vehicle.sysid])
         self.simulated = SimulatedReceiver(
             sim.emitter,
             sim.pulse_period_s,
             self.base_s,
             cfg.team.dtoa_sigma_m / math.sqrt(2.0),
             cfg.team.clock_offset_sigma_m,
-            rng,
+            (cfg.seed, cfg.vehicle.sysid),
         )
 
     # --- MAVLink -------------------------------------------------------------------------------------

@@ -67,7 +67,9 @@ class SimulatedReceiver:
     The transmitter emits pulse n at ``base + n · period`` (GNSS time). At that instant the agent asks for
     the vehicle's position (interpolated, :class:`~aoa_rescue.onboard.track.PositionTrack`); the pulse
     arrives ``|r − s| / c`` later, plus the receiver's ToA noise (σ = ``toa_sigma_m`` as a length) and its
-    constant clock offset (drawn once from ``clock_offset_sigma_m``)."""
+    constant clock offset (drawn once from ``clock_offset_sigma_m``). Each pulse's noise is drawn from its
+    own generator, seeded by ``(seed…, pulse)``: a pulse heard gets the same noise whatever was heard
+    before it, at any speed-up."""
 
     def __init__(
         self,
@@ -76,11 +78,14 @@ class SimulatedReceiver:
         base_unix_s: float,
         toa_sigma_m: float,
         clock_offset_sigma_m: float,
-        rng: np.random.Generator,
+        seed: tuple[int, ...],
     ) -> None:
         self.emitter, self.period_s, self.base_unix_s = emitter, period_s, base_unix_s
-        self.toa_sigma_m, self.rng = toa_sigma_m, rng
-        self.clock_offset_m = float(rng.normal(0.0, clock_offset_sigma_m)) if clock_offset_sigma_m else 0.0
+        self.toa_sigma_m, self.seed = toa_sigma_m, seed
+        offset_rng = np.random.default_rng([*seed, 2**32 - 1])
+        self.clock_offset_m = (
+            float(offset_rng.normal(0.0, clock_offset_sigma_m)) if clock_offset_sigma_m else 0.0
+        )
 
     def pulses_between(self, after_unix_s: float, until_unix_s: float) -> range:
         """The pulse numbers emitted in ``(after, until]``."""
@@ -99,7 +104,7 @@ class SimulatedReceiver:
             where.lat_deg, where.lon_deg, where.alt_m, self.emitter.lat_deg, self.emitter.lon_deg, 0.0
         )
         d = math.sqrt(float(e) ** 2 + float(n) ** 2 + float(u) ** 2)
-        noise = float(self.rng.normal(0.0, self.toa_sigma_m))
+        noise = float(np.random.default_rng([*self.seed, pulse]).normal(0.0, self.toa_sigma_m))
         t_emit = self.emitted_s(pulse)
         toa = (
             T0_PS

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..geodesy import geodetic_to_enu
+from ..link.commands import MissionState
 from ..missions.items import MavCmd, MissionItem
 from ..missions.kinematics import Kinematics, Leg
 
@@ -40,17 +41,6 @@ class FlightMode(enum.Enum):
     LOITER = "loiter"
     RTL = "rtl"
     LAND = "land"
-
-
-class MissionState(enum.IntEnum):
-    """MISSION_STATE of MISSION_CURRENT."""
-
-    UNKNOWN = 0
-    NO_MISSION = 1
-    NOT_STARTED = 2
-    ACTIVE = 3
-    PAUSED = 4
-    COMPLETE = 5
 
 
 @dataclass

@@ -3,9 +3,10 @@
 The emitter (on the ground at a true WGS84 position) emits pulse n at t = n · period in the team's time
 base. A receiver at true position r hears it at t + |r − s|/c, plus its ToA noise (``toa_sigma_m`` as a
 length: the team's ``dtoa_sigma_m`` / √2, the one noise model the design and the fusion use too), plus its
-constant clock offset (drawn once per operation with the team's ``clock_offset_sigma_m``). It needs only a position stream, so it rides on the
-fake vehicle here but could ride on any vehicle. The reported position can carry a GNSS error.
-:func:`synthetic_reports` produces a whole team's reports from the plan with no MAVLink (for tests).
+constant clock offset (drawn once per operation with the team's ``clock_offset_sigma_m``). It needs only a position stream. The reported position can carry a GNSS error.
+Flights use the onboard agent's receiver (``onboard.sensors.SimulatedReceiver``, same model); this one
+makes reports without a flight: :func:`synthetic_reports` a whole team's from the plan with no MAVLink,
+and :class:`SyntheticStops` thousands of operations' stops for the calibration tests.
 """
 
 from __future__ import annotations
