@@ -96,8 +96,11 @@ class Field:
         files = list((self.data / name).glob("outbox-*.db"))
         if not files:
             return 0
-        with sqlite3.connect(files[0]) as db:
-            return int(db.execute("SELECT COUNT(*) FROM reports").fetchone()[0])
+        try:
+            with sqlite3.connect(files[0]) as db:
+                return int(db.execute("SELECT COUNT(*) FROM reports").fetchone()[0])
+        except sqlite3.OperationalError:  # the agent has created the file, not yet its table
+            return 0
 
     def run(self, out: Path) -> subprocess.Popen[str]:
         return subprocess.Popen(
