@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import json
 import os
 import threading
 import time
 from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -193,3 +195,85 @@ def test_simulated_receiver_noise_is_per_pulse_and_honest() -> None:
     err_m -= err_m.mean()  # the range itself
     ratio = float(err_m.std(ddof=1)) / 0.38
     assert 0.963 < ratio < 1.037, ratio
+
+
+def _agent(tmp_path: Path, receiver: str = "simulated") -> object:
+    from aoa_rescue.bus.broker import BrokerAddress
+    from aoa_rescue.bus.reporter import Reporter
+    from aoa_rescue.onboard.agent import Agent, AgentConfig
+    from aoa_rescue.scenario import load_scenario
+
+    from .linkutil import ROOT
+
+    sc = load_scenario(ROOT / "missions" / "single-drf.toml")
+    team = sc.teams[0]
+    er = team.explorers[0]
+    op = "20261216-180000-abcdef"
+    cfg = AgentConfig(
+        sc, team, er, "udpout:127.0.0.1:9", BrokerAddress("127.0.0.1", 9), tmp_path, None, op, receiver
+    )
+    a = Agent(cfg)
+    a.op, a.base_s = op, 1_800_000_000.0
+    a.outbox = Outbox(tmp_path / "o.db", op, team.name, er.name, None)
+    a.reporter = Reporter(cfg.broker, op, team.name, er.name)
+    return a
+
+
+def test_replayed_arrivals_become_reports_only_on_a_steady_hover(tmp_path: Path) -> None:
+    """Arrivals from a JSON-lines log against a known flight: the approach (moving) is not measured, the hover
+    is, each report carries its stop, the log's pulse and ToA, and the position interpolated to its instant."""
+    from aoa_rescue.missions.items import Frame, MavCmd, MissionItem, e7
+    from aoa_rescue.onboard.agent import _Mission
+    from aoa_rescue.onboard.sensors import ReplayReceiver
+
+    a: Any = _agent(tmp_path, "replay:x")
+    lat0, lon0 = 46.5190, 6.5670
+    wp = MissionItem(
+        MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT, 5.0, lat_e7=e7(lat0), lon_e7=e7(lon0), alt_m=30.0
+    )
+    a.state.mission = _Mission({3: 0}, [wp, wp, wp, wp])
+    a.state.current_seq = 3
+    boot0 = 10_000
+    a.time.update(int(a.base_s * 1e6), boot0)  # boot 10 s = base
+    for k in range(60):  # 12 s at 5 Hz: 4 s of approach from 8 m south at 2 m/s, then hovering
+        t = k * 0.2
+        north = -8.0 + 2.0 * t if t < 4.0 else 0.0
+        v = 2.0 if t < 4.0 else 0.0
+        a.track.add(Sample(boot0 + round(t * 1000), lat0 + north / 111_132.0, lon0, 30.0, v, 0.0, 0.0))
+    log = tmp_path / "rx.jsonl"
+    lines = [
+        {"pulse": p, "unix_s": a.base_s + 0.5 + p, "toa_ps": 10**12 + p * 10**12 + 1234} for p in range(11)
+    ]
+    log.write_text("\n".join(json.dumps(x) for x in lines) + "\n\n")
+    for arrival in ReplayReceiver(log).arrivals():
+        a.hear(arrival)
+    stored = a.outbox.range(1, 100)
+    assert [r.pulse for r in stored] == [4, 5, 6, 7, 8, 9, 10]  # 0.5–3.5 s: moving at 2 m/s
+    assert all(r.stop == 0 and r.toa_ps == 10**12 + r.pulse * 10**12 + 1234 for r in stored)
+    assert all(abs(r.lat_deg - lat0) < 1e-8 for r in stored) and a.state.not_steady == 4
+    assert [r.seq for r in stored] == list(range(1, 8))
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"pulse": 1}\n')
+    with pytest.raises(ValueError, match=r"bad\.jsonl:1"):
+        list(ReplayReceiver(bad).arrivals())
+
+
+def test_a_lost_time_source_is_said(tmp_path: Path) -> None:
+    """GNSS time stops arriving: within TIME_LOST_S the status says so (the STATUSTEXT goes the same way)."""
+    from aoa_rescue import vclock
+    from aoa_rescue.onboard.agent import TIME_LOST_S
+
+    a: Any = _agent(tmp_path)
+
+    async def main() -> tuple[str, str]:
+        a._last_time_s = asyncio.get_running_loop().time()
+        a.time.update(int(1.8e15), 1000)
+        task = asyncio.get_running_loop().create_task(a._health())
+        await asyncio.sleep(2.0)
+        first = a.reporter.health.get("time", "")
+        await asyncio.sleep(TIME_LOST_S + 1.0)
+        task.cancel()
+        return first, a.reporter.health.get("time", "")
+
+    first, later = vclock.run(main())
+    assert first == "ok" and later == "no GNSS time"

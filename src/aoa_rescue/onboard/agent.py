@@ -150,7 +150,7 @@ class Agent:
         self.link: MavEndpoint | None = None
         self._heard_until: float | None = None
         self._pending: list[Arrival] = []
-        self._last_time_s = time.monotonic()
+        self._last_time_s = -math.inf  # loop time of the last SYSTEM_TIME with GNSS time
         self._downloading = False
         self._tasks: list[asyncio.Task[None]] = []
         self.on_measured: Callable[[Measurement], None] | None = None
@@ -259,7 +259,7 @@ class Agent:
         t = msg.get_type()
         if t == "SYSTEM_TIME":
             if int(msg.time_unix_usec) > 0:
-                self._last_time_s = time.monotonic()
+                self._last_time_s = asyncio.get_running_loop().time()
             self.time.update(int(msg.time_unix_usec), int(msg.time_boot_ms))
         elif t == "GLOBAL_POSITION_INT":
             if (int(msg.lat), int(msg.lon)) == (0, 0):
@@ -463,7 +463,7 @@ class Agent:
         """The time source's health into the status and, when it changes for the worse, a STATUSTEXT."""
         while True:
             await asyncio.sleep(1.0)
-            ok = self.time.valid and time.monotonic() - self._last_time_s < TIME_LOST_S
+            ok = self.time.valid and asyncio.get_running_loop().time() - self._last_time_s < TIME_LOST_S
             state = "ok" if ok else ("no GNSS time" if self.time.valid else "waiting")
             if state != self.state.health.get("time"):
                 if state == "no GNSS time":
