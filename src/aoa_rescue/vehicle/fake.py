@@ -217,6 +217,7 @@ class FakeVehicle:
         return self
 
     async def __aexit__(self, *exc: object) -> None:
+        self.mission.close()
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)

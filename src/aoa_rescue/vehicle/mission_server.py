@@ -113,6 +113,10 @@ class MissionServer:
         enc = self.mav.mission_request_encode if legacy else self.mav.mission_request_int_encode
         self.send(enc(partner[0], partner[1], seq, 0), partner[0])
 
+    def close(self) -> None:
+        """Stop serving: an upload in progress is abandoned (its re-request task ends)."""
+        self._cancel_upload()
+
     def _cancel_upload(self) -> None:
         if self._upload is not None and self._upload.task is not None:
             self._upload.task.cancel()
