@@ -556,7 +556,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--trials", type=int, default=100_000, help="trials per (K, ψ) point")
     f.add_argument("--seed", type=int, default=2)
     f.add_argument("--no-claims", action="store_true", help="skip the claims checks")
-    f.add_argument("--workers", type=int, help="processes for the sweeps (default: every core)")
+    f.add_argument(
+        "--workers",
+        type=int,
+        help="processes for the sweeps (default 1: numpy's threads already use the cores)",
+    )
     f.set_defaults(func=cmd_figures)
 
     v = sub.add_parser("fake-vehicle", help="a simulated autopilot speaking MAVLink over UDP")

@@ -128,15 +128,27 @@ def sweeps_parallel(
     progress: Progress | None = None,
     workers: int | None = None,
 ) -> dict[str, Sweep]:
-    """Several sweeps (name → (σ, φ0 or None)), one (sweep, K) per job on ``workers`` processes (default:
-    every core). Each job draws from its own seed exactly as :func:`sweep` does, so the result is the
-    same, bit for bit, whatever the number of workers."""
+    """Several sweeps (name → (σ, φ0 or None)), one (sweep, K) per job, in this process or on ``workers``
+    processes. Each job draws from its own seed exactly as :func:`sweep` does, so the result is the same,
+    bit for bit, whatever the number of workers. The default is one: numpy's own threads already keep
+    every core busy (measured on the 2-core machine: 283 s in-process at 192 % CPU, 362 s on two
+    processes, which then fight over the cores)."""
     psi = np.arange(-90.0, 90.5, 1.0)
     k_list = tuple(ks)
     var = {name: np.empty((len(k_list), psi.size)) for name in specs}
     se = {name: np.empty((len(k_list), psi.size)) for name in specs}
-    n = workers or os.cpu_count() or 1
-    with ProcessPoolExecutor(max_workers=n) as pool:
+    n = workers or 1
+    if n == 1:
+        for name, (sigma, phi0) in specs.items():
+            for i, K in enumerate(k_list):
+                var[name][i], se[name][i] = _sweep_row(sigma, K, psi, trials, seed, phi0)
+                if progress is not None:
+                    progress(1)
+        return {
+            name: Sweep(sigma, phi0, k_list, psi, var[name], se[name], trials, seed)
+            for name, (sigma, phi0) in specs.items()
+        }
+    with ProcessPoolExecutor(max_workers=min(n, os.cpu_count() or n)) as pool:
         jobs = {
             pool.submit(_sweep_row, sigma, K, psi, trials, seed, phi0): (name, i)
             for name, (sigma, phi0) in specs.items()
@@ -318,7 +330,7 @@ def write_figures(
     workers: int | None = None,
 ) -> dict[str, object]:
     """Write Fig. 2, Fig. 3(a), Fig. 3(b) (PNG + CSV), the fixed-φ0 variants, and summary.json (with the
-    claims table when ``with_claims``). The 44 sweep rows run on ``workers`` processes (every core)."""
+    claims table when ``with_claims``). The 44 sweep rows run in-process unless ``workers`` says more."""
     out_dir.mkdir(parents=True, exist_ok=True)
     sweeps = sweeps_parallel(
         {
