@@ -131,7 +131,7 @@ def sweeps_parallel(
     """Several sweeps (name → (σ, φ0 or None)), one (sweep, K) per job, in this process or on ``workers``
     processes. Each job draws from its own seed exactly as :func:`sweep` does, so the result is the same,
     bit for bit, whatever the number of workers. The default is one: numpy's own threads already keep
-    every core busy (measured on the 2-core machine: 283 s in-process at 192 % CPU, 362 s on two
+    every core busy (measured on the 2-core machine: 283 s in-process at 192 % CPU, 341 s on two
     processes, which then fight over the cores)."""
     psi = np.arange(-90.0, 90.5, 1.0)
     k_list = tuple(ks)
