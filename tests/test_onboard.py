@@ -199,15 +199,20 @@ def test_field_processes_end_to_end(tmp_path: Path) -> None:
             assert seqs == list(range(1, f.outbox_count(name) + 1)) and seqs, name
 
 
+def _until_measured(f: Field, run: subprocess.Popen[str], n: int) -> None:
+    """Until er1's agent has committed ``n`` reports (bounded; the run must still be going)."""
+    deadline = time.monotonic() + 120
+    while f.outbox_count("er1") < n:
+        assert time.monotonic() < deadline and run.poll() is None
+        time.sleep(0.05)
+
+
 def test_agent_sigkilled_mid_stop_and_restarted_loses_nothing(tmp_path: Path) -> None:
     """SIGKILL er1's agent once it has measured a few pulses of its stops, restart it on the same outbox:
     numbering continues, what was never acknowledged is sent again, nothing is stored twice."""
     with field_of(tmp_path) as f:
         run = f.run(tmp_path / "out")
-        deadline = time.monotonic() + 120
-        while f.outbox_count("er1") < 4:
-            assert time.monotonic() < deadline and run.poll() is None
-            time.sleep(0.05)
+        _until_measured(f, run, 4)
         f.agents["er1"].kill()
         f.agents["er1"].wait(10)
         before = f.outbox_count("er1")
@@ -224,10 +229,7 @@ def test_broker_gone_for_a_stop_and_back_without_its_store(tmp_path: Path) -> No
     subscribed again) is asked for again and sent from the outboxes; the result is complete."""
     with field_of(tmp_path) as f:
         run = f.run(tmp_path / "out")
-        deadline = time.monotonic() + 120
-        while f.outbox_count("er1") < 3:
-            assert time.monotonic() < deadline and run.poll() is None
-            time.sleep(0.05)
+        _until_measured(f, run, 3)
         f.broker.kill()
         for p in f.broker.dir.glob("mosquitto.db*"):
             p.unlink()

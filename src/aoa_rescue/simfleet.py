@@ -18,7 +18,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import socket
-from collections.abc import Mapping
 
 from .aio import cancel_and_wait
 from .errors import AoaRescueError
@@ -148,10 +147,3 @@ class SimulatedFleet:
         await cancel_and_wait(self._tasks, 5.0)
         self._tasks.clear()
         await self._stack.aclose()
-
-    def made(self) -> Mapping[tuple[str, str], int]:
-        """Reports each agent has made (for a test; the ground counts from the vehicles' status)."""
-        return {
-            (a.cfg.team.name, a.cfg.vehicle.name): (a.outbox.last_seq if a.outbox else 0)
-            for a in self.agents.values()
-        }

@@ -153,7 +153,6 @@ class Agent:
         self._last_time_s = -math.inf  # loop time of the last SYSTEM_TIME with GNSS time
         self._downloading = False
         self._tasks: list[asyncio.Task[None]] = []
-        self.on_measured: Callable[[Measurement], None] | None = None
         self.simulated: SimulatedReceiver | None = None
 
     @property
@@ -376,8 +375,6 @@ class Agent:
         r = self.outbox.add(m)  # committed before it is published
         self.reporter.send_numbered(r)
         self.state.measured += 1
-        if self.on_measured is not None:
-            self.on_measured(m)
 
     async def _serial(self, spec: str) -> None:
         """The UWB receiver on a serial port (``DEVICE:BAUD``), its line protocol (``SerialReceiver``);

@@ -86,7 +86,3 @@ class Outbox:
             (first_seq, last_seq, limit),
         ).fetchall()
         return [ToaReport.from_json(b.encode()) for (b,) in rows]
-
-    def count(self) -> int:
-        """Reports stored."""
-        return int(self._db.execute("SELECT COUNT(*) FROM reports").fetchone()[0])

@@ -37,7 +37,6 @@ __all__ = [
     "SerialReceiver",
     "SimulatedReceiver",
     "TickClock",
-    "toa_ps_of",
 ]
 
 C_M_S = 299_792_458.0
@@ -54,11 +53,6 @@ class Arrival:
     pulse: int
     unix_s: float
     toa_ps: int
-
-
-def toa_ps_of(unix_s: float, base_unix_s: float) -> int:
-    """Integer picoseconds of an instant since the operation base, offset by ``T0_PS``."""
-    return T0_PS + round((unix_s - base_unix_s) * 1e12)
 
 
 class SimulatedReceiver:

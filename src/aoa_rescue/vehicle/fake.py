@@ -77,13 +77,10 @@ class SimClock:
     def __init__(self, speedup: float, utc_epoch_s: float, max_tick_s: float = 1.0) -> None:
         self.speedup, self.utc_epoch_s, self.max_tick_s = speedup, utc_epoch_s, max_tick_s
         self.t_s = 0.0
-        self.slowed_s = 0.0  # simulated time the loop could not honour (the simulation ran slower)
 
     def advance(self, loop_dt_s: float) -> float:
         """Step by the loop time elapsed; return the simulated seconds stepped."""
-        want = max(loop_dt_s, 0.0) * self.speedup
-        dt = min(want, self.max_tick_s)
-        self.slowed_s += want - dt
+        dt = min(max(loop_dt_s, 0.0) * self.speedup, self.max_tick_s)
         self.t_s += dt
         return dt
 
