@@ -8,6 +8,7 @@ import re
 import time
 from pathlib import Path
 
+import aiohttp
 import pytest
 from textual.widgets import DataTable, RichLog, Static
 
@@ -15,6 +16,7 @@ from aoa_rescue.console.app import Confirm, ConsoleApp
 from aoa_rescue.ground import Ground
 from aoa_rescue.scenario import load_scenario
 from aoa_rescue.simfleet import SimulatedFleet
+from aoa_rescue.web.server import WebConfig
 
 from .linkutil import ROOT, free_udp_port
 
@@ -97,10 +99,12 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await pilot.press("h")
         await pilot.press("escape")
         await pilot.press("x")
-        await until(pilot, lambda: (out / "fix.geojson").exists())
-        doc = json.loads((out / "fix.geojson").read_text())
-        lon, lat = doc["features"][0]["geometry"]["coordinates"]
+        await until(pilot, lambda: (out / "operation.geojson").exists())
+        doc = json.loads((out / "operation.geojson").read_text())
+        fix = next(f for f in doc["features"] if f["properties"]["kind"] == "fix")
+        lon, lat = fix["geometry"]["coordinates"]
         assert abs(lat - 46.5223) < 0.001 and abs(lon - 6.5701) < 0.001
+        assert sum(f["properties"]["kind"] == "wedge" for f in doc["features"]) == 3
         log = app.query_one("#events", RichLog)
         assert len(log.lines) > 5
         app.save_screenshot(str(tmp_path / "console.svg"))
@@ -187,11 +191,18 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
             text=True,
         )
         s = load_scenario(path)
-        app = ConsoleApp(lambda: Ground(s, out, attach=True))
+        app = ConsoleApp(lambda: Ground(s, out, attach=True), web=WebConfig(port=0))
         async with app.run_test(size=(80, 24)) as pilot:
             await app.wait_ready()
             g = app.ground
             assert g is not None, events_text(app)
+            assert app.page is not None  # the map page of the attached console: no actions, refused
+            async with aiohttp.ClientSession() as http:
+                async with http.get(app.page.origin + "/api/state") as r:
+                    st = await r.json()
+                    assert st["read_only"] is True and st["actions"] == []
+                async with http.post(app.page.origin + "/api/action/rtl", json={"confirm": True}) as r:
+                    assert r.status == 403 and "read-only" in (await r.json())["error"]
             await until(pilot, lambda: all(v.last_heartbeat_s is not None for v in g.vehicles.values()), 30)
             # a second *driving* ground station on the same operation (a console without --attach) is refused
             from aoa_rescue.bus.collector import GroundConflictError

@@ -370,11 +370,21 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
         lat, lon = _home(args.operator)
         operator = LatLon(lat, lon)
 
+    web = None
+    if args.web or args.listen or args.tiles:
+        from .web.server import MBTiles, WebConfig, parse_listen
+
+        host, port = parse_listen(args.listen or "127.0.0.1:8080")
+        tiles = Path(args.tiles) if args.tiles else None
+        if tiles is not None:
+            MBTiles(tiles).close()  # a bad archive is a one-line error before the console starts
+        web = WebConfig(host, port, tiles, operator)
+
     def ground() -> Ground:
         fleet = SimulatedFleet(scenario) if args.simulate else None
         return Ground(scenario, out, fleet=fleet, broker=args.broker, attach=args.attach, signing_key=key)
 
-    ConsoleApp(ground, operator).run()  # a safety refusal or broker error is shown in the event log
+    ConsoleApp(ground, operator, web).run()  # a safety refusal or broker error is shown in the event log
     return 0
 
 
@@ -602,6 +612,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--operator", help="LAT,LON of the operator, for distance and bearing to the fix")
     c.add_argument("--out", help="directory for missions, store and exports (default out/<scenario>)")
     c.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
+    c.add_argument("--web", action="store_true", help="also serve the map page (its address is in the event log)")
+    c.add_argument(
+        "--listen", help="IP:PORT of the map page (default 127.0.0.1:8080; other addresses need its token)"
+    )
+    c.add_argument("--tiles", help="offline raster basemap for the map page (MBTiles file)")
     c.set_defaults(func=cmd_console)
 
     k = sub.add_parser("collect", help="the collector alone: one operation's reports into a store")

@@ -13,6 +13,7 @@ import asyncio
 import collections
 import contextlib
 import json
+import math
 import secrets
 import time
 from collections.abc import Callable, Coroutine
@@ -38,10 +39,11 @@ from .link.health import TELEMETRY, Readiness
 from .link.mission import MissionClient
 from .link.policy import TransferPolicy
 from .link.transport import MavEndpoint, Message
+from .mapping import operation_geojson
 from .missions.items import Mission
 from .missions.output import MissionSet, prepare, write_mission_set
 from .report import report_keys_from_env
-from .scenario import Autopilot, Scenario
+from .scenario import Autopilot, LatLon, Scenario
 from .store import Store
 
 __all__ = [
@@ -60,6 +62,8 @@ TELEMETRY_CHECK_S = 5.0  # after asking a vehicle for its telemetry, say what ha
 READY_TIMEOUT_S = 90.0  # start: how long every vehicle may take to report a position estimate
 LANDED_ALT_M = 1.0  # below this (relative) altitude, disarmed, a vehicle counts as landed
 QUIET_S = 1.0  # the end of an operation: no report nor status for this long means none is on its way
+TRACK_STEP_M = 1.0  # a flown track keeps a point each time the vehicle has moved this far
+TRACK_MAX_POINTS = 20_000
 STOP_REPORT_GRACE_S = 2.0  # after an explorer completes a stop, reports of it may still be on the way
 
 
@@ -82,6 +86,23 @@ class VehicleState:
     seen_s: dict[str, float] = field(default_factory=dict)  # message type → when last heard (monotonic)
     asked_s: float | None = None  # when its telemetry was last requested
     missing_said: frozenset[str] = frozenset()
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    track: list[tuple[float, float]] = field(default_factory=list)  # (lat, lon) every TRACK_STEP_M
+
+    def moved_to(self, lat_deg: float, lon_deg: float) -> None:
+        """Record a reported position; the track keeps a point every ``TRACK_STEP_M`` (thinned by half
+        when it reaches ``TRACK_MAX_POINTS``, so a long flight costs bounded memory)."""
+        self.lat_deg, self.lon_deg = lat_deg, lon_deg
+        if self.track:
+            la, lo = self.track[-1]
+            dn = (lat_deg - la) * 111_195.0
+            de = (lon_deg - lo) * 111_195.0 * math.cos(math.radians(la))
+            if math.hypot(de, dn) < TRACK_STEP_M:
+                return
+        self.track.append((lat_deg, lon_deg))
+        if len(self.track) > TRACK_MAX_POINTS:
+            self.track = self.track[::2]
 
     @property
     def label(self) -> str:
@@ -558,6 +579,16 @@ class Ground:
         """The collector's latest estimate."""
         return None if self.collector is None else self.collector.estimate
 
+    def map_geojson(self, operator: LatLon | None = None) -> dict[str, Any]:
+        """The operation as GeoJSON (``mapping``): plan, stops reached, flown tracks, wedges and the fix."""
+        return operation_geojson(
+            self.missions,
+            self.estimate,
+            flown={v.label: v.track for v in self.vehicles.values()},
+            reached={v.label: v.reached for v in self.vehicles.values()},
+            operator=operator,
+        )
+
     def _telemetry(self, msg: Message) -> None:
         sysid = msg.get_srcSystem()
         st = self._by_sysid.get(sysid)
@@ -580,6 +611,8 @@ class Ground:
             st.armed = bool(msg.base_mode & 128)
         elif t == "GLOBAL_POSITION_INT":
             st.alt_m = msg.relative_alt / 1000.0
+            if msg.lat or msg.lon:  # 0,0 is "no position yet"
+                st.moved_to(msg.lat / 1e7, msg.lon / 1e7)
         elif t == "SYS_STATUS":
             st.battery_pct = int(msg.battery_remaining)
         elif t == "MISSION_CURRENT":

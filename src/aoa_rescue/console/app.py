@@ -9,12 +9,11 @@ launch (the last three with a confirmation), m toggles the right panel between t
 from __future__ import annotations
 
 import asyncio
-import json
+import contextlib
 import math
 import time
 from collections import Counter
 from collections.abc import Callable
-from pathlib import Path
 from typing import ClassVar
 
 from rich.text import Text
@@ -24,10 +23,12 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Header, RichLog, Static
 
+from ..actions import ACTIONS, export_map, perform
 from ..errors import AoaRescueError
 from ..geodesy import geodetic_to_enu
 from ..ground import LOST_AFTER_S, Ground
 from ..scenario import LatLon, Role
+from ..web.server import MapServer, WebConfig
 from .canvas import compass, fix_map, rose_with_geometry
 
 __all__ = ["Confirm", "ConsoleApp"]
@@ -75,10 +76,17 @@ class ConsoleApp(App[None]):
         Binding("q", "quit", "Quit"),
     ]
 
-    def __init__(self, make_ground: Callable[[], Ground], operator: LatLon | None = None) -> None:
+    def __init__(
+        self,
+        make_ground: Callable[[], Ground],
+        operator: LatLon | None = None,
+        web: WebConfig | None = None,
+    ) -> None:
         super().__init__()
         self.make_ground = make_ground
         self.operator = operator
+        self.web = web  # also serve the map page from the same ground service
+        self.page: MapServer | None = None
         self.ground: Ground | None = None
         self.busy = False
         self.show_map = False
@@ -104,7 +112,10 @@ class ConsoleApp(App[None]):
 
     async def _serve(self) -> None:
         try:
-            async with self.make_ground() as g:
+            async with contextlib.AsyncExitStack() as stack:
+                g = await stack.enter_async_context(self.make_ground())
+                if self.web is not None:
+                    self.page = await stack.enter_async_context(MapServer(g, self.web))
                 self.ground = g
                 self.sub_title = f"{g.scenario.name}: {len(g.jobs)} vehicles"
                 self.refresh_panels()
@@ -269,62 +280,38 @@ class ConsoleApp(App[None]):
 
         self.run_worker(go(), group="actions", name=what)
 
+    def _confirmed(self, name: str) -> None:
+        """Run action ``name`` after its question (``actions.ACTIONS``), or at once when it has none."""
+        act = ACTIONS[name]
+
+        def job(g: Ground) -> object:
+            return perform(g, name, self.operator)
+
+        if act.question is None:
+            self._run(name, job)
+        else:
+            self.push_screen(Confirm(act.question), lambda yes: self._run(name, job) if yes else None)
+
     def action_upload(self) -> None:
         """Upload and verify every mission."""
-        self._run("upload", lambda g: g.upload())
+        self._confirmed("upload")
 
     def action_start(self) -> None:
         """Arm and start every vehicle's mission, after a confirmation (it launches every drone)."""
-        self.push_screen(
-            Confirm("Arm and launch ALL vehicles?"),
-            lambda yes: self._run("start", lambda g: g.start()) if yes else None,
-        )
+        self._confirmed("start")
 
     def action_hold(self) -> None:
         """Hold every vehicle, after a confirmation."""
-        self.push_screen(
-            Confirm("Hold every vehicle where it is?"),
-            lambda yes: self._run("hold", lambda g: g.hold()) if yes else None,
-        )
+        self._confirmed("hold")
 
     def action_rtl(self) -> None:
         """Return every vehicle to launch, after a confirmation."""
-        self.push_screen(
-            Confirm("Return ALL vehicles to launch?"),
-            lambda yes: self._run("rtl", lambda g: g.rtl()) if yes else None,
-        )
+        self._confirmed("rtl")
 
     def action_export(self) -> None:
-        """Write the current fix as GeoJSON and KML next to the missions."""
+        """Write the operation map (plan, flown tracks, wedges, the fix and its ellipse) as GeoJSON and KML."""
         g = self.ground
-        fix = g.estimate.fix if g and g.estimate else None
-        if g is None or fix is None:
-            self.notify("no fix to export yet", severity="warning")
+        if g is None:
+            self.notify("not connected", severity="warning")
             return
-        el = fix.ellipse
-        props = {
-            "kind": "fix",
-            "semi_major_m": el.semi_major_m,
-            "semi_minor_m": el.semi_minor_m,
-            "major_bearing_deg": el.major_bearing_deg,
-            "confidence": el.confidence,
-        }
-        doc = {
-            "type": "FeatureCollection",
-            "features": [
-                {
-                    "type": "Feature",
-                    "properties": props,
-                    "geometry": {"type": "Point", "coordinates": [fix.lon_deg, fix.lat_deg]},
-                }
-            ],
-        }
-        out: Path = g.out_dir
-        (out / "fix.geojson").write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-        (out / "fix.kml").write_text(
-            '<?xml version="1.0" encoding="UTF-8"?>\n<kml xmlns="http://www.opengis.net/kml/2.2"><Document>'
-            f"<Placemark><name>fix (95 % {el.semi_major_m:.1f} × {el.semi_minor_m:.1f} m)</name><Point><coordinates>"
-            f"{fix.lon_deg:.7f},{fix.lat_deg:.7f},0</coordinates></Point></Placemark></Document></kml>\n",
-            encoding="utf-8",
-        )
-        g.log("info", f"fix exported to {out / 'fix.geojson'} and fix.kml")
+        export_map(g, self.operator)

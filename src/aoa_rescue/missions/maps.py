@@ -18,7 +18,7 @@ from ..scenario import LatLon, Role
 from .builder import TeamMissions
 from .items import MavCmd, Mission
 
-__all__ = ["team_geojson", "team_kml"]
+__all__ = ["features_kml", "team_features", "team_geojson", "team_kml"]
 
 FENCE_VERTICES = 72
 
@@ -49,7 +49,8 @@ def _feature(geometry: dict[str, Any], **properties: Any) -> dict[str, Any]:
     return {"type": "Feature", "geometry": geometry, "properties": properties}
 
 
-def _features(tm: TeamMissions, fence_radius_m: float, emitter: LatLon | None) -> list[dict[str, Any]]:
+def team_features(tm: TeamMissions, fence_radius_m: float, emitter: LatLon | None) -> list[dict[str, Any]]:
+    """The team's CR, explorer stops, tracks, geofence and (simulated) emitter as GeoJSON features."""
     team = tm.team
     feats = [
         _feature(
@@ -106,38 +107,81 @@ def _features(tm: TeamMissions, fence_radius_m: float, emitter: LatLon | None) -
 
 def team_geojson(tm: TeamMissions, fence_radius_m: float, emitter: LatLon | None) -> dict[str, Any]:
     """The team's GeoJSON FeatureCollection."""
-    return {"type": "FeatureCollection", "features": _features(tm, fence_radius_m, emitter)}
+    return {"type": "FeatureCollection", "features": team_features(tm, fence_radius_m, emitter)}
+
+
+_STYLES = {  # KML colours are aabbggrr: line, fill
+    "wedge": ("ff00a5ff", "5500a5ff"),
+    "ellipse": ("ff0000ff", "400000ff"),
+    "geofence": ("ff888888", "00000000"),
+    "planned": ("ffff9900", "00000000"),
+    "track": ("ffff9900", "00000000"),
+    "flown": ("ff00cc00", "00000000"),
+}
+
+
+def _name(p: dict[str, Any]) -> str:
+    kind, who = p["kind"], f"{p.get('team', '')}/{p.get('vehicle', '')}"
+    if kind == "wedge":
+        return f"{p['team']} bearing {p['bearing_deg']:.2f}° ± {p['half_width_deg']:.2f}° (2σ)"
+    if kind == "fix":
+        return f"fix (95 % {p['semi_major_m']:.1f} × {p['semi_minor_m']:.1f} m)"
+    names = {
+        "center": f"{who} (CR)",
+        "stop": f"{who} stop {p.get('stop')}" + (" reached" if p.get("reached") else ""),
+        "track": f"{who} track",
+        "planned": f"{who} planned",
+        "flown": f"{who} flown",
+        "geofence": f"{p.get('team')} geofence",
+        "ellipse": "fix 95 % ellipse",
+        "operator": "operator",
+        "emitter": "emitter (simulated)",
+    }
+    return names.get(kind, str(kind))
 
 
 def _kml_coords(coords: list[list[float]], alt_m: float) -> str:
-    return " ".join(f"{lon:.7f},{lat:.7f},{alt_m:g}" for lon, lat in coords)
+    return " ".join(f"{c[0]:.7f},{c[1]:.7f},{alt_m:g}" for c in coords)
+
+
+def _geometry_kml(g: dict[str, Any], alt_m: float) -> str:
+    rel = "<altitudeMode>relativeToGround</altitudeMode>" if alt_m else ""
+    if g["type"] == "Point":
+        return f"<Point>{rel}<coordinates>{_kml_coords([g['coordinates']], alt_m)}</coordinates></Point>"
+    if g["type"] == "LineString":
+        return f"<LineString>{rel}<coordinates>{_kml_coords(g['coordinates'], alt_m)}</coordinates></LineString>"
+    return (
+        "<Polygon><outerBoundaryIs><LinearRing><coordinates>"
+        f"{_kml_coords(g['coordinates'][0], 0.0)}</coordinates></LinearRing></outerBoundaryIs></Polygon>"
+    )
+
+
+def features_kml(doc: dict[str, Any], alt_m: float = 0.0) -> str:
+    """A GeoJSON FeatureCollection as KML 2.2: one placemark per feature, named and styled by its kind.
+
+    Points and lines are at ``alt_m`` above ground when given (the team's flight altitude), else clamped
+    to the ground; polygons are always on the ground."""
+    styles = "".join(
+        f'  <Style id="{k}"><LineStyle><color>{line}</color><width>2</width></LineStyle>'
+        f"<PolyStyle><color>{fill}</color></PolyStyle></Style>\n"
+        for k, (line, fill) in _STYLES.items()
+    )
+    marks = []
+    for f in doc["features"]:
+        p = f["properties"]
+        style = f"<styleUrl>#{p['kind']}</styleUrl>" if p["kind"] in _STYLES else ""
+        body = _geometry_kml(f["geometry"], alt_m)
+        marks.append(f"  <Placemark><name>{escape(_name(p))}</name>{style}{body}</Placemark>")
+    return (
+        '<?xml version="1.0" encoding="UTF-8"?>\n<kml xmlns="http://www.opengis.net/kml/2.2">\n<Document>\n'
+        f"  <name>{escape(str(doc.get('name', 'aoa-rescue')))}</name>\n"
+        + styles
+        + "\n".join(marks)
+        + "\n</Document>\n</kml>\n"
+    )
 
 
 def team_kml(tm: TeamMissions, fence_radius_m: float, emitter: LatLon | None) -> str:
-    """The same features as KML placemarks (altitudes relative to ground)."""
-    alt = tm.team.altitude_m
-    marks = []
-    for f in _features(tm, fence_radius_m, emitter):
-        p, g = f["properties"], f["geometry"]
-        name = {
-            "center": f"{p.get('vehicle')} (CR)",
-            "stop": f"{p.get('vehicle')} stop {p.get('stop')}",
-            "track": f"{p.get('vehicle')} track",
-            "geofence": "geofence",
-            "emitter": "emitter (simulated)",
-        }[p["kind"]]
-        rel = "<altitudeMode>relativeToGround</altitudeMode>"
-        if g["type"] == "Point":
-            body = f"<Point>{rel}<coordinates>{_kml_coords([g['coordinates']], alt)}</coordinates></Point>"
-        elif g["type"] == "LineString":
-            body = f"<LineString>{rel}<coordinates>{_kml_coords(g['coordinates'], alt)}</coordinates></LineString>"
-        else:
-            body = (
-                "<Polygon><outerBoundaryIs><LinearRing><coordinates>"
-                f"{_kml_coords(g['coordinates'][0], 0.0)}</coordinates></LinearRing></outerBoundaryIs></Polygon>"
-            )
-        marks.append(f"  <Placemark><name>{escape(name)}</name>{body}</Placemark>")
-    return (
-        '<?xml version="1.0" encoding="UTF-8"?>\n<kml xmlns="http://www.opengis.net/kml/2.2">\n<Document>\n'
-        f"  <name>{escape(tm.team.name)}</name>\n" + "\n".join(marks) + "\n</Document>\n</kml>\n"
-    )
+    """The same features as KML placemarks (points and tracks at the team's altitude above ground)."""
+    doc = {"name": tm.team.name, "features": team_features(tm, fence_radius_m, emitter)}
+    return features_kml(doc, tm.team.altitude_m)

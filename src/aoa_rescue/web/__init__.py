@@ -1,0 +1,1 @@
+"""The map page for the coordinator (``aoa-rescue console --web``)."""

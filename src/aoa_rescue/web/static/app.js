@@ -1,0 +1,199 @@
+// The coordinator's map: draws the GeoJSON the ground service sends (the same features the exports write)
+// and the vehicles, live from /api/stream; buttons run the console's actions with the same questions.
+"use strict";
+
+const params = new URLSearchParams(location.search);
+const QS = params.get("token") ? "?token=" + encodeURIComponent(params.get("token")) : "";
+const map = L.map("map", { zoomSnap: 0.25 });
+map.setView([0, 0], 2);
+L.control.scale({ metric: true, imperial: false, position: "bottomleft", maxWidth: 160 }).addTo(map);
+
+const North = L.Control.extend({
+  onAdd() {
+    const d = L.DomUtil.create("div", "north");
+    d.innerHTML = "&#9650;<br>N";
+    d.title = "north is up";
+    return d;
+  },
+});
+new North({ position: "topright" }).addTo(map);
+
+const features = L.layerGroup().addTo(map);
+const vehicles = L.layerGroup().addTo(map);
+const gridLayer = L.layerGroup().addTo(map);
+let basemap = null;
+let fitted = false;
+let updates = 0;
+
+const COLORS = {
+  center: "#333", stop: "#1f6fd1", planned: "#1f6fd1", flown: "#0a0", geofence: "#888",
+  wedge: "#ff8c00", fix: "#d00", ellipse: "#d00", operator: "#6a0dad", emitter: "#999",
+};
+
+function pathStyle(p) {
+  const k = p.kind;
+  // the style applies to points too (Leaflet restyles every layer with it), so the classes live here
+  const cls = "aoa-" + k + (p.reached ? " aoa-reached" : "") + (p.team ? " aoa-team-" + p.team : "");
+  const s = { className: cls, color: COLORS[k] || "#000", weight: 2 };
+  if (k === "wedge") Object.assign(s, { fillOpacity: 0.25, weight: 1.5, dashArray: p.ambiguous ? "4 4" : null });
+  if (k === "ellipse") Object.assign(s, { fillOpacity: 0.2, weight: 2 });
+  if (k === "geofence") Object.assign(s, { fill: false, weight: 1, dashArray: "6 6" });
+  if (k === "planned") Object.assign(s, { weight: 1, dashArray: "3 5", opacity: 0.7 });
+  if (k === "flown") Object.assign(s, { weight: 2.5 });
+  return s;
+}
+
+function pointLayer(f, ll) {
+  const p = f.properties;
+  const base = { className: "aoa-" + p.kind, color: COLORS[p.kind] || "#000", weight: 2, fillOpacity: 0.9 };
+  if (p.kind === "fix") {
+    return L.circleMarker(ll, Object.assign(base, { radius: 7, fillColor: "#f33" }))
+      .bindTooltip(`fix ±${p.semi_major_m.toFixed(1)} × ${p.semi_minor_m.toFixed(1)} m (95 %)`,
+        { permanent: true, direction: "right", className: "vlabel" });
+  }
+  if (p.kind === "stop") {
+    return L.circleMarker(ll, Object.assign(base, {
+      radius: 3, fillColor: p.reached ? "#1f6fd1" : "#fff",
+    })).bindTooltip(`${p.team}/${p.vehicle} stop ${p.stop}${p.reached ? " (reached)" : ""}`);
+  }
+  if (p.kind === "operator") {
+    return L.circleMarker(ll, Object.assign(base, { radius: 6, fillColor: "#6a0dad" })).bindTooltip("you");
+  }
+  if (p.kind === "center") {
+    return L.circleMarker(ll, Object.assign(base, { radius: 4, fillColor: "#333" })).bindTooltip(`${p.team} CR`);
+  }
+  return L.circleMarker(ll, Object.assign(base, { radius: 4, fillOpacity: 0.3 })).bindTooltip(p.kind);
+}
+
+// --- a plain metric grid when there is no offline basemap -------------------------------------------------
+function niceStep(m) {
+  const e = Math.pow(10, Math.floor(Math.log10(m)));
+  for (const f of [1, 2, 5, 10]) if (f * e >= m) return f * e;
+  return 10 * e;
+}
+
+function drawGrid() {
+  gridLayer.clearLayers();
+  if (basemap) return;
+  const b = map.getBounds();
+  const c = map.getCenter();
+  const mLat = 111195, mLon = 111195 * Math.cos(c.lat * Math.PI / 180);
+  const widthM = (b.getEast() - b.getWest()) * mLon;
+  const step = niceStep(widthM / 8);
+  const lat0 = Math.floor(b.getSouth() * mLat / step) * step, lat1 = b.getNorth() * mLat;
+  const lon0 = Math.floor(b.getWest() * mLon / step) * step, lon1 = b.getEast() * mLon;
+  const opts = { className: "aoa-grid", interactive: false, color: "#bbb", weight: 1 };
+  for (let y = lat0; y <= lat1 + step; y += step) {
+    gridLayer.addLayer(L.polyline([[y / mLat, b.getWest()], [y / mLat, b.getEast()]], opts));
+  }
+  for (let x = lon0; x <= lon1 + step; x += step) {
+    gridLayer.addLayer(L.polyline([[b.getSouth(), x / mLon], [b.getNorth(), x / mLon]], opts));
+  }
+  document.getElementById("gridstep").textContent = `grid ${step >= 1000 ? step / 1000 + " km" : step + " m"}`;
+}
+
+const GridLabel = L.Control.extend({
+  onAdd() {
+    const d = L.DomUtil.create("div", "north");
+    d.id = "gridstep";
+    d.style.fontSize = "11px";
+    return d;
+  },
+});
+
+// --- the panel ------------------------------------------------------------------------------------------
+function text(id, s) { document.getElementById(id).textContent = s; }
+
+function row(cells) {
+  const tr = document.createElement("tr");
+  for (const c of cells) {
+    const td = document.createElement("td");
+    if (c instanceof Node) td.appendChild(c); else td.textContent = c;
+    tr.appendChild(td);
+  }
+  return tr;
+}
+
+function badge(s, cls) { const b = document.createElement("span"); b.textContent = s; b.className = cls; return b; }
+
+function panel(st) {
+  text("scenario", `${st.scenario} · op ${st.op}`);
+  const fix = st.estimate && st.estimate.fix;
+  const fd = document.getElementById("fix");
+  if (fix) {
+    const e = fix.ellipse;
+    fd.textContent = `${fix.lat_deg.toFixed(6)}, ${fix.lon_deg.toFixed(6)}  ±${e.semi_major_m.toFixed(1)} × ${e.semi_minor_m.toFixed(1)} m (95 %)`;
+    if (fix.warnings.length) fd.textContent += "  ⚠ " + fix.warnings.join("; ");
+    fd.className = fix.warnings.length ? "warning" : "has";
+  } else { fd.textContent = "no fix yet"; fd.className = ""; }
+  const teams = document.querySelector("#teams tbody");
+  teams.replaceChildren(...(st.estimate ? st.estimate.teams : []).map(t => t.status === "estimate"
+    ? row([t.team, `${t.bearing_deg.toFixed(2)}° ± ${t.std_deg.toFixed(2)}°`, `${t.stops_used.length} stops`,
+      t.warnings.length || t.ambiguous ? badge("⚠ " + (t.ambiguous ? "ambiguous " : "") + t.warnings.join("; "), "warning") : ""])
+    : row([t.team, "waiting for reports", "", ""])));
+  const vt = document.querySelector("#vehicles tbody");
+  vt.replaceChildren(...st.vehicles.map(v => row([
+    `${v.team}/${v.vehicle}`,
+    v.link === "ok" ? badge(`${v.silent_s.toFixed(1)}s`, "ok") : badge(v.link === "lost" ? `LOST ${Math.round(v.silent_s)}s` : "none", "bad"),
+    v.mode + (v.armed ? " ⚡" : ""),
+    v.alt_m === null ? "–" : v.alt_m.toFixed(0),
+    v.role === "explorer" ? `${v.stop}/${v.stops}` : (v.stop ? "hov" : "–"),
+  ])));
+  const ev = document.getElementById("events");
+  ev.replaceChildren(...st.events.map(e => { const li = document.createElement("li"); li.textContent = e.text; li.className = e.level; return li; }));
+  ev.scrollTop = ev.scrollHeight;
+  const acts = document.getElementById("actions");
+  if (st.read_only) { acts.textContent = "read-only: attached to another ground station"; return; }
+  if (acts.childElementCount !== st.actions.length) {
+    acts.replaceChildren(...st.actions.map(a => {
+      const b = document.createElement("button");
+      b.textContent = a.label; b.id = "act-" + a.name;
+      b.onclick = () => act(a);
+      return b;
+    }));
+  }
+  for (const b of acts.querySelectorAll("button")) b.disabled = st.busy;
+}
+
+async function act(a) {
+  if (a.question && !window.confirm(a.question)) return;
+  try {
+    const r = await fetch(`/api/action/${a.name}${QS}`, {
+      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ confirm: !!a.question }),
+    });
+    const j = await r.json();
+    if (!r.ok || !j.ok) alert(`${a.label}: ${j.error || "failed"}`);
+  } catch (e) { alert(`${a.label}: ${e}`); }
+}
+
+// --- live state -----------------------------------------------------------------------------------------
+function draw(st) {
+  if (st.tiles && !basemap) {
+    basemap = L.tileLayer(`/tiles/{z}/{x}/{y}${QS}`, { minZoom: st.tiles.min_zoom, maxNativeZoom: st.tiles.max_zoom, maxZoom: 22 }).addTo(map);
+  } else if (!st.tiles && !map.hasLayer(gridLayer)) gridLayer.addTo(map);
+  features.clearLayers();
+  const gj = L.geoJSON(st.map, { style: f => pathStyle(f.properties), pointToLayer: pointLayer }).addTo(features);
+  vehicles.clearLayers();
+  for (const v of st.vehicles) {
+    if (v.lat_deg === null) continue;
+    const color = v.link === "ok" ? "#0a0" : v.link === "lost" ? "#d00" : "#888";
+    L.circleMarker([v.lat_deg, v.lon_deg], { radius: 5, color, fillColor: color, fillOpacity: 1, className: "aoa-vehicle" })
+      .bindTooltip(`${v.team}/${v.vehicle} ${v.mode} ${v.role === "explorer" ? v.stop + "/" + v.stops : ""}`, { className: "vlabel" })
+      .addTo(vehicles);
+  }
+  if (!fitted && gj.getLayers().length) {
+    map.fitBounds(gj.getBounds(), { padding: [20, 20] });
+    fitted = true;
+  }
+  panel(st);
+  document.body.dataset.updates = String(++updates);
+}
+
+new GridLabel({ position: "bottomright" }).addTo(map);
+map.on("moveend zoomend", drawGrid);
+
+const conn = document.getElementById("conn");
+const es = new EventSource(`/api/stream${QS}`);
+es.onopen = () => { conn.textContent = "live"; conn.className = "ok"; };
+es.onerror = () => { conn.textContent = "connection lost: retrying"; conn.className = "bad"; };
+es.onmessage = m => draw(JSON.parse(m.data));
