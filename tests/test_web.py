@@ -137,7 +137,9 @@ def _png(rgb: tuple[int, int, int]) -> bytes:
 
     raw = b"".join(b"\x00" + bytes(rgb) * 256 for _ in range(256))
     ihdr = (256).to_bytes(4, "big") * 2 + bytes([8, 2, 0, 0, 0])
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b"")
+    )
 
 
 def _mbtiles(path: Path, fmt: str = "png") -> None:
@@ -181,7 +183,9 @@ async def test_the_page_guards_its_actions_and_its_data(tmp_path: Path) -> None:
         async with http.get(base + "/static/../server.py", params=auth) as r:
             assert r.status == 404
         async with http.get(base + "/tiles/2/1/1", params=auth) as r:
-            assert r.status == 200 and r.content_type == "image/png" and (await r.read()).startswith(b"\x89PNG")
+            assert (
+                r.status == 200 and r.content_type == "image/png" and (await r.read()).startswith(b"\x89PNG")
+            )
         async with http.get(base + "/tiles/2/1/2", params=auth) as r:
             assert r.status == 404
         async with http.get(base + "/api/state", headers={"Authorization": f"Bearer {token}"}) as r:
@@ -194,21 +198,31 @@ async def test_the_page_guards_its_actions_and_its_data(tmp_path: Path) -> None:
         async with http.get(base + "/api/state", params=auth, headers={"Host": "evil.example"}) as r:
             assert r.status == 403
         action = base + "/api/action/start"
-        async with http.post(action, params=auth, data='{"confirm": true}', headers={"Content-Type": "text/plain"}) as r:
+        async with http.post(
+            action, params=auth, data='{"confirm": true}', headers={"Content-Type": "text/plain"}
+        ) as r:
             assert r.status == 415  # what a cross-site form or no-cors fetch can send
-        async with http.post(action, params=auth, json={"confirm": True}, headers={"Origin": "http://evil.example"}) as r:
+        async with http.post(
+            action, params=auth, json={"confirm": True}, headers={"Origin": "http://evil.example"}
+        ) as r:
             assert r.status == 403
         async with http.post(action, params=auth, json={}) as r:
             assert r.status == 409 and "Arm and launch ALL vehicles?" in (await r.json())["error"]
-        async with http.post(action, params=auth, data=b"\xff{", headers={"Content-Type": "application/json"}) as r:
+        async with http.post(
+            action, params=auth, data=b"\xff{", headers={"Content-Type": "application/json"}
+        ) as r:
             assert r.status == 400
         async with http.post(base + "/api/action/selfdestruct", params=auth, json={}) as r:
             assert r.status == 404
         assert not any(f.flight.armed for f in g.fleet.fakes.values())  # type: ignore[union-attr]
         assert srv.refused == 10 + 1 + 5
-        async with http.post(base + "/api/action/export", params=auth, json={}, headers={"Origin": base}) as r:
+        async with http.post(
+            base + "/api/action/export", params=auth, json={}, headers={"Origin": base}
+        ) as r:
             assert r.status == 200 and (await r.json())["ok"] is True
-        assert (tmp_path / "out" / "operation.geojson").exists() and (tmp_path / "out" / "operation.kml").exists()
+        assert (tmp_path / "out" / "operation.geojson").exists() and (
+            tmp_path / "out" / "operation.kml"
+        ).exists()
         # a flood of live connections: MAX_STREAMS are served, the next is refused, the page still answers
         streams = [await http.get(base + "/api/stream", params=auth) for _ in range(MAX_STREAMS)]
         try:
@@ -251,7 +265,15 @@ def test_bad_web_flags_are_one_line_and_exit_2(tmp_path: Path, flags: list[str],
     _mbtiles(tmp_path / "vector.mbtiles", "pbf")
     args = [f.replace("{tmp}", str(tmp_path)) for f in flags]
     p = subprocess.run(
-        [sys.executable, "-m", "aoa_rescue.cli", "console", str(ROOT / "missions" / "demo.toml"), "--simulate", *args],
+        [
+            sys.executable,
+            "-m",
+            "aoa_rescue.cli",
+            "console",
+            str(ROOT / "missions" / "demo.toml"),
+            "--simulate",
+            *args,
+        ],
         capture_output=True,
         text=True,
         timeout=60,

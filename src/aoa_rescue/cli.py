@@ -612,7 +612,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--operator", help="LAT,LON of the operator, for distance and bearing to the fix")
     c.add_argument("--out", help="directory for missions, store and exports (default out/<scenario>)")
     c.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
-    c.add_argument("--web", action="store_true", help="also serve the map page (its address is in the event log)")
+    c.add_argument(
+        "--web", action="store_true", help="also serve the map page (its address is in the event log)"
+    )
     c.add_argument(
         "--listen", help="IP:PORT of the map page (default 127.0.0.1:8080; other addresses need its token)"
     )

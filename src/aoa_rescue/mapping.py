@@ -26,7 +26,7 @@ from .fusion.fix import Fix
 from .fusion.operation import OperationEstimate
 from .fusion.team import EstimateStatus, TeamEstimate
 from .geodesy import enu_to_geodetic, geodetic_to_enu
-from .missions.maps import features_kml, team_features
+from .missions.maps import emitter_feature, features_kml, team_features
 from .missions.output import MissionSet
 from .scenario import LatLon
 
@@ -180,7 +180,5 @@ def operation_geojson(
         )
     em = ms.scenario.simulation.emitter
     if em is not None:
-        feats.append(
-            _feature({"type": "Point", "coordinates": [em.lon_deg, em.lat_deg]}, kind="emitter", simulated=True)
-        )
+        feats.append(emitter_feature(em))
     return {"type": "FeatureCollection", "name": ms.scenario.name, "features": feats}

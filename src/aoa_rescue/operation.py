@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .actions import export_map
 from .bus.collector import VehicleGaps
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate, fuse
@@ -203,6 +204,7 @@ async def run_operation(
         progress.stage = "collecting"
         tick()
         estimate = await g.drain()
+        export_map(g)  # operation.geojson / .kml: plan, flown tracks, wedges, the fix and its ellipse
         bus_down = g.collector is None or not g.collector.connected.is_set()
         gaps = tuple(g.gaps())
         status = g.collector.vehicle_status if g.collector else {}

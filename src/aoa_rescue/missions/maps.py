@@ -18,7 +18,7 @@ from ..scenario import LatLon, Role
 from .builder import TeamMissions
 from .items import MavCmd, Mission
 
-__all__ = ["features_kml", "team_features", "team_geojson", "team_kml"]
+__all__ = ["emitter_feature", "features_kml", "team_features", "team_geojson", "team_kml"]
 
 FENCE_VERTICES = 72
 
@@ -32,7 +32,8 @@ def _track(m: Mission) -> list[list[float]]:
     pts += [_lonlat(it.lat_e7, it.lon_e7) for it in m.items if it.command == MavCmd.NAV_WAYPOINT]
     if any(it.command == MavCmd.NAV_RETURN_TO_LAUNCH for it in m.items):
         pts.append(pts[0])
-    return pts
+    # one point per place: an explorer takes off at its first stop, and a CR goes only up and down
+    return [p for i, p in enumerate(pts) if i == 0 or p != pts[i - 1]]
 
 
 def _fence(center: LatLon, radius_m: float) -> list[list[float]]:
@@ -77,9 +78,12 @@ def team_features(tm: TeamMissions, fence_radius_m: float, emitter: LatLon | Non
                         hold_s=it.param1,
                     )
                 )
+        track = _track(m)
+        if len(track) < 2:  # a CR's track is a point: it is already drawn as the centre
+            continue
         feats.append(
             _feature(
-                {"type": "LineString", "coordinates": _track(m)},
+                {"type": "LineString", "coordinates": track},
                 kind="track",
                 team=team.name,
                 vehicle=m.vehicle,
@@ -95,14 +99,15 @@ def team_features(tm: TeamMissions, fence_radius_m: float, emitter: LatLon | Non
         )
     )
     if emitter is not None:
-        feats.append(
-            _feature(
-                {"type": "Point", "coordinates": [emitter.lon_deg, emitter.lat_deg]},
-                kind="emitter",
-                simulated=True,
-            )
-        )
+        feats.append(emitter_feature(emitter))
     return feats
+
+
+def emitter_feature(emitter: LatLon) -> dict[str, Any]:
+    """The simulated emitter (only simulations know where it is)."""
+    return _feature(
+        {"type": "Point", "coordinates": [emitter.lon_deg, emitter.lat_deg]}, kind="emitter", simulated=True
+    )
 
 
 def team_geojson(tm: TeamMissions, fence_radius_m: float, emitter: LatLon | None) -> dict[str, Any]:
@@ -149,7 +154,9 @@ def _geometry_kml(g: dict[str, Any], alt_m: float) -> str:
     if g["type"] == "Point":
         return f"<Point>{rel}<coordinates>{_kml_coords([g['coordinates']], alt_m)}</coordinates></Point>"
     if g["type"] == "LineString":
-        return f"<LineString>{rel}<coordinates>{_kml_coords(g['coordinates'], alt_m)}</coordinates></LineString>"
+        return (
+            f"<LineString>{rel}<coordinates>{_kml_coords(g['coordinates'], alt_m)}</coordinates></LineString>"
+        )
     return (
         "<Polygon><outerBoundaryIs><LinearRing><coordinates>"
         f"{_kml_coords(g['coordinates'][0], 0.0)}</coordinates></LinearRing></outerBoundaryIs></Polygon>"

@@ -12,7 +12,7 @@ from ..scenario import Role, Scenario
 from .builder import TeamMissions, build_scenario_missions
 from .formats import plan_json, write_plan, write_waypoints
 from .items import Mission
-from .maps import team_geojson, team_kml
+from .maps import emitter_feature, features_kml, team_features, team_geojson, team_kml
 from .plot import plot_team
 from .safety import FlightCheck, validate
 
@@ -74,6 +74,12 @@ def write_mission_set(ms: MissionSet, out_dir: Path) -> list[VehicleSummary]:
     safety = ms.scenario.safety
     emitter = ms.scenario.simulation.emitter
     rows = []
+    every = [f for tm in ms.teams for f in team_features(tm, safety.geofence_radius_m, None)]
+    if emitter is not None:
+        every.append(emitter_feature(emitter))
+    whole = {"type": "FeatureCollection", "name": ms.scenario.name, "features": every}
+    (out_dir / "operation.geojson").write_text(json.dumps(whole, indent=1) + "\n", encoding="utf-8")
+    (out_dir / "operation.kml").write_text(features_kml(whole), encoding="utf-8")
     for tm in ms.teams:
         c = tm.team.center
         (out_dir / f"{tm.team.name}.geojson").write_text(

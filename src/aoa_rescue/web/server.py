@@ -187,7 +187,9 @@ class MapServer:
 
     def _host_ok(self, request: web.Request) -> bool:
         host = request.host.rsplit(":", 1)[0].strip("[]") if request.host else ""
-        allowed = {self.config.host} | ({"localhost", "127.0.0.1", "::1"} if _loopback(self.config.host) else set())
+        allowed = {self.config.host} | (
+            {"localhost", "127.0.0.1", "::1"} if _loopback(self.config.host) else set()
+        )
         return host in allowed
 
     def _token_ok(self, request: web.Request) -> bool:
@@ -361,4 +363,3 @@ def _dumps(doc: dict[str, Any]) -> str:
 
 
 _CSP = "default-src 'self'; img-src 'self' data:; style-src 'self' 'unsafe-inline'; connect-src 'self'"
-
