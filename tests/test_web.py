@@ -16,11 +16,13 @@ from typing import Any
 
 import aiohttp
 import pytest
+import takproto
 
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.ground import Ground
 from aoa_rescue.scenario import LatLon, load_scenario
 from aoa_rescue.simfleet import SimulatedFleet
+from aoa_rescue.tak import FIX_TYPE
 from aoa_rescue.web.server import MAX_STREAMS, MapServer, MBTiles, WebConfig, parse_listen
 
 from .linkutil import ROOT
@@ -64,7 +66,17 @@ async def until(cond: Any, timeout_s: float = 30.0) -> None:
 async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the_fix(tmp_path: Path) -> None:
     from playwright.async_api import async_playwright
 
-    s = load_scenario(scenario_file("demo", tmp_path))
+    path = scenario_file("demo", tmp_path)
+    tak: list[bytes] = []  # a TAK listener on a local port: the coordinator's ATAK, in the test
+
+    class Tak(asyncio.DatagramProtocol):
+        def datagram_received(self, data: bytes, _addr: object) -> None:
+            tak.append(data)
+
+    udp, _ = await asyncio.get_running_loop().create_datagram_endpoint(Tak, local_addr=("127.0.0.1", 0))
+    port = udp.get_extra_info("sockname")[1]
+    path.write_text(path.read_text() + f'\n[tak]\nurl = "udp://127.0.0.1:{port}"\nperiod_s = 2\n')
+    s = load_scenario(path)
     operator = LatLon(46.5200, 6.5600)
     async with (
         Ground(s, tmp_path / "out", fleet=SimulatedFleet(s)) as g,
@@ -121,11 +133,25 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             shot = tmp_path / "map.png"
             await page.screenshot(path=str(shot))
             assert shot.stat().st_size > 20_000
+            # the same fix reached TAK: decoded by takproto, at the ground's position, its CE the ellipse's
+            await until(lambda: bool(g.estimate and g.estimate.fix), 5)
+            assert g.estimate is not None and g.estimate.fix is not None
+            want = g.estimate.fix
+
+            def fix_on_tak() -> Any:
+                msgs = [takproto.parse_proto(takproto.xml2proto(d.decode())) for d in tak]
+                fixes = [m.cotEvent for m in msgs if m is not None and m.cotEvent.type == FIX_TYPE]
+                return next((f for f in reversed(fixes) if abs(f.lat - want.lat_deg) < 2e-7), None)
+
+            await until(lambda: fix_on_tak() is not None, 10)
+            got = fix_on_tak()
+            assert abs(got.lon - want.lon_deg) < 2e-7 and abs(got.ce - want.ellipse.semi_major_m) < 0.01
             if os.environ.get("AOA_SCREENSHOT"):  # `AOA_SCREENSHOT=docs/map.png pytest -k chromium` renews it
                 shutil.copy(shot, os.environ["AOA_SCREENSHOT"])
             assert not errors, errors
         finally:
             await browser.close()
+            udp.close()
 
 
 def _png(rgb: tuple[int, int, int]) -> bytes:

@@ -45,6 +45,7 @@ from .missions.output import MissionSet, prepare, write_mission_set
 from .report import report_keys_from_env
 from .scenario import Autopilot, LatLon, Scenario
 from .store import Store
+from .tak import TakFeed
 
 __all__ = [
     "LOST_AFTER_S",
@@ -250,6 +251,7 @@ class Ground:
         self.on_change: Callable[[], None] | None = None
         self._sigma_cache: dict[tuple[str, int], list[float | None]] = {}
         self.collector: Collector | None = None
+        self.tak: TakFeed | None = None
         self._collector_task: asyncio.Task[None] | None = None
         self.db_path = out_dir / "operation.db"
         self._stack = contextlib.AsyncExitStack()
@@ -332,6 +334,10 @@ class Ground:
         )
         self.collector.on_estimate = self._on_estimate
         self._collector_task = self._spawn(self.collector.run(), "collector")
+        if self.scenario.tak.url and not self.attached:  # one feed per operation: the driving ground's
+            self.tak = await s.enter_async_context(
+                TakFeed(self.scenario.tak, self.scenario.teams, self.op, lambda: self.estimate, self.log)
+            )
         if self.fleet is not None:
             ctx = FleetContext(
                 self.op,

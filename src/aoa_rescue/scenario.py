@@ -31,6 +31,7 @@ __all__ = [
     "SafetyConfig",
     "Scenario",
     "SimulationConfig",
+    "TakConfig",
     "TeamConfig",
     "VehicleConfig",
     "load_scenario",
@@ -136,6 +137,21 @@ class BusConfig:
 
 
 @dataclass(frozen=True)
+class TakConfig:
+    """Where the TAK feed goes (Cursor-on-Target): ``udp://`` (multicast, e.g. ATAK's 239.2.3.1:6969, or
+    unicast), ``tcp://`` or ``tls://HOST:PORT`` of a TAK server; empty: no feed. ``stale_s``: how long a
+    device shows an estimate it has not heard again; ``period_s``: how often unchanged ones are re-sent.
+    TLS uses a client certificate and key (PEM) and, to verify the server, a CA file."""
+
+    url: str = ""
+    stale_s: float = 120.0
+    period_s: float = 10.0
+    cert_file: str | None = None
+    key_file: str | None = None
+    ca_file: str | None = None
+
+
+@dataclass(frozen=True)
 class SafetyConfig:
     """Limits every mission is checked against before it is written or uploaded."""
 
@@ -166,6 +182,7 @@ class Scenario:
     safety: SafetyConfig
     simulation: SimulationConfig
     seed: int
+    tak: TakConfig = TakConfig()
     source_text: str = ""
 
     def all_vehicles(self) -> Iterator[tuple[TeamConfig, VehicleConfig]]:
@@ -504,6 +521,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         seed=sim_r.integer("seed", 1, minimum=0) or 0,
     )
     sim_r.finish()
+    tak = _tak(top.sub("tak"))
     top.finish()
     if problems:
         raise ScenarioError(source, problems)
@@ -513,8 +531,29 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         bus=BusConfig(broker, username, ca_file, unsigned),
         safety=safety,
         simulation=simulation,
+        tak=tak,
         seed=seed if seed is not None else 1,
     )
+
+
+def _tak(r: _Reader | None) -> TakConfig:
+    if r is None:
+        return TakConfig()
+    url = r.string("url", "") or ""
+    stale = r.number("stale_s", 120.0, positive=True) or 120.0
+    period = r.number("period_s", 10.0, positive=True) or 10.0
+    cert, key, ca = r.string("cert_file"), r.string("key_file"), r.string("ca_file")
+    if url and not re.match(r"^(udp|tcp|tls)://[^\s/]+:\d{1,5}/?$", url):
+        r.fail("url", f"must be udp://HOST:PORT, tcp://HOST:PORT or tls://HOST:PORT, got {url!r}")
+    if url.startswith("tls://") and not cert:
+        r.fail("cert_file", "a tls:// TAK server needs the client certificate (PEM)")
+    if period >= stale:
+        r.fail("period_s", f"must be shorter than stale_s ({stale:g} s), or devices drop live estimates")
+    for k, v in (("cert_file", cert), ("key_file", key), ("ca_file", ca)):
+        if v and not url.startswith("tls://"):
+            r.fail(k, "only a tls:// TAK server uses it")
+    r.finish()
+    return TakConfig(url, stale, period, cert, key, ca)
 
 
 @contextmanager

@@ -114,6 +114,16 @@ function row(cells) {
   return tr;
 }
 
+// an ambiguous bearing is said in full; the fusion's notes (e.g. the spherical model was used) as ⚠ N,
+// their text on hover, so the table stays readable
+function notes(t) {
+  if (t.ambiguous) return badge("⚠ AMBIGUOUS: mirror solution as good", "error");
+  if (!t.warnings.length) return "";
+  const b = badge(`⚠ ${t.warnings.length}`, "warning");
+  b.title = t.warnings.join("\n");
+  return b;
+}
+
 function badge(s, cls) { const b = document.createElement("span"); b.textContent = s; b.className = cls; return b; }
 
 function panel(st) {
@@ -129,7 +139,7 @@ function panel(st) {
   const teams = document.querySelector("#teams tbody");
   teams.replaceChildren(...(st.estimate ? st.estimate.teams : []).map(t => t.status === "estimate"
     ? row([t.team, `${t.bearing_deg.toFixed(2)}° ± ${t.std_deg.toFixed(2)}°`, `${t.stops_used.length} stops`,
-      t.warnings.length || t.ambiguous ? badge("⚠ " + (t.ambiguous ? "ambiguous " : "") + t.warnings.join("; "), "warning") : ""])
+      notes(t)])
     : row([t.team, "waiting for reports", "", ""])));
   const vt = document.querySelector("#vehicles tbody");
   vt.replaceChildren(...st.vehicles.map(v => row([

@@ -1,0 +1,268 @@
+"""The TAK feed: Cursor-on-Target events decoded by takproto (TAK's protocol library, not ours), sent over
+UDP, TCP and TLS with a client certificate to local listeners, re-sent and reconnected."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import ssl
+import subprocess
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+import takproto
+from pyproj import Geod
+
+from aoa_rescue.fusion.operation import OperationEstimate
+from aoa_rescue.mapping import WEDGE_REACH
+from aoa_rescue.missions.output import MissionSet, prepare
+from aoa_rescue.scenario import ScenarioError, TakConfig, load_scenario, parse_scenario
+from aoa_rescue.tak import FIX_TYPE, LINE_TYPE, TakFeed, cot_events
+
+from .linkutil import ROOT
+from .test_exports import TARGET, _estimate
+
+GEOD = Geod(ellps="WGS84")
+
+
+def decode(xml: bytes) -> takproto.TakMessage:
+    msg = takproto.parse_proto(takproto.xml2proto(xml.decode()))
+    assert msg is not None
+    return msg
+
+
+@pytest.fixture
+def demo() -> MissionSet:
+    return prepare(load_scenario(ROOT / "missions" / "demo.toml"))
+
+
+def test_the_fix_and_the_bearings_decode_with_takproto(demo: MissionSet) -> None:
+    est = _estimate(demo, std_deg=0.5)
+    events = [decode(e).cotEvent for e in cot_events(demo.scenario.teams, est, "op1", stale_s=90)]
+    assert [e.type for e in events] == [LINE_TYPE] * 3 + [FIX_TYPE]
+    fix = events[-1]
+    assert fix.uid == "aoa-rescue-op1-fix" and fix.how == "m-f"
+    assert (fix.lat, fix.lon) == pytest.approx((TARGET.lat_deg, TARGET.lon_deg), abs=2e-7)  # 7 decimals: 1 cm
+    assert est.fix is not None
+    assert fix.ce == pytest.approx(
+        est.fix.ellipse.semi_major_m, abs=0.01
+    )  # the circle that holds the ellipse
+    assert fix.staleTime - fix.sendTime == 90_000
+    remarks = ET.fromstring(f"<d>{fix.detail.xmlDetail}</d>").findtext("remarks") or ""
+    assert "95 % ellipse 9.8 × 3.7 m" in remarks and fix.detail.contact.callsign == "AoA fix ±10 m"
+    for ev, tm in zip(events[:3], demo.teams, strict=True):
+        c = tm.team.center
+        assert ev.uid == f"aoa-rescue-op1-bearing-{tm.team.name}"
+        assert (ev.lat, ev.lon) == pytest.approx((c.lat_deg, c.lon_deg), abs=2e-7)
+        detail = ET.fromstring(f"<detail>{ev.detail.xmlDetail}</detail>")
+        links = [tuple(map(float, x.get("point", "").split(","))) for x in detail.iter("link")]
+        assert links[0] == pytest.approx((c.lat_deg, c.lon_deg), abs=2e-7)
+        az, _, dist = GEOD.inv(c.lon_deg, c.lat_deg, links[1][1], links[1][0])
+        az_t, _, d_t = GEOD.inv(c.lon_deg, c.lat_deg, TARGET.lon_deg, TARGET.lat_deg)
+        assert (az - az_t + 180) % 360 - 180 == pytest.approx(0.0, abs=0.01)  # the line points at the target
+        assert dist == pytest.approx(WEDGE_REACH * d_t, rel=0.002)
+        assert (
+            ev.detail.contact.callsign.startswith(f"{tm.team.name} bearing ")
+            and "± 0.5°" in ev.detail.contact.callsign
+        )
+    assert cot_events(demo.scenario.teams, None, "op1", 90) == []
+
+
+class Listener:
+    """A local TAK endpoint: UDP datagrams, or a TCP/TLS stream of concatenated events."""
+
+    def __init__(self) -> None:
+        self.events: list[bytes] = []
+        self.connections = 0
+        self.writers: list[asyncio.StreamWriter] = []
+        self._buf = b""
+
+    def feed(self, data: bytes) -> None:
+        self._buf += data
+        while b"</event>" in self._buf:
+            one, self._buf = self._buf.split(b"</event>", 1)
+            self.events.append(one.strip() + b"</event>")
+
+    async def serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.connections += 1
+        self.writers.append(writer)
+        try:
+            while data := await reader.read(65536):
+                self.feed(data)
+        except (ConnectionError, ssl.SSLError):
+            pass
+        finally:
+            writer.close()
+
+    def fixes(self) -> list[takproto.TakMessage]:
+        return [m for m in map(decode, self.events) if m.cotEvent.type == FIX_TYPE]
+
+
+async def until(cond: object, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():  # type: ignore[operator]
+        assert time.monotonic() < deadline, "condition not met in time"
+        await asyncio.sleep(0.05)
+
+
+async def test_udp_feed_sends_new_estimates_at_once_and_unchanged_ones_each_period(demo: MissionSet) -> None:
+    got = Listener()
+
+    class Proto(asyncio.DatagramProtocol):
+        def datagram_received(self, data: bytes, _addr: object) -> None:
+            got.feed(data)
+
+    transport, _ = await asyncio.get_running_loop().create_datagram_endpoint(
+        Proto, local_addr=("127.0.0.1", 0)
+    )
+    port = transport.get_extra_info("sockname")[1]
+    state: dict[str, OperationEstimate | None] = {"est": None}
+    logs: list[str] = []
+    cfg = TakConfig(url=f"udp://127.0.0.1:{port}", stale_s=30, period_s=1.0)
+    try:
+        async with TakFeed(
+            cfg, demo.scenario.teams, "op2", lambda: state["est"], lambda _l, t: logs.append(t)
+        ) as feed:
+            await asyncio.sleep(0.6)
+            assert got.events == []  # nothing to say before there is an estimate
+            state["est"] = _estimate(demo, std_deg=1.0)
+            await until(lambda: len(got.fixes()) == 1, 5)
+            t0 = time.monotonic()
+            await until(lambda: len(got.fixes()) == 2, 5)  # the same estimate again, one period later
+            assert time.monotonic() - t0 > 0.6
+            state["est"] = _estimate(demo, std_deg=0.25)
+            await until(
+                lambda: any("± 0.2°" in decode(e).cotEvent.detail.contact.callsign for e in got.events), 2
+            )
+            assert feed.sent == len(got.events) and feed.failures == 0 and not logs
+    finally:
+        transport.close()
+
+
+def _certs(d: Path) -> dict[str, Path]:
+    """A CA, a server certificate for 127.0.0.1 and a client certificate, all by openssl."""
+
+    def sh(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=60)
+
+    sh(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=test-ca",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+    )
+    (d / "ext.cnf").write_text("subjectAltName=IP:127.0.0.1\n")
+    for who in ("server", "client"):
+        sh(
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-subj",
+            f"/CN={who}",
+            "-keyout",
+            f"{who}.key",
+            "-out",
+            f"{who}.csr",
+        )
+        extra = ["-extfile", "ext.cnf"] if who == "server" else []
+        sh("x509", "-req", "-in", f"{who}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-days", "2", "-out", f"{who}.pem", *extra)  # fmt: skip
+    return {k: d / k for k in ("ca.pem", "server.pem", "server.key", "client.pem", "client.key")}
+
+
+async def test_tls_feed_with_a_client_certificate_and_a_reconnect(demo: MissionSet, tmp_path: Path) -> None:
+    c = _certs(tmp_path)
+    server_ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH, cafile=str(c["ca.pem"]))
+    server_ctx.load_cert_chain(c["server.pem"], c["server.key"])
+    server_ctx.verify_mode = ssl.CERT_REQUIRED  # a TAK server admits only clients with a certificate
+    got = Listener()
+    server = await asyncio.start_server(got.serve, "127.0.0.1", 0, ssl=server_ctx)
+    port = server.sockets[0].getsockname()[1]
+    est = _estimate(demo)
+    logs: list[str] = []
+    cfg = TakConfig(
+        url=f"tls://127.0.0.1:{port}",
+        stale_s=30,
+        period_s=0.5,
+        cert_file=str(c["client.pem"]),
+        key_file=str(c["client.key"]),
+        ca_file=str(c["ca.pem"]),
+    )
+    async with TakFeed(cfg, demo.scenario.teams, "op3", lambda: est, lambda _l, t: logs.append(t)) as feed:
+        await until(lambda: len(got.fixes()) >= 1)
+        (fix,) = got.fixes()[:1]
+        assert fix.cotEvent.uid == "aoa-rescue-op3-fix"
+        assert math.isclose(fix.cotEvent.lat, TARGET.lat_deg, abs_tol=2e-7)
+        server.close()  # the TAK server goes away, and comes back on the same port
+        for w in got.writers:
+            w.close()
+        await server.wait_closed()
+        await until(lambda: any(t.endswith("retrying") for t in logs), 20)
+        server = await asyncio.start_server(got.serve, "127.0.0.1", port, ssl=server_ctx)
+        await until(lambda: got.connections >= 2, 40)
+        n = len(got.fixes())
+        await until(lambda: len(got.fixes()) > n, 10)
+        await until(lambda: any(t.endswith("connected") for t in logs), 10)  # said once it has held 2 s
+        assert feed.failures >= 1
+    server.close()
+
+
+async def test_a_client_without_the_certificate_is_refused_and_retried_not_fatal(
+    demo: MissionSet, tmp_path: Path
+) -> None:
+    c = _certs(tmp_path)
+    server_ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH, cafile=str(c["ca.pem"]))
+    server_ctx.load_cert_chain(c["server.pem"], c["server.key"])
+    server_ctx.verify_mode = ssl.CERT_REQUIRED
+    got = Listener()
+    server = await asyncio.start_server(got.serve, "127.0.0.1", 0, ssl=server_ctx)
+    port = server.sockets[0].getsockname()[1]
+    logs: list[str] = []
+    # a client certificate the server's CA did not sign: the handshake fails, the feed says so and retries
+    (tmp_path / "other").mkdir()
+    other = _certs(tmp_path / "other")
+    cfg = TakConfig(
+        url=f"tls://127.0.0.1:{port}", cert_file=str(other["client.pem"]), key_file=str(other["client.key"]),
+        ca_file=str(c["ca.pem"]),
+    )  # fmt: skip
+    async with TakFeed(
+        cfg, demo.scenario.teams, "op4", lambda: _estimate(demo), lambda _l, t: logs.append(t)
+    ) as feed:
+        await until(lambda: feed.failures >= 1 or bool(logs), 20)
+        await asyncio.sleep(0.5)
+        assert got.fixes() == []
+        assert len([t for t in logs if "TAK" in t]) == 1  # said once, not once per retry
+    server.close()
+
+
+@pytest.mark.parametrize(
+    ("tak", "says"),
+    [
+        ('url = "http://x:1"', "tak.url: must be udp://HOST:PORT"),
+        ('url = "tls://127.0.0.1:8089"', "tak.cert_file: a tls:// TAK server needs the client certificate"),
+        (
+            'url = "udp://239.2.3.1:6969"\nstale_s = 5\nperiod_s = 10',
+            "tak.period_s: must be shorter than stale_s",
+        ),
+        ('url = "udp://239.2.3.1:6969"\nca_file = "ca.pem"', "tak.ca_file: only a tls:// TAK server uses it"),
+        ('url = "udp://239.2.3.1:6969"\ncolour = "red"', "tak.colour: unknown key"),
+    ],
+)
+def test_bad_tak_settings_are_named(tak: str, says: str) -> None:
+    import tomllib
+
+    data = tomllib.loads((ROOT / "missions" / "single-trf.toml").read_text() + f"\n[tak]\n{tak}\n")
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario(data, source="s.toml", name="s")
+    assert any(says in p for p in e.value.problems), e.value.problems
