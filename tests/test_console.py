@@ -213,7 +213,9 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
             await until(pilot, lambda: proc.poll() is not None, 90)
             assert proc.returncode == 0, proc.stderr.read() if proc.stderr else ""
             await until(
-                pilot, lambda: g.estimate is not None and len(g.estimate.teams[0].stops_used) == 3, 10
+                pilot,
+                lambda: g.estimate is not None and len(g.estimate.teams[0].stops_used) == g.planned["alpha"],
+                10,
             )
             await pilot.press("u")
             await until(pilot, lambda: any("read-only" in e for e in events(app)), 5)
@@ -227,7 +229,7 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
             assert g2 is not None
             await until(pilot, lambda: g2.estimate is not None, 10)
             assert g2.estimate is not None
-            assert len(g2.estimate.teams[0].stops_used) == 3
+            assert len(g2.estimate.teams[0].stops_used) == g2.planned["alpha"]
             assert abs(g2.estimate.teams[0].bearing_deg - bearing) < 1e-3
     finally:
         broker.stop()

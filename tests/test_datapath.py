@@ -211,6 +211,9 @@ needs_mosquitto = pytest.mark.skipif(
 
 def _scenario_with_long_hovers(tmp_path: Path, port: int) -> Path:
     text = (ROOT / "missions" / "single-trf.toml").read_text().replace("hover_s = 5", "hover_s = 60")
+    text = text.replace(
+        "target_std_deg = 0.5", "stops = 3"
+    )  # a stream of ~550 reports, whatever the prediction
     bus = f'[bus]\nbroker = "mqtt://127.0.0.1:{port}"\nallow_unsigned = true\n\n'
     text = text.replace("[simulation]", bus + "[simulation]")
     p = tmp_path / "long.toml"
@@ -416,6 +419,7 @@ async def test_a_flood_of_50k_forged_reports_changes_nothing(tmp_path: Path) -> 
     broker.start()
     try:
         text = (ROOT / "missions" / "single-trf.toml").read_text().replace("hover_s = 5", "hover_s = 60")
+        text = text.replace("target_std_deg = 0.5", "stops = 3")  # as many reports, whatever the prediction
         s = parse_scenario(tomllib.loads(text))
         tp = plan_scenario(s).teams[0]
         assert s.simulation.emitter is not None
@@ -532,7 +536,7 @@ async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
         assert second.counts["rejected:bad_signature"] == len(held)
         assert second.complete and second.fix_error_m is None  # one team: a bearing, no fix
         (team,) = second.to_json()["teams"]  # type: ignore[misc]
-        assert abs(team["error_sigma"]) < 4.5 and team["stops_used"] == 3
+        assert abs(team["error_sigma"]) < 4.5 and team["stops_used"] == second.missions.plan.teams[0].stops
         with Store(second.db_path) as new:
             assert {r.op for r in new.reports()} == {second.op} != {first.op}
         # the first operation's broker session was ended: nothing was queued for it meanwhile

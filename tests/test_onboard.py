@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from aoa_rescue.missions.output import prepare
+from aoa_rescue.planning import plan_scenario
 from aoa_rescue.scenario import load_scenario
 from aoa_rescue.store import Store
 
@@ -178,7 +179,7 @@ def _finish(f: Field, run: subprocess.Popen[str], timeout_s: float = 150.0) -> d
     truth = _truth_bearing(f.scenario)
     err_sigma = math.remainder(team["bearing_deg"] - truth, 360.0) / team["std_deg"]
     assert abs(err_sigma) < 4.0, (team, truth)
-    assert team["stops_used"] == 3
+    assert team["stops_used"] == plan_scenario(load_scenario(f.scenario)).teams[0].stops
     assert doc["complete"] is True and doc["silent"] == []
     return doc
 

@@ -30,7 +30,7 @@ from .bus.broker import BrokerAddress, BusError, EmbeddedBroker
 from .bus.collector import Collector, VehicleGaps, check_claim
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
-from .fusion.team import estimate_team
+from .fusion.team import estimate_team, stop_data
 from .geodesy import geodetic_to_enu
 from .link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
 from .link.errors import LinkError, NotReadyError
@@ -571,10 +571,20 @@ class Ground:
             self._sigma_cache[key] = out
         return self._sigma_cache[key]
 
-    def pulses_per_stop(self) -> int:
-        """Pulses heard per hover (for the plan's σ with several pulses averaged per stop)."""
-        hover = min(t.hover_s for t in self.scenario.teams)
-        return max(1, int(hover // self.scenario.simulation.pulse_period_s))
+    def pulses_heard(self, team: str) -> list[int]:
+        """Pulses heard at each stop with data so far (both the CR and an ER, the fewest over its ERs):
+        what the plan's prediction counts for the stops already flown."""
+        if self.collector is None:
+            return []
+        cfg = next(t for t in self.scenario.teams if t.name == team)
+        data = stop_data(cfg, [r for r in self.collector.reports if r.team == team])
+        got = {d.stop: min(len(p) for p in d.pulses) for d in data if d.pulses}
+        out = []
+        for k in range(self.planned[team]):
+            if k not in got:
+                break
+            out.append(got[k])
+        return out
 
     def _changed(self) -> None:
         if self.on_change is not None:

@@ -9,6 +9,7 @@ checked by a seeded Monte Carlo of the exact ML estimator for an unknown (unifor
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,11 +19,10 @@ from .errors import PlanError
 from .scenario import FormationKind, Scenario, TeamConfig
 from .science import design
 from .science.design import DesignResult
-from .science.estimators import crlb_uniform
-from .science.formation import Formation
-from .science.measurement import DtoaNoise, ToaNoise
+from .science.measurement import DtoaNoise
+from .science.prediction import predicted_std_by_stop_deg
 
-__all__ = ["ScenarioPlan", "TeamPlan", "plan_scenario", "plan_team"]
+__all__ = ["ScenarioPlan", "TeamPlan", "plan_scenario", "plan_team", "pulses_per_stop"]
 
 TRIALS = 100_000
 K_MAX = 40
@@ -37,11 +37,13 @@ class TeamPlan:
         design: the science result (formation in the science frame, CRLB, Monte-Carlo check).
         stops_en_m: ``(K, n_explorers, 2)`` East/North of each explorer's stops, rotated so that ER1's
             first stop lies at ``team.start_bearing_deg`` from the CR.
+        pulses_per_stop: pulses expected at each stop, ⌊hover_s / pulse period⌋ (at least 1).
     """
 
     team: TeamConfig
     design: DesignResult
     stops_en_m: NDArray[np.float64]
+    pulses_per_stop: int = 1
 
     @property
     def stops(self) -> int:
@@ -50,24 +52,24 @@ class TeamPlan:
 
     @property
     def predicted_std_deg(self) -> float:
-        """The Monte-Carlo σ of the bearing estimate (unknown bearing), degrees."""
-        return self.design.monte_carlo.std_deg
+        """The one predicted σ (``science.prediction``) after all K stops, degrees: the fusion's noise model
+        (GNSS and clock errors included) with ``pulses_per_stop`` pulses averaged at each stop."""
+        return self.std_by_stop_deg()[-1]
 
-    def std_by_stop_deg(self, pulses_per_stop: int = 1) -> list[float]:
-        """√CRLB (uniform bearing) after the first k stops, k = 1…K, with that many pulses averaged per stop."""
-        noise = ToaNoise.matching(self.team.dtoa_sigma_m)
-        out = []
-        for k in range(1, self.stops + 1):
-            v = crlb_uniform(Formation(self.stops_en_m[:k]), noise)
-            out.append(
-                math.degrees(math.sqrt(v)) / math.sqrt(pulses_per_stop) if math.isfinite(v) else math.inf
-            )
-        return out
+    def std_by_stop_deg(self, pulses: Sequence[int] | None = None) -> list[float]:
+        """The predicted σ after the first k stops, k = 1…K; ``pulses``: those heard per stop so far (the
+        stops after them count ``pulses_per_stop``)."""
+        per = list(pulses or [])[: self.stops]
+        per += [self.pulses_per_stop] * (self.stops - len(per))
+        t = self.team
+        return predicted_std_by_stop_deg(
+            self.stops_en_m, per, t.dtoa_sigma_m, t.gnss_sigma_m, t.clock_offset_sigma_m
+        )
 
     @property
-    def crlb_std_deg(self) -> float:
-        """√CRLB averaged over the bearing, degrees."""
-        return self.design.predicted_std_deg
+    def monte_carlo_std_deg(self) -> float:
+        """The design's Monte-Carlo check: σ of the exact ML for one pulse per stop, no GNSS or clock error."""
+        return self.design.monte_carlo.std_deg
 
 
 @dataclass(frozen=True)
@@ -96,28 +98,32 @@ def _design_at(team: TeamConfig, kind: FormationKind, stops: int, seed: int) -> 
     )
 
 
-def plan_team(team: TeamConfig, seed: int) -> TeamPlan:
-    """Design one team: at its K, or at the smallest K that meets its target accuracy."""
+def pulses_per_stop(team: TeamConfig, pulse_period_s: float) -> int:
+    """Pulses a hover of ``team.hover_s`` is sure to hear: ⌊hover / period⌋, at least 1."""
+    return max(1, int(team.hover_s // pulse_period_s))
+
+
+def plan_team(team: TeamConfig, seed: int, pulse_period_s: float = 1.0) -> TeamPlan:
+    """Design one team: at its K, or at the smallest K whose predicted σ meets its target accuracy."""
     kind = team.resolved_formation
-    res: DesignResult | None = None
+    pulses = pulses_per_stop(team, pulse_period_s)
     if team.stops is not None:
         res = _design_at(team, kind, team.stops, seed)
-    else:
-        assert team.target_std_deg is not None
-        target = team.target_std_deg
-        k_min = 2 if kind is FormationKind.DRF else 1
-        for K in range(k_min, K_MAX + 1):
-            res = _design_at(team, kind, K, seed)
-            if res.monte_carlo.var_deg2 <= target**2:
-                break
-        else:
-            raise PlanError(
-                f"team {team.name}: no K ≤ {K_MAX} reaches σ ≤ {target:g}° with this radius, step and noise"
-            )
-    assert res is not None
-    return TeamPlan(team, res, _rotate(res.formation.stops_m, team.start_bearing_deg))
+        return TeamPlan(team, res, _rotate(res.formation.stops_m, team.start_bearing_deg), pulses)
+    assert team.target_std_deg is not None
+    target = team.target_std_deg
+    k_min = 2 if kind is FormationKind.DRF else 1
+    for K in range(k_min, K_MAX + 1):
+        res = _design_at(team, kind, K, seed)
+        tp = TeamPlan(team, res, _rotate(res.formation.stops_m, team.start_bearing_deg), pulses)
+        if tp.predicted_std_deg <= target:
+            return tp
+    raise PlanError(
+        f"team {team.name}: no K ≤ {K_MAX} reaches σ ≤ {target:g}° with this radius, step and noise"
+    )
 
 
 def plan_scenario(scenario: Scenario) -> ScenarioPlan:
     """Design every team of the scenario."""
-    return ScenarioPlan(scenario, tuple(plan_team(t, scenario.seed) for t in scenario.teams))
+    period = scenario.simulation.pulse_period_s
+    return ScenarioPlan(scenario, tuple(plan_team(t, scenario.seed, period) for t in scenario.teams))

@@ -20,6 +20,7 @@ from rich.text import Text
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
+from textual.css.query import NoMatches
 from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Header, RichLog, Static
 
@@ -148,9 +149,12 @@ class ConsoleApp(App[None]):
         g = self.ground
         if g is None:
             return
-        self._vehicles(g)
-        self._estimate(g)
-        self._events(g)
+        try:
+            self._vehicles(g)
+            self._estimate(g)
+            self._events(g)
+        except NoMatches:  # the app is closing: its panels are already gone
+            return
 
     def _vehicles(self, g: Ground) -> None:
         table = self.query_one("#vehicles", DataTable)
@@ -206,8 +210,9 @@ class ConsoleApp(App[None]):
     def _estimate(self, g: Ground) -> None:
         est = g.estimate
         lines = Text()
-        pulses = g.pulses_per_stop()
-        plan = {tp.team.name: tp.std_by_stop_deg(pulses) for tp in g.missions.plan.teams}
+        plan = {
+            tp.team.name: tp.std_by_stop_deg(g.pulses_heard(tp.team.name)) for tp in g.missions.plan.teams
+        }
         if est is None:
             lines.append("no reports yet\n")
         for t in est.teams if est else ():

@@ -14,7 +14,9 @@ operation), which adds b_C − b_m to every DToA of ER m at every stop. The aver
 with s² = σ² + σ_g², since every ER's DToA of a pulse shares that pulse's CR error and every DToA of a
 team shares the CR's clock. ER positions are the *reported* ones,
 relative to the CR's reported position, in East/North at the team's centre. The estimator: exact global
-ML for the DRF and for more than two ERs, GLS (the BLUE, eq. 10 generalised) for the TRF.
+ML for every formation. (The paper's TRF estimator, GLS/BLUE of eq. 10, reaches the CRLB only when S is
+isotropic; with the CR's error shared by both ERs it is not, and GLS was up to 11 % worse in variance
+than ML on the demo's two-stop TRF, while its σ was printed from the CRLB: too narrow.)
 """
 
 from __future__ import annotations
@@ -29,9 +31,9 @@ import numpy as np
 
 from ..geodesy import geodetic_to_enu
 from ..report import ToaReport
-from ..scenario import FormationKind, LatLon, Role, TeamConfig
+from ..scenario import LatLon, Role, TeamConfig
 from ..science.angles import phi_rad_to_bearing_deg
-from ..science.estimators import gls_design, mle_design
+from ..science.estimators import mle_design
 from ..science.measurement import ToaNoise
 
 __all__ = [
@@ -214,16 +216,8 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
     if not data:
         return TeamEstimate(team.name, EstimateStatus.NO_DATA, missing_stops=missing)
     P, y, C = _stacked(team, data)
-    kind = team.resolved_formation
     warnings: list[str] = []
-    est, name = None, "ml"
-    if kind is FormationKind.TRF:
-        try:
-            est, name = gls_design(P, y, C), "gls"
-        except ValueError:
-            warnings.append("GLS singular with the stops so far: exact ML used")
-    if est is None:
-        est = mle_design(P, y, C)
+    est, name = mle_design(P, y, C), "ml"
     amb = bool(np.asarray(est.ambiguous))
     if amb:
         warnings.append("stops collinear with the CR so far: the mirror bearing fits as well")

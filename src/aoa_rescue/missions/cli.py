@@ -34,7 +34,8 @@ def summary_json(ms: MissionSet, rows: list[VehicleSummary], out_dir: Path) -> d
                 "formation": tp.team.resolved_formation.value,
                 "stops": tp.stops,
                 "predicted_std_deg": round(tp.predicted_std_deg, 4),
-                "crlb_std_deg": round(tp.crlb_std_deg, 4),
+                "pulses_per_stop": tp.pulses_per_stop,
+                "monte_carlo_one_pulse_std_deg": round(tp.monte_carlo_std_deg, 4),
                 "psi_opt_deg": None if tp.design.psi_opt_deg is None else round(tp.design.psi_opt_deg, 3),
                 "files": [f"{tp.team.name}.geojson", f"{tp.team.name}.kml", f"{tp.team.name}.png"],
             }

@@ -42,7 +42,7 @@ def plot_team(path: Path, plan: TeamPlan, emitter_en_m: tuple[float, float] | No
     ax.set_ylabel("North (m)")
     ax.set_title(
         f"team {team.name}: {team.resolved_formation.value.upper()}, K = {plan.stops}, "
-        f"predicted σ = {plan.predicted_std_deg:.2f}° (CRLB {plan.crlb_std_deg:.2f}°)",
+        f"predicted σ = {plan.predicted_std_deg:.2f}° ({plan.pulses_per_stop} pulses per stop)",
         fontsize=10,
     )
     ax.legend(loc="best", fontsize=8)

@@ -140,6 +140,13 @@ def _std_at(S: NDArray[np.float64], phi: NDArray[np.float64]) -> NDArray[np.floa
         return np.asarray(np.sqrt(1.0 / info))
 
 
+def _gls_std_at(S: NDArray[np.float64], phi: NDArray[np.float64]) -> NDArray[np.float64]:
+    """GLS's own σ: â ~ N(u, S⁻¹), so var(φ̂) ≈ u⊥ᵀ S⁻¹ u⊥ ≥ 1/(u⊥ᵀ S u⊥) (the CRLB), equal only when S is
+    isotropic (the paper's quadrature TRF with independent noise)."""
+    up = np.stack([-np.sin(phi), np.cos(phi)], axis=-1)
+    return np.asarray(np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", up, np.linalg.inv(S), up), 0.0)))
+
+
 def mle(formation: Formation, delays_m: ArrayLike, noise: NoiseModel) -> AoaEstimate:
     """Exact global ML estimate of φ0 for any formation and noise covariance (eq. 3 for the DRF).
 
@@ -172,7 +179,7 @@ def gls(formation: Formation, delays_m: ArrayLike, noise: NoiseModel) -> AoaEsti
         raise ValueError("gls needs stops that are not all collinear with the CR (S is singular)")
     a = np.linalg.solve(S, (y @ Cinv_P)[..., None])[..., 0]
     phi = np.asarray(np.arctan2(a[..., 1], a[..., 0]))
-    return AoaEstimate(phi, _std_at(S, phi), np.zeros(phi.shape, dtype=bool), P.shape[0])
+    return AoaEstimate(phi, _gls_std_at(S, phi), np.zeros(phi.shape, dtype=bool), P.shape[0])
 
 
 def _design_checked(
@@ -217,7 +224,7 @@ def gls_design(positions_m: ArrayLike, delays_m: ArrayLike, cov_m2: ArrayLike) -
         raise ValueError("gls needs stops that are not all collinear with the CR (S is singular)")
     a = np.linalg.solve(S, y @ Cinv_P)
     phi = np.asarray(np.arctan2(a[1], a[0]))
-    return AoaEstimate(phi, _std_at(S, phi), np.zeros(phi.shape, dtype=bool), P.shape[0])
+    return AoaEstimate(phi, _gls_std_at(S, phi), np.zeros(phi.shape, dtype=bool), P.shape[0])
 
 
 def _check_quadrature(formation: Formation) -> None:

@@ -1,0 +1,99 @@
+"""The one predicted σ of a team's bearing: the planner, ``plan-mission``, the console and the termination
+rule all use it, and it is the σ the fusion will print for the same stops (same noise model, same pulses).
+
+With K stops of M explorers at ``stops_en_m`` (East/North of each ER from the CR), each DToA averaged over
+the P pulses heard at its stop, the fusion's covariance (``fusion.team``) of the stacked DToAs is
+
+    var(d̄_m(k)) = (s_E² + s_C²)/P + 2σ_b²,   cov(d̄_m(k), d̄_m'(k)) = s_C²/P + σ_b²   (m ≠ m'),
+    cov(d̄_m(k), d̄_m'(k')) = σ_b² (1 + [m = m'])                                      (k ≠ k'),
+
+with s_E = s_C = √(σ_d²/2 + σ_g²), σ_d the team's one-pulse DToA error, σ_g its GNSS error per axis and σ_b
+its receivers' clock offset. The Fisher information of the bearing φ is J(φ) = u⊥(φ)ᵀ S u⊥(φ) with
+S = Pᵀ C⁻¹ P, and the predicted σ is √(mean over a uniform φ of 1/J(φ)): the CRLB averaged over the
+unknown direction, exactly what ``crlb_uniform`` is for one pulse and no GNSS or clock error. P may
+differ per stop (the pulses actually heard).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["bearing_information", "predicted_std_by_stop_deg", "predicted_std_deg", "stop_covariance"]
+
+PHI_GRID = 720  # uniform bearings the CRLB is averaged over
+
+
+def stop_covariance(
+    stops: int,
+    explorers: int,
+    pulses: Sequence[int],
+    dtoa_sigma_m: float,
+    gnss_sigma_m: float = 0.0,
+    clock_offset_sigma_m: float = 0.0,
+) -> NDArray[np.float64]:
+    """The (K·M, K·M) covariance of the stacked averaged DToAs (module docstring), stop-major."""
+    s2 = dtoa_sigma_m**2 / 2.0 + gnss_sigma_m**2
+    b2 = clock_offset_sigma_m**2
+    n = stops * explorers
+    names = np.tile(np.arange(explorers), stops)
+    C = b2 * (1.0 + (names[:, None] == names[None, :]))
+    for k in range(stops):
+        p = max(int(pulses[k]), 1)
+        blk = np.full((explorers, explorers), s2 / p)
+        blk[np.diag_indices(explorers)] = 2.0 * s2 / p
+        i = k * explorers
+        C[i : i + explorers, i : i + explorers] += blk
+    return C if n else np.zeros((0, 0))
+
+
+def bearing_information(positions_m: ArrayLike, cov_m2: ArrayLike) -> NDArray[np.float64]:
+    """S = Pᵀ C⁻¹ P (2×2): J(φ) = u⊥ᵀ S u⊥ is the Fisher information of the bearing."""
+    P = np.asarray(positions_m, dtype=np.float64).reshape(-1, 2)
+    return np.asarray(P.T @ np.linalg.solve(np.asarray(cov_m2, dtype=np.float64), P))
+
+
+def _mean_crlb_rad2(S: NDArray[np.float64]) -> float:
+    phi = np.linspace(0.0, 2.0 * math.pi, PHI_GRID, endpoint=False)
+    u = np.stack([-np.sin(phi), np.cos(phi)], axis=1)
+    J = np.einsum("ni,ij,nj->n", u, S, u)
+    with np.errstate(divide="ignore"):
+        return float(np.mean(np.where(J > 1e-300, 1.0 / J, math.inf)))
+
+
+def predicted_std_deg(
+    stops_en_m: ArrayLike,
+    pulses: Sequence[int] | int,
+    dtoa_sigma_m: float,
+    gnss_sigma_m: float = 0.0,
+    clock_offset_sigma_m: float = 0.0,
+) -> float:
+    """σ (degrees) after every stop of ``stops_en_m`` (K, M, 2) with ``pulses`` heard per stop (one count,
+    or one per stop); ∞ while the stops cannot fix a bearing."""
+    X = np.asarray(stops_en_m, dtype=np.float64)
+    K, M = X.shape[0], X.shape[1]
+    if K == 0:
+        return math.inf
+    per = [int(pulses)] * K if isinstance(pulses, int) else [int(p) for p in pulses]
+    C = stop_covariance(K, M, per, dtoa_sigma_m, gnss_sigma_m, clock_offset_sigma_m)
+    v = _mean_crlb_rad2(bearing_information(X.reshape(-1, 2), C))
+    return math.degrees(math.sqrt(v)) if math.isfinite(v) else math.inf
+
+
+def predicted_std_by_stop_deg(
+    stops_en_m: ArrayLike,
+    pulses: Sequence[int] | int,
+    dtoa_sigma_m: float,
+    gnss_sigma_m: float = 0.0,
+    clock_offset_sigma_m: float = 0.0,
+) -> list[float]:
+    """:func:`predicted_std_deg` after the first k stops, k = 1…K."""
+    X = np.asarray(stops_en_m, dtype=np.float64)
+    per = [int(pulses)] * X.shape[0] if isinstance(pulses, int) else list(pulses)
+    return [
+        predicted_std_deg(X[:k], per[:k], dtoa_sigma_m, gnss_sigma_m, clock_offset_sigma_m)
+        for k in range(1, X.shape[0] + 1)
+    ]
