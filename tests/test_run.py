@@ -89,3 +89,23 @@ def test_run_signs_its_mavlink_links(tmp_path: Path, capsys: pytest.CaptureFixtu
     )
     doc = json.loads(capsys.readouterr().out)
     assert doc["complete"] and doc["teams"][0]["stops_used"] == 3 and doc["operation"]
+
+
+def test_a_team_stops_measuring_once_its_target_is_met(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``stop_at_std_deg``: after each stop the ground applies the termination rule (the noise from the
+    pulses' scatter, the t interval); once it is met the explorers are sent to their RTL item, the CR with
+    them, and the estimate rests on the stops flown, with no "missing stop" warning."""
+    scenario = with_free_ports("single-trf", tmp_path)
+    text = scenario.read_text().replace("target_std_deg = 0.5", "stops = 5\nstop_at_std_deg = 0.5")
+    scenario.write_text(text)
+    assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "o")]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    (team,) = doc["teams"]
+    assert 3 <= team["stops_used"] < 5, team  # ν ≥ 12 needs 2 stops; σ ≤ 0.5° needs 3 (the plan says 0.32°)
+    assert not any("no data yet" in w for w in team["warnings"]), team["warnings"]
+    assert doc["complete"] is True and all(v["landed"] for v in doc["landed"].values())
+    from aoa_rescue.store import Store
+
+    with Store(tmp_path / "o" / "operation.db") as st:
+        events = [e for e in st.events()] if hasattr(st, "events") else []
+    del events  # the event log is printed: the rule's verdict after each stop

@@ -31,6 +31,7 @@ from .bus.collector import Collector, VehicleGaps, check_claim
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
 from .fusion.team import estimate_team, stop_data
+from .fusion.termination import check_target
 from .geodesy import geodetic_to_enu
 from .link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
 from .link.errors import LinkError, NotReadyError
@@ -90,6 +91,7 @@ class VehicleState:
     lat_deg: float | None = None
     lon_deg: float | None = None
     track: list[tuple[float, float]] = field(default_factory=list)  # (lat, lon) every TRACK_STEP_M
+    terminated_at: int | None = None  # stops flown when the ground ended its measuring on the target
 
     def moved_to(self, lat_deg: float, lon_deg: float) -> None:
         """Record a reported position; the track keeps a point every ``TRACK_STEP_M`` (thinned by half
@@ -260,7 +262,7 @@ class Ground:
         self._clients: dict[str, MissionClient] = {}
         self._store: Store | None = None
         self._released: set[str] = set()  # teams whose CR's hold the ground station has ended
-        self._cr_counts: dict[tuple[str, str], int] = {}  # (team, explorer) → CR reports at its last stop
+        self._terminated: set[str] = set()  # teams whose measuring ended on their target
         self._side: list[asyncio.Task[None]] = []  # one-shot actions (CR release): cancelled at exit
         self._url_of = {m.sysid: u for m, u in self.jobs}
 
@@ -645,25 +647,84 @@ class Ground:
             if int(msg.seq) in st.mission.stop_seqs() and len(st.mission.stop_items) > 1:
                 k = st.mission.stop_seqs().index(int(msg.seq))
                 self._side.append(asyncio.get_running_loop().create_task(self._heard_stop(st, k)))
+                self._side.append(
+                    asyncio.get_running_loop().create_task(self._terminate_safely(st.mission.team, k))
+                )
             self._changed()
 
     async def _heard_stop(self, er: VehicleState, k: int) -> None:
         """An explorer has completed stop k: say so at once, while it flies, if the ground has no report of
-        that stop from it or none from its team's CR since the previous stop (a sensor, agent or bus
-        failure must not wait for the end of the flight to show)."""
+        that stop from it, or none from its team's CR of the same pulses (a sensor, agent or bus failure
+        must not wait for the end of the flight to show)."""
         await asyncio.sleep(STOP_REPORT_GRACE_S)
         if self.collector is None:
             return
         team = er.mission.team
         cr = self._cr_name(team)
-        have = {(r.vehicle, r.stop) for r in self.collector.reports if r.team == team}
-        if (er.mission.vehicle, k) not in have:
+        mine = {
+            r.pulse
+            for r in self.collector.reports
+            if r.team == team and r.vehicle == er.mission.vehicle and r.stop == k
+        }
+        if not mine:
             self.log("error", f"{er.label}: no reports for stop {k + 1} (the whole hover)")
-        cr_count = sum(1 for r in self.collector.reports if r.team == team and r.vehicle == cr)
-        before = self._cr_counts.get((team, er.mission.vehicle), 0)
-        self._cr_counts[(team, er.mission.vehicle)] = cr_count
-        if cr_count == before:
-            self.log("error", f"{team}/{cr}: no reports during stop {k + 1} of {er.mission.vehicle}")
+            return
+        # the CR must have heard the same pulses: a DToA needs both (counting reports between two checks
+        # raised false alarms when a fast simulation flew several stops within the grace)
+        cr_pulses = {r.pulse for r in self.collector.reports if r.team == team and r.vehicle == cr}
+        if not mine & cr_pulses:
+            self.log(
+                "error", f"{team}/{cr}: no reports of the pulses {er.mission.vehicle} heard at stop {k + 1}"
+            )
+
+    async def _terminate_safely(self, team: str, k: int) -> None:
+        try:
+            await self._terminate_if_met(team, k)
+        except Exception as exc:  # a rule that cannot be applied must say so, and the plan flies on
+            self.log(
+                "error", f"{team}: the termination rule failed after stop {k + 1} ({exc!r}); flying the plan"
+            )
+
+    async def _terminate_if_met(self, team: str, k: int) -> None:
+        """With ``stop_at_std_deg``: once every explorer has completed stop k, end the team's measuring if
+        the honest interval meets it (``fusion.termination``): every explorer to its RTL item, the CR
+        released with them. Stops after k are then no longer planned (no "missing stop" warnings). It runs
+        at once (the explorers fly on meanwhile) on the reports stored so far: a report still on its way
+        only makes the interval wider, never the decision bolder."""
+        cfg = next(t for t in self.scenario.teams if t.name == team)
+        target = cfg.stop_at_std_deg
+        if target is None or team in self._terminated or self.attached or self.collector is None:
+            return
+        ers = [
+            v
+            for v in self.vehicles.values()
+            if v.mission.team == team and v.mission.vehicle != cfg.center_vehicle.name
+        ]
+        if not all(v.mission.stop_seqs()[k] in v.reached for v in ers) or k + 1 >= self.planned[team]:
+            return
+        data = [
+            d for d in stop_data(cfg, [r for r in self.collector.reports if r.team == team]) if d.stop <= k
+        ]
+        verdict = check_target(cfg, data, target)
+        self.log("info", verdict.line(team, target, k + 1))
+        if not verdict.met:
+            return
+        self._terminated.add(team)
+        self.planned[team] = k + 1
+        for v in ers:
+            rtl_seq = len(v.mission.wire_items()) - 1
+            try:
+                await self._clients[self._url_of[v.mission.sysid]].set_current(v.mission.sysid, rtl_seq)
+            except LinkError as exc:
+                self.log(
+                    "error", f"{v.label}: could not end its mission ({exc}); it flies its remaining stops"
+                )
+                continue
+            v.terminated_at = k + 1
+        self.log(
+            "warning",
+            f"{team}: measuring ended after stop {k + 1} of {len(ers[0].mission.stop_items)}: explorers returning",
+        )
 
     # --- the team stays together in time -------------------------------------------------------------
 

@@ -105,6 +105,9 @@ class TeamConfig:
     accel_m_s2: float = 2.5  # horizontal acceleration limit (ArduCopter WPNAV_ACCEL, 250 cm/s²)
     accel_z_m_s2: float = 1.0  # vertical acceleration limit (WPNAV_ACCEL_Z, 100 cm/s²)
     jerk_m_s3: float = 1.0  # jerk limit of the S-curve legs (WPNAV_JERK)
+    stop_at_std_deg: float | None = (
+        None  # end measuring once the honest interval meets this σ (fusion.termination)
+    )
 
     @property
     def center_vehicle(self) -> VehicleConfig:
@@ -363,6 +366,7 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
     sigma = r.number("dtoa_sigma_m", required=True, positive=True)
     gnss = r.number("gnss_sigma_m", 0.0, minimum=0.0) or 0.0
     clock = r.number("clock_offset_sigma_m", 0.0, minimum=0.0) or 0.0
+    stop_at = r.number("stop_at_std_deg", positive=True)
     altitude = r.number("altitude_m", required=True, positive=True)
     hover = r.number("hover_s", required=True, positive=True)
     speed = r.number("speed_m_s", 5.0, positive=True, maximum=30.0)
@@ -447,6 +451,7 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         accel_m_s2=accel,
         accel_z_m_s2=accel_z,
         jerk_m_s3=jerk,
+        stop_at_std_deg=stop_at,
     )
 
 

@@ -68,6 +68,8 @@ class StopData:
     pulses: tuple[frozenset[int], ...]
     er_enu_m: np.ndarray  # (n, 3) each ER's mean position, East/North/Up at the reference point
     cr_enu_m: np.ndarray  # (n, 3) the CR's mean position over the same pulses
+    scatter_m2: float = 0.0  # Σ over ERs and pulses of (DToA − the stop's mean)²: the noise, seen by the data
+    scatter_dof: int = 0  # Σ over ERs of (pulses − 1)
 
 
 @dataclass(frozen=True)
@@ -145,6 +147,7 @@ def stop_data(team: TeamConfig, reports: Iterable[ToaReport], ref: LatLon | None
     stops = sorted({k for n in er_names for k in er[n]})
     for k in stops:
         names, pos, dtoa, pulses, er_abs, cr_abs = [], [], [], [], [], []
+        scatter, dof = 0.0, 0
         for n in er_names:
             got = er[n].get(k, {})
             both = sorted(p for p in got if p in cr)
@@ -158,7 +161,10 @@ def stop_data(team: TeamConfig, reports: Iterable[ToaReport], ref: LatLon | None
             er_abs.append([float(np.mean(e[:m])), float(np.mean(nn[:m])), float(np.mean(u[:m]))])
             cr_abs.append([float(np.mean(e[m:])), float(np.mean(nn[m:])), float(np.mean(u[m:]))])
             pos.append([er_abs[-1][0] - cr_abs[-1][0], er_abs[-1][1] - cr_abs[-1][1]])
-            dtoa.append(float(np.mean([(cr[p].toa_ps - got[p].toa_ps) * C_M_PER_PS for p in both])))
+            per_pulse = np.array([(cr[p].toa_ps - got[p].toa_ps) * C_M_PER_PS for p in both])
+            dtoa.append(float(per_pulse.mean()))
+            scatter += float(np.sum((per_pulse - per_pulse.mean()) ** 2))
+            dof += m - 1
             names.append(n)
             pulses.append(frozenset(both))
         if names:
@@ -171,6 +177,8 @@ def stop_data(team: TeamConfig, reports: Iterable[ToaReport], ref: LatLon | None
                     tuple(pulses),
                     np.array(er_abs),
                     np.array(cr_abs),
+                    scatter,
+                    dof,
                 )
             )
     return out

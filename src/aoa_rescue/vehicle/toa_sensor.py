@@ -223,7 +223,10 @@ class SyntheticStops:
         K, M, _ = self.er_true.shape
         sigma, g, b = t.dtoa_sigma_m / math.sqrt(2.0), t.gnss_sigma_m, t.clock_offset_sigma_m
         offsets = rng.normal(0.0, b, M + 1) if b else np.zeros(M + 1)  # [CR, ER 1, …]
-        toa_err = rng.normal(0.0, sigma, (K, M + 1, self.per_stop)).mean(axis=2)
+        per_pulse = rng.normal(0.0, sigma, (K, M + 1, self.per_stop))
+        toa_err = per_pulse.mean(axis=2)
+        dev = per_pulse - toa_err[..., None]  # each pulse's DToA minus the stop's mean: CR's minus ER's
+        scatter = ((dev[:, :1, :] - dev[:, 1:, :]) ** 2).sum(axis=(1, 2))
         pos_err = np.zeros((K, M + 1, 3))
         if g:
             pos_err[..., :2] = rng.normal(0.0, g, (K, M + 1, self.per_stop, 2)).mean(axis=2)
@@ -237,7 +240,17 @@ class SyntheticStops:
             er_pos = self.er_true[k] + pos_err[k, 1:]
             dtoa = (r_cr - r_er[k]) + (toa_err[k, 0] - toa_err[k, 1:]) + (offsets[0] - offsets[1:])
             out.append(
-                StopData(k, names, (er_pos - cr_pos)[:, :2], dtoa, pulses, er_pos, np.tile(cr_pos, (M, 1)))
+                StopData(
+                    k,
+                    names,
+                    (er_pos - cr_pos)[:, :2],
+                    dtoa,
+                    pulses,
+                    er_pos,
+                    np.tile(cr_pos, (M, 1)),
+                    float(scatter[k]),
+                    M * (self.per_stop - 1),
+                )
             )
         return out
 

@@ -1,0 +1,63 @@
+"""When a team may stop measuring: the termination rule of ``science.adaptive`` on a team's real stops.
+
+The noise is estimated from the data, σ̂² = Σ scatter / ν (each stop's pulses around their mean: it does
+not depend on the bearing), with ν = Σ (pulses − 1) over the stops and explorers. The team's covariance
+is rebuilt with σ̂ in place of the planned ``dtoa_sigma_m`` (GNSS and clock errors as the scenario says:
+the scatter cannot see them), the bearing estimated by exact ML, and the 95 % interval is
+φ̂ ± t₀.₉₇₅(ν)·σ̂_φ. The rule: that half-width ≤ 1.96 × ``target_std_deg``, the mirror resolved, and
+ν ≥ ``NU_MIN``; the study (``docs/adaptive.md``) measured this interval's coverage under the rule.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy import stats
+
+from ..scenario import TeamConfig
+from ..science.adaptive import NU_MIN, Z95
+from .team import StopData, estimate_stops
+
+__all__ = ["Termination", "check_target"]
+
+
+@dataclass(frozen=True)
+class Termination:
+    """The rule's verdict after the stops so far, with what it rests on (for the event log)."""
+
+    met: bool
+    half_deg: float  # the honest 95 % interval's half-width
+    sigma_hat_m: float  # the one-pulse DToA noise the data say
+    dof: int
+    reason: str
+
+    def line(self, team: str, target_deg: float, stops: int) -> str:
+        """One line for the event log."""
+        return (
+            f"{team}: 95 % interval ±{self.half_deg:.2f}° after {stops} stops (noise {self.sigma_hat_m * 100:.1f} cm "
+            f"from {self.dof} degrees of freedom), target ±{Z95 * target_deg:.2f}°: {self.reason}"
+        )
+
+
+def check_target(team: TeamConfig, data: list[StopData], target_deg: float) -> Termination:
+    """The termination rule on a team's averaged stops (module docstring)."""
+    dof = sum(d.scatter_dof for d in data)
+    if dof < 1:
+        return Termination(False, math.inf, math.nan, dof, "no pulse scatter yet: keep measuring")
+    sigma_hat = math.sqrt(sum(d.scatter_m2 for d in data) / dof)
+    honest = replace(team, dtoa_sigma_m=max(sigma_hat, 1e-6))
+    est = estimate_stops(honest, data)
+    if est.status.value != "estimate":
+        return Termination(False, math.inf, sigma_hat, dof, "no bearing yet: keep measuring")
+    half = float(stats.t.ppf(0.975, dof)) * est.std_deg
+    if est.ambiguous:
+        return Termination(False, half, sigma_hat, dof, "the mirror bearing fits as well: keep measuring")
+    if dof < NU_MIN:
+        return Termination(
+            False, half, sigma_hat, dof, f"fewer than {NU_MIN} degrees of freedom: keep measuring"
+        )
+    if half <= Z95 * target_deg * (1 + 1e-9) and np.isfinite(half):
+        return Termination(True, half, sigma_hat, dof, "target met: measuring ends")
+    return Termination(False, half, sigma_hat, dof, "keep measuring")
