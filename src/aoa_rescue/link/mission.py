@@ -274,9 +274,10 @@ class MissionClient:
 
     # --- the whole job -------------------------------------------------------------------------------
 
-    async def upload_verified(self, mission: Mission) -> list[MissionItem]:
-        """Upload ``mission`` in its dialect, read it back and compare (ArduPilot's seq 0 is home: skipped)."""
-        await self.upload(mission.sysid, mission.wire_items())
+    async def upload_verified(self, mission: Mission, current_seq: int = 0) -> list[MissionItem]:
+        """Upload ``mission`` in its dialect, read it back and compare (ArduPilot's seq 0 is home: skipped).
+        In flight, ``current_seq`` is the item being flown: PX4 continues from the item flagged current."""
+        await self.upload(mission.sysid, mission.wire_items(current_seq=current_seq))
         return await self.verify(mission)
 
     async def verify(self, mission: Mission) -> list[MissionItem]:

@@ -167,11 +167,12 @@ class Mission:
         """Sequence number of ``items[0]`` on the wire: 1 on ArduPilot (seq 0 is home), 0 on PX4."""
         return 1 if self.autopilot is Autopilot.ARDUPILOT else 0
 
-    def wire_items(self, *, int_frames: bool = True) -> list[WireItem]:
-        """The items with their sequence numbers as this vehicle's dialect numbers them."""
+    def wire_items(self, *, int_frames: bool = True, current_seq: int = 0) -> list[WireItem]:
+        """The items with their sequence numbers as this vehicle's dialect numbers them; ``current_seq`` is
+        flagged current (PX4 continues from it when the mission is replaced in flight)."""
         body = [_wire_frame(i) if int_frames else i for i in self.items]
         items = ([self.home_item()] if self.autopilot is Autopilot.ARDUPILOT else []) + body
-        return [WireItem(seq, seq == 0, it) for seq, it in enumerate(items)]
+        return [WireItem(seq, seq == current_seq, it) for seq, it in enumerate(items)]
 
     def stop_seqs(self) -> tuple[int, ...]:
         """Wire sequence number of each stop's hover waypoint (k = 0 … K − 1)."""

@@ -159,7 +159,7 @@ class FakeVehicle:
             rtl_in_auto=config.autopilot is Autopilot.ARDUPILOT,
         )
         self.mission = MissionServer(
-            self._send, self.link.mav, config.autopilot, self._home_item, self.flight.load
+            self._send, self.link.mav, config.autopilot, self._home_item, self._mission_loaded
         )
         self.answering = True
         self.t_sim_s = 0.0
@@ -371,6 +371,11 @@ class FakeVehicle:
     def _ready(self) -> bool:
         """Past the boot time it needs for a position estimate (``ready_after_s``)."""
         return asyncio.get_running_loop().time() >= self.mission.ready_at_s
+
+    def _mission_loaded(self, items: list[MissionItem], current: int | None) -> None:
+        """A mission stored (``Flight.load`` says what a running mission does with it)."""
+        if self.flight.load(items, current) and self.config.autopilot is Autopilot.ARDUPILOT:
+            self.statustext(MAV_SEVERITY_CRITICAL, "Auto mission changed, restarted command")
 
     def statustext(self, severity: int, text: str) -> None:
         """A STATUSTEXT to the ground station (at most 50 characters, as MAVLink carries)."""

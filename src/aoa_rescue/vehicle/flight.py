@@ -74,14 +74,42 @@ class Flight:
     _leg: tuple[Array, Array, Leg, float] | None = None  # start, target, profile, time flown on it
     _legs_done: int = 0
 
-    def load(self, items: list[MissionItem]) -> None:
-        """A new mission (replaces the old; restarts from its first item)."""
+    def load(self, items: list[MissionItem], current: int | None = None) -> bool:
+        """A new mission. On the ground, or with no mission running, it starts from its first item.
+        Uploaded while a mission runs in AUTO, it replaces the old one as the autopilots do:
+
+        - ArduPilot keeps the current item's index and, if that item's content changed, restarts it
+          (``AP_Mission_ChangeDetector_Copter``, ``ModeAuto::run``: "Auto mission changed, restarted
+          command"); an unchanged current item flies on undisturbed;
+        - PX4 continues from the item uploaded with ``current`` = 1, else from the same index, and
+          re-flies it (``MissionBase::updateMavlinkMission`` → ``onMissionUpdate``: triplets reset).
+
+        Returns True when a running item was restarted (ArduPilot then says so in a STATUSTEXT)."""
+        running = self.mode is FlightMode.AUTO and self.state is MissionState.ACTIVE and not self.landed
+        old = list(self.items)
         self.items = list(items)
+        self._targets = {}
+        self._set_targets()
+        if running and self.items:
+            last = len(self.items) - 1
+            if self.first_seq == 1:  # ArduPilot
+                seq = min(self.current_seq, last)
+                changed = seq >= len(old) or old[seq] != self.items[seq] or seq != self.current_seq
+            else:
+                seq = min(current if current is not None else self.current_seq, last)
+                changed = True
+            self.current_seq = max(seq, self.first_seq)
+            if changed:
+                self._hold_left_s = None
+                self._leg = None
+            return changed
         self.current_seq = self.first_seq if len(items) > self.first_seq else 0
         self.state = MissionState.NOT_STARTED if items else MissionState.NO_MISSION
-        self._targets = {}
         self._hold_left_s = None
         self._leg = None
+        return False
+
+    def _set_targets(self) -> None:
         for seq, it in enumerate(self.items):
             if it.has_position and seq >= self.first_seq:
                 e, n, _ = geodetic_to_enu(it.lat_deg, it.lon_deg, 0.0, self.home_lat_deg, self.home_lon_deg)

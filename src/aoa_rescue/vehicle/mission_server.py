@@ -45,6 +45,7 @@ class _Upload:
     items: list[MissionItem]
     task: asyncio.Task[None] | None = None
     progress: int = 0
+    current: int | None = None  # the seq uploaded with current = 1 (PX4 continues from it)
 
 
 class MissionServer:
@@ -56,7 +57,7 @@ class MissionServer:
         mav: Any,
         autopilot: Autopilot,
         home: Callable[[], MissionItem],
-        on_loaded: Callable[[list[MissionItem]], None],
+        on_loaded: Callable[[list[MissionItem], int | None], None],
         ready_at_s: float = 0.0,
         rerequest_s: float = 0.25,
         max_rerequests: int = 40,
@@ -196,19 +197,23 @@ class MissionServer:
             self._ack(msg, MavMissionResult.UNSUPPORTED_FRAME)
             return
         up.items.append(stored_item(item_of(msg), self.autopilot))  # only what the autopilot keeps
+        if int(msg.current) == 1 and not self.ardupilot:
+            up.current = seq
         up.progress += 1
         if len(up.items) < up.count:
             self._request(partner, len(up.items))
             return
         self._cancel_upload()
         self._last_done = (partner, seq)
-        self._store(up.items)
+        self._store(up.items, up.current)
         self._ack(msg, MavMissionResult.ACCEPTED)
 
-    def _store(self, items: list[MissionItem]) -> None:
+    def _store(self, items: list[MissionItem], current: int | None = None) -> None:
+        """Keep the mission whole once the upload is complete (PX4 writes into its inactive slot and
+        switches then; ArduPilot writes each item as it arrives, which this fake does not model)."""
         self.items = list(items)
         log.debug("mission of %d items stored", len(items))
-        self.on_loaded(self.items)
+        self.on_loaded(self.items, current)
 
     def _on_clear(self, msg: Message) -> None:
         self._cancel_upload()
