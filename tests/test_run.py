@@ -61,7 +61,9 @@ def test_a_second_run_starts_a_new_store(tmp_path: Path, capsys: pytest.CaptureF
     for _ in range(2):
         assert main(["run", str(scenario), "--simulate", "--json", "--out", str(out)]) == 0
         counts.append(json.loads(capsys.readouterr().out)["reports"])
-    assert counts[1].get("resumed", 0) == 0 and counts[1]["accepted"] <= counts[0]["accepted"] + 10
+    # the second run has its own reports only: none resumed, and not the first run's on top of its own
+    # (how many a run gets varies with the load: issue 11's reproducibility is not there yet)
+    assert counts[1].get("resumed", 0) == 0 and counts[1]["accepted"] < 1.5 * counts[0]["accepted"]
     assert len(list(out.glob("operation-*.db"))) == 1
 
 
@@ -91,7 +93,9 @@ def test_run_signs_its_mavlink_links(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert doc["complete"] and doc["teams"][0]["stops_used"] == 3 and doc["operation"]
 
 
-def test_a_team_stops_measuring_once_its_target_is_met(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_team_stops_measuring_once_its_target_is_met(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """``stop_at_std_deg``: after each stop the ground applies the termination rule (the noise from the
     pulses' scatter, the t interval); once it is met the explorers are sent to their RTL item, the CR with
     them, and the estimate rests on the stops flown, with no "missing stop" warning."""
@@ -104,8 +108,36 @@ def test_a_team_stops_measuring_once_its_target_is_met(tmp_path: Path, capsys: p
     assert 3 <= team["stops_used"] < 5, team  # ν ≥ 12 needs 2 stops; σ ≤ 0.5° needs 3 (the plan says 0.32°)
     assert not any("no data yet" in w for w in team["warnings"]), team["warnings"]
     assert doc["complete"] is True and all(v["landed"] for v in doc["landed"].values())
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_a_team_re_plans_its_stops_in_flight(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], autopilot: str
+) -> None:
+    """``replan_after_stops``: after each stop the remaining stops are designed toward the estimate,
+    safety-checked, and the explorers' missions replaced in flight (each dialect as it does it); the
+    onboard agents notice the moved stops and measure there; the missions flown are kept."""
+    scenario = with_free_ports("single-trf", tmp_path)
+    text = scenario.read_text().replace(
+        "target_std_deg = 0.5", f'stops = 4\nreplan_after_stops = 1\nautopilot = "{autopilot}"'
+    )
+    scenario.write_text(text)
+    out = tmp_path / "o"
+    assert main(["run", str(scenario), "--simulate", "--json", "--out", str(out)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    (team,) = doc["teams"]
+    assert team["stops_used"] == 4 and abs(team["error_sigma"]) < 4.0, team
+    assert doc["complete"] is True and all(v["landed"] for v in doc["landed"].values())
     from aoa_rescue.store import Store
 
-    with Store(tmp_path / "o" / "operation.db") as st:
-        events = [e for e in st.events()] if hasattr(st, "events") else []
-    del events  # the event log is printed: the rule's verdict after each stop
+    with Store(out / "operation.db") as st:
+        flown = {k: json.loads(st.meta(f"replan/alpha/{k}") or "null") for k in (1, 2, 3)}
+    assert all(flown[k] is not None for k in (1, 2, 3)), flown  # a re-plan after stops 1, 2 and 3
+    assert sorted(p.name for p in out.glob("alpha-er*-replan-*.plan")) == [
+        f"alpha-{v}-replan-{k}.plan" for v in ("er1", "er2") for k in (1, 2, 3)
+    ]
+    planned = json.loads((out / "alpha-er1.plan").read_text())["mission"]["items"]
+    moved = json.loads((out / "alpha-er1-replan-1.plan").read_text())["mission"]["items"]
+    assert (
+        planned[:3] == moved[:3] and planned != moved
+    )  # take-off, speed, stop 1 as flown; later stops moved

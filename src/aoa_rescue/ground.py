@@ -17,7 +17,7 @@ import math
 import secrets
 import time
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Protocol
@@ -30,9 +30,9 @@ from .bus.broker import BrokerAddress, BusError, EmbeddedBroker
 from .bus.collector import Collector, VehicleGaps, check_claim
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
-from .fusion.team import estimate_team, stop_data
+from .fusion.team import estimate_stops, estimate_team, stop_data
 from .fusion.termination import check_target
-from .geodesy import geodetic_to_enu
+from .geodesy import enu_to_geodetic, geodetic_to_enu
 from .link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
 from .link.errors import LinkError, NotReadyError
 from .link.fleet import UploadOutcome, upload_with
@@ -41,10 +41,15 @@ from .link.mission import MissionClient
 from .link.policy import TransferPolicy
 from .link.transport import MavEndpoint, Message
 from .mapping import operation_geojson
-from .missions.items import Mission
+from .missions.builder import TeamMissions
+from .missions.formats import plan_json, write_plan
+from .missions.items import Mission, e7
+from .missions.kinematics import Kinematics, leg_time_table
 from .missions.output import MissionSet, prepare, write_mission_set
+from .missions.safety import check as check_flights
 from .report import report_keys_from_env
 from .scenario import Autopilot, LatLon, Scenario
+from .science.adaptive import replan_stops
 from .store import Store
 from .tak import TakFeed
 
@@ -202,6 +207,22 @@ class Fleet(Protocol):
     def tasks(self) -> list[asyncio.Task[None]]: ...
 
 
+def _en(m: Mission, idx: int, c: LatLon) -> tuple[float, float]:
+    it = m.items[idx]
+    e, n, _ = geodetic_to_enu(it.lat_deg, it.lon_deg, 0.0, c.lat_deg, c.lon_deg)
+    return float(e), float(n)
+
+
+def _with_stops(m: Mission, first: int, en: np.ndarray, c: LatLon) -> Mission:
+    """``m`` with its hover waypoints from stop ``first`` on moved to ``en`` (R, 2) East/North of ``c``."""
+    items = list(m.items)
+    for j, (e, n) in enumerate(en):
+        idx = m.stop_items[first + j]
+        lat, lon, _ = enu_to_geodetic(float(e), float(n), 0.0, c.lat_deg, c.lon_deg)
+        items[idx] = replace(items[idx], lat_e7=e7(float(lat)), lon_e7=e7(float(lon)))
+    return replace(m, items=tuple(items))
+
+
 class Ground:
     """The ground-station service (module docstring); use as ``async with Ground(...) as g:``."""
 
@@ -263,6 +284,7 @@ class Ground:
         self._store: Store | None = None
         self._released: set[str] = set()  # teams whose CR's hold the ground station has ended
         self._terminated: set[str] = set()  # teams whose measuring ended on their target
+        self._replanned: set[tuple[str, int]] = set()  # (team, stop) after which a re-plan was tried
         self._side: list[asyncio.Task[None]] = []  # one-shot actions (CR release): cancelled at exit
         self._url_of = {m.sysid: u for m, u in self.jobs}
 
@@ -693,7 +715,10 @@ class Ground:
         only makes the interval wider, never the decision bolder."""
         cfg = next(t for t in self.scenario.teams if t.name == team)
         target = cfg.stop_at_std_deg
-        if target is None or team in self._terminated or self.attached or self.collector is None:
+        if team in self._terminated or self.attached or self.collector is None:
+            return
+        if target is None:
+            await self._replan_if_due(team, k)
             return
         ers = [
             v
@@ -708,6 +733,7 @@ class Ground:
         verdict = check_target(cfg, data, target)
         self.log("info", verdict.line(team, target, k + 1))
         if not verdict.met:
+            await self._replan_if_due(team, k)
             return
         self._terminated.add(team)
         self.planned[team] = k + 1
@@ -725,6 +751,112 @@ class Ground:
             "warning",
             f"{team}: measuring ended after stop {k + 1} of {len(ers[0].mission.stop_items)}: explorers returning",
         )
+
+    async def _replan_if_due(self, team: str, k: int) -> None:
+        """With ``replan_after_stops``: once every explorer has completed stop k (k + 1 ≥ that many),
+        design the remaining stops toward the estimate (``science.adaptive.replan_stops``), check them
+        as every plan is checked, and replace the explorers' missions in flight (each dialect keeps
+        flying its current item, ``vehicle.flight``). Any refusal or failure is said, and the old plan
+        flies on."""
+        cfg = next(t for t in self.scenario.teams if t.name == team)
+        after = cfg.replan_after_stops
+        if after is None or k + 1 < after or (team, k) in self._replanned or self.collector is None:
+            return
+        ers = [
+            v
+            for v in self.vehicles.values()
+            if v.mission.team == team and v.mission.vehicle != cfg.center_vehicle.name
+        ]
+        K = len(ers[0].mission.stop_items)
+        if not all(v.mission.stop_seqs()[k] in v.reached for v in ers) or k + 1 >= min(K, self.planned[team]):
+            return
+        self._replanned.add((team, k))
+        t0 = time.monotonic()
+        data = [
+            d for d in stop_data(cfg, [r for r in self.collector.reports if r.team == team]) if d.stop <= k
+        ]
+        est = estimate_stops(cfg, data)
+        if est.status.value != "estimate":
+            self.log("info", f"{team}: no bearing after stop {k + 1} yet: the plan flies on")
+            return
+        tm = next(t for t in self.missions.teams if t.team.name == team)
+        c = cfg.center
+        here = np.array([_en(v.mission, v.mission.stop_items[k], c) for v in ers])
+        static = np.array(
+            [[_en(v.mission, v.mission.stop_items[j], c) for v in ers] for j in range(k + 1, K)]
+        )
+        radii = np.array([cfg.radius_m + j * cfg.step_m for j in range(k + 1, K)])
+        new_en = replan_stops(
+            est.phi_rad, est.std_deg, est.ambiguous, here, radii, static, cfg.hover_s,
+            leg_time_table(Kinematics.of(cfg)),
+        )  # fmt: skip
+        new = {v.label: _with_stops(v.mission, k + 1, new_en[:, i], c) for i, v in enumerate(ers)}
+        teams = tuple(
+            replace(t, missions=tuple(new.get(m.label, m) for m in t.missions)) if t is tm else t
+            for t in self.missions.teams
+        )
+        problems = check_flights(teams, self.scenario.safety).violations
+        design_s = time.monotonic() - t0
+        if problems:
+            self.log(
+                "warning",
+                f"{team}: re-plan after stop {k + 1} refused by the safety check ({problems[0]}); the plan flies on",
+            )
+            return
+        done: list[VehicleState] = []
+        for v in ers:
+            # the item being flown: at least the next stop's (the MISSION_CURRENT saying so may lag the
+            # MISSION_ITEM_REACHED that triggered this); PX4 continues from it, ArduPilot keeps its own
+            flying = max(v.current_seq, v.mission.stop_seqs()[k + 1])
+            try:
+                await self._clients[self._url_of[v.mission.sysid]].upload_verified(
+                    new[v.label], current_seq=flying
+                )
+            except LinkError as exc:
+                self.log(
+                    "error", f"{v.label}: re-planned mission not taken ({exc}); it flies its previous plan"
+                )
+                await self._restore(done)
+                return
+            done.append(v)
+        for v in ers:
+            v.mission = new[v.label]
+        self.missions = replace(self.missions, teams=teams)
+        self._record_replan(team, k, teams)
+        self.log(
+            "warning",
+            f"{team}: re-planned stops {k + 2}–{K} toward {est.bearing_deg:.1f}° ± {est.std_deg:.1f}° "
+            f"(designed in {design_s:.2f} s, uploaded and verified {time.monotonic() - t0:.1f} s after stop {k + 1})",
+        )
+
+    async def _restore(self, updated: list[VehicleState]) -> None:
+        """Put the previous missions back on the explorers that took a re-plan the team could not share."""
+        for v in updated:
+            try:
+                await self._clients[self._url_of[v.mission.sysid]].upload_verified(
+                    v.mission, current_seq=v.current_seq
+                )
+                self.log("warning", f"{v.label}: previous plan restored")
+            except LinkError as exc:
+                self.log(
+                    "error",
+                    f"{v.label}: previous plan NOT restored ({exc}): it flies the re-planned stops alone",
+                )
+
+    def _record_replan(self, team: str, k: int, teams: tuple[TeamMissions, ...]) -> None:
+        """The missions actually flown: a .plan file per re-planned vehicle, and the stops in the store."""
+        tm = next(t for t in teams if t.team.name == team)
+        c = tm.team.center
+        fence = self.scenario.safety.geofence_radius_m
+        flown = {}
+        for m in tm.missions[1:]:
+            write_plan(
+                self.out_dir / f"{m.team}-{m.vehicle}-replan-{k + 1}.plan",
+                plan_json(m, fence, c.lat_deg, c.lon_deg, tm.team.speed_m_s),
+            )
+            flown[m.vehicle] = [[m.items[i].lat_e7, m.items[i].lon_e7] for i in m.stop_items]
+        if self._store is not None:
+            self._store.set_meta(f"replan/{team}/{k + 1}", json.dumps(flown))
 
     # --- the team stays together in time -------------------------------------------------------------
 

@@ -105,9 +105,8 @@ class TeamConfig:
     accel_m_s2: float = 2.5  # horizontal acceleration limit (ArduCopter WPNAV_ACCEL, 250 cm/s²)
     accel_z_m_s2: float = 1.0  # vertical acceleration limit (WPNAV_ACCEL_Z, 100 cm/s²)
     jerk_m_s3: float = 1.0  # jerk limit of the S-curve legs (WPNAV_JERK)
-    stop_at_std_deg: float | None = (
-        None  # end measuring once the honest interval meets this σ (fusion.termination)
-    )
+    stop_at_std_deg: float | None = None  # end measuring once the honest interval meets this σ
+    replan_after_stops: int | None = None  # from then on, re-plan the remaining stops toward the estimate
 
     @property
     def center_vehicle(self) -> VehicleConfig:
@@ -367,6 +366,7 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
     gnss = r.number("gnss_sigma_m", 0.0, minimum=0.0) or 0.0
     clock = r.number("clock_offset_sigma_m", 0.0, minimum=0.0) or 0.0
     stop_at = r.number("stop_at_std_deg", positive=True)
+    replan = r.integer("replan_after_stops", minimum=1, maximum=200)
     altitude = r.number("altitude_m", required=True, positive=True)
     hover = r.number("hover_s", required=True, positive=True)
     speed = r.number("speed_m_s", 5.0, positive=True, maximum=30.0)
@@ -452,6 +452,7 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         accel_z_m_s2=accel_z,
         jerk_m_s3=jerk,
         stop_at_std_deg=stop_at,
+        replan_after_stops=replan,
     )
 
 

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from .missions.kinematics import Kinematics, leg_time_s
+from .missions.kinematics import Kinematics, leg_time_s, leg_time_table
 from .science import design
 from .science.adaptive import AdaptiveConfig, simulate_operations
 from .science.measurement import DtoaNoise
@@ -65,10 +65,7 @@ class Row:
 
 
 def _legs() -> Callable[[np.ndarray], np.ndarray]:
-    kin = Kinematics(5.0, 2.5)
-    grid = np.linspace(0.0, 800.0, 1601)
-    times = np.array([leg_time_s(float(x), 0.0, kin) if x > 0 else 0.0 for x in grid])
-    return lambda d: np.asarray(np.interp(d, grid, times))
+    return leg_time_table(Kinematics(5.0, 2.5))
 
 
 def _static_stops(kind: str, sigma_m: float, target_deg: float) -> np.ndarray:

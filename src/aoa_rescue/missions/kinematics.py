@@ -15,11 +15,15 @@ is the v with ``v·t_a(v) = D`` (monotonic in v, solved by bisection).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
 
 from ..scenario import TeamConfig
 
-__all__ = ["SETTLE_S", "Kinematics", "Leg", "LegProfile", "leg_time_s"]
+__all__ = ["SETTLE_S", "Kinematics", "Leg", "LegProfile", "leg_time_s", "leg_time_table"]
 
 SETTLE_S = 0.5  # after the motion, before a waypoint counts as reached (ArduCopter SITL: 7.5 s vs 7.0 s)
 
@@ -131,3 +135,20 @@ def leg_time_s(
 ) -> float:
     """Duration of one leg, settling included."""
     return Leg.of(horizontal_m, vertical_m, kin, kin.speed_m_s if speed_m_s is None else speed_m_s).duration_s
+
+
+def leg_time_table(
+    kin: Kinematics, max_m: float = 800.0
+) -> Callable[[NDArray[np.float64]], NDArray[np.float64]]:
+    """:func:`leg_time_s` of horizontal legs, vectorised (interpolated every 0.5 m up to ``max_m``, beyond
+    it extrapolated at cruise speed): for planners that price thousands of candidate legs."""
+    grid = np.arange(0.0, max_m + 0.5, 0.5)
+    times = np.array([leg_time_s(float(x), 0.0, kin) if x > 0 else 0.0 for x in grid])
+
+    def legs(d: NDArray[np.float64]) -> NDArray[np.float64]:
+        d = np.asarray(d, dtype=np.float64)
+        return np.asarray(
+            np.where(d <= max_m, np.interp(d, grid, times), times[-1] + (d - max_m) / kin.speed_m_s)
+        )
+
+    return legs

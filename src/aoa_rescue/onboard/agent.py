@@ -56,6 +56,7 @@ log = logging.getLogger(__name__)
 COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 STEADY_M_S = 0.3  # a hover is steady below this speed
+REFRESH_AFTER_S = 1.0  # a steady hover away from its stored item this long: the mission changed
 POSITION_HZ = 20.0
 TIME_LOST_S = 5.0  # no SYSTEM_TIME with GNSS time for this long: the time source has failed
 MAV_SEVERITY_WARNING = 4
@@ -152,6 +153,8 @@ class Agent:
         self._pending: list[Arrival] = []
         self._last_time_s = -math.inf  # loop time of the last SYSTEM_TIME with GNSS time
         self._downloading = False
+        self._elsewhere_since_ms: int | None = None  # since when a steady hover is away from its item
+        self._refreshed_at: int | None = None  # the item a re-download was made for
         self._tasks: list[asyncio.Task[None]] = []
         self.simulated: SimulatedReceiver | None = None
 
@@ -317,8 +320,26 @@ class Agent:
         e, n, _ = geodetic_to_enu(where.lat_deg, where.lon_deg, 0.0, wp.lat_deg, wp.lon_deg)
         radius = max(self.cfg.team.acceptance_radius_m, 0.5)
         if math.hypot(float(e), float(n)) > radius or abs(where.alt_m - wp.alt_m) > max(radius, 1.0):
+            self._hovering_elsewhere(where, seq)
             return None
+        self._elsewhere_since_ms = None
         return m.stops[seq]
+
+    def _hovering_elsewhere(self, where: Sample, seq: int) -> None:
+        """Hovering steadily at a stop item, but not where our copy of the mission has it: the ground has
+        replaced the mission in flight (a re-plan keeps the item count, so MISSION_CURRENT cannot tell).
+        After ``REFRESH_AFTER_S`` of it, download the mission again (once per item): a leg's start, at rest
+        for a moment, does not trigger it, and by a hover's time the ground's upload is long done."""
+        since = self._elsewhere_since_ms
+        if since is None:
+            self._elsewhere_since_ms = where.boot_ms
+            return
+        if where.boot_ms - since < REFRESH_AFTER_S * 1000 or self._downloading or self._refreshed_at == seq:
+            return
+        self._refreshed_at = seq
+        self._downloading = True
+        log.info("hovering at item %d away from its stored position: downloading the mission again", seq)
+        asyncio.get_running_loop().create_task(self._download())
 
     def _process(self) -> None:
         """New position sample: the simulated receiver hears the pulses emitted up to it; arrivals from a

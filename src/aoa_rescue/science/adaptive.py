@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
-__all__ = ["ANGLES", "AdaptiveConfig", "OperationsResult", "simulate_operations"]
+__all__ = ["ANGLES", "AdaptiveConfig", "OperationsResult", "replan_stops", "simulate_operations"]
 
 ANGLES = 72  # candidate directions for each explorer's next stop (5°)
 MIN_SEPARATION_RAD = math.radians(30.0)
@@ -246,3 +246,41 @@ def _replan(
     keep = amb[idx]  # ambiguous: fly the static design's next stops
     out[keep] = static_next[keep]
     return np.asarray(out)
+
+
+def replan_stops(
+    phi_rad: float,
+    std_deg: float,
+    ambiguous: bool,
+    here_m: NDArray[np.float64],
+    radii_m: NDArray[np.float64],
+    static_next_m: NDArray[np.float64],
+    hover_s: float,
+    leg_time_s: Legs,
+) -> NDArray[np.float64]:
+    """The remaining stops of one team, (R, M, 2), one radius of ``radii_m`` each, by the study's rule
+    applied stop after stop from the explorers' positions ``here_m`` (M, 2), the estimate held fixed
+    (it is refined by the data only once they are measured). Ambiguous: the static design's stops."""
+    M = here_m.shape[0]
+    W = _stop_shape(M)
+    cands = _candidates(M)
+    idx = np.zeros(1, dtype=np.intp)
+    out = np.empty((len(radii_m), M, 2))
+    pos = np.asarray(here_m, dtype=np.float64)[None].copy()
+    for j, r in enumerate(radii_m):
+        nxt = _replan(
+            np.asarray(static_next_m[j], dtype=np.float64)[None].copy(),
+            idx,
+            np.array([phi_rad]),
+            np.array([std_deg]),
+            np.array([ambiguous]),
+            pos,
+            float(r),
+            cands,
+            W,
+            hover_s,
+            leg_time_s,
+        )
+        out[j] = nxt[0]
+        pos = nxt
+    return out
