@@ -132,9 +132,15 @@ def test_a_team_re_plans_its_stops_in_flight(
 
     with Store(out / "operation.db") as st:
         flown = {k: json.loads(st.meta(f"replan/alpha/{k}") or "null") for k in (1, 2, 3)}
-    assert all(flown[k] is not None for k in (1, 2, 3)), flown  # a re-plan after stops 1, 2 and 3
-    assert sorted(p.name for p in out.glob("alpha-er*-replan-*.plan")) == [
-        f"alpha-{v}-replan-{k}.plan" for v in ("er1", "er2") for k in (1, 2, 3)
+    assert flown[3] is None  # never the last stop alone (it could land after the vehicle finished)
+    done = [k for k, v in flown.items() if v is not None]
+    # at 50× an upload may come too late for the next stop (then it is dropped, and said): the first lands
+    assert 1 in done, (flown, doc["decisions"])
+    assert sorted(p.name for p in out.glob("alpha-er*-replan-*.plan")) == sorted(
+        f"alpha-{v}-replan-{k}.plan" for v in ("er1", "er2") for k in done
+    )
+    assert any(d.startswith("alpha: re-planned stops 2–4 toward ") for d in doc["decisions"]), doc[
+        "decisions"
     ]
     planned = json.loads((out / "alpha-er1.plan").read_text())["mission"]["items"]
     moved = json.loads((out / "alpha-er1-replan-1.plan").read_text())["mission"]["items"]

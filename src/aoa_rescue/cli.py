@@ -337,6 +337,8 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         if result.fix_error_m is not None:
             line += f"; {result.fix_error_m:.1f} m from the true position"
         console.print(line, highlight=False)
+    for line in result.decisions:  # what the ground decided in flight, and why
+        console.print(f"decision: {line}", style="cyan", highlight=False)
     for e in est.teams if est else ():
         for w in e.warnings:
             console.print(f"note ({e.team}): {w}", style="yellow", highlight=False)

@@ -48,7 +48,7 @@ from .missions.kinematics import Kinematics, leg_time_table
 from .missions.output import MissionSet, prepare, write_mission_set
 from .missions.safety import check as check_flights
 from .report import report_keys_from_env
-from .scenario import Autopilot, LatLon, Scenario
+from .scenario import Autopilot, LatLon, Scenario, TeamConfig
 from .science.adaptive import replan_stops
 from .store import Store
 from .tak import TakFeed
@@ -143,6 +143,7 @@ class Event:
     t_s: float
     level: str  # "info" | "warning" | "error"
     text: str
+    decision: bool = False  # a re-plan or a termination, or why one was not made
 
 
 class OperationFailedError(AoaRescueError):
@@ -285,6 +286,7 @@ class Ground:
         self._released: set[str] = set()  # teams whose CR's hold the ground station has ended
         self._terminated: set[str] = set()  # teams whose measuring ended on their target
         self._replanned: set[tuple[str, int]] = set()  # (team, stop) after which a re-plan was tried
+        self._replanning: dict[str, asyncio.Lock] = {}  # one re-plan per team at a time
         self._side: list[asyncio.Task[None]] = []  # one-shot actions (CR release): cancelled at exit
         self._url_of = {m.sysid: u for m, u in self.jobs}
 
@@ -570,10 +572,13 @@ class Ground:
 
     # --- state ---------------------------------------------------------------------------------------
 
-    def log(self, level: str, text: str) -> None:
-        """Add a line to the event log."""
-        self.events.append(Event(time.time(), level, text))
+    def log(self, level: str, text: str, *, decision: bool = False) -> None:
+        """Add a line to the event log (``decision``: a re-plan or termination, which ``run`` prints)."""
+        self.events.append(Event(time.time(), level, text, decision))
         self._changed()
+
+    def _decide(self, level: str, text: str) -> None:
+        self.log(level, text, decision=True)
 
     def _on_estimate(self, _est: OperationEstimate) -> None:
         self._changed()
@@ -703,7 +708,7 @@ class Ground:
         try:
             await self._terminate_if_met(team, k)
         except Exception as exc:  # a rule that cannot be applied must say so, and the plan flies on
-            self.log(
+            self._decide(
                 "error", f"{team}: the termination rule failed after stop {k + 1} ({exc!r}); flying the plan"
             )
 
@@ -731,7 +736,7 @@ class Ground:
             d for d in stop_data(cfg, [r for r in self.collector.reports if r.team == team]) if d.stop <= k
         ]
         verdict = check_target(cfg, data, target)
-        self.log("info", verdict.line(team, target, k + 1))
+        self._decide("info", verdict.line(team, target, k + 1))
         if not verdict.met:
             await self._replan_if_due(team, k)
             return
@@ -742,12 +747,12 @@ class Ground:
             try:
                 await self._clients[self._url_of[v.mission.sysid]].set_current(v.mission.sysid, rtl_seq)
             except LinkError as exc:
-                self.log(
+                self._decide(
                     "error", f"{v.label}: could not end its mission ({exc}); it flies its remaining stops"
                 )
                 continue
             v.terminated_at = k + 1
-        self.log(
+        self._decide(
             "warning",
             f"{team}: measuring ended after stop {k + 1} of {len(ers[0].mission.stop_items)}: explorers returning",
         )
@@ -768,16 +773,31 @@ class Ground:
             if v.mission.team == team and v.mission.vehicle != cfg.center_vehicle.name
         ]
         K = len(ers[0].mission.stop_items)
-        if not all(v.mission.stop_seqs()[k] in v.reached for v in ers) or k + 1 >= min(K, self.planned[team]):
+        # at least two stops left: a re-plan of the last stop alone could land after the vehicle finished
+        # (a mission stored then would not be flown, and PX4 in RTL would forget it had completed)
+        if not all(v.mission.stop_seqs()[k] in v.reached for v in ers) or k + 2 >= min(K, self.planned[team]):
             return
         self._replanned.add((team, k))
+        lock = self._replanning.setdefault(team, asyncio.Lock())
+        if lock.locked():  # the previous re-plan is still uploading: one at a time, the newer data wait
+            self._decide(
+                "info", f"{team}: the re-plan after stop {k} is still being uploaded: none after stop {k + 1}"
+            )
+            return
+        async with lock:
+            await self._replan(team, k, cfg, ers, K)
+
+    async def _replan(self, team: str, k: int, cfg: TeamConfig, ers: list[VehicleState], K: int) -> None:
+        """The re-plan itself (``_replan_if_due``), one per team at a time."""
         t0 = time.monotonic()
+        if self.collector is None:
+            return
         data = [
             d for d in stop_data(cfg, [r for r in self.collector.reports if r.team == team]) if d.stop <= k
         ]
         est = estimate_stops(cfg, data)
         if est.status.value != "estimate":
-            self.log("info", f"{team}: no bearing after stop {k + 1} yet: the plan flies on")
+            self._decide("info", f"{team}: no bearing after stop {k + 1} yet: the plan flies on")
             return
         tm = next(t for t in self.missions.teams if t.team.name == team)
         c = cfg.center
@@ -798,7 +818,7 @@ class Ground:
         problems = check_flights(teams, self.scenario.safety).violations
         design_s = time.monotonic() - t0
         if problems:
-            self.log(
+            self._decide(
                 "warning",
                 f"{team}: re-plan after stop {k + 1} refused by the safety check ({problems[0]}); the plan flies on",
             )
@@ -808,12 +828,20 @@ class Ground:
             # the item being flown: at least the next stop's (the MISSION_CURRENT saying so may lag the
             # MISSION_ITEM_REACHED that triggered this); PX4 continues from it, ArduPilot keeps its own
             flying = max(v.current_seq, v.mission.stop_seqs()[k + 1])
+            if v.mission_state != MissionState.ACTIVE or flying > v.mission.stop_seqs()[k + 1]:
+                # it has flown on (a slow link, a loaded ground): the new stops would come too late, and a
+                # mission stored after it completed would not be flown at all
+                self._decide(
+                    "warning", f"{v.label}: already past stop {k + 2}: re-plan after stop {k + 1} dropped"
+                )
+                await self._restore(done)
+                return
             try:
                 await self._clients[self._url_of[v.mission.sysid]].upload_verified(
                     new[v.label], current_seq=flying
                 )
             except LinkError as exc:
-                self.log(
+                self._decide(
                     "error", f"{v.label}: re-planned mission not taken ({exc}); it flies its previous plan"
                 )
                 await self._restore(done)
@@ -823,7 +851,7 @@ class Ground:
             v.mission = new[v.label]
         self.missions = replace(self.missions, teams=teams)
         self._record_replan(team, k, teams)
-        self.log(
+        self._decide(
             "warning",
             f"{team}: re-planned stops {k + 2}–{K} toward {est.bearing_deg:.1f}° ± {est.std_deg:.1f}° "
             f"(designed in {design_s:.2f} s, uploaded and verified {time.monotonic() - t0:.1f} s after stop {k + 1})",
@@ -836,9 +864,9 @@ class Ground:
                 await self._clients[self._url_of[v.mission.sysid]].upload_verified(
                     v.mission, current_seq=v.current_seq
                 )
-                self.log("warning", f"{v.label}: previous plan restored")
+                self._decide("warning", f"{v.label}: previous plan restored")
             except LinkError as exc:
-                self.log(
+                self._decide(
                     "error",
                     f"{v.label}: previous plan NOT restored ({exc}): it flies the re-planned stops alone",
                 )

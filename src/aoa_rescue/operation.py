@@ -59,6 +59,7 @@ class OperationResult:
     lost: tuple[str, ...] = ()
     landings: tuple[tuple[str, bool, str], ...] = ()  # per vehicle: label, landed and complete, its state
     bus_down_at_end: bool = False  # the broker was unreachable when the flight ended: counts unverifiable
+    decisions: tuple[str, ...] = ()  # the ground's re-plans and terminations, as the event log said them
 
     @property
     def incomplete(self) -> list[VehicleGaps]:
@@ -115,6 +116,7 @@ class OperationResult:
             "missing_by_vehicle": {f"{g.team}/{g.vehicle}": g.missing for g in self.gaps},
             "silent": self.silent,
             "bus_down_at_end": self.bus_down_at_end,
+            "decisions": list(self.decisions),
             "gaps": [g.to_json() for g in self.gaps if g.missing],
             "lost": list(self.lost),
             "landed": {label: {"landed": ok, "state": text} for label, ok, text in self.landings},
@@ -213,6 +215,7 @@ async def run_operation(
             for v in g.vehicles.values()
             if v.lost or status.get((v.mission.team, v.mission.vehicle)) == "offline"
         )
+        decisions = tuple(e.text for e in g.events if e.decision)
         await g.finish()
         progress.stage = "done"
         tick()
@@ -224,4 +227,6 @@ async def run_operation(
     err = None
     if em_en is not None and estimate.fix is not None:
         err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
-    return OperationResult(ms, estimate, counts, truth, err, db_path, op, gaps, lost, landings, bus_down)
+    return OperationResult(
+        ms, estimate, counts, truth, err, db_path, op, gaps, lost, landings, bus_down, decisions
+    )
