@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(BIN)/python sim/bench_montecarlo.py
 	$(BIN)/python sim/bench_link.py
 	$(BIN)/python sim/bench_bus.py
+	$(BIN)/python sim/bench_replan.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,66 @@
+"""Benchmark: re-planning one team in flight, against the fake vehicles of each dialect.
+
+For ArduPilot and PX4, runs the single-trf team with ``replan_after_stops = 1`` (4 stops, the
+simulation's speed-up) through the ground service and reads from its event log, per re-plan: the design
+time (estimate, remaining stops, the scenario's safety check) and the time from the stop's completion to
+every explorer's new mission verified. The reference, measured in the same run: the first upload and
+verification of the same missions before take-off. The issue's bounds: design < 0.5 s, verified < 2 s.
+Last line: ``design_max_s=… verified_max_s=… first_upload_s=…``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import re
+import tempfile
+import time
+from pathlib import Path
+
+from aoa_rescue.ground import Ground
+from aoa_rescue.scenario import parse_scenario
+from aoa_rescue.simfleet import SimulatedFleet
+
+ROOT = Path(__file__).resolve().parents[1]
+LINE = re.compile(r"designed in ([\d.]+) s, uploaded and verified ([\d.]+) s after stop (\d+)")
+
+
+async def one(autopilot: str, out: Path) -> tuple[list[tuple[float, float]], float]:
+    import tomllib
+
+    text = (ROOT / "missions" / "single-trf.toml").read_text()
+    text = text.replace(
+        "target_std_deg = 0.5", f'stops = 4\nreplan_after_stops = 1\nautopilot = "{autopilot}"'
+    )
+    s = parse_scenario(tomllib.loads(text), name="bench-replan")
+    async with Ground(s, out, fleet=SimulatedFleet(s), fresh=True) as g:
+        t0 = time.monotonic()
+        await g.upload()
+        first = time.monotonic() - t0
+        await g.start()
+        await g.wait_complete(g.flight_timeout_s())
+        got = [(float(m[1]), float(m[2])) for e in g.events if (m := LINE.search(e.text))]
+    return got, first
+
+
+def main() -> None:
+    design, verified, firsts = [], [], []
+    with tempfile.TemporaryDirectory() as d:
+        for ap in ("ardupilot", "px4"):
+            got, first = asyncio.run(one(ap, Path(d) / ap))
+            firsts.append(first)
+            for ds, vs in got:
+                design.append(ds)
+                verified.append(vs)
+            print(
+                f"{ap}: {len(got)} re-plans; design {', '.join(f'{x:.2f}' for x, _ in got)} s; verified "
+                f"{', '.join(f'{y:.2f}' for _, y in got)} s after the stop; first upload of the team {first:.2f} s"
+            )
+    ratio = max(verified) / max(firsts)
+    print(f"re-plan verified / first upload (same missions, same run): {ratio:.2f}")
+    print(
+        f"design_max_s={max(design):.3f} verified_max_s={max(verified):.3f} first_upload_s={max(firsts):.3f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
