@@ -266,3 +266,18 @@ def test_bad_tak_settings_are_named(tak: str, says: str) -> None:
     with pytest.raises(ScenarioError) as e:
         parse_scenario(data, source="s.toml", name="s")
     assert any(says in p for p in e.value.problems), e.value.problems
+
+
+async def test_tcp_feed_to_a_plain_tak_server(demo: MissionSet) -> None:
+    got = Listener()
+    server = await asyncio.start_server(got.serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    cfg = TakConfig(url=f"tcp://127.0.0.1:{port}", stale_s=30, period_s=0.5)
+    async with TakFeed(cfg, demo.scenario.teams, "op5", lambda: _estimate(demo), lambda _l, _t: None):
+        await until(lambda: len(got.fixes()) >= 2)  # sent, then sent again one period later
+    server.close()
+    (first, *_) = got.fixes()
+    assert (
+        first.cotEvent.uid == "aoa-rescue-op5-fix"
+        and first.cotEvent.staleTime - first.cotEvent.sendTime == 30_000
+    )
