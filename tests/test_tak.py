@@ -281,3 +281,34 @@ async def test_tcp_feed_to_a_plain_tak_server(demo: MissionSet) -> None:
         first.cotEvent.uid == "aoa-rescue-op5-fix"
         and first.cotEvent.staleTime - first.cotEvent.sendTime == 30_000
     )
+
+
+async def test_multicast_feed_as_atak_listens_for_it(demo: MissionSet) -> None:
+    """ATAK's default: UDP multicast (239.2.3.1:6969 in the field); here a group on the loopback interface
+    (``tak.interface = "127.0.0.1"``, TTL 1: nothing leaves the machine), a member socket decoding."""
+    import socket
+    import struct
+
+    group = "239.2.3.1"
+    rs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+    rs.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    rs.bind((group, 0))
+    port = rs.getsockname()[1]
+    rs.setsockopt(
+        socket.IPPROTO_IP,
+        socket.IP_ADD_MEMBERSHIP,
+        struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton("127.0.0.1")),
+    )
+    rs.setblocking(False)
+    got = Listener()
+    cfg = TakConfig(url=f"udp://{group}:{port}", stale_s=30, period_s=0.5, interface="127.0.0.1")
+    try:
+        async with TakFeed(cfg, demo.scenario.teams, "op6", lambda: _estimate(demo), lambda _l, _t: None):
+            loop = asyncio.get_running_loop()
+            deadline = time.monotonic() + 10
+            while not got.fixes():
+                assert time.monotonic() < deadline, "nothing on the multicast group"
+                got.feed(await asyncio.wait_for(loop.sock_recv(rs, 65536), 10))
+    finally:
+        rs.close()
+    assert got.fixes()[0].cotEvent.uid == "aoa-rescue-op6-fix"

@@ -8,6 +8,7 @@ is documented in ``docs/scenario.md``.
 from __future__ import annotations
 
 import enum
+import ipaddress
 import math
 import re
 import tomllib
@@ -151,6 +152,7 @@ class TakConfig:
     cert_file: str | None = None
     key_file: str | None = None
     ca_file: str | None = None
+    interface: str | None = None  # the local address multicast leaves from (a laptop with Wi-Fi and Ethernet)
 
 
 @dataclass(frozen=True)
@@ -549,6 +551,12 @@ def _tak(r: _Reader | None) -> TakConfig:
     stale = r.number("stale_s", 120.0, positive=True) or 120.0
     period = r.number("period_s", 10.0, positive=True) or 10.0
     cert, key, ca = r.string("cert_file"), r.string("key_file"), r.string("ca_file")
+    interface = r.string("interface")
+    if interface is not None:
+        try:
+            ipaddress.IPv4Address(interface)
+        except ValueError:
+            r.fail("interface", f"must be the IPv4 address of a local interface, got {interface!r}")
     if url and not re.match(r"^(udp|tcp|tls)://[^\s/]+:\d{1,5}/?$", url):
         r.fail("url", f"must be udp://HOST:PORT, tcp://HOST:PORT or tls://HOST:PORT, got {url!r}")
     if url.startswith("tls://") and not cert:
@@ -559,7 +567,7 @@ def _tak(r: _Reader | None) -> TakConfig:
         if v and not url.startswith("tls://"):
             r.fail(k, "only a tls:// TAK server uses it")
     r.finish()
-    return TakConfig(url, stale, period, cert, key, ca)
+    return TakConfig(url, stale, period, cert, key, ca, interface)
 
 
 @contextmanager

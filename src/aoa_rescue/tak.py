@@ -163,6 +163,8 @@ class TakFeed:
             values["PYTAK_TLS_CLIENT_KEY"] = c.key_file
         if c.ca_file:
             values["PYTAK_TLS_CLIENT_CAFILE"] = c.ca_file
+        if c.interface:
+            values["PYTAK_MULTICAST_LOCAL_ADDR"] = c.interface
         parser["aoa-rescue"] = values
         return parser["aoa-rescue"]
 
