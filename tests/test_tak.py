@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import shutil
 import ssl
 import subprocess
 import time
@@ -25,6 +26,9 @@ from .linkutil import ROOT
 from .test_exports import TARGET, _estimate
 
 GEOD = Geod(ellps="WGS84")
+needs_openssl = pytest.mark.skipif(
+    shutil.which("openssl") is None, reason="openssl not installed (.ci/run installs it)"
+)
 
 
 def decode(xml: bytes) -> takproto.TakMessage:
@@ -181,6 +185,7 @@ def _certs(d: Path) -> dict[str, Path]:
     return {k: d / k for k in ("ca.pem", "server.pem", "server.key", "client.pem", "client.key")}
 
 
+@needs_openssl
 async def test_tls_feed_with_a_client_certificate_and_a_reconnect(demo: MissionSet, tmp_path: Path) -> None:
     c = _certs(tmp_path)
     server_ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH, cafile=str(c["ca.pem"]))
@@ -218,6 +223,7 @@ async def test_tls_feed_with_a_client_certificate_and_a_reconnect(demo: MissionS
     server.close()
 
 
+@needs_openssl
 async def test_a_client_without_the_certificate_is_refused_and_retried_not_fatal(
     demo: MissionSet, tmp_path: Path
 ) -> None:
