@@ -29,6 +29,7 @@ from aoa_rescue.store import Store
 from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
 
 from .brokers import MOSQUITTO, Mosquitto
+from .certs import make_certs
 from .linkutil import ROOT
 
 needs_mosquitto = pytest.mark.skipif(
@@ -313,55 +314,8 @@ async def test_status_topic_is_retained_with_a_will(
 def _tls_broker(tmp_path: Path) -> tuple[subprocess.Popen[bytes], int, Path]:
     """mosquitto with a self-signed CA, a server certificate for 127.0.0.1 and a password file."""
     d = tmp_path
+    c = make_certs(d)
     run = lambda *a: subprocess.run(a, check=True, capture_output=True)  # noqa: E731
-    run(
-        "openssl",
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=test-ca",
-        "-keyout",
-        str(d / "ca.key"),
-        "-out",
-        str(d / "ca.crt"),
-    )
-    run(
-        "openssl",
-        "req",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-subj",
-        "/CN=127.0.0.1",
-        "-keyout",
-        str(d / "srv.key"),
-        "-out",
-        str(d / "srv.csr"),
-    )
-    (d / "ext.cnf").write_text("subjectAltName=IP:127.0.0.1\n")
-    run(
-        "openssl",
-        "x509",
-        "-req",
-        "-in",
-        str(d / "srv.csr"),
-        "-CA",
-        str(d / "ca.crt"),
-        "-CAkey",
-        str(d / "ca.key"),
-        "-CAcreateserial",
-        "-days",
-        "2",
-        "-extfile",
-        str(d / "ext.cnf"),
-        "-out",
-        str(d / "srv.crt"),
-    )
     (d / "passwd").write_text("")
     run("mosquitto_passwd", "-b", str(d / "passwd"), "gcs", "s3cret")
     port = free_tcp_port()
@@ -369,14 +323,14 @@ def _tls_broker(tmp_path: Path) -> tuple[subprocess.Popen[bytes], int, Path]:
     # started as root, mosquitto drops to its own user, which cannot read pytest's private tmp dirs
     conf.write_text(
         f"user root\nlistener {port} 127.0.0.1\nallow_anonymous false\npassword_file {d / 'passwd'}\n"
-        f"cafile {d / 'ca.crt'}\ncertfile {d / 'srv.crt'}\nkeyfile {d / 'srv.key'}\nlog_dest none\n"
+        f"cafile {c['ca.pem']}\ncertfile {c['server.pem']}\nkeyfile {c['server.key']}\nlog_dest none\n"
     )
     assert MOSQUITTO is not None
     proc = subprocess.Popen(
         [MOSQUITTO, "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     time.sleep(0.5)
-    return proc, port, d / "ca.crt"
+    return proc, port, c["ca.pem"]
 
 
 @needs_mosquitto

@@ -7,7 +7,6 @@ import asyncio
 import math
 import shutil
 import ssl
-import subprocess
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -22,6 +21,7 @@ from aoa_rescue.missions.output import MissionSet, prepare
 from aoa_rescue.scenario import ScenarioError, TakConfig, load_scenario, parse_scenario
 from aoa_rescue.tak import FIX_TYPE, LINE_TYPE, TakFeed, cot_events
 
+from .certs import make_certs
 from .linkutil import ROOT
 from .test_exports import TARGET, _estimate
 
@@ -145,49 +145,9 @@ async def test_udp_feed_sends_new_estimates_at_once_and_unchanged_ones_each_peri
         transport.close()
 
 
-def _certs(d: Path) -> dict[str, Path]:
-    """A CA, a server certificate for 127.0.0.1 and a client certificate, all by openssl."""
-
-    def sh(*args: str) -> None:
-        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=60)
-
-    sh(
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=test-ca",
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.pem",
-    )
-    (d / "ext.cnf").write_text("subjectAltName=IP:127.0.0.1\n")
-    for who in ("server", "client"):
-        sh(
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-subj",
-            f"/CN={who}",
-            "-keyout",
-            f"{who}.key",
-            "-out",
-            f"{who}.csr",
-        )
-        extra = ["-extfile", "ext.cnf"] if who == "server" else []
-        sh("x509", "-req", "-in", f"{who}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-days", "2", "-out", f"{who}.pem", *extra)  # fmt: skip
-    return {k: d / k for k in ("ca.pem", "server.pem", "server.key", "client.pem", "client.key")}
-
-
 @needs_openssl
 async def test_tls_feed_with_a_client_certificate_and_a_reconnect(demo: MissionSet, tmp_path: Path) -> None:
-    c = _certs(tmp_path)
+    c = make_certs(tmp_path)
     server_ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH, cafile=str(c["ca.pem"]))
     server_ctx.load_cert_chain(c["server.pem"], c["server.key"])
     server_ctx.verify_mode = ssl.CERT_REQUIRED  # a TAK server admits only clients with a certificate
@@ -227,7 +187,7 @@ async def test_tls_feed_with_a_client_certificate_and_a_reconnect(demo: MissionS
 async def test_a_client_without_the_certificate_is_refused_and_retried_not_fatal(
     demo: MissionSet, tmp_path: Path
 ) -> None:
-    c = _certs(tmp_path)
+    c = make_certs(tmp_path)
     server_ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH, cafile=str(c["ca.pem"]))
     server_ctx.load_cert_chain(c["server.pem"], c["server.key"])
     server_ctx.verify_mode = ssl.CERT_REQUIRED
@@ -237,7 +197,7 @@ async def test_a_client_without_the_certificate_is_refused_and_retried_not_fatal
     logs: list[str] = []
     # a client certificate the server's CA did not sign: the handshake fails, the feed says so and retries
     (tmp_path / "other").mkdir()
-    other = _certs(tmp_path / "other")
+    other = make_certs(tmp_path / "other")
     cfg = TakConfig(
         url=f"tls://127.0.0.1:{port}", cert_file=str(other["client.pem"]), key_file=str(other["client.key"]),
         ca_file=str(c["ca.pem"]),
@@ -318,3 +278,21 @@ async def test_multicast_feed_as_atak_listens_for_it(demo: MissionSet) -> None:
     finally:
         rs.close()
     assert got.fixes()[0].cotEvent.uid == "aoa-rescue-op6-fix"
+
+
+@pytest.mark.parametrize(
+    ("key", "says"),
+    [
+        ("stop_at_std_deg = -1", "team[0].stop_at_std_deg"),
+        ('stop_at_std_deg = "low"', "team[0].stop_at_std_deg"),
+        ("replan_after_stops = 0", "team[0].replan_after_stops"),
+        ("replan_after_stops = 1.5", "team[0].replan_after_stops"),
+    ],
+)
+def test_bad_adaptive_settings_are_named(key: str, says: str) -> None:
+    import tomllib
+
+    text = (ROOT / "missions" / "single-trf.toml").read_text().replace("hover_s = 5", f"hover_s = 5\n{key}")
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario(tomllib.loads(text), source="s.toml", name="s")
+    assert any(p.startswith(says) for p in e.value.problems), e.value.problems

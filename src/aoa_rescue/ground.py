@@ -30,7 +30,7 @@ from .bus.broker import BrokerAddress, BusError, EmbeddedBroker
 from .bus.collector import Collector, VehicleGaps, check_claim
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate
-from .fusion.team import estimate_stops, estimate_team, stop_data
+from .fusion.team import StopData, estimate_stops, estimate_team, stop_data
 from .fusion.termination import check_target
 from .geodesy import enu_to_geodetic, geodetic_to_enu
 from .link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
@@ -274,6 +274,7 @@ class Ground:
         self.keys: dict[str, bytes] = {}
         self.on_change: Callable[[], None] | None = None
         self._sigma_cache: dict[tuple[str, int], list[float | None]] = {}
+        self._pulses_cache: dict[str, tuple[int, list[int]]] = {}  # team → (reports then, pulses per stop)
         self.collector: Collector | None = None
         self.tak: TakFeed | None = None
         self._collector_task: asyncio.Task[None] | None = None
@@ -605,15 +606,32 @@ class Ground:
         what the plan's prediction counts for the stops already flown."""
         if self.collector is None:
             return []
-        cfg = next(t for t in self.scenario.teams if t.name == team)
-        data = stop_data(cfg, [r for r in self.collector.reports if r.team == team])
-        got = {d.stop: min(len(p) for p in d.pulses) for d in data if d.pulses}
-        out = []
-        for k in range(self.planned[team]):
-            if k not in got:
-                break
-            out.append(got[k])
-        return out
+        n = len(self.collector.reports)  # the console asks 4 times a second: recomputed once per new report
+        if self._pulses_cache.get(team, (-1, []))[0] != n:
+            cfg = next(t for t in self.scenario.teams if t.name == team)
+            got = {d.stop: min(len(p) for p in d.pulses) for d in self._stops_so_far(cfg) if d.pulses}
+            out = []
+            for k in range(self.planned[team]):
+                if k not in got:
+                    break
+                out.append(got[k])
+            self._pulses_cache[team] = (n, out)
+        return self._pulses_cache[team][1]
+
+    def _explorers(self, cfg: TeamConfig) -> list[VehicleState]:
+        """The team's explorers' states."""
+        return [
+            v
+            for v in self.vehicles.values()
+            if v.mission.team == cfg.name and v.mission.vehicle != cfg.center_vehicle.name
+        ]
+
+    def _stops_so_far(self, cfg: TeamConfig, last: int | None = None) -> list[StopData]:
+        """The team's averaged stops from the reports stored so far (up to stop ``last``)."""
+        reports = (
+            [r for r in self.collector.reports if r.team == cfg.name] if self.collector is not None else []
+        )
+        return [d for d in stop_data(cfg, reports) if last is None or d.stop <= last]
 
     def _changed(self) -> None:
         if self.on_change is not None:
@@ -725,16 +743,10 @@ class Ground:
         if target is None:
             await self._replan_if_due(team, k)
             return
-        ers = [
-            v
-            for v in self.vehicles.values()
-            if v.mission.team == team and v.mission.vehicle != cfg.center_vehicle.name
-        ]
+        ers = self._explorers(cfg)
         if not all(v.mission.stop_seqs()[k] in v.reached for v in ers) or k + 1 >= self.planned[team]:
             return
-        data = [
-            d for d in stop_data(cfg, [r for r in self.collector.reports if r.team == team]) if d.stop <= k
-        ]
+        data = self._stops_so_far(cfg, k)
         verdict = check_target(cfg, data, target)
         self._decide("info", verdict.line(team, target, k + 1))
         if not verdict.met:
@@ -767,11 +779,7 @@ class Ground:
         after = cfg.replan_after_stops
         if after is None or k + 1 < after or (team, k) in self._replanned or self.collector is None:
             return
-        ers = [
-            v
-            for v in self.vehicles.values()
-            if v.mission.team == team and v.mission.vehicle != cfg.center_vehicle.name
-        ]
+        ers = self._explorers(cfg)
         K = len(ers[0].mission.stop_items)
         # at least two stops left: a re-plan of the last stop alone could land after the vehicle finished
         # (a mission stored then would not be flown, and PX4 in RTL would forget it had completed)
@@ -792,9 +800,7 @@ class Ground:
         t0 = time.monotonic()
         if self.collector is None:
             return
-        data = [
-            d for d in stop_data(cfg, [r for r in self.collector.reports if r.team == team]) if d.stop <= k
-        ]
+        data = self._stops_so_far(cfg, k)
         est = estimate_stops(cfg, data)
         if est.status.value != "estimate":
             self._decide("info", f"{team}: no bearing after stop {k + 1} yet: the plan flies on")

@@ -64,6 +64,10 @@ def _mean_crlb_rad2(S: NDArray[np.float64]) -> float:
         return float(np.mean(np.where(J > 1e-300, 1.0 / J, math.inf)))
 
 
+def _per_stop(pulses: Sequence[int] | int, stops: int) -> list[int]:
+    return [int(pulses)] * stops if isinstance(pulses, int) else [int(p) for p in pulses]
+
+
 def predicted_std_deg(
     stops_en_m: ArrayLike,
     pulses: Sequence[int] | int,
@@ -77,8 +81,7 @@ def predicted_std_deg(
     K, M = X.shape[0], X.shape[1]
     if K == 0:
         return math.inf
-    per = [int(pulses)] * K if isinstance(pulses, int) else [int(p) for p in pulses]
-    C = stop_covariance(K, M, per, dtoa_sigma_m, gnss_sigma_m, clock_offset_sigma_m)
+    C = stop_covariance(K, M, _per_stop(pulses, K), dtoa_sigma_m, gnss_sigma_m, clock_offset_sigma_m)
     v = _mean_crlb_rad2(bearing_information(X.reshape(-1, 2), C))
     return math.degrees(math.sqrt(v)) if math.isfinite(v) else math.inf
 
@@ -92,7 +95,7 @@ def predicted_std_by_stop_deg(
 ) -> list[float]:
     """:func:`predicted_std_deg` after the first k stops, k = 1…K."""
     X = np.asarray(stops_en_m, dtype=np.float64)
-    per = [int(pulses)] * X.shape[0] if isinstance(pulses, int) else list(pulses)
+    per = _per_stop(pulses, X.shape[0])
     return [
         predicted_std_deg(X[:k], per[:k], dtoa_sigma_m, gnss_sigma_m, clock_offset_sigma_m)
         for k in range(1, X.shape[0] + 1)

@@ -131,6 +131,7 @@ class MapServer:
         self.busy = False
         self.refused = 0  # requests refused (token, host, origin, content type, read-only): counted
         self._streams = 0
+        self._snap: tuple[float, str] | None = None  # (when, text): shared by every live connection
         self._runner: web.AppRunner | None = None
         self._static = resources.files("aoa_rescue.web") / "static"
 
@@ -300,8 +301,15 @@ class MapServer:
             "events": [{"level": e.level, "text": e.text} for e in list(g.events)[-EVENTS_SHOWN:]],
         }
 
+    def _snapshot_text(self) -> str:
+        """The snapshot as JSON, built at most once per half stream period however many pages watch."""
+        now = time.monotonic()
+        if self._snap is None or now - self._snap[0] >= STREAM_PERIOD_S / 2:
+            self._snap = (now, _dumps(self.snapshot()))
+        return self._snap[1]
+
     async def _state(self, _request: web.Request) -> web.Response:
-        return web.Response(text=_dumps(self.snapshot()), content_type="application/json")
+        return web.Response(text=self._snapshot_text(), content_type="application/json")
 
     async def _stream(self, request: web.Request) -> web.StreamResponse:
         if self._streams >= MAX_STREAMS:
@@ -314,7 +322,7 @@ class MapServer:
             await resp.prepare(request)
             last, quiet_s = "", 0.0
             while True:
-                text = _dumps(self.snapshot())
+                text = self._snapshot_text()
                 if text != last:
                     await resp.write(f"data: {text}\n\n".encode())
                     last, quiet_s = text, 0.0
