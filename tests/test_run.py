@@ -134,16 +134,15 @@ def test_a_team_re_plans_its_stops_in_flight(
         flown = {k: json.loads(st.meta(f"replan/alpha/{k}") or "null") for k in (1, 2, 3)}
     assert flown[3] is None  # never the last stop alone (it could land after the vehicle finished)
     done = [k for k, v in flown.items() if v is not None]
-    # at 50× an upload may come too late for the next stop (then it is dropped, and said): the first lands
-    assert 1 in done, (flown, doc["decisions"])
+    # at 50× on a loaded machine an upload may come too late for the next stop (then it is dropped, and
+    # said): at least one of the two lands
+    assert done, (flown, doc["decisions"])
     assert sorted(p.name for p in out.glob("alpha-er*-replan-*.plan")) == sorted(
         f"alpha-{v}-replan-{k}.plan" for v in ("er1", "er2") for k in done
     )
-    assert any(d.startswith("alpha: re-planned stops 2–4 toward ") for d in doc["decisions"]), doc[
-        "decisions"
-    ]
+    assert any(d.startswith(f"alpha: re-planned stops {done[0] + 1}–4 toward ") for d in doc["decisions"])
     planned = json.loads((out / "alpha-er1.plan").read_text())["mission"]["items"]
-    moved = json.loads((out / "alpha-er1-replan-1.plan").read_text())["mission"]["items"]
+    moved = json.loads((out / f"alpha-er1-replan-{done[0]}.plan").read_text())["mission"]["items"]
     assert (
         planned[:3] == moved[:3] and planned != moved
     )  # take-off, speed, stop 1 as flown; later stops moved

@@ -140,7 +140,8 @@ async def test_udp_feed_sends_new_estimates_at_once_and_unchanged_ones_each_peri
             await until(
                 lambda: any("± 0.2°" in decode(e).cotEvent.detail.contact.callsign for e in got.events), 2
             )
-            assert feed.sent == len(got.events) and feed.failures == 0 and not logs
+            await until(lambda: len(got.events) == feed.sent, 2)  # every datagram sent arrives (loopback)
+            assert feed.failures == 0 and not logs
     finally:
         transport.close()
 
