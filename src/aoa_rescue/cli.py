@@ -395,7 +395,7 @@ def cmd_replay(args: argparse.Namespace, console: Console) -> int:
     """Recompute every estimate from a store and compare with the estimates it recorded."""
     from .operation import replay
 
-    est, stored = replay(Path(args.db))
+    est, stored, decisions = replay(Path(args.db))
     same = True
     t = Table(title=f"replay of {args.db}")
     for col in ("team", "bearing", "σ", "stops", "recorded bearing", "same"):
@@ -413,10 +413,40 @@ def cmd_replay(args: argparse.Namespace, console: Console) -> int:
             "yes" if ok else "NO",
         )
     console.print(t)
+    if decisions:
+        d = Table(title="in-flight decisions")
+        for col in ("team", "after stop", "decision", "recorded", "replayed", "same"):
+            d.add_column(col, justify="right")
+        for r in decisions:
+            same &= r.same
+            d.add_row(
+                r.decision.team,
+                str(r.decision.stop + 1),
+                r.decision.kind,
+                _outcome_text(r.decision.outcome),
+                _outcome_text(r.replayed),
+                "yes" if r.same else "NO",
+            )
+        console.print(d)
     console.print(
-        "replay matches the recorded estimates" if same else "replay DIFFERS from the recorded estimates"
+        "replay matches the recorded estimates and decisions"
+        if same
+        else "replay DIFFERS from what the operation recorded"
     )
     return 0 if same else 1
+
+
+def _outcome_text(o: dict[str, object]) -> str:
+    """A decision's outcome in a table cell."""
+    if "met" in o:
+        half = o["half_deg"]
+        return (
+            f"{'met' if o['met'] else 'not met'} ±{half:.2f}°" if isinstance(half, float) else "no interval"
+        )
+    if o.get("bearing_deg") is None:
+        return "no bearing"
+    extra = f", +{o['extended']} stop(s)" if o.get("extended") else ""
+    return f"toward {o['bearing_deg']:.2f}°{extra}" + (f" ({o['result']})" if "result" in o else "")
 
 
 def cmd_console(args: argparse.Namespace, _console: Console) -> int:

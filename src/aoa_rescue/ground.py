@@ -28,10 +28,10 @@ import numpy as np
 from .aio import cancel_and_wait
 from .bus.broker import BrokerAddress, BusError, EmbeddedBroker
 from .bus.collector import Collector, VehicleGaps, check_claim
-from .errors import AoaRescueError
+from .decisions import Decision, Design, design, design_outcome, terminate, termination_outcome
+from .errors import AoaRescueError, SafetyViolation
 from .fusion.operation import OperationEstimate
-from .fusion.team import StopData, estimate_stops, estimate_team, stop_data
-from .fusion.termination import check_target
+from .fusion.team import StopData, estimate_team, stop_data
 from .geodesy import enu_to_geodetic, geodetic_to_enu
 from .link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
 from .link.errors import LinkError, NotReadyError
@@ -41,15 +41,13 @@ from .link.mission import MissionClient
 from .link.policy import TransferPolicy
 from .link.transport import MavEndpoint, Message
 from .mapping import operation_geojson
-from .missions.builder import TeamMissions
+from .missions.builder import TeamMissions, center_mission, explorer_mission
 from .missions.formats import plan_json, write_plan
 from .missions.items import Mission, e7
-from .missions.kinematics import Kinematics, leg_time_table
 from .missions.output import MissionSet, prepare, write_mission_set
 from .missions.safety import check as check_flights
 from .report import report_keys_from_env
 from .scenario import Autopilot, LatLon, Scenario, TeamConfig
-from .science.adaptive import replan_stops
 from .store import Store
 from .tak import TakFeed
 
@@ -71,6 +69,7 @@ LANDED_ALT_M = 1.0  # below this (relative) altitude, disarmed, a vehicle counts
 QUIET_S = 1.0  # the end of an operation: no report nor status for this long means none is on its way
 TRACK_STEP_M = 1.0  # a flown track keeps a point each time the vehicle has moved this far
 TRACK_MAX_POINTS = 20_000
+MAX_STOPS = 200  # as a scenario allows: an extension never gives a team more
 STOP_REPORT_GRACE_S = 2.0  # after an explorer completes a stop, reports of it may still be on the way
 
 
@@ -214,16 +213,6 @@ def _en(m: Mission, idx: int, c: LatLon) -> tuple[float, float]:
     return float(e), float(n)
 
 
-def _with_stops(m: Mission, first: int, en: np.ndarray, c: LatLon) -> Mission:
-    """``m`` with its hover waypoints from stop ``first`` on moved to ``en`` (R, 2) East/North of ``c``."""
-    items = list(m.items)
-    for j, (e, n) in enumerate(en):
-        idx = m.stop_items[first + j]
-        lat, lon, _ = enu_to_geodetic(float(e), float(n), 0.0, c.lat_deg, c.lon_deg)
-        items[idx] = replace(items[idx], lat_e7=e7(float(lat)), lon_e7=e7(float(lon)))
-    return replace(m, items=tuple(items))
-
-
 class Ground:
     """The ground-station service (module docstring); use as ``async with Ground(...) as g:``."""
 
@@ -287,6 +276,7 @@ class Ground:
         self._released: set[str] = set()  # teams whose CR's hold the ground station has ended
         self._terminated: set[str] = set()  # teams whose measuring ended on their target
         self._replanned: set[tuple[str, int]] = set()  # (team, stop) after which a re-plan was tried
+        self._judged: set[tuple[str, int]] = set()  # (team, stop) after which the termination rule ran
         self._replanning: dict[str, asyncio.Lock] = {}  # one re-plan per team at a time
         self._side: list[asyncio.Task[None]] = []  # one-shot actions (CR release): cancelled at exit
         self._url_of = {m.sysid: u for m, u in self.jobs}
@@ -581,6 +571,11 @@ class Ground:
     def _decide(self, level: str, text: str) -> None:
         self.log(level, text, decision=True)
 
+    def _record(self, dec: Decision) -> None:
+        """Keep a decision's inputs and outcome in the store, for ``replay``."""
+        if self._store is not None:
+            self._store.set_meta(dec.key, dec.to_json())
+
     def _on_estimate(self, _est: OperationEstimate) -> None:
         self._changed()
 
@@ -746,14 +741,22 @@ class Ground:
         ers = self._explorers(cfg)
         if not all(v.mission.stop_seqs()[k] in v.reached for v in ers) or k + 1 >= self.planned[team]:
             return
-        data = self._stops_so_far(cfg, k)
-        verdict = check_target(cfg, data, target)
+        if (team, k) in self._judged:  # each explorer's completion of stop k asks: judged once
+            return
+        self._judged.add((team, k))
+        reports = self.collector.reports
+        verdict = terminate(cfg, reports, k, target)
+        self._record(
+            Decision("termination", team, k, len(reports), target, outcome=termination_outcome(verdict))
+        )
         self._decide("info", verdict.line(team, target, k + 1))
         if not verdict.met:
             await self._replan_if_due(team, k)
             return
         self._terminated.add(team)
         self.planned[team] = k + 1
+        if self._store is not None:
+            self._store.set_meta("planned_stops", json.dumps(self.planned, sort_keys=True))
         for v in ers:
             rtl_seq = len(v.mission.wire_items()) - 1
             try:
@@ -781,9 +784,10 @@ class Ground:
             return
         ers = self._explorers(cfg)
         K = len(ers[0].mission.stop_items)
-        # at least two stops left: a re-plan of the last stop alone could land after the vehicle finished
-        # (a mission stored then would not be flown, and PX4 in RTL would forget it had completed)
-        if not all(v.mission.stop_seqs()[k] in v.reached for v in ers) or k + 2 >= min(K, self.planned[team]):
+        # a re-plan of the last stop alone could land after the vehicle finished (a mission stored then
+        # would not be flown, and PX4 in RTL would forget it had completed): with one stop left only an
+        # extension is uploaded, which the vehicle needs then, and flies at once
+        if not all(v.mission.stop_seqs()[k] in v.reached for v in ers) or k + 2 > min(K, self.planned[team]):
             return
         self._replanned.add((team, k))
         lock = self._replanning.setdefault(team, asyncio.Lock())
@@ -796,39 +800,42 @@ class Ground:
             await self._replan(team, k, cfg, ers, K)
 
     async def _replan(self, team: str, k: int, cfg: TeamConfig, ers: list[VehicleState], K: int) -> None:
-        """The re-plan itself (``_replan_if_due``), one per team at a time."""
+        """The re-plan itself (``_replan_if_due``), one per team at a time: design (``decisions.design``,
+        recorded for replay), check, upload; an extension first gives the CR the longer hold."""
         t0 = time.monotonic()
         if self.collector is None:
             return
-        data = self._stops_so_far(cfg, k)
-        est = estimate_stops(cfg, data)
-        if est.status.value != "estimate":
-            self._decide("info", f"{team}: no bearing after stop {k + 1} yet: the plan flies on")
-            return
-        tm = next(t for t in self.missions.teams if t.team.name == team)
         c = cfg.center
         here = np.array([_en(v.mission, v.mission.stop_items[k], c) for v in ers])
-        static = np.array(
+        planned = np.array(
             [[_en(v.mission, v.mission.stop_items[j], c) for v in ers] for j in range(k + 1, K)]
+        ).reshape(-1, len(ers), 2)
+        target = cfg.stop_at_std_deg or cfg.target_std_deg
+        reports = self.collector.reports
+        dec = Decision(
+            "replan", team, k, len(reports), target, here.tolist(), planned.tolist(), self._max_stops(cfg)
         )
-        radii = np.array([cfg.radius_m + j * cfg.step_m for j in range(k + 1, K)])
-        new_en = replan_stops(
-            est.phi_rad, est.std_deg, est.ambiguous, here, radii, static, cfg.hover_s,
-            leg_time_table(Kinematics.of(cfg)),
-        )  # fmt: skip
-        new = {v.label: _with_stops(v.mission, k + 1, new_en[:, i], c) for i, v in enumerate(ers)}
-        teams = tuple(
-            replace(t, missions=tuple(new.get(m.label, m) for m in t.missions)) if t is tm else t
-            for t in self.missions.teams
-        )
-        problems = check_flights(teams, self.scenario.safety).violations
+        d = design(cfg, reports, k, here, planned, target, dec.max_stops)
+        dec = replace(dec, outcome=design_outcome(d))
+        self._record(dec)
+        if d is None:
+            self._decide("info", f"{team}: no bearing after stop {k + 1} yet: the plan flies on")
+            return
+        if K - k - 1 < 2 and not d.extended:
+            self._record(replace(dec, outcome={**dec.outcome, "result": "last stop: no extension needed"}))
+            return  # the last stop alone is not re-planned (above)
+        stops_en, teams, problems = self._checked(cfg, ers, k, d.stops_en_m)
         design_s = time.monotonic() - t0
         if problems:
+            self._record(replace(dec, outcome={**dec.outcome, "result": "refused"}))
             self._decide(
                 "warning",
                 f"{team}: re-plan after stop {k + 1} refused by the safety check ({problems[0]}); the plan flies on",
             )
             return
+        if len(stops_en) > K - k - 1:
+            stops_en, teams = await self._extend(cfg, k, K, d, stops_en, teams)
+        new = {m.label: m for m in next(t for t in teams if t.team.name == team).missions}
         done: list[VehicleState] = []
         for v in ers:
             # the item being flown: at least the next stop's (the MISSION_CURRENT saying so may lag the
@@ -840,6 +847,7 @@ class Ground:
                 self._decide(
                     "warning", f"{v.label}: already past stop {k + 2}: re-plan after stop {k + 1} dropped"
                 )
+                self._record(replace(dec, outcome={**dec.outcome, "result": "dropped"}))
                 await self._restore(done)
                 return
             try:
@@ -850,18 +858,112 @@ class Ground:
                 self._decide(
                     "error", f"{v.label}: re-planned mission not taken ({exc}); it flies its previous plan"
                 )
+                self._record(replace(dec, outcome={**dec.outcome, "result": "failed"}))
                 await self._restore(done)
                 return
             done.append(v)
         for v in ers:
             v.mission = new[v.label]
+        total = k + 1 + len(stops_en)
+        if total > self.planned[team]:
+            self.planned[team] = total  # the collector shares this: reports of the added stops are in range
+            if self._store is not None:
+                self._store.set_meta("planned_stops", json.dumps(self.planned, sort_keys=True))
         self.missions = replace(self.missions, teams=teams)
         self._record_replan(team, k, teams)
+        self._record(replace(dec, outcome={**dec.outcome, "result": "uploaded", "stops": total}))
         self._decide(
             "warning",
-            f"{team}: re-planned stops {k + 2}–{K} toward {est.bearing_deg:.1f}° ± {est.std_deg:.1f}° "
+            f"{team}: re-planned stops {k + 2}–{total} toward {d.bearing_deg:.1f}° ± {d.std_deg:.1f}° "
             f"(designed in {design_s:.2f} s, uploaded and verified {time.monotonic() - t0:.1f} s after stop {k + 1})",
         )
+
+    def _max_stops(self, cfg: TeamConfig) -> int:
+        """The most stops an extension may give the team: every stop's radius inside the geofence."""
+        room = self.scenario.safety.geofence_radius_m - cfg.acceptance_radius_m - cfg.radius_m
+        return int(min(MAX_STOPS, max(room // cfg.step_m + 1, 1)))
+
+    def _checked(
+        self, cfg: TeamConfig, ers: list[VehicleState], k: int, stops_en: np.ndarray
+    ) -> tuple[np.ndarray, tuple[TeamMissions, ...], list[SafetyViolation]]:
+        """The team's missions with ``stops_en`` (R, M, 2) after stop k, under the safety check. Stops
+        added beyond the plan are given up one by one while they break it (the endurance, mostly); the
+        violations left are those of the plan's own stops."""
+        K = len(ers[0].mission.stop_items)
+        while True:
+            teams = self._with_stops(cfg, ers, k, stops_en)
+            problems = list(check_flights(teams, self.scenario.safety).violations)
+            if not problems or len(stops_en) <= K - k - 1:
+                return stops_en, teams, problems
+            stops_en = stops_en[:-1]
+
+    def _with_stops(
+        self, cfg: TeamConfig, ers: list[VehicleState], k: int, stops_en: np.ndarray
+    ) -> tuple[TeamMissions, ...]:
+        """Every team's missions, this team's explorers flying their stops up to k and then ``stops_en``;
+        its CR's hold bound for that many stops when they are more than planned."""
+        c = cfg.center
+        tm = next(t for t in self.missions.teams if t.team.name == cfg.name)
+        vcfg = {v.name: v for v in cfg.vehicles}
+        new: dict[str, Mission] = {}
+        for i, v in enumerate(ers):
+            m = v.mission
+            flown = [(m.items[j].lat_e7, m.items[j].lon_e7) for j in m.stop_items[: k + 1]]
+            lat, lon, _ = enu_to_geodetic(
+                stops_en[:, i, 0], stops_en[:, i, 1], 0.0 * stops_en[:, i, 0], c.lat_deg, c.lon_deg
+            )
+            pts = flown + [(e7(float(a)), e7(float(o))) for a, o in zip(lat, lon, strict=True)]
+            new[m.label] = explorer_mission(cfg, vcfg[m.vehicle], pts)
+        total = k + 1 + len(stops_en)
+        if total > len(ers[0].mission.stop_items):
+            cr = center_mission(cfg, total)
+            new[cr.label] = cr
+        return tuple(
+            replace(t, missions=tuple(new.get(m.label, m) for m in t.missions)) if t is tm else t
+            for t in self.missions.teams
+        )
+
+    async def _extend(
+        self,
+        cfg: TeamConfig,
+        k: int,
+        K: int,
+        d: Design,
+        stops_en: np.ndarray,
+        teams: tuple[TeamMissions, ...],
+    ) -> tuple[np.ndarray, tuple[TeamMissions, ...]]:
+        """More stops than planned: the CR's longer hold first (its hold restarts, on both dialects, with
+        the new bound); if it is not taken, the re-plan keeps the planned number of stops."""
+        team = cfg.name
+        total = k + 1 + len(stops_en)
+        cr = next(
+            v
+            for v in self.vehicles.values()
+            if v.mission.team == team and v.mission.vehicle == self._cr_name(team)
+        )
+        cr_new = next(m for t in teams if t.team.name == team for m in t.missions if m.label == cr.label)
+        try:
+            await self._clients[self._url_of[cr.mission.sysid]].upload_verified(
+                cr_new, current_seq=cr.current_seq
+            )
+        except LinkError as exc:
+            self._decide(
+                "error", f"{cr.label}: longer hold not taken ({exc}): no stops added, {K} as planned"
+            )
+            stops_en = stops_en[: K - k - 1]
+            return stops_en, self._with_stops(cfg, self._explorers(cfg), k, stops_en)
+        cr.mission = cr_new
+        short = (
+            " (the target still out of reach: the most the limits allow)"
+            if d.short or total < k + 1 + len(d.stops_en_m)
+            else ""
+        )
+        self._decide(
+            "warning",
+            f"{team}: noise {d.sigma_hat_m * 100:.1f} cm from the pulses' scatter, {cfg.dtoa_sigma_m * 100:.1f} cm "
+            f"planned: {total - K} stop{'s' if total - K > 1 else ''} added ({K} → {total}){short}",
+        )
+        return stops_en, teams
 
     async def _restore(self, updated: list[VehicleState]) -> None:
         """Put the previous missions back on the explorers that took a re-plan the team could not share."""

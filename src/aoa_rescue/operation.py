@@ -17,6 +17,10 @@ from pathlib import Path
 
 from .actions import export_map
 from .bus.collector import VehicleGaps
+from .decisions import META_PREFIX as DECISION_PREFIX
+from .decisions import Decision
+from .decisions import replay as replay_decision
+from .decisions import same as same_outcome
 from .errors import AoaRescueError
 from .fusion.operation import OperationEstimate, fuse
 from .geodesy import geodetic_to_enu
@@ -27,7 +31,7 @@ from .missions.output import MissionSet
 from .scenario import Scenario, parse_scenario
 from .store import Store
 
-__all__ = ["OperationResult", "Progress", "replay", "run_operation"]
+__all__ = ["DecisionReplay", "OperationResult", "Progress", "replay", "run_operation"]
 
 
 @dataclass
@@ -124,8 +128,24 @@ class OperationResult:
         }
 
 
-def replay(db_path: Path) -> tuple[OperationEstimate, list[dict[str, object]]]:
-    """Recompute the estimates from a store; return them with the last estimates stored per team."""
+@dataclass(frozen=True)
+class DecisionReplay:
+    """One recorded in-flight decision and what recomputing it from the store gives."""
+
+    decision: Decision
+    replayed: dict[str, object]
+
+    @property
+    def same(self) -> bool:
+        """The recomputed outcome is the recorded one."""
+        return same_outcome(self.decision.outcome, self.replayed)
+
+
+def replay(
+    db_path: Path,
+) -> tuple[OperationEstimate, list[dict[str, object]], list[DecisionReplay]]:
+    """Recompute the estimates and the in-flight decisions from a store; return them with the last
+    estimates stored per team."""
     if db_path.is_dir():
         db_path = db_path / "operation.db"
     if not db_path.is_file():
@@ -141,11 +161,22 @@ def replay(db_path: Path) -> tuple[OperationEstimate, list[dict[str, object]]]:
         scenario = parse_scenario(
             tomllib.loads(text), source=str(db_path), name=store.meta("scenario_name") or "replay"
         )
-        est = fuse(scenario, store.reports(), json.loads(planned))
+        reports = store.reports()
+        est = fuse(scenario, reports, json.loads(planned))
         last = {}
         for e in store.estimates():
             last[str(e["team"])] = e
-        return est, [last[t.name] for t in scenario.teams if t.name in last]
+        teams = {t.name: t for t in scenario.teams}
+        decisions = []
+        for key, value in store.meta_items(DECISION_PREFIX):
+            try:
+                dec = Decision.from_json(value)
+                cfg = teams[dec.team]
+            except (ValueError, KeyError) as exc:
+                raise AoaRescueError(f"{db_path}: {key}: {exc}") from None
+            decisions.append(DecisionReplay(dec, replay_decision(cfg, dec, reports)))
+        decisions.sort(key=lambda r: (r.decision.team, r.decision.stop, r.decision.kind != "termination"))
+        return est, [last[t.name] for t in scenario.teams if t.name in last], decisions
 
 
 def _truth(scenario: Scenario) -> tuple[dict[str, float], tuple[float, float] | None]:

@@ -174,6 +174,7 @@ class SimulationConfig:
     pulse_period_s: float
     speedup: float
     seed: int
+    noise_factor: float = 1.0  # the simulated sensors' noise in multiples of each team's dtoa_sigma_m
 
 
 @dataclass(frozen=True)
@@ -527,6 +528,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         pulse_period_s=sim_r.number("pulse_period_s", 1.0, positive=True) or 1.0,
         speedup=sim_r.number("speedup", 1.0, positive=True, maximum=1000.0) or 1.0,
         seed=sim_r.integer("seed", 1, minimum=0) or 0,
+        noise_factor=sim_r.number("noise_factor", 1.0, positive=True, maximum=10.0) or 1.0,
     )
     sim_r.finish()
     tak = _tak(top.sub("tak"))

@@ -179,6 +179,13 @@ class Store:
         row = self.db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
         return None if row is None else str(row[0])
 
+    def meta_items(self, prefix: str) -> list[tuple[str, str]]:
+        """Every remembered (key, value) whose key starts with ``prefix``, by key."""
+        rows = self.db.execute(
+            "SELECT key, value FROM meta WHERE substr(key, 1, ?) = ? ORDER BY key", (len(prefix), prefix)
+        )
+        return [(str(k), str(v)) for k, v in rows]
+
     def is_empty(self) -> bool:
         """True when the store holds no report, rejection nor estimate."""
         return all(

@@ -17,6 +17,13 @@ relative to the CR's reported position, in East/North at the team's centre. The 
 ML for every formation. (The paper's TRF estimator, GLS/BLUE of eq. 10, reaches the CRLB only when S is
 isotropic; with the CR's error shared by both ERs it is not, and GLS was up to 11 % worse in variance
 than ML on the demo's two-stop TRF, while its σ was printed from the CRLB: too narrow.)
+
+The noise model is checked against the data: the pulses' scatter around each stop's mean estimates the
+one-pulse DToA noise whatever the bearing (σ̂² = scatter / ν, ν = Σ (pulses − 1)). When ν' σ̂²/σ² exceeds
+χ²₀.₉₉(ν') (ν' ≤ ν: the explorers' scatters share the CR's errors) the planned σ is too small for these
+data; the estimate is then recomputed with σ̂ in its place, its σ widened by t₀.₉₇₅(ν')/1.96 (σ̂ is
+itself an estimate), and a warning says so: a field
+noise the plan did not expect widens the interval instead of leaving it confidently narrow.
 """
 
 from __future__ import annotations
@@ -25,9 +32,10 @@ import enum
 import math
 from collections import defaultdict
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy import stats
 
 from ..geodesy import geodetic_to_enu
 from ..report import ToaReport
@@ -48,6 +56,7 @@ __all__ = [
 
 C_M_PER_PS = 299_792_458.0e-12
 Z95 = 1.959963984540054
+NOISE_TEST_P = 0.01  # the scatter's χ² test: a planned noise too small at this level is replaced by σ̂
 
 
 class EstimateStatus(enum.Enum):
@@ -216,6 +225,13 @@ def estimate_team(
     return estimate_stops(team, stop_data(team, reports), planned_stops)
 
 
+def _effective_dof(data: list[StopData]) -> float:
+    """Degrees of freedom of the scatter as a scaled χ² (Satterthwaite): the explorers of a stop share
+    the CR's error of each pulse, so their scatters correlate (ρ² = ¼ between two) and M of them weigh
+    as M / (1 + (M − 1)/4) independent ones."""
+    return sum(d.scatter_dof / (1.0 + (len(d.explorers) - 1) / 4.0) for d in data)
+
+
 def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | None = None) -> TeamEstimate:
     """The team's estimate from its averaged stops (:func:`stop_data`, or a synthetic equivalent)."""
     K = planned_stops if planned_stops is not None else (team.stops or 0)
@@ -223,8 +239,20 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
     missing = tuple(k for k in range(K) if k not in used)
     if not data:
         return TeamEstimate(team.name, EstimateStatus.NO_DATA, missing_stops=missing)
-    P, y, C = _stacked(team, data)
     warnings: list[str] = []
+    dof = sum(d.scatter_dof for d in data)
+    nu = _effective_dof(data)
+    widen = 1.0
+    if dof >= 2:
+        ratio = sum(d.scatter_m2 for d in data) / dof / team.dtoa_sigma_m**2
+        if ratio > float(stats.chi2.ppf(1.0 - NOISE_TEST_P, nu)) / nu:
+            warnings.append(
+                f"the pulses scatter {math.sqrt(ratio) * team.dtoa_sigma_m * 100:.1f} cm, more than the "
+                f"planned dtoa_sigma_m {team.dtoa_sigma_m * 100:.1f} cm: σ is computed with the measured noise"
+            )
+            team = replace(team, dtoa_sigma_m=math.sqrt(ratio) * team.dtoa_sigma_m)
+            widen = float(stats.t.ppf(0.975, nu)) / Z95
+    P, y, C = _stacked(team, data)
     est, name = mle_design(P, y, C), "ml"
     amb = bool(np.asarray(est.ambiguous))
     if amb:
@@ -244,7 +272,7 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
         team.name,
         EstimateStatus.ESTIMATE,
         float(est.phi_rad),
-        float(est.std_rad),
+        float(est.std_rad) * widen,
         used,
         pulses,
         missing,

@@ -33,7 +33,9 @@ __all__ = [
     "TeamMissions",
     "build_scenario_missions",
     "build_team_missions",
+    "center_mission",
     "cr_hold_bound_s",
+    "explorer_mission",
     "hold_s",
     "measuring_span_s",
 ]
@@ -134,22 +136,25 @@ def _to_e7(team: TeamConfig, east_m: np.ndarray, north_m: np.ndarray) -> list[tu
     return [(e7(float(a)), e7(float(o))) for a, o in zip(lat, lon, strict=True)]
 
 
+def explorer_mission(team: TeamConfig, vehicle: VehicleConfig, points_e7: list[tuple[int, int]]) -> Mission:
+    """An explorer's mission through ``points_e7`` (one hover each, the team's hold): the plan's, or a
+    re-plan's in flight (the stops flown so far, then the new ones)."""
+    return _mission(team, vehicle, points_e7, [hold_s(team)] * len(points_e7), speed=True)
+
+
+def center_mission(team: TeamConfig, stops: int) -> Mission:
+    """The CR's mission: one hover over its point, held for the bound of ``stops`` explorer stops."""
+    point = (e7(team.center.lat_deg), e7(team.center.lon_deg))
+    return _mission(team, team.center_vehicle, [point], [cr_hold_bound_s(team, stops)], speed=False)
+
+
 def build_team_missions(plan: TeamPlan) -> TeamMissions:
     """The CR's and every ER's mission for one team plan."""
     team = plan.team
-    K = plan.stops
-    cr_hold = cr_hold_bound_s(team, K)
-    center = _mission(
-        team,
-        team.center_vehicle,
-        [(e7(team.center.lat_deg), e7(team.center.lon_deg))],
-        [cr_hold],
-        speed=False,
-    )
-    missions = [center]
+    missions = [center_mission(team, plan.stops)]
     for m, er in enumerate(team.explorers):
         pts = _to_e7(team, plan.stops_en_m[:, m, 0], plan.stops_en_m[:, m, 1])
-        missions.append(_mission(team, er, pts, [hold_s(team)] * K, speed=True))
+        missions.append(explorer_mission(team, er, pts))
     return TeamMissions(plan, tuple(missions))
 
 

@@ -216,7 +216,7 @@ class Agent:
             sim.emitter,
             sim.pulse_period_s,
             self.base_s,
-            cfg.team.dtoa_sigma_m / math.sqrt(2.0),
+            sim.noise_factor * cfg.team.dtoa_sigma_m / math.sqrt(2.0),
             cfg.team.clock_offset_sigma_m,
             (cfg.seed, cfg.vehicle.sysid),
         )

@@ -35,7 +35,16 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
-__all__ = ["ANGLES", "AdaptiveConfig", "OperationsResult", "replan_stops", "simulate_operations"]
+from .prediction import std_at_bearing_deg
+
+__all__ = [
+    "ANGLES",
+    "AdaptiveConfig",
+    "OperationsResult",
+    "replan_stops",
+    "simulate_operations",
+    "stops_to_target",
+]
 
 ANGLES = 72  # candidate directions for each explorer's next stop (5°)
 MIN_SEPARATION_RAD = math.radians(30.0)
@@ -284,3 +293,32 @@ def replan_stops(
         out[j] = nxt[0]
         pos = nxt
     return out
+
+
+def stops_to_target(
+    flown_en_m: NDArray[np.float64],
+    flown_pulses: list[int],
+    next_en_m: NDArray[np.float64],
+    pulses: int,
+    phi_rad: float,
+    sigma_m: float,
+    target_deg: float,
+    dof: int,
+    gnss_sigma_m: float = 0.0,
+    clock_offset_sigma_m: float = 0.0,
+) -> int | None:
+    """How many of the designed stops ``next_en_m`` (R, M, 2) the team still needs, after the stops
+    flown (``flown_en_m`` with the pulses heard at each), for the termination rule's interval to meet
+    ``target_deg`` at the noise the data show (``sigma_m``, on ``dof`` degrees of freedom so far, each
+    further stop adding M·(pulses − 1)): the smallest j with t₀.₉₇₅(ν_j)·σ_φ(φ̂) ≤ 1.96·target, σ_φ the
+    CRLB at the estimate (``prediction.std_at_bearing_deg``). None: not even all R are enough."""
+    M = flown_en_m.shape[1]
+    for j in range(len(next_en_m) + 1):
+        stops = np.concatenate([flown_en_m, next_en_m[:j]])
+        std = std_at_bearing_deg(
+            stops, [*flown_pulses, *[pulses] * j], phi_rad, sigma_m, gnss_sigma_m, clock_offset_sigma_m
+        )
+        nu = max(dof + j * M * max(pulses - 1, 0), 1)
+        if float(stats.t.ppf(0.975, nu)) * std <= Z95 * target_deg:
+            return j
+    return None

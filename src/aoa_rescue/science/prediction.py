@@ -22,7 +22,13 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["bearing_information", "predicted_std_by_stop_deg", "predicted_std_deg", "stop_covariance"]
+__all__ = [
+    "bearing_information",
+    "predicted_std_by_stop_deg",
+    "predicted_std_deg",
+    "std_at_bearing_deg",
+    "stop_covariance",
+]
 
 PHI_GRID = 720  # uniform bearings the CRLB is averaged over
 
@@ -100,3 +106,23 @@ def predicted_std_by_stop_deg(
         predicted_std_deg(X[:k], per[:k], dtoa_sigma_m, gnss_sigma_m, clock_offset_sigma_m)
         for k in range(1, X.shape[0] + 1)
     ]
+
+
+def std_at_bearing_deg(
+    stops_en_m: ArrayLike,
+    pulses: Sequence[int] | int,
+    phi_rad: float,
+    dtoa_sigma_m: float,
+    gnss_sigma_m: float = 0.0,
+    clock_offset_sigma_m: float = 0.0,
+) -> float:
+    """σ (degrees) after the stops ``stops_en_m`` (K, M, 2) at a known bearing ``phi_rad`` (the angle from
+    East of the team's frame): 1/√J(φ), the CRLB once the direction is known roughly; ∞ when J = 0."""
+    X = np.asarray(stops_en_m, dtype=np.float64)
+    K, M = X.shape[0], X.shape[1]
+    if K == 0:
+        return math.inf
+    C = stop_covariance(K, M, _per_stop(pulses, K), dtoa_sigma_m, gnss_sigma_m, clock_offset_sigma_m)
+    u = np.array([-math.sin(phi_rad), math.cos(phi_rad)])
+    J = float(u @ bearing_information(X.reshape(-1, 2), C) @ u)
+    return math.degrees(1.0 / math.sqrt(J)) if J > 1e-300 else math.inf
