@@ -108,6 +108,8 @@ def test_a_team_stops_measuring_once_its_target_is_met(
     assert 3 <= team["stops_used"] < 5, team  # ν ≥ 12 needs 2 stops; σ ≤ 0.5° needs 3 (the plan says 0.32°)
     assert not any("no data yet" in w for w in team["warnings"]), team["warnings"]
     assert doc["complete"] is True and all(v["landed"] for v in doc["landed"].values())
+    assert main(["replay", str(tmp_path / "o")]) == 0  # the verdicts recomputed from the store
+    assert "replay matches the recorded estimates and decisions" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
@@ -146,3 +148,38 @@ def test_a_team_re_plans_its_stops_in_flight(
     assert (
         planned[:3] == moved[:3] and planned != moved
     )  # take-off, speed, stop 1 as flown; later stops moved
+    assert main(["replay", str(out)]) == 0  # every design recomputed from the reports it rested on
+    assert "in-flight decisions" in capsys.readouterr().out
+
+
+def test_a_noise_larger_than_planned_extends_the_stops_and_replays(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The simulated receivers at twice the planned noise, 3 stops planned, target 0.25°: a re-plan sees
+    the noise in the pulses' scatter and adds stops (the CR's hold first), the collector accepts their
+    reports, the fusion's σ uses the measured noise and says so, and ``replay`` recomputes every decision;
+    a record altered in the store is found out."""
+    scenario = with_free_ports("single-trf", tmp_path)
+    text = scenario.read_text().replace(
+        "target_std_deg = 0.5", "stops = 3\nreplan_after_stops = 1\nstop_at_std_deg = 0.25"
+    )
+    scenario.write_text(text.replace("speedup = 50", "speedup = 10\nnoise_factor = 2"))
+    out = tmp_path / "o"
+    assert main(["run", str(scenario), "--simulate", "--json", "--out", str(out)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    (team,) = doc["teams"]
+    assert team["stops_used"] > 3, doc["decisions"]
+    assert any(re.search(r"stops? added \(\d+ → \d+\)", d) for d in doc["decisions"]), doc["decisions"]
+    assert any("pulses scatter" in w for w in team["warnings"]), team["warnings"]
+    assert abs(team["error_sigma"]) < 4.0 and doc["complete"] is True, team
+    assert main(["replay", str(out)]) == 0
+    assert "replay matches the recorded estimates and decisions" in capsys.readouterr().out
+    from aoa_rescue.store import Store
+
+    with Store(out / "operation.db") as st:
+        key, value = next((k, v) for k, v in st.meta_items("decision/") if k.endswith("/termination"))
+        body = json.loads(value)
+        body["outcome"]["met"] = not body["outcome"]["met"]
+        st.set_meta(key, json.dumps(body))
+    assert main(["replay", str(out)]) == 1
+    assert "replay DIFFERS" in capsys.readouterr().out
