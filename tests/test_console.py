@@ -46,7 +46,7 @@ async def until(pilot: object, cond: object, timeout_s: float = 30.0) -> None:
 
 
 async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
-    # at the demo's 50×: vehicles started a moment apart on a loaded machine stay together, because the
+    # at the demo's 10×: vehicles started a moment apart on a loaded machine stay together, because the
     # ground ends each CR's hold only once its explorers are done
     path = scenario_file("demo", tmp_path)
     s = load_scenario(path)
@@ -64,8 +64,9 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await g.drain()
         await pilot.pause(0.5)
         text = str(app.query_one("#estimate", Static).render())
-        for t in ("alpha", "bravo", "charlie"):
-            assert re.search(rf"{t}\s+\d+\.\d\d°±0\.\d\d 4/4", text), (
+        # alpha flies adaptively (missions/demo.toml) and ends measuring on its target after 2 or 3 stops
+        for t, stops in (("alpha", "[23]/[23]"), ("bravo", "4/4"), ("charlie", "4/4")):
+            assert re.search(rf"{t}\s+\d+\.\d\d°±0\.\d\d {stops}", text), (
                 text,
                 g.collector and g.collector.counts,
             )
@@ -79,14 +80,14 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await pilot.press("m")
         table = app.query_one("#vehicles", DataTable)
         assert table.row_count == 9
-        per_stop = str(table.get_cell("alpha/er1 (sysid 2)", "rep"))
+        per_stop = str(table.get_cell("bravo/er1 (sysid 5)", "rep"))
         assert re.fullmatch(r"[1-9]{4}", per_stop), per_stop  # one digit per stop, none missing
         # the vehicle says it made 5 more reports than arrived: the cell says so, in red
         assert g.collector is not None
-        made = next(x for x in g.gaps() if x.vehicle == "er1" and x.team == "alpha").announced
-        g.collector.announced_seq[("alpha", "er1")] = made + 5
+        made = next(x for x in g.gaps() if x.vehicle == "er1" and x.team == "bravo").announced
+        g.collector.announced_seq[("bravo", "er1")] = made + 5
         await pilot.pause(0.6)
-        assert str(table.get_cell("alpha/er1 (sysid 2)", "rep")).endswith("-5")
+        assert str(table.get_cell("bravo/er1 (sysid 5)", "rep")).endswith("-5")
         # RTL asks first: "n" cancels, "y" sends it
         await pilot.press("r")
         assert isinstance(app.screen, Confirm)

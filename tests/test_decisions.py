@@ -49,7 +49,8 @@ def _band(p: float) -> tuple[float, float]:
 def test_the_interval_stays_honest_when_the_noise_is_not_the_planned_one(factor: float) -> None:
     """True noise ``factor`` × the planned one, 2000 operations. At the planned noise the scatter test
     fires at its level (1 %); at twice it fires almost always, and the σ computed with the measured
-    noise covers in the binomial(2000, 0.95) band where the planned σ alone covers about 68 %."""
+    noise covers in the binomial(2000, 0.95) band where the planned σ alone covers 66 %
+    (measured: fires 1.2 % / 97.6 %, covers 94.8 % / 95.0 %)."""
     plan, emitter, sc, truth_deg = far_field("single-trf")  # 100 km: the plane wave holds
     team = plan.team
     true = replace(team, dtoa_sigma_m=team.dtoa_sigma_m * factor)

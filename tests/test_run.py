@@ -26,15 +26,19 @@ def test_demo_end_to_end_json_and_replay(tmp_path: Path, capsys: pytest.CaptureF
     assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "out")]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert [t["name"] for t in doc["teams"]] == ["alpha", "bravo", "charlie"]
+    # alpha flies adaptively: re-planned toward its estimate, and measuring ends once its target is met
+    assert any(d.startswith("alpha: re-planned stops ") for d in doc["decisions"]), doc["decisions"]
+    assert any(d.startswith("alpha: measuring ended after stop ") for d in doc["decisions"]), doc["decisions"]
     for t in doc["teams"]:
-        assert t["stops_used"] == 4 and t["std_deg"] < 0.5
+        assert 2 <= t["stops_used"] < 4 if t["name"] == "alpha" else t["stops_used"] == 4, t
+        assert t["std_deg"] < 0.5
         assert abs(t["error_sigma"]) < 4.0  # one run: within 4 σ (calibration is tested in test_fusion)
         lo, hi = t["ci95_deg"]
         assert (hi - lo) % 360 == pytest.approx(2 * 1.959964 * t["std_deg"], abs=1e-3)
     assert doc["fix"]["error_m"] < 10.0 and doc["fix"]["ellipse"]["semi_major_m"] > 0
     assert doc["reports"]["accepted"] > 150
     assert main(["replay", str(tmp_path / "out" / "operation.db")]) == 0
-    assert "replay matches the recorded estimates" in capsys.readouterr().out
+    assert "replay matches the recorded estimates and decisions" in capsys.readouterr().out
 
 
 def test_run_table_output_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

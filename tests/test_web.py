@@ -128,7 +128,9 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             label = await page.text_content("#fix")
             assert label is not None and "±" in label and "m (95 %)" in label
             assert await page.evaluate(VISIBLE_JS, "path.aoa-flown") == 6  # the CRs go up and down only
-            assert await page.evaluate(VISIBLE_JS, "path.aoa-reached") == 24
+            # every explorer's stops reached: 4 each in bravo and charlie, alpha's until its target was met
+            reached = 2 * (4 + 4 + g.planned["alpha"])
+            assert await page.evaluate(VISIBLE_JS, "path.aoa-reached") == reached
             assert await page.text_content("#conn") == "live"
             shot = tmp_path / "map.png"
             await page.screenshot(path=str(shot))

@@ -36,7 +36,7 @@ class Termination:
     def line(self, team: str, target_deg: float, stops: int) -> str:
         """One line for the event log."""
         return (
-            f"{team}: 95 % interval ±{self.half_deg:.2f}° after {stops} stops (noise {self.sigma_hat_m * 100:.1f} cm "
+            f"{team}: 95 % interval ±{self.half_deg:.2f}° after {stops} stop{'s' if stops != 1 else ''} (noise {self.sigma_hat_m * 100:.1f} cm "
             f"from {self.dof} degrees of freedom), target ±{Z95 * target_deg:.2f}°: {self.reason}"
         )
 
