@@ -248,6 +248,26 @@ def test_bad_files_and_keys_are_one_line_and_exit_2(tmp_path: Path) -> None:
             ["onboard", scenario, "--team", "alpha", "--vehicle", "cr", "--link", "udpout:127.0.0.1:9"],
             "onboard needs a named broker",
         ),
+        *(
+            (
+                [
+                    "onboard",
+                    scenario,
+                    "--team",
+                    "alpha",
+                    "--vehicle",
+                    "cr",
+                    "--link",
+                    "udpout:127.0.0.1:9",
+                    "--broker",
+                    "mqtt://127.0.0.1:9",
+                    "--receiver",
+                    bad,
+                ],
+                "expected serial:DEVICE:BAUD",
+            )
+            for bad in ("serial:nonsense", "serial:udpout:127.0.0.1:9")
+        ),
     ]
     for args, needle in cases:
         p = run(*args)

@@ -69,7 +69,7 @@ class Field:
     vehicles: list[subprocess.Popen[bytes]] = field(default_factory=list)
     agents: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
 
-    def agent(self, name: str, port: int) -> None:
+    def agent(self, name: str, port: int, receiver: str = "simulated") -> None:
         self.agents[name] = subprocess.Popen(
             [
                 sys.executable,
@@ -87,6 +87,8 @@ class Field:
                 str(self.data / name),
                 "--seed",
                 "3",
+                "--receiver",
+                receiver,
             ],
             env=self.env,
             stdout=subprocess.DEVNULL,
@@ -245,3 +247,23 @@ def test_broker_gone_for_a_stop_and_back_without_its_store(tmp_path: Path) -> No
         # the ground re-subscribes only after its claim check (a 1 s wait for a retained claim the empty
         # broker no longer has), the agents publish their backlog within 0.2 s: that backlog reached nobody
         assert reports.get("resend_requests", 0) >= 1
+
+
+def test_a_failed_receiver_is_said_through_the_autopilot_while_the_team_flies(tmp_path: Path) -> None:
+    """er1's UWB receiver cannot be opened: its agent says so in a STATUSTEXT to its autopilot, the fake
+    vehicle routes it to the ground station as ArduPilot routes between its ports, and ``run`` prints it
+    while the team flies, with the stops that brought no reports; the result is incomplete (exit 1)."""
+    with field_of(tmp_path) as f:
+        f.agents["er1"].kill()
+        f.agents["er1"].wait(10)
+        f.agent("er1", f.ports[1], receiver="serial:/dev/ttyAOA-no-such-uwb:115200")
+        run = f.run(tmp_path / "out")
+        out, err = run.communicate(timeout=150)
+        assert run.returncode == 1, err[-3000:]
+        doc = json.loads(out)
+        said = [e["text"] for e in doc["events"]]
+        routed = [t for t in said if "AOA er1: receiver: cannot open" in t]
+        assert routed and routed[0].startswith("alpha/er1 (sysid 2): "), said
+        assert any("er1 (sysid 2): no reports for stop 1" in t for t in said), said
+        assert "AOA er1: receiver: cannot open" in err and "no reports for stop 1" in err  # as it flew
+        assert doc["complete"] is False and doc["silent"] == ["alpha/er1"]

@@ -265,12 +265,23 @@ def _progress_lines() -> Callable[[object], None]:
         if said.get("") != p.stage:
             said[""] = p.stage
             print(f"{p.stage}", flush=True)
+        for level, text in p.events:  # what the ground says while it flies: a stop without reports, …
+            print(f"{level}: {text}", flush=True)
         for label, (done, planned) in p.stops.items():
             if done and said.get(label) != done:
                 said[label] = done
                 print(f"{label}: stop {done}/{planned} done, {p.reports} reports accepted", flush=True)
 
     return line
+
+
+def _say_events(p: object, console: Console) -> None:
+    """Print the ground's new warnings and errors as they happen (red for errors)."""
+    from .operation import Progress as OpProgress
+
+    assert isinstance(p, OpProgress)
+    for level, text in p.events:
+        console.print(f"{level}: {text}", style="red" if level == "error" else "yellow", highlight=False)
 
 
 def cmd_run(args: argparse.Namespace, console: Console) -> int:
@@ -286,19 +297,33 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     scenario = load_scenario(args.scenario)
     out = Path(args.out or f"out/{scenario.name}")
     key = load_signing_key(args.signing_key)
-    if args.json:
-        result = asyncio.run(run_operation(scenario, out, fleet=_fleet(args, scenario), signing_key=key))
+    if args.json:  # stdout is the document; what the ground says while it flies goes to stderr, live
+        err = Console(stderr=True)
+        result = asyncio.run(
+            run_operation(
+                scenario,
+                out,
+                fleet=_fleet(args, scenario),
+                on_progress=lambda p: _say_events(p, err),
+                signing_key=key,
+            )
+        )
         print(json.dumps(result.to_json()))
         _say_incomplete(result, Console(stderr=True))
         return 0 if result.complete else 1
     if console.is_terminal:
         with Live(console=console, refresh_per_second=8, transient=True) as live:
+
+            def show(p: object) -> None:
+                live.update(_live_table(p))
+                _say_events(p, live.console)
+
             result = asyncio.run(
                 run_operation(
                     scenario,
                     out,
                     fleet=_fleet(args, scenario),
-                    on_progress=lambda p: live.update(_live_table(p)),
+                    on_progress=show,
                     signing_key=key,
                 )
             )
@@ -553,8 +578,10 @@ def cmd_onboard(args: argparse.Namespace, console: Console) -> int:
         raise UserError("onboard needs a named broker (--broker mqtt://HOST:PORT or bus.broker)")
     if args.receiver.startswith("serial:"):
         try:
-            parse_endpoint(args.receiver)
+            ok = parse_endpoint(args.receiver[7:]).mode == "serial"
         except Exception:
+            ok = False
+        if not ok:
             raise UserError(f"--receiver {args.receiver}: expected serial:DEVICE:BAUD") from None
     elif args.receiver != "simulated" and not args.receiver.startswith("replay:"):
         raise UserError(

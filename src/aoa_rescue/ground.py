@@ -69,6 +69,7 @@ LANDED_ALT_M = 1.0  # below this (relative) altitude, disarmed, a vehicle counts
 QUIET_S = 1.0  # the end of an operation: no report nor status for this long means none is on its way
 TRACK_STEP_M = 1.0  # a flown track keeps a point each time the vehicle has moved this far
 TRACK_MAX_POINTS = 20_000
+STATUSTEXT_REPEAT_S = 60.0  # the same STATUSTEXT from the same component is logged once a minute
 MAX_STOPS = 200  # as a scenario allows: an extension never gives a team more
 STOP_REPORT_GRACE_S = 2.0  # after an explorer completes a stop, reports of it may still be on the way
 
@@ -260,6 +261,8 @@ class Ground:
             v.mission.sysid: v for v in self.vehicles.values()
         }  # sysids are unique per scenario
         self.events: collections.deque[Event] = collections.deque(maxlen=500)
+        self.event_count = 0  # lines logged so far (the deque keeps the last 500)
+        self._said: dict[tuple[int, int, str], float] = {}  # STATUSTEXT (sysid, compid, text) → logged at
         self.keys: dict[str, bytes] = {}
         self.on_change: Callable[[], None] | None = None
         self._sigma_cache: dict[tuple[str, int], list[float | None]] = {}
@@ -566,6 +569,7 @@ class Ground:
     def log(self, level: str, text: str, *, decision: bool = False) -> None:
         """Add a line to the event log (``decision``: a re-plan or termination, which ``run`` prints)."""
         self.events.append(Event(time.time(), level, text, decision))
+        self.event_count += 1
         self._changed()
 
     def _decide(self, level: str, text: str) -> None:
@@ -679,8 +683,12 @@ class Ground:
             self._release_if_done(st.mission.team)
             if st.mission_state == MissionState.COMPLETE and was != MissionState.COMPLETE:
                 self._changed()
-        elif t == "STATUSTEXT":  # the autopilot's own words: refusals' reasons, failsafes
-            self.log("warning" if int(msg.severity) <= 4 else "info", f"{st.label}: {statustext(msg)}")
+        elif t == "STATUSTEXT":  # the autopilot's (or its companion's) words: refusals, failsafes, sensors
+            text, now = statustext(msg), time.monotonic()
+            key = (sysid, msg.get_srcComponent(), text)
+            if now - self._said.get(key, -math.inf) >= STATUSTEXT_REPEAT_S:  # a repeated one, once
+                self._said[key] = now
+                self.log("warning" if int(msg.severity) <= 4 else "info", f"{st.label}: {text}")
         elif t == "MISSION_ITEM_REACHED" and int(msg.seq) not in st.reached:
             st.reached.append(int(msg.seq))
             self._release_if_done(st.mission.team)

@@ -44,6 +44,7 @@ class Progress:
     stops: dict[str, tuple[int, int]] = field(default_factory=dict)  # label → (stops done, stops planned)
     estimate: OperationEstimate | None = None
     reports: int = 0
+    events: list[tuple[str, str]] = field(default_factory=list)  # warnings and errors since the last call
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class OperationResult:
     landings: tuple[tuple[str, bool, str], ...] = ()  # per vehicle: label, landed and complete, its state
     bus_down_at_end: bool = False  # the broker was unreachable when the flight ended: counts unverifiable
     decisions: tuple[str, ...] = ()  # the ground's re-plans and terminations, as the event log said them
+    alarms: tuple[tuple[str, str], ...] = ()  # every warning and error of the event log: (level, text)
 
     @property
     def incomplete(self) -> list[VehicleGaps]:
@@ -121,6 +123,7 @@ class OperationResult:
             "silent": self.silent,
             "bus_down_at_end": self.bus_down_at_end,
             "decisions": list(self.decisions),
+            "events": [{"level": lv, "text": tx} for lv, tx in self.alarms],
             "gaps": [g.to_json() for g in self.gaps if g.missing],
             "lost": list(self.lost),
             "landed": {label: {"landed": ok, "state": text} for label, ok, text in self.landings},
@@ -208,8 +211,16 @@ async def run_operation(
     async with Ground(
         scenario, out_dir, fleet=fleet, policy=policy, fresh=True, signing_key=signing_key
     ) as g:
+        said = [0]  # events logged so far, of g.event_count
 
         def tick() -> None:
+            fresh = min(g.event_count - said[0], len(g.events))
+            said[0] = g.event_count
+            progress.events = [
+                (e.level, e.text)
+                for e in list(g.events)[len(g.events) - fresh :]
+                if e.level in ("warning", "error") and not e.decision
+            ]
             progress.reached = {
                 label: (max(v.reached) if v.reached else 0) for label, v in g.vehicles.items()
             }
@@ -247,6 +258,9 @@ async def run_operation(
             if v.lost or status.get((v.mission.team, v.mission.vehicle)) == "offline"
         )
         decisions = tuple(e.text for e in g.events if e.decision)
+        alarms = tuple(
+            (e.level, e.text) for e in g.events if e.level in ("warning", "error") and not e.decision
+        )
         await g.finish()
         progress.stage = "done"
         tick()
@@ -259,5 +273,5 @@ async def run_operation(
     if em_en is not None and estimate.fix is not None:
         err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
     return OperationResult(
-        ms, estimate, counts, truth, err, db_path, op, gaps, lost, landings, bus_down, decisions
+        ms, estimate, counts, truth, err, db_path, op, gaps, lost, landings, bus_down, decisions, alarms
     )

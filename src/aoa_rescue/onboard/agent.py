@@ -59,6 +59,7 @@ STEADY_M_S = 0.3  # a hover is steady below this speed
 REFRESH_AFTER_S = 1.0  # a steady hover away from its stored item this long: the mission changed
 POSITION_HZ = 20.0
 TIME_LOST_S = 5.0  # no SYSTEM_TIME with GNSS time for this long: the time source has failed
+STATUS_REPEAT_S = 10.0  # a failure that lasts is said again this often (a ground station may join late)
 MAV_SEVERITY_WARNING = 4
 
 
@@ -478,14 +479,26 @@ class Agent:
             self.reporter.resend(r)
 
     async def _health(self) -> None:
-        """The time source's health into the status and, when it changes for the worse, a STATUSTEXT."""
+        """The time source's health into the status and, when it changes for the worse, a STATUSTEXT;
+        every failure that lasts is said again each ``STATUS_REPEAT_S`` (a STATUSTEXT reaches only the
+        ground stations the autopilot knows when it is sent)."""
+        loop = asyncio.get_running_loop()
+        last_said = loop.time()
         while True:
             await asyncio.sleep(1.0)
-            ok = self.time.valid and asyncio.get_running_loop().time() - self._last_time_s < TIME_LOST_S
+            ok = self.time.valid and loop.time() - self._last_time_s < TIME_LOST_S
             state = "ok" if ok else ("no GNSS time" if self.time.valid else "waiting")
             if state != self.state.health.get("time"):
                 if state == "no GNSS time":
                     self.statustext("no GNSS time: not measuring")
+                    last_said = loop.time()
                 self.state.health["time"] = state
                 if self.reporter is not None:
                     self.reporter.set_health(**self.state.health)
+            if loop.time() - last_said >= STATUS_REPEAT_S:
+                last_said = loop.time()
+                if self.state.health.get("time") == "no GNSS time":
+                    self.statustext("no GNSS time: not measuring")
+                receiver = self.state.health.get("receiver", "ok")
+                if receiver != "ok":
+                    self.statustext(f"receiver: {receiver}")
