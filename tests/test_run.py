@@ -187,3 +187,37 @@ def test_a_noise_larger_than_planned_extends_the_stops_and_replays(
         st.set_meta(key, json.dumps(body))
     assert main(["replay", str(out)]) == 1
     assert "replay DIFFERS" in capsys.readouterr().out
+
+
+def _measured(out: Path) -> tuple[set[tuple[object, ...]], set[tuple[object, ...]]]:
+    """The explorers' reports, and the CR's of the pulses they heard, without their wall-clock stamps."""
+    import sqlite3
+
+    with sqlite3.connect(out / "operation.db") as db:
+        rows = db.execute(
+            "SELECT vehicle, stop, pulse, toa_ps, lat_deg, lon_deg, alt_m FROM reports"
+        ).fetchall()
+    ers = {tuple(r) for r in rows if r[0] != "cr"}
+    heard = {r[2] for r in ers}
+    return ers, {tuple(r) for r in rows if r[0] == "cr" and r[2] in heard}
+
+
+def test_a_simulation_repeats_exactly_at_any_speed_up(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The same seed at 5× and at 60×: the explorers measure the same pulses at the same positions with
+    the same times of arrival, the CR the same pulses with them, and the bearing is the same to the last
+    digit (the clock waits for every vehicle's start; positions go out on one grid of simulated time)."""
+    docs, measured = [], []
+    for speedup in (5, 60):
+        scenario = with_free_ports("single-trf", tmp_path)
+        scenario.write_text(scenario.read_text().replace("speedup = 50", f"speedup = {speedup}"))
+        out = tmp_path / f"x{speedup}"
+        assert main(["run", str(scenario), "--simulate", "--json", "--out", str(out)]) == 0
+        docs.append(json.loads(capsys.readouterr().out))
+        measured.append(_measured(out))
+    (ers5, cr5), (ers60, cr60) = measured
+    assert ers5 == ers60 and cr5 == cr60, (len(ers5 ^ ers60), len(cr5 ^ cr60))
+    assert len(ers5) >= 2 * 3 * 4 and {r[1] for r in ers5} == {0, 1, 2}  # ≥ 4 of 5 pulses per hover
+    a, b = (d["teams"][0] for d in docs)
+    assert (a["bearing_deg"], a["std_deg"]) == (b["bearing_deg"], b["std_deg"])

@@ -188,6 +188,7 @@ class FleetContext:
     epoch_utc_s: float
     signing_key: bytes | None
     out_dir: Path
+    started_s: float  # the operation's start (GNSS time): the agents' ToA base and pulse 0
 
 
 class Fleet(Protocol):
@@ -367,6 +368,7 @@ class Ground:
                 self._sim_epoch_s,
                 self.signing_key,
                 self.out_dir,
+                started,
             )
             s.push_async_callback(self.fleet.stop)
             await self.fleet.start(ctx, self.missions)

@@ -11,12 +11,24 @@ from the scenario's links to those ports goes back to the ground station. All fa
 simulated clock (:class:`~aoa_rescue.vehicle.fake.SimClock`: ``speedup`` × the wall, stepped for every
 vehicle at once, and slowed rather than skipped when the event loop falls behind), which is also their
 GNSS time.
+
+Reproducible at any speed-up: the clock stands still (GNSS time = the operation's start, the
+transmitter's pulse 0) until every vehicle has been started on its mission, so every flight begins at
+simulated t = 0 whatever the upload and the commands took in wall time; the flights are exact in
+simulated time (``vehicle.flight``); each vehicle's position goes out on one grid of simulated time
+(``FLEET_POSITION_GRID_S``), every sample, however late the loop; and each pulse's noise is drawn from
+its own seed. The agents therefore measure the same pulses at the same positions with the same noise at
+any speed-up the machine keeps up with (a slower machine slows the clock: never a skipped sample). What
+depends on wall time is outside that: when the ground ends a CR's hold (its unpaired pulses after the
+explorers' last stop) and the decisions of an adaptive team (made on the reports held at that moment).
+If some vehicle is never started (a refused arming), the clock starts anyway after ``START_SYNC_S``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import socket
 
 from .aio import cancel_and_wait
@@ -29,6 +41,10 @@ from .scenario import Scenario
 from .vehicle.fake import PHYSICS_PERIOD_S, FakeVehicle, FakeVehicleConfig, SimClock
 
 __all__ = ["SimulatedFleet"]
+
+log = logging.getLogger(__name__)
+
+START_SYNC_S = 10.0  # wall seconds the clock waits, after the first vehicle starts, for the others
 
 
 def _free_port(tcp: bool) -> int:
@@ -67,15 +83,33 @@ class SimulatedFleet:
         self._stack = contextlib.AsyncExitStack()
         self._tasks: list[asyncio.Task[None]] = []
         self.clock: SimClock | None = None
+        self.waiting = True  # the clock stands still until every vehicle has started its mission
 
     async def _tick(self) -> None:
         """Step the shared clock and every vehicle's physics, every ``PHYSICS_PERIOD_S`` of loop time."""
         assert self.clock is not None
         loop = asyncio.get_running_loop()
         last = loop.time()
+        first_started: float | None = None
         while True:
             await asyncio.sleep(PHYSICS_PERIOD_S)
             now = loop.time()
+            if self.waiting:
+                started = [f.started for f in self.fakes.values()]
+                if any(started) and first_started is None:
+                    first_started = now
+                late = first_started is not None and now - first_started > START_SYNC_S
+                if all(started) or late:
+                    if late:
+                        log.warning(
+                            "simulation: not every vehicle started within %.0f s: not reproducible",
+                            START_SYNC_S,
+                        )
+                    self.waiting = False
+                    for fake in self.fakes.values():
+                        fake.on_grid = True
+                last = now
+                continue
             dt = self.clock.advance(now - last)
             last = now
             for fake in self.fakes.values():
@@ -84,7 +118,7 @@ class SimulatedFleet:
     async def start(self, ctx: FleetContext, missions: MissionSet) -> None:
         """Start every fake vehicle where its mission takes off, then its agent."""
         sc = self.scenario
-        self.clock = SimClock(self.speedup, ctx.epoch_utc_s)
+        self.clock = SimClock(self.speedup, ctx.started_s)  # GNSS time: the pulses count from the start
         for tm in missions.teams:
             for m in tm.missions:
                 v = next(x for x in tm.team.vehicles if x.name == m.vehicle)

@@ -8,8 +8,8 @@ What it does, in order of the data:
    ``MAV_COMP_ID_ONBOARD_COMPUTER``, heartbeat 1 Hz as ``MAV_TYPE_ONBOARD_CONTROLLER``): asks for
    GLOBAL_POSITION_INT (20 Hz), SYSTEM_TIME, MISSION_CURRENT; downloads the mission to learn its stops
    (the hover waypoints, in order; the CR's one is stop 0).
-3. Measures only while the hover is steady: the autopilot flies a stop's waypoint, the interpolated
-   position is within the acceptance radius and the speed under ``STEADY_M_S``.
+3. Measures only while the hover is steady: the interpolated position is within the acceptance radius
+   of one of its mission's stops and the speed under ``STEADY_M_S``.
 4. Stamps every arrival in GNSS time and takes the position interpolated to that instant
    (:mod:`~aoa_rescue.onboard.track`).
 5. Numbers, signs and commits each measurement to the durable outbox before publishing it (several in
@@ -313,18 +313,22 @@ class Agent:
     # --- measuring -----------------------------------------------------------------------------------
 
     def _steady_stop(self, where: Sample) -> int | None:
-        """The stop this sample hovers steadily at, or None."""
+        """The stop this sample hovers steadily at, or None. Found by position among the mission's stops,
+        not from the MISSION_CURRENT that came last (it lags or leads the hover by a message, which would
+        make the pulses at a hover's edges depend on when messages happened to arrive)."""
         m, seq = self.state.mission, self.state.current_seq
-        if m is None or seq is None or seq not in m.stops or where.speed_m_s > STEADY_M_S:
+        if m is None or where.speed_m_s > STEADY_M_S:
             return None
-        wp = m.items[seq]
-        e, n, _ = geodetic_to_enu(where.lat_deg, where.lon_deg, 0.0, wp.lat_deg, wp.lon_deg)
         radius = max(self.cfg.team.acceptance_radius_m, 0.5)
-        if math.hypot(float(e), float(n)) > radius or abs(where.alt_m - wp.alt_m) > max(radius, 1.0):
+        for item, stop in m.stops.items():
+            wp = m.items[item]
+            e, n, _ = geodetic_to_enu(where.lat_deg, where.lon_deg, 0.0, wp.lat_deg, wp.lon_deg)
+            if math.hypot(float(e), float(n)) <= radius and abs(where.alt_m - wp.alt_m) <= max(radius, 1.0):
+                self._elsewhere_since_ms = None
+                return stop
+        if seq is not None and seq in m.stops:
             self._hovering_elsewhere(where, seq)
-            return None
-        self._elsewhere_since_ms = None
-        return m.stops[seq]
+        return None
 
     def _hovering_elsewhere(self, where: Sample, seq: int) -> None:
         """Hovering steadily at a stop item, but not where our copy of the mission has it: the ground has
@@ -344,7 +348,9 @@ class Agent:
 
     def _process(self) -> None:
         """New position sample: the simulated receiver hears the pulses emitted up to it; arrivals from a
-        real receiver wait here until the track covers their instant."""
+        real receiver wait here until the track covers their instant. Positions are interpolated at the
+        instant rounded to the autopilot clock's whole millisecond (≤ 2.5 mm at 5 m/s): the same instant
+        whatever the float rounding of the GNSS pairing, so a simulation repeats exactly."""
         newest = self.track.newest_ms
         if newest is None or not self.time.valid:
             return
@@ -352,7 +358,7 @@ class Agent:
         if self.simulated is not None:
             start = now if self._heard_until is None else self._heard_until
             for p in self.simulated.pulses_between(start, now):
-                where = self.track.at(self.time.boot_ms(self.simulated.emitted_s(p)))
+                where = self.track.at(round(self.time.boot_ms(self.simulated.emitted_s(p))))
                 if where is None:
                     self.state.uncovered += 1
                     continue
@@ -360,7 +366,7 @@ class Agent:
             self._heard_until = now
         waiting = []
         for a in self._pending:
-            where = self.track.at(self.time.boot_ms(a.unix_s))
+            where = self.track.at(round(self.time.boot_ms(a.unix_s)))
             if where is not None:
                 self._measure(a, where)
             elif self.time.boot_ms(a.unix_s) > newest:

@@ -24,6 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from ..geodesy import enu_to_geodetic
 from ..link.errors import MavResult
 from ..link.health import EKF_CONST_POS_MODE, EKF_NEEDED, PREARM_CHECK, TELEMETRY
@@ -56,6 +58,10 @@ _PX4_MODES = {
     FlightMode.LAND: (4, 6),
 }
 MAX_SIM_STEP_S = 0.25  # simulated seconds per physics sub-step, however late the loop wakes
+# in a fleet (one shared simulated clock) GLOBAL_POSITION_INT goes out on this grid of simulated time,
+# every sample of it, whatever the speed-up and however late the loop wakes: what the agents make of the
+# position stream is then the same at any speed-up (``simfleet``)
+FLEET_POSITION_GRID_S = 0.1
 SYSTEM_TIME_ID = 2
 # shortest real period of a stream when a speed-up shortens it: position and mission progress, the rest
 FAST_STREAM_FLOOR_S, SLOW_STREAM_FLOOR_S = 0.02, 0.25
@@ -176,11 +182,19 @@ class FakeVehicle:
         self._idle_armed_s = 0.0
         self._vel_enu = (0.0, 0.0, 0.0)
         self._utc_at_boot_s = 0.0
+        self._grid_pos: np.ndarray | None = None  # the position at the last grid sample (a fleet)
+        self.on_grid = False  # a fleet's running clock: positions go out on its grid only
 
     @property
     def sysid(self) -> int:
         """The vehicle's system id."""
         return self.config.sysid
+
+    @property
+    def started(self) -> bool:
+        """Armed and flying its mission in AUTO (or about to: a fleet's clock may still stand still)."""
+        f = self.flight
+        return f.armed and f.mode is FlightMode.AUTO and f.state is MissionState.ACTIVE
 
     @property
     def ardupilot(self) -> bool:
@@ -279,17 +293,19 @@ class FakeVehicle:
         lat, lon, _ = enu_to_geodetic(e, n, 0.0, self.config.home_lat_deg, self.config.home_lon_deg)
         return float(lat), float(lon), float(u)
 
-    def _position(self) -> None:
+    def _position(
+        self, boot_ms: int | None = None, vel_ned: tuple[float, float, float] | None = None
+    ) -> None:
         lat, lon, alt = self.geodetic()
         la, lo = (e7(lat), e7(lon)) if self._ready() else (0, 0)  # as ArduCopter: 0,0 before the EKF has one
         self._send(
             self.link.mav.global_position_int_encode(
-                self._boot_ms(),
+                self._boot_ms() if boot_ms is None else boot_ms,
                 la,
                 lo,
                 int(alt * 1000),
                 int(alt * 1000),
-                *(round(v * 100) for v in self._velocity_ned()),
+                *(round(v * 100) for v in (self._velocity_ned() if vel_ned is None else vel_ned)),
                 65535,
             )
         )
@@ -321,7 +337,13 @@ class FakeVehicle:
         self._send(self.link.mav.extended_sys_state_encode(0, landed))
 
     def _system_time(self) -> None:
-        self._send(self.link.mav.system_time_encode(self._unix_us(), self._boot_ms()))
+        boot_ms = self._boot_ms()
+        clock = self.config.clock
+        if clock is not None:  # one instant for both: GNSS time of this very boot millisecond
+            unix_us = round((clock.utc_epoch_s + self._boot_sim_s) * 1e6) + boot_ms * 1000
+        else:
+            unix_us = self._unix_us()
+        self._send(self.link.mav.system_time_encode(unix_us, boot_ms))
 
     def _velocity_ned(self) -> tuple[float, float, float]:
         """North, East, Down velocity (m/s) over the last physics step."""
@@ -335,7 +357,7 @@ class FakeVehicle:
             1: self._sys_status,
             2: self._system_time,
             24: self._gps_raw,
-            33: self._position,
+            33: (lambda: None) if self.on_grid else self._position,  # a fleet's running clock: on its grid
             42: self._mission_current,
             193: self._ekf_status,
             245: self._extended_sys_state,
@@ -441,19 +463,45 @@ class FakeVehicle:
     def step(self, dt_s: float, t_end_s: float | None = None) -> None:
         """Advance the physics by ``dt_s`` simulated seconds, in sub-steps of at most ``MAX_SIM_STEP_S`` (a
         starved event loop must not let a vehicle fly through a whole hover in one step unseen); ``t_end_s``
-        is the simulated time reached (default: the fleet clock's)."""
+        is the simulated time reached (default: the fleet clock's). In a fleet the step also stops at every
+        point of the position grid passed (``FLEET_POSITION_GRID_S``) and sends that sample."""
         if t_end_s is None:
             t_end_s = self.config.clock.t_s if self.config.clock is not None else self.t_sim_s + dt_s
+        t = t_end_s - dt_s
+        if self.on_grid and dt_s > 0:
+            g = FLEET_POSITION_GRID_S
+            k = math.floor((t - self._boot_sim_s) / g + 1e-9) + 1
+            while (tg := self._boot_sim_s + k * g) <= t_end_s + 1e-9:
+                self._step_to(tg - t, tg)
+                t = tg
+                self._grid_sample(k)
+                k += 1
+        self._step_to(t_end_s - t, t_end_s)
+
+    def _step_to(self, dt_s: float, t_end_s: float) -> None:
+        if dt_s <= 0:
+            return
         n = max(1, math.ceil(dt_s / MAX_SIM_STEP_S))
         for i in range(1, n + 1):
             before = self.flight.pos_m.copy()
             self.flight.step(dt_s / n)
-            if dt_s > 0:
-                d = (self.flight.pos_m - before) / (dt_s / n)
-                self._vel_enu = (float(d[0]), float(d[1]), float(d[2]))
             self._disarm_if_idle(dt_s / n)
+            d = (self.flight.pos_m - before) / (dt_s / n)
+            self._vel_enu = (float(d[0]), float(d[1]), float(d[2]))
             self.t_sim_s = t_end_s - dt_s * (n - i) / n
             self._notify()
+
+    def _grid_sample(self, k: int) -> None:
+        """The position at grid point k since boot, with the velocity over the grid interval before it
+        (a fixed interval: the same at any speed-up)."""
+        pos = self.flight.pos_m.copy()
+        prev = self._grid_pos if self._grid_pos is not None else pos
+        self._grid_pos = pos
+        v = (pos - prev) / FLEET_POSITION_GRID_S
+        if 33 in self.intervals:
+            self._position(
+                round(k * FLEET_POSITION_GRID_S * 1000) & 0xFFFFFFFF, (float(v[1]), float(v[0]), float(-v[2]))
+            )
 
     def _disarm_if_idle(self, dt_s: float) -> None:
         """ArduCopter disarms an armed copter that has not taken off within ``DISARM_DELAY`` (10 s)."""
@@ -589,7 +637,9 @@ class FakeVehicle:
                 148: self._autopilot_version,
                 242: self._home_position,
                 0: self._heartbeat,
-                33: self._position,
+                33: (lambda: None)
+                if self.on_grid
+                else self._position,  # a fleet's running clock: on its grid
                 42: self._mission_current,
                 1: self._sys_status,
             }.get(wanted, lambda: None)()
