@@ -10,6 +10,7 @@ import json
 import os
 import threading
 import time
+from dataclasses import replace
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,8 @@ from aoa_rescue.onboard.outbox import Outbox
 from aoa_rescue.onboard.sensors import DW1000_TICK_PS, T0_PS, SerialReceiver, TickClock
 from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
 from aoa_rescue.report import Measurement
+
+from .brokers import MOSQUITTO, Mosquitto
 
 
 def test_interpolated_position_follows_a_known_trajectory() -> None:
@@ -277,3 +280,70 @@ def test_a_lost_time_source_is_said(tmp_path: Path) -> None:
 
     first, later = vclock.run(main())
     assert first == "ok" and later == "no GNSS time"
+
+
+@pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto is not installed")
+async def test_an_agent_trusts_only_a_claim_its_team_key_signed(tmp_path: Path) -> None:
+    """Retained claims on a real broker: an unsigned one, a forged one (another key), one moved from
+    another operation's topic, and two genuine ones of which the newest wins. Without a key (an
+    operation that allows unsigned reports) the newest online claim of any kind would be taken."""
+    from aoa_rescue.onboard.agent import find_operation
+    from aoa_rescue.report import ground_status_topic, sign_claim
+
+    key, other = b"k" * 32, b"x" * 32
+    broker = Mosquitto(tmp_path)
+    broker.start()
+    try:
+        claims = {
+            "20261217-000000-aaaaaa": ({"state": "online", "started_s": 900.0}, None),  # unsigned
+            "20261217-000000-bbbbbb": ({"state": "online", "started_s": 800.0}, other),  # forged
+            "20261217-000000-cccccc": ({"state": "online", "started_s": 200.0}, key),  # genuine
+            "20261217-000000-dddddd": ({"state": "online", "started_s": 100.0}, key),  # genuine, older
+        }
+        moved = sign_claim(
+            ground_status_topic("20261217-000000-ffffff"),
+            {"state": "online", "started_s": 700.0},
+            {"alpha": key},
+        )
+        async with broker.address.client("setup", clean_session=True) as c:
+            for op, (body, k) in claims.items():
+                topic = ground_status_topic(op)
+                signed = sign_claim(topic, body, {"alpha": k}) if k else body
+                await c.publish(topic, json.dumps(signed).encode(), qos=1, retain=True)
+            await c.publish(
+                ground_status_topic("20261217-000000-eeeeee"), json.dumps(moved).encode(), qos=1, retain=True
+            )
+        got = await find_operation(broker.address, None, 10.0, team="alpha", key=key)
+        assert got == ("20261217-000000-cccccc", 200.0)
+        assert (await find_operation(broker.address, None, 10.0))[0] == "20261217-000000-aaaaaa"
+        with pytest.raises(TimeoutError):  # the named operation's claim is forged: never taken
+            await find_operation(broker.address, "20261217-000000-bbbbbb", 2.0, team="alpha", key=key)
+    finally:
+        broker.stop()
+
+
+def test_a_resend_request_is_served_only_when_signed_for_this_vehicle(tmp_path: Path) -> None:
+    """The agent re-sends from its outbox what a request signed with its team's key asks for; unsigned,
+    forged, malformed, or signed for another vehicle's topic: refused and counted, nothing re-sent."""
+    from aoa_rescue.report import control_sig, resend_topic
+
+    a: Any = _agent(tmp_path)
+    key = b"k" * 32
+    a.cfg = replace(a.cfg, key=key)
+    for p in range(1, 6):
+        a.outbox.add(_m(p))
+    sent: list[int] = []
+    a.reporter.resend = lambda r: sent.append(r.seq)
+    mine = resend_topic(a.op, a.cfg.team.name, a.cfg.vehicle.name)
+    theirs = resend_topic(a.op, a.cfg.team.name, "cr")
+    good = {"first": 2, "last": 3}
+    for body in (
+        good,  # unsigned
+        good | {"sig": control_sig(b"x" * 32, mine, good)},  # forged
+        good | {"sig": control_sig(key, theirs, good)},  # another vehicle's
+        {"first": "two"},
+    ):
+        a._resend(json.dumps(body).encode())
+    assert sent == [] and a.state.refused_requests == 4
+    a._resend(json.dumps(good | {"sig": control_sig(key, mine, good)}).encode())
+    assert sent == [2, 3]

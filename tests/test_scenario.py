@@ -180,5 +180,5 @@ def test_file_errors_are_one_line(tmp_path: Path) -> None:
 def test_round_trip_of_example_text() -> None:
     text = (ROOT / "missions" / "demo.toml").read_text()
     s = parse_scenario(tomllib.loads(text), name="demo")
-    assert len(s.teams) == 3 and s.simulation.speedup == 50 and s.simulation.emitter is not None
+    assert len(s.teams) == 3 and s.simulation.speedup == 10 and s.simulation.emitter is not None
     assert len({v.sysid for _, v in s.all_vehicles()}) == 9

@@ -37,12 +37,15 @@ __all__ = [
     "ReportError",
     "ReportKeyError",
     "ToaReport",
+    "control_sig",
+    "control_signed",
     "estimate_topic",
     "ground_status_topic",
     "key_variable",
     "parse_toa_topic",
     "report_keys_from_env",
     "resend_topic",
+    "sign_claim",
     "status_topic",
     "toa_topic",
 ]
@@ -116,6 +119,30 @@ def estimate_topic(op: str, team: str) -> str:
 def ground_status_topic(op: str) -> str:
     """``aoa/v2/<op>/ground/status``: the driving ground station's claim on the operation (retained)."""
     return f"{PREFIX}/{op}/ground/status"
+
+
+def control_sig(key: bytes, topic: str, body: dict[str, Any]) -> str:
+    """HMAC-SHA256 (hex) of a control message from the ground (the operation claim, a resend request):
+    over its topic and its body without ``sig``/``sigs``, compact JSON with sorted keys, so a claim
+    cannot be moved to another operation's topic nor a request to another vehicle's."""
+    fields = {k: v for k, v in body.items() if k not in ("sig", "sigs")}
+    data = json.dumps([topic, fields], sort_keys=True, separators=(",", ":")).encode()
+    return hmac.new(key, data, hashlib.sha256).hexdigest()
+
+
+def sign_claim(topic: str, body: dict[str, Any], keys: dict[str, bytes]) -> dict[str, Any]:
+    """The claim with ``sigs``: one signature per team key (each team's agents hold only their own)."""
+    return body | {"sigs": {team: control_sig(k, topic, body) for team, k in sorted(keys.items())}}
+
+
+def control_signed(key: bytes, topic: str, body: dict[str, Any], team: str | None = None) -> bool:
+    """True when ``body`` carries a valid signature for ``key``: ``sigs[team]`` (a claim) or ``sig``."""
+    got = (
+        body.get("sigs", {}).get(team)
+        if team is not None and isinstance(body.get("sigs"), dict)
+        else body.get("sig")
+    )
+    return isinstance(got, str) and hmac.compare_digest(control_sig(key, topic, body), got)
 
 
 def parse_toa_topic(topic: str) -> tuple[str, str, str] | None:

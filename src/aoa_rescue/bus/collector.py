@@ -47,10 +47,12 @@ from ..report import (
     RejectReason,
     ReportError,
     ToaReport,
+    control_sig,
     estimate_topic,
     ground_status_topic,
     parse_toa_topic,
     resend_topic,
+    sign_claim,
 )
 from ..scenario import Role, Scenario
 from ..store import Store
@@ -418,9 +420,13 @@ class Collector:
         asked = 0
         for g in gaps:
             for first, last, _, _ in g.ranges[:max_ranges]:
-                body = json.dumps({"first": first, "last": last}).encode()
+                topic = resend_topic(self.op, g.team, g.vehicle)
+                request: dict[str, object] = {"first": first, "last": last}
+                key = self.keys.get(g.team)
+                if key is not None:  # the agent serves only requests its team's key signed
+                    request["sig"] = control_sig(key, topic, request)
                 with contextlib.suppress(aiomqtt.MqttError):
-                    await c.publish(resend_topic(self.op, g.team, g.vehicle), body, qos=1, timeout=2.0)
+                    await c.publish(topic, json.dumps(request).encode(), qos=1, timeout=2.0)
                     asked += 1
         self.counts["resend_requests"] += asked
         return asked
@@ -436,13 +442,19 @@ class Collector:
             return
         with contextlib.suppress(aiomqtt.MqttError):
             async with self.address.client(self.client_id, clean_session=True) as c:
-                done = json.dumps(self.claim | {"state": "finished"}).encode()
+                done = self._claim_payload("finished")
                 await c.publish(ground_status_topic(self.op), done, qos=1, retain=True)
+
+    def _claim_payload(self, state: str) -> bytes:
+        """The retained claim in ``state``, signed with every team's key (an agent trusts only a claim its
+        own team's key signed: a forged one would send its reports to an operation nobody collects)."""
+        topic = ground_status_topic(self.op)
+        return json.dumps(sign_claim(topic, self.claim | {"state": state}, self.keys)).encode()
 
     def _client(self) -> aiomqtt.Client:
         will = None
         if not self.read_only:
-            offline = json.dumps(self.claim | {"state": "offline"}).encode()
+            offline = self._claim_payload("offline")
             will = aiomqtt.Will(ground_status_topic(self.op), offline, qos=1, retain=True)
         c = self.address.client(self.client_id, clean_session=self.read_only, will=will)
         # aiomqtt 2.5 acknowledges on receipt; paho's manual acknowledgement lets us ack after the commit
@@ -461,7 +473,7 @@ class Collector:
                     await c.subscribe(f"{PREFIX}/{self.op}/+/+/toa", qos=1)
                     await c.subscribe(f"{PREFIX}/{self.op}/+/+/status", qos=1)
                     if not self.read_only:
-                        claim = json.dumps(self.claim).encode()
+                        claim = self._claim_payload("online")
                         await c.publish(ground_status_topic(self.op), claim, qos=1, retain=True)
                     self.connected.set()
                     self._live = c

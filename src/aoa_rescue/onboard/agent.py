@@ -43,7 +43,7 @@ from ..link.errors import LinkError
 from ..link.mission import MissionClient
 from ..link.transport import MavEndpoint, Message
 from ..missions.items import MavCmd, MissionItem
-from ..report import MAX_PAYLOAD_BYTES, PREFIX, Measurement, resend_topic
+from ..report import MAX_PAYLOAD_BYTES, PREFIX, Measurement, control_signed, resend_topic
 from ..scenario import Scenario, TeamConfig, VehicleConfig
 from .outbox import Outbox
 from .sensors import Arrival, ReplayReceiver, SerialReceiver, SimulatedReceiver
@@ -81,17 +81,24 @@ class AgentConfig:
 
 
 async def find_operation(
-    broker: BrokerAddress, op: str | None, timeout_s: float | None = None
+    broker: BrokerAddress,
+    op: str | None,
+    timeout_s: float | None = None,
+    *,
+    team: str | None = None,
+    key: bytes | None = None,
 ) -> tuple[str, float]:
     """The operation to report to and its base time: ``op`` if given (its claim must carry ``started_s``),
-    else the live one the ground station claims. Waits for a claim, and for the broker itself (an agent
-    boots before the ground station, or the broker): bounded by ``timeout_s`` when given."""
+    else the newest live one the ground station claims. With a team ``key`` only a claim that key signed
+    counts (``report.control_signed``): an unsigned or forged one is logged and ignored. Waits for a
+    claim, and for the broker itself (an agent boots before the ground station, or the broker): bounded
+    by ``timeout_s`` when given."""
     loop = asyncio.get_running_loop()
     deadline = None if timeout_s is None else loop.time() + timeout_s
     while True:
         try:
             async with asyncio.timeout(None if deadline is None else max(deadline - loop.time(), 0.01)):
-                return await _claimed(broker, op)
+                return await _claimed(broker, op, team, key)
         except aiomqtt.MqttError as exc:
             log.info("broker %s: %s; trying again", broker.url, exc)
         except TimeoutError:
@@ -102,20 +109,40 @@ async def find_operation(
     raise TimeoutError(f"no ground station claims an operation on {broker.url}")
 
 
-async def _claimed(broker: BrokerAddress, op: str | None) -> tuple[str, float]:
+CLAIMS_GATHER_S = 0.5  # after the first valid claim, how long the other retained ones may take to arrive
+
+
+async def _claimed(
+    broker: BrokerAddress, op: str | None, team: str | None, key: bytes | None
+) -> tuple[str, float]:
     topic = f"{PREFIX}/{op or '+'}/ground/status"
+    found: dict[str, float] = {}
     async with broker.client(
         f"aoa-agent-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True
     ) as c:
         await c.subscribe(topic, qos=1)
-        async for m in c.messages:
+        messages = aiter(c.messages)
+        while True:
+            try:
+                async with asyncio.timeout(CLAIMS_GATHER_S if found else None):
+                    m = await anext(messages)
+            except (TimeoutError, StopAsyncIteration):
+                break
             with contextlib.suppress(ValueError, TypeError, RecursionError, AttributeError):
                 payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload).encode()
                 body = json.loads(bytes(payload)[:MAX_PAYLOAD_BYTES])
-                found = str(m.topic).split("/")[2]
-                if body.get("state") == "online" and isinstance(body.get("started_s"), (int, float)):
-                    return found, float(body["started_s"])
-    raise aiomqtt.MqttError("subscription ended")
+                if body.get("state") != "online" or not isinstance(body.get("started_s"), (int, float)):
+                    continue
+                if key is not None and not control_signed(key, str(m.topic), body, team):
+                    log.warning(
+                        "ignored an operation claim on %s: not signed with team %s's key", m.topic, team
+                    )
+                    continue
+                found[str(m.topic).split("/")[2]] = float(body["started_s"])
+    if not found:
+        raise aiomqtt.MqttError("subscription ended")
+    newest = max(found, key=lambda o: found[o])  # an old claim still retained never wins over a newer one
+    return newest, found[newest]
 
 
 @dataclass
@@ -134,6 +161,7 @@ class AgentState:
     measured: int = 0
     not_steady: int = 0
     uncovered: int = 0
+    refused_requests: int = 0  # resend requests malformed, unsigned or forged
     health: dict[str, str] = field(default_factory=lambda: {"receiver": "ok", "time": "waiting"})
 
 
@@ -168,7 +196,7 @@ class Agent:
     async def run(self) -> None:
         """Find the operation, open the outbox, the link and the publisher; run until cancelled."""
         cfg = self.cfg
-        self.op, self.base_s = await find_operation(cfg.broker, cfg.op)
+        self.op, self.base_s = await find_operation(cfg.broker, cfg.op, team=cfg.team.name, key=cfg.key)
         log.info("%s/%s: reporting to operation %s", cfg.team.name, cfg.vehicle.name, self.op)
         path = cfg.data_dir / f"outbox-{self.op}-{cfg.team.name}-{cfg.vehicle.name}.db"
         with Outbox(path, self.op, cfg.team.name, cfg.vehicle.name, cfg.key) as outbox:
@@ -474,12 +502,21 @@ class Agent:
                 await asyncio.sleep(0.5)
 
     def _resend(self, payload: object) -> None:
+        """One request: ``{"first", "last", "sig"}``, signed with the team's key when it has one (a forged
+        or replayed-to-another-vehicle request is refused and counted)."""
         assert self.outbox is not None and self.reporter is not None
+        cfg = self.cfg
         try:
             raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
-            body = json.loads(bytes(raw)[:200])
+            body = json.loads(bytes(raw)[:400])
             first, last = int(body["first"]), int(body["last"])
         except (ValueError, TypeError, KeyError, RecursionError, AttributeError):
+            self.state.refused_requests += 1
+            return
+        topic = resend_topic(self.op, cfg.team.name, cfg.vehicle.name)
+        if cfg.key is not None and not control_signed(cfg.key, topic, body):
+            self.state.refused_requests += 1
+            log.warning("refused a resend request not signed with the team's key")
             return
         for r in self.outbox.range(max(first, 1), min(last, first + 10_000)):
             self.reporter.resend(r)
