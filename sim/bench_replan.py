@@ -3,8 +3,11 @@
 For ArduPilot and PX4, runs the single-trf team with ``replan_after_stops = 1`` (4 stops, the
 simulation's speed-up) through the ground service and reads from its event log, per re-plan: the design
 time (estimate, remaining stops, the scenario's safety check) and the time from the stop's completion to
-every explorer's new mission verified. The reference, measured in the same run: the first upload and
-verification of the same missions before take-off. The issue's bounds: design < 0.5 s, verified < 2 s.
+every explorer's new mission verified. A third run flies ArduPilot at twice the planned noise with a
+target (``stop_at_std_deg = 0.25``), so its re-plans design the extension too (up to the geofence's
+stops, then the safety check), the slowest design there is. The reference, measured in the same run: the
+first upload and verification of the same missions before take-off. The issue's bounds: design < 0.5 s,
+verified < 2 s.
 Last line: ``design_max_s=… verified_max_s=… first_upload_s=…``.
 """
 
@@ -24,13 +27,16 @@ ROOT = Path(__file__).resolve().parents[1]
 LINE = re.compile(r"designed in ([\d.]+) s, uploaded and verified ([\d.]+) s after stop (\d+)")
 
 
-async def one(autopilot: str, out: Path) -> tuple[list[tuple[float, float]], float]:
+async def one(autopilot: str, out: Path, extend: bool = False) -> tuple[list[tuple[float, float]], float]:
     import tomllib
 
     text = (ROOT / "missions" / "single-trf.toml").read_text()
     text = text.replace(
         "target_std_deg = 0.5", f'stops = 4\nreplan_after_stops = 1\nautopilot = "{autopilot}"'
     )
+    if extend:
+        text = text.replace("stops = 4\n", "stops = 3\nstop_at_std_deg = 0.25\n")
+        text = text.replace("speedup = 50", "speedup = 10\nnoise_factor = 2")
     s = parse_scenario(tomllib.loads(text), name="bench-replan")
     async with Ground(s, out, fleet=SimulatedFleet(s), fresh=True) as g:
         t0 = time.monotonic()
@@ -45,14 +51,14 @@ async def one(autopilot: str, out: Path) -> tuple[list[tuple[float, float]], flo
 def main() -> None:
     design, verified, firsts = [], [], []
     with tempfile.TemporaryDirectory() as d:
-        for ap in ("ardupilot", "px4"):
-            got, first = asyncio.run(one(ap, Path(d) / ap))
+        for ap, extend in (("ardupilot", False), ("px4", False), ("ardupilot", True)):
+            got, first = asyncio.run(one(ap, Path(d) / f"{ap}-{extend}", extend))
             firsts.append(first)
             for ds, vs in got:
                 design.append(ds)
                 verified.append(vs)
             print(
-                f"{ap}: {len(got)} re-plans; design {', '.join(f'{x:.2f}' for x, _ in got)} s; verified "
+                f"{ap}{' (2× noise: extension)' if extend else ''}: {len(got)} re-plans; design {', '.join(f'{x:.2f}' for x, _ in got)} s; verified "
                 f"{', '.join(f'{y:.2f}' for _, y in got)} s after the stop; first upload of the team {first:.2f} s"
             )
     ratio = max(verified) / max(firsts)

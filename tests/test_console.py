@@ -268,3 +268,19 @@ async def test_start_is_refused_without_a_verified_upload(tmp_path: Path) -> Non
             pilot, lambda: any(e.startswith("start refused: no verified upload") for e in events(app)), 10
         )
         assert not any(f.flight.armed for f in g.fleet.fakes.values())
+
+
+async def test_a_simulation_never_resumes_an_unfinished_store(tmp_path: Path) -> None:
+    """A simulated console killed mid-operation leaves an unfinished store; the next simulated one on the
+    same directory starts a new operation (its fake vehicles start on the ground again, its clock at
+    pulse 0, which would collide with the stored pulses) and keeps the old store aside."""
+    path = scenario_file("single-trf", tmp_path)
+    s = load_scenario(path)
+    out = tmp_path / "out"
+    async with Ground(s, out, fleet=SimulatedFleet(s)) as g:
+        first = g.op
+    async with Ground(s, out, fleet=SimulatedFleet(s)) as g2:
+        assert g2.op != first
+        assert any(e.text.startswith("previous operation kept as operation-") for e in g2.events)
+        assert g2.collector is not None and g2.collector.counts["resumed"] == 0
+    assert len(list(out.glob("operation-*.db"))) == 1

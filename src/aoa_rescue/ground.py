@@ -243,7 +243,9 @@ class Ground:
                 "embedded one, which listens on 127.0.0.1 only"
             )
         self.attached = attach
-        self.fresh = fresh
+        # a simulation never resumes: its fake vehicles start again on the ground, its clock at pulse 0, and
+        # their pulses would collide with the stored ones (counted as conflicts, the new data refused)
+        self.fresh = fresh or simulate
         self.signing_key = signing_key  # MAVLink 2 signing of every link (and of the fake vehicles)
         self.op = ""
         self.failure: BaseException | None = None
@@ -482,7 +484,7 @@ class Ground:
     def _archive_previous(self) -> None:
         """A store from a finished operation, another scenario, or (``fresh``) any earlier run is moved aside
         (``operation-<time>.db``): its pulses must not mix with this flight's. An unfinished store of the
-        same scenario is resumed, so a restarted console keeps its picture."""
+        same scenario is resumed (not in a simulation), so a restarted console keeps its picture."""
         if not self.db_path.is_file():
             return
         with Store(self.db_path) as old:

@@ -13,7 +13,8 @@ vehicle at once, and slowed rather than skipped when the event loop falls behind
 GNSS time.
 
 Reproducible at any speed-up: the clock stands still (GNSS time = the operation's start, the
-transmitter's pulse 0) until every vehicle has been started on its mission, so every flight begins at
+transmitter's pulse 0) until every vehicle has been started on its mission and every agent is ready
+(mission downloaded, GNSS time paired, a position in), so every flight begins at
 simulated t = 0 whatever the upload and the commands took in wall time; the flights are exact in
 simulated time (``vehicle.flight``); each vehicle's position goes out on one grid of simulated time
 (``FLEET_POSITION_GRID_S``), every sample, however late the loop; and each pulse's noise is drawn from
@@ -97,9 +98,9 @@ class SimulatedFleet:
             if self.waiting:
                 started = [f.started for f in self.fakes.values()]
                 if any(started) and first_started is None:
-                    first_started = now
+                    first_started = now  # the wait is bounded from the first vehicle's start
                 late = first_started is not None and now - first_started > START_SYNC_S
-                if all(started) or late:
+                if (all(started) and all(a.ready for a in self.agents.values())) or late:
                     if late:
                         log.warning(
                             "simulation: not every vehicle started within %.0f s: not reproducible",

@@ -188,6 +188,20 @@ class Agent:
         self.simulated: SimulatedReceiver | None = None
 
     @property
+    def ready(self) -> bool:
+        """Measuring can begin: the operation found, the mission downloaded (as the autopilot counts it),
+        GNSS time paired and a position sample in (a simulated fleet's clock waits for this)."""
+        st = self.state
+        return (
+            self.reporter is not None
+            and st.mission is not None
+            and st.mission_total == len(st.mission.items)
+            and not self._downloading
+            and self.time.valid
+            and self.track.newest_ms is not None
+        )
+
+    @property
     def stop_of(self) -> Callable[[int], int | None]:
         """Stop index of a wire sequence number (None: not a stop)."""
         m = self.state.mission
