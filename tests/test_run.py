@@ -27,7 +27,7 @@ def test_demo_end_to_end_json_and_replay(tmp_path: Path, capsys: pytest.CaptureF
     doc = json.loads(capsys.readouterr().out)
     assert [t["name"] for t in doc["teams"]] == ["alpha", "bravo", "charlie"]
     # alpha flies adaptively: re-planned toward its estimate, and measuring ends once its target is met
-    assert any(d.startswith("alpha: re-planned stops ") for d in doc["decisions"]), doc["decisions"]
+    assert any(d.startswith("alpha: re-planned ") for d in doc["decisions"]), doc["decisions"]
     assert any(d.startswith("alpha: measuring ended after stop ") for d in doc["decisions"]), doc["decisions"]
     for t in doc["teams"]:
         assert 2 <= t["stops_used"] < 4 if t["name"] == "alpha" else t["stops_used"] == 4, t
@@ -146,12 +146,13 @@ def test_a_team_re_plans_its_stops_in_flight(
     assert sorted(p.name for p in out.glob("alpha-er*-replan-*.plan")) == sorted(
         f"alpha-{v}-replan-{k}.plan" for v in ("er1", "er2") for k in done
     )
-    assert any(d.startswith(f"alpha: re-planned stops {done[0] + 1}–4 toward ") for d in doc["decisions"])
+    # the stop being flown stays as planned (an upload never moves it): stops from k + 2 on are designed
+    want = "stops 3–4" if done[0] == 1 else "stop 4"
+    assert any(d.startswith(f"alpha: re-planned {want} toward ") for d in doc["decisions"]), doc["decisions"]
     planned = json.loads((out / "alpha-er1.plan").read_text())["mission"]["items"]
     moved = json.loads((out / f"alpha-er1-replan-{done[0]}.plan").read_text())["mission"]["items"]
-    assert (
-        planned[:3] == moved[:3] and planned != moved
-    )  # take-off, speed, stop 1 as flown; later stops moved
+    keep = 2 + done[0] + 1  # take-off, speed, the stops flown and the one being flown
+    assert planned[:keep] == moved[:keep] and planned != moved
     assert main(["replay", str(out)]) == 0  # every design recomputed from the reports it rested on
     assert "in-flight decisions" in capsys.readouterr().out
 

@@ -64,38 +64,46 @@ def design(
     planned_en_m: NDArray[np.float64],
     target_deg: float | None,
     max_stops: int,
+    fixed_en_m: NDArray[np.float64] | None = None,
 ) -> Design | None:
-    """The remaining stops after stop ``k`` (0-based; None while there is no bearing yet).
+    """The stops to design after the data of stops 0…k (None while there is no bearing yet).
 
-    ``here_en_m`` (M, 2): the explorers at stop k; ``planned_en_m`` (R, M, 2): the stops still planned
-    (flown as they are while the bearing is ambiguous). Each stop keeps its radius on the plan's schedule
-    and gets the direction of most information per second (``science.adaptive.replan_stops``). With a
-    target, and a one-pulse noise in the pulses' scatter larger than the team's ``dtoa_sigma_m``, the
-    plan is extended (up to ``max_stops`` stops in all) to as many stops as the target needs at that
-    noise (``science.adaptive.stops_to_target``), rather than ending short of it."""
+    ``fixed_en_m`` (F, M, 2): stops after k already committed (the one being flown stays as planned);
+    the design starts after them. ``here_en_m`` (M, 2): where the explorers are when the first designed
+    stop begins (the last fixed stop, or stop k); ``planned_en_m`` (R, M, 2): the stops still planned
+    after the fixed ones (flown as they are while the bearing is ambiguous). Each designed stop keeps
+    its radius on the plan's schedule and gets the direction of most information per second
+    (``science.adaptive.replan_stops``). With a target, and a one-pulse noise in the pulses' scatter
+    larger than the team's ``dtoa_sigma_m``, the plan is extended (up to ``max_stops`` stops in all) to
+    as many stops as the target needs at that noise (``science.adaptive.stops_to_target``), rather than
+    ending short of it."""
+    M = here_en_m.shape[0]
+    fixed = np.zeros((0, M, 2)) if fixed_en_m is None else np.asarray(fixed_en_m, dtype=np.float64)
     data = team_stops(cfg, reports, k)
     est = estimate_stops(cfg, data)
     if est.status.value != "estimate":
         return None
     dof = sum(d.scatter_dof for d in data)
     sigma_hat = math.sqrt(sum(d.scatter_m2 for d in data) / dof) if dof else math.nan
+    start = k + 1 + len(fixed)  # the first designed stop
     R = len(planned_en_m)
     total = R
     if target_deg is not None and not est.ambiguous and dof and sigma_hat > cfg.dtoa_sigma_m:
-        total = max(R, max_stops - (k + 1))
-    radii = np.array([cfg.radius_m + j * cfg.step_m for j in range(k + 1, k + 1 + total)])
-    static = np.zeros((total, here_en_m.shape[0], 2))
+        total = max(R, max_stops - start)
+    radii = np.array([cfg.radius_m + j * cfg.step_m for j in range(start, start + total)])
+    static = np.zeros((total, M, 2))
     static[:R] = planned_en_m
     legs = leg_time_table(Kinematics.of(cfg))
     new = replan_stops(est.phi_rad, est.std_deg, est.ambiguous, here_en_m, radii, static, cfg.hover_s, legs)
     extended, short = 0, False
     if total > R:
-        M = here_en_m.shape[0]
         full = [d for d in data if len(d.explorers) == M]  # a stop some explorer missed adds nothing here
-        flown = np.array([d.positions_m for d in full]).reshape(-1, M, 2)
         heard = [min(len(p) for p in d.pulses) for d in full] or [1]
+        typical = int(np.median(heard))
+        flown = np.concatenate([np.array([d.positions_m for d in full]).reshape(-1, M, 2), fixed])
         need = stops_to_target(
-            flown, heard, new, int(np.median(heard)), est.phi_rad, sigma_hat, target_deg or math.inf, dof,
+            flown, heard[: len(full)] + [typical] * len(fixed), new, typical, est.phi_rad, sigma_hat,
+            target_deg or math.inf, dof + len(fixed) * M * max(typical - 1, 0),
             cfg.gnss_sigma_m, cfg.clock_offset_sigma_m,
         )  # fmt: skip
         short = need is None
@@ -117,6 +125,7 @@ class Decision:
     planned_en_m: list[list[list[float]]] = field(default_factory=list)
     max_stops: int = 0
     outcome: dict[str, Any] = field(default_factory=dict)
+    fixed_en_m: list[list[list[float]]] = field(default_factory=list)  # committed stops before the design
 
     @property
     def key(self) -> str:
@@ -173,6 +182,7 @@ def replay(cfg: TeamConfig, dec: Decision, reports: Sequence[ToaReport]) -> dict
         np.array(dec.planned_en_m, dtype=np.float64).reshape(-1, len(dec.here_en_m), 2),
         dec.target_deg,
         dec.max_stops,
+        np.array(dec.fixed_en_m, dtype=np.float64).reshape(-1, len(dec.here_en_m), 2),
     )
     return design_outcome(d)
 

@@ -813,30 +813,35 @@ class Ground:
 
     async def _replan(self, team: str, k: int, cfg: TeamConfig, ers: list[VehicleState], K: int) -> None:
         """The re-plan itself (``_replan_if_due``), one per team at a time: design (``decisions.design``,
-        recorded for replay), check, upload; an extension first gives the CR the longer hold."""
+        recorded for replay), check, upload; an extension first gives the CR the longer hold. The next stop
+        (k + 1, which the explorers fly to or hover at by now) stays as planned: the upload never moves the
+        item being flown, so a slow upload cannot split one stop's pulses between two places; the stops from
+        k + 2 on are designed."""
         t0 = time.monotonic()
         if self.collector is None:
             return
         c = cfg.center
-        here = np.array([_en(v.mission, v.mission.stop_items[k], c) for v in ers])
+        first = k + 2
+        here = np.array([_en(v.mission, v.mission.stop_items[k + 1], c) for v in ers])
         planned = np.array(
-            [[_en(v.mission, v.mission.stop_items[j], c) for v in ers] for j in range(k + 1, K)]
+            [[_en(v.mission, v.mission.stop_items[j], c) for v in ers] for j in range(first, K)]
         ).reshape(-1, len(ers), 2)
         target = cfg.stop_at_std_deg or cfg.target_std_deg
         reports = self.collector.reports
         dec = Decision(
-            "replan", team, k, len(reports), target, here.tolist(), planned.tolist(), self._max_stops(cfg)
-        )
-        d = design(cfg, reports, k, here, planned, target, dec.max_stops)
+            "replan", team, k, len(reports), target, here.tolist(), planned.tolist(), self._max_stops(cfg),
+            fixed_en_m=here[None].tolist(),
+        )  # fmt: skip
+        d = design(cfg, reports, k, here, planned, target, dec.max_stops, fixed_en_m=here[None])
         dec = replace(dec, outcome=design_outcome(d))
         self._record(dec)
         if d is None:
             self._decide("info", f"{team}: no bearing after stop {k + 1} yet: the plan flies on")
             return
-        if K - k - 1 < 2 and not d.extended:
+        if K - first < 1 and not d.extended:
             self._record(replace(dec, outcome={**dec.outcome, "result": "last stop: no extension needed"}))
-            return  # the last stop alone is not re-planned (above)
-        stops_en, teams, problems = self._checked(cfg, ers, k, d.stops_en_m)
+            return  # only the last stop is left, and it stays as planned
+        stops_en, teams, problems = self._checked(cfg, ers, first, d.stops_en_m)
         design_s = time.monotonic() - t0
         if problems:
             self._record(replace(dec, outcome={**dec.outcome, "result": "refused"}))
@@ -845,8 +850,8 @@ class Ground:
                 f"{team}: re-plan after stop {k + 1} refused by the safety check ({problems[0]}); the plan flies on",
             )
             return
-        if len(stops_en) > K - k - 1:
-            stops_en, teams = await self._extend(cfg, k, K, d, stops_en, teams)
+        if len(stops_en) > K - first:
+            stops_en, teams = await self._extend(cfg, first, K, d, stops_en, teams)
         new = {m.label: m for m in next(t for t in teams if t.team.name == team).missions}
         done: list[VehicleState] = []
         for v in ers:
@@ -876,7 +881,7 @@ class Ground:
             done.append(v)
         for v in ers:
             v.mission = new[v.label]
-        total = k + 1 + len(stops_en)
+        total = first + len(stops_en)
         if total > self.planned[team]:
             self.planned[team] = total  # the collector shares this: reports of the added stops are in range
             if self._store is not None:
@@ -886,7 +891,7 @@ class Ground:
         self._record(replace(dec, outcome={**dec.outcome, "result": "uploaded", "stops": total}))
         self._decide(
             "warning",
-            f"{team}: re-planned stops {k + 2}–{total} toward {d.bearing_deg:.1f}° ± {d.std_deg:.1f}° "
+            f"{team}: re-planned {f'stops {first + 1}–{total}' if total > first + 1 else f'stop {total}'} toward {d.bearing_deg:.1f}° ± {d.std_deg:.1f}° "
             f"(designed in {design_s:.2f} s, uploaded and verified {time.monotonic() - t0:.1f} s after stop {k + 1})",
         )
 
@@ -896,23 +901,23 @@ class Ground:
         return int(min(MAX_STOPS, max(room // cfg.step_m + 1, 1)))
 
     def _checked(
-        self, cfg: TeamConfig, ers: list[VehicleState], k: int, stops_en: np.ndarray
+        self, cfg: TeamConfig, ers: list[VehicleState], first: int, stops_en: np.ndarray
     ) -> tuple[np.ndarray, tuple[TeamMissions, ...], list[SafetyViolation]]:
-        """The team's missions with ``stops_en`` (R, M, 2) after stop k, under the safety check. Stops
+        """The team's missions with ``stops_en`` (R, M, 2) from stop ``first`` on, under the safety check. Stops
         added beyond the plan are given up one by one while they break it (the endurance, mostly); the
         violations left are those of the plan's own stops."""
         K = len(ers[0].mission.stop_items)
         while True:
-            teams = self._with_stops(cfg, ers, k, stops_en)
+            teams = self._with_stops(cfg, ers, first, stops_en)
             problems = list(check_flights(teams, self.scenario.safety).violations)
-            if not problems or len(stops_en) <= K - k - 1:
+            if not problems or len(stops_en) <= K - first:
                 return stops_en, teams, problems
             stops_en = stops_en[:-1]
 
     def _with_stops(
-        self, cfg: TeamConfig, ers: list[VehicleState], k: int, stops_en: np.ndarray
+        self, cfg: TeamConfig, ers: list[VehicleState], first: int, stops_en: np.ndarray
     ) -> tuple[TeamMissions, ...]:
-        """Every team's missions, this team's explorers flying their stops up to k and then ``stops_en``;
+        """Every team's missions, this team's explorers flying their stops before ``first`` and then ``stops_en``;
         its CR's hold bound for that many stops when they are more than planned."""
         c = cfg.center
         tm = next(t for t in self.missions.teams if t.team.name == cfg.name)
@@ -920,13 +925,13 @@ class Ground:
         new: dict[str, Mission] = {}
         for i, v in enumerate(ers):
             m = v.mission
-            flown = [(m.items[j].lat_e7, m.items[j].lon_e7) for j in m.stop_items[: k + 1]]
+            flown = [(m.items[j].lat_e7, m.items[j].lon_e7) for j in m.stop_items[:first]]
             lat, lon, _ = enu_to_geodetic(
                 stops_en[:, i, 0], stops_en[:, i, 1], 0.0 * stops_en[:, i, 0], c.lat_deg, c.lon_deg
             )
             pts = flown + [(e7(float(a)), e7(float(o))) for a, o in zip(lat, lon, strict=True)]
             new[m.label] = explorer_mission(cfg, vcfg[m.vehicle], pts)
-        total = k + 1 + len(stops_en)
+        total = first + len(stops_en)
         if total > len(ers[0].mission.stop_items):
             cr = center_mission(cfg, total)
             new[cr.label] = cr
@@ -938,7 +943,7 @@ class Ground:
     async def _extend(
         self,
         cfg: TeamConfig,
-        k: int,
+        first: int,
         K: int,
         d: Design,
         stops_en: np.ndarray,
@@ -947,7 +952,7 @@ class Ground:
         """More stops than planned: the CR's longer hold first (its hold restarts, on both dialects, with
         the new bound); if it is not taken, the re-plan keeps the planned number of stops."""
         team = cfg.name
-        total = k + 1 + len(stops_en)
+        total = first + len(stops_en)
         cr = next(
             v
             for v in self.vehicles.values()
@@ -962,12 +967,12 @@ class Ground:
             self._decide(
                 "error", f"{cr.label}: longer hold not taken ({exc}): no stops added, {K} as planned"
             )
-            stops_en = stops_en[: K - k - 1]
-            return stops_en, self._with_stops(cfg, self._explorers(cfg), k, stops_en)
+            stops_en = stops_en[: K - first]
+            return stops_en, self._with_stops(cfg, self._explorers(cfg), first, stops_en)
         cr.mission = cr_new
         short = (
             " (the target still out of reach: the most the limits allow)"
-            if d.short or total < k + 1 + len(d.stops_en_m)
+            if d.short or total < first + len(d.stops_en_m)
             else ""
         )
         self._decide(

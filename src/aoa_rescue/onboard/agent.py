@@ -186,6 +186,7 @@ class Agent:
         self._refreshed_at: int | None = None  # the item a re-download was made for
         self._tasks: list[asyncio.Task[None]] = []
         self.simulated: SimulatedReceiver | None = None
+        self._last_stop = -1  # stops are measured in order: one passed again later is not measured again
 
     @property
     def ready(self) -> bool:
@@ -224,6 +225,7 @@ class Agent:
                 on_acked=lambda r: outbox.acked(r.seq),
             )
             self.reporter.last_seq = outbox.last_seq
+            self._last_stop = outbox.last_stop()
             for r in outbox.unacked():  # measured before a restart, never acknowledged: send again
                 self.reporter.resend(r)
             self._make_receiver()
@@ -357,7 +359,8 @@ class Agent:
     def _steady_stop(self, where: Sample) -> int | None:
         """The stop this sample hovers steadily at, or None. Found by position among the mission's stops,
         not from the MISSION_CURRENT that came last (it lags or leads the hover by a message, which would
-        make the pulses at a hover's edges depend on when messages happened to arrive)."""
+        make the pulses at a hover's edges depend on when messages happened to arrive); in order, so a stop
+        passed over again later (the return to a take-off point that is the first stop) is not measured."""
         m, seq = self.state.mission, self.state.current_seq
         if m is None or where.speed_m_s > STEADY_M_S:
             return None
@@ -367,6 +370,9 @@ class Agent:
             e, n, _ = geodetic_to_enu(where.lat_deg, where.lon_deg, 0.0, wp.lat_deg, wp.lon_deg)
             if math.hypot(float(e), float(n)) <= radius and abs(where.alt_m - wp.alt_m) <= max(radius, 1.0):
                 self._elsewhere_since_ms = None
+                if stop < self._last_stop:  # flown before: an explorer's return passes over its first stop
+                    return None
+                self._last_stop = stop
                 return stop
         if seq is not None and seq in m.stops:
             self._hovering_elsewhere(where, seq)

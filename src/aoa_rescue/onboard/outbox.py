@@ -74,6 +74,11 @@ class Outbox:
         """The broker has it (PUBACK)."""
         self._db.execute("UPDATE reports SET acked = 1 WHERE seq = ?", (seq,))
 
+    def last_stop(self) -> int:
+        """The highest stop measured so far (−1: none): a restarted agent goes on from there."""
+        row = self._db.execute("SELECT MAX(stop) FROM reports").fetchone()
+        return -1 if row is None or row[0] is None else int(row[0])
+
     def unacked(self) -> list[ToaReport]:
         """Reports the broker never acknowledged, in order (to publish after a restart)."""
         rows = self._db.execute("SELECT body FROM reports WHERE acked = 0 ORDER BY seq").fetchall()
