@@ -96,6 +96,33 @@ def test_payloads_that_crashed_the_collector_are_rejected_with_a_reason(
         assert col.handle(topic(good), good.to_json()) is Outcome.ACCEPTED
 
 
+def test_a_team_that_ended_early_keeps_the_reports_of_the_stop_it_had_begun(
+    trf: tuple[Scenario, list[ToaReport], dict[str, int]], tmp_path: Path
+) -> None:
+    """Measuring ended after stop 2 of 3 (``planned`` 2) while an explorer had begun stop 3: its reports
+    are real measurements and are kept (the missions' stops are the range), the estimate counts no stop
+    as missing; a stop beyond every mission is still out of range."""
+    s, reports, planned = trf
+    K = planned["alpha"]
+    with Store(tmp_path / "s.db") as store:
+        ended = {"alpha": K - 1}
+        col = Collector(
+            s, store, BrokerAddress("127.0.0.1"), ended, op=OP, started_s=T0, keys={"alpha": KEY},
+            clock=lambda: T0 + 3600, stop_range=dict(planned),
+        )  # fmt: skip
+        late = [r for r in reports if r.stop == K - 1 and r.role == "explorer"]
+        assert late
+        for r in reports:
+            with store.transaction():
+                assert col.handle(topic(r), r.to_json()) is Outcome.ACCEPTED, r
+        beyond = replace(late[0], stop=K, pulse=late[0].pulse + 10_000, seq=10_000).signed(KEY)
+        with store.transaction():
+            assert col.handle(topic(beyond), beyond.to_json()) is Outcome.REJECTED
+        assert col.counts["rejected:stop_out_of_range"] == 1
+        (team,) = col.fuse_now().teams
+        assert team.missing_stops == () and K - 1 in team.stops_used
+
+
 @settings(max_examples=300, deadline=None)
 @given(
     st.recursive(

@@ -259,6 +259,7 @@ class Ground:
         links = {(t.name, v.name): v.link for t, v in scenario.all_vehicles()}
         self.jobs = [(m, links[(m.team, m.vehicle)]) for _, m in self.missions.missions()]
         self.planned = {tp.team.name: tp.stops for tp in self.missions.plan.teams}
+        self.stop_range = dict(self.planned)  # the stops the missions have (a termination keeps them)
         self.vehicles = {m.label: VehicleState(m) for m, _ in self.jobs}
         self._by_sysid = {
             v.mission.sysid: v for v in self.vehicles.values()
@@ -354,6 +355,7 @@ class Ground:
             clock=self.clock,
             on_event=self.log,
             read_only=self.attached,
+            stop_range=self.stop_range,
         )
         self.collector.on_estimate = self._on_estimate
         self._collector_task = self._spawn(self.collector.run(), "collector")
@@ -883,7 +885,8 @@ class Ground:
             v.mission = new[v.label]
         total = first + len(stops_en)
         if total > self.planned[team]:
-            self.planned[team] = total  # the collector shares this: reports of the added stops are in range
+            self.planned[team] = total
+            self.stop_range[team] = max(self.stop_range[team], total)  # the collector shares it
             if self._store is not None:
                 self._store.set_meta("planned_stops", json.dumps(self.planned, sort_keys=True))
         self.missions = replace(self.missions, teams=teams)

@@ -166,8 +166,12 @@ class Collector:
         on_estimate: Callable[[OperationEstimate], None] | None = None,
         on_event: Callable[[str, str], None] | None = None,
         read_only: bool = False,
+        stop_range: dict[str, int] | None = None,
     ) -> None:
         self.scenario, self.store, self.address, self.planned = scenario, store, address, planned_stops
+        # the stops a report may name: the missions' (a team that ended its measuring early still has the
+        # reports of a stop it had begun); ``planned`` is what the estimate counts as missing
+        self.stop_range = stop_range if stop_range is not None else planned_stops
         self.op, self.started_s, self.keys, self.allow_unsigned = op, started_s, keys, allow_unsigned
         self.clock = clock
         self.fuse_interval_s = fuse_interval_s
@@ -210,7 +214,7 @@ class Collector:
         """Most pulses a vehicle can hear at one stop: 4× the hover's for an explorer, all stops' for the CR."""
         t = self._teams[team]
         per_hover = 4 * math.ceil(t.hover_s / self.scenario.simulation.pulse_period_s) + 20
-        return per_hover * (3 * self.planned.get(team, 1) if role is Role.CENTER else 1)
+        return per_hover * (3 * self.stop_range.get(team, 1) if role is Role.CENTER else 1)
 
     @property
     def reports(self) -> list[ToaReport]:
@@ -287,8 +291,10 @@ class Collector:
             raise ReportError(
                 RejectReason.UNKNOWN_VEHICLE, f"{r.team}/{r.vehicle} ({r.role}) is not in the scenario"
             )
-        if (role is Role.CENTER and r.stop != 0) or r.stop >= self.planned[r.team]:
-            raise ReportError(RejectReason.STOP_RANGE, f"stop {r.stop} outside 0…{self.planned[r.team] - 1}")
+        if (role is Role.CENTER and r.stop != 0) or r.stop >= self.stop_range[r.team]:
+            raise ReportError(
+                RejectReason.STOP_RANGE, f"stop {r.stop} outside 0…{self.stop_range[r.team] - 1}"
+            )
         key = self.keys.get(r.team)
         if key is None and not self.allow_unsigned:
             raise ReportError(

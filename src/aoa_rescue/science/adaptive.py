@@ -17,7 +17,8 @@ small. The t quantile (instead of 1.96 with σ̂ plugged in) and ``NU_MIN`` are 
 interval's coverage back into its binomial band; a TRF team stopping after one stop (ν = 8) covered
 only 92.9 % without ``NU_MIN`` (measured by ``aoa-rescue study adaptive``, ``docs/adaptive.md``).
 
-Re-planning: every explorer's next stop stays on the static design's radial schedule (radius L0 + k·d,
+Re-planning (``lag`` = 1, the operation's rule: the stop being flown stays as planned, so stop k rests on
+the estimate after stop k − 2): every explorer's next stop stays on the static design's radial schedule (radius L0 + k·d,
 so legs and the geofence are as planned) but its angle is chosen, among ``ANGLES`` directions, to
 maximise the expected information per second of flight: E[u⊥ᵀ A u⊥] / (leg + hover), the expectation over
 φ ~ N(φ̂, σ̂_φ²) in closed form (E[u⊥u⊥ᵀ] = ½I + ½e^{−2σ²}R(2φ̂)), A the stop's information. While the
@@ -62,7 +63,9 @@ class AdaptiveConfig:
 
     ``static_en_m`` (K_s, M, 2) are the static design's stops (the team's frame, any start bearing);
     ``adaptive`` False flies them all (the static plan), True terminates and re-plans; ``max_stops``
-    bounds K (the endurance); ``initial`` stops of the static design are flown before any decision."""
+    bounds K (the endurance); ``initial`` stops of the static design are flown before any decision;
+    ``lag`` = 1 is the operation's rule (the stop being flown when a re-plan is made stays as planned, so
+    stop k is designed from the estimate after stop k − 2), 0 re-plans the very next stop."""
 
     static_en_m: NDArray[np.float64]
     radius_m: float
@@ -75,6 +78,7 @@ class AdaptiveConfig:
     adaptive: bool = True
     initial: int = 2
     max_stops: int = 30
+    lag: int = 1  # stops between the data a re-plan rests on and the first stop it designs
 
 
 @dataclass(frozen=True)
@@ -182,6 +186,7 @@ def simulate_operations(
     amb = np.ones(n, dtype=bool)
     cands = _candidates(M)
     s2 = cfg.sigma_true_m**2 / 2.0
+    history: list[tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]] = []
     for k in range(Kmax):
         idx = np.flatnonzero(active)
         if idx.size == 0:
@@ -190,8 +195,9 @@ def simulate_operations(
         nxt = np.broadcast_to(
             X[k] if k < Ks else X[-1] * (radius / np.linalg.norm(X[-1], axis=1))[:, None], (idx.size, M, 2)
         ).copy()
-        if cfg.adaptive and k >= cfg.initial:
-            nxt = _replan(nxt, idx, phi, std, amb, pos, radius, cands, W, cfg.hover_s, leg_time_s)
+        if cfg.adaptive and k >= cfg.initial + cfg.lag:
+            ph_k, sd_k, am_k = history[k - 1 - cfg.lag]  # the estimate the re-plan of stop k rested on
+            nxt = _replan(nxt, idx, ph_k, sd_k, am_k, pos, radius, cands, W, cfg.hover_s, leg_time_s)
         legs = np.linalg.norm(nxt - pos[idx], axis=2) if k > 0 else np.zeros((idx.size, M))
         flight[idx] += leg_time_s(legs.max(axis=1)) + cfg.hover_s
         pos[idx] = nxt
@@ -214,6 +220,7 @@ def simulate_operations(
         phi[idx], amb[idx] = ph, am | ~np.isfinite(sd)
         std[idx] = np.degrees(sd)
         half[idx] = stats.t.ppf(0.975, nu) * std[idx]
+        history.append((phi.copy(), std.copy(), amb.copy()))
         if cfg.adaptive and k + 1 >= cfg.initial:
             done = (half[idx] <= Z95 * cfg.target_deg) & ~amb[idx] & (nu >= NU_MIN)
             active[idx[done]] = False
