@@ -65,7 +65,8 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await pilot.pause(0.5)
         text = str(app.query_one("#estimate", Static).render())
         # alpha flies adaptively (missions/demo.toml) and ends measuring on its target after 2 or 3 stops
-        for t, stops in (("alpha", "[23]/[23]"), ("bravo", "4/4"), ("charlie", "4/4")):
+        # (with what an explorer had begun of the next one when the command reached it, under load)
+        for t, stops in (("alpha", "[234]/[234]"), ("bravo", "4/4"), ("charlie", "4/4")):
             assert re.search(rf"{t}\s+\d+\.\d\d°±0\.\d\d {stops}", text), (
                 text,
                 g.collector and g.collector.counts,

@@ -30,7 +30,9 @@ def test_demo_end_to_end_json_and_replay(tmp_path: Path, capsys: pytest.CaptureF
     assert any(d.startswith("alpha: re-planned ") for d in doc["decisions"]), doc["decisions"]
     assert any(d.startswith("alpha: measuring ended after stop ") for d in doc["decisions"]), doc["decisions"]
     for t in doc["teams"]:
-        assert 2 <= t["stops_used"] < 4 if t["name"] == "alpha" else t["stops_used"] == 4, t
+        # alpha: the stops until its target was met, and what an explorer had begun of the next one by
+        # the time the command to return reached it (on a loaded machine)
+        assert 2 <= t["stops_used"] <= 4 if t["name"] == "alpha" else t["stops_used"] == 4, t
         assert t["std_deg"] < 0.5
         assert abs(t["error_sigma"]) < 4.0  # one run: within 4 σ (calibration is tested in test_fusion)
         lo, hi = t["ci95_deg"]
@@ -109,7 +111,12 @@ def test_a_team_stops_measuring_once_its_target_is_met(
     assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "o")]) == 0
     doc = json.loads(capsys.readouterr().out)
     (team,) = doc["teams"]
-    assert 3 <= team["stops_used"] < 5, team  # ν ≥ 12 needs 2 stops; σ ≤ 0.5° needs 3 (the plan says 0.32°)
+    # ν ≥ 12 needs 2 stops; σ ≤ 0.5° needs 3 (the plan says 0.32°); the estimate may also hold what an
+    # explorer had begun of the next stop when the command to return reached it (a loaded machine)
+    (ended,) = [
+        int(m[1]) for d in doc["decisions"] if (m := re.search(r"measuring ended after stop (\d+) of 5", d))
+    ]
+    assert 3 <= ended < 5 and ended <= team["stops_used"] <= ended + 1, (team, doc["decisions"])
     assert not any("no data yet" in w for w in team["warnings"]), team["warnings"]
     assert doc["complete"] is True and all(v["landed"] for v in doc["landed"].values())
     assert main(["replay", str(tmp_path / "o")]) == 0  # the verdicts recomputed from the store

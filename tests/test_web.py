@@ -129,7 +129,12 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             assert label is not None and "±" in label and "m (95 %)" in label
             assert await page.evaluate(VISIBLE_JS, "path.aoa-flown") == 6  # the CRs go up and down only
             # every explorer's stops reached: 4 each in bravo and charlie, alpha's until its target was met
-            reached = 2 * (4 + 4 + g.planned["alpha"])
+            reached = sum(
+                len(set(v.reached) & set(v.mission.stop_seqs()))
+                for v in g.vehicles.values()
+                if v.mission.vehicle != "cr"
+            )
+            assert reached >= 2 * (4 + 4 + 2)
             assert await page.evaluate(VISIBLE_JS, "path.aoa-reached") == reached
             assert await page.text_content("#conn") == "live"
             shot = tmp_path / "map.png"

@@ -220,7 +220,7 @@ class ConsoleApp(App[None]):
                 lines.append(f"{t.team[:7]:7} waiting for reports\n")
                 continue
             lo, hi = t.ci95_deg
-            K = g.planned[t.team]
+            K = max(g.planned[t.team], len(t.stops_used))  # a team that ended early may have begun one more
             lines.append(
                 f"{t.team[:7]:7} {t.bearing_deg:6.2f}°±{t.std_deg:.2f} {len(t.stops_used)}/{K}\n",
                 style="bold" if len(t.stops_used) == K else "",
