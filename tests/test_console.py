@@ -60,7 +60,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await until(pilot, lambda: all(v.uploaded for v in g.vehicles.values()))
         await pilot.press("s")
         await pilot.press("y")  # "Arm and launch ALL vehicles?"
-        await until(pilot, g.complete, 60)
+        await until(pilot, g.complete, 130)  # about 20 s alone at 10×; a loaded CI machine slows it
         await g.drain()
         await pilot.pause(0.5)
         text = str(app.query_one("#estimate", Static).render())
