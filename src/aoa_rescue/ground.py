@@ -631,12 +631,13 @@ class Ground:
             if v.mission.team == cfg.name and v.mission.vehicle != cfg.center_vehicle.name
         ]
 
-    def _stops_so_far(self, cfg: TeamConfig, last: int | None = None) -> list[StopData]:
-        """The team's averaged stops from the reports stored so far (up to stop ``last``)."""
+    def _stops_so_far(self, cfg: TeamConfig) -> list[StopData]:
+        """The team's averaged stops from the reports stored so far (the decisions cut theirs by stop in
+        ``decisions.team_stops``)."""
         reports = (
             [r for r in self.collector.reports if r.team == cfg.name] if self.collector is not None else []
         )
-        return [d for d in stop_data(cfg, reports) if last is None or d.stop <= last]
+        return stop_data(cfg, reports)
 
     def _changed(self) -> None:
         if self.on_change is not None:
