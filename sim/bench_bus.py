@@ -23,11 +23,11 @@ import numpy as np
 from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress, free_tcp_port
 from aoa_rescue.bus.collector import Collector
-from aoa_rescue.planning import plan_scenario
+from aoa_rescue.plan.planning import plan_scenario
+from aoa_rescue.plan.scenario import Scenario, parse_scenario
 from aoa_rescue.report import ToaReport, toa_topic
-from aoa_rescue.scenario import Scenario, parse_scenario
+from aoa_rescue.simulation.synthetic import EPOCH, synthetic_reports
 from aoa_rescue.store import Store
-from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
 
 ROOT = Path(__file__).resolve().parents[1]
 STOPS = 60

@@ -18,9 +18,9 @@ from aoa_rescue.link.mavsdk_backend import MavsdkBackend
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.policy import TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint
-from aoa_rescue.missions.items import Frame, MavCmd, Mission, MissionItem, e7
-from aoa_rescue.scenario import Autopilot
-from aoa_rescue.vehicle.fake import FakeVehicle, FakeVehicleConfig
+from aoa_rescue.plan.missions.items import Frame, MavCmd, Mission, MissionItem, e7
+from aoa_rescue.plan.scenario import Autopilot
+from aoa_rescue.simulation.autopilot.fake import FakeVehicle, FakeVehicleConfig
 
 N_ITEMS = 100
 REPEATS = 3

@@ -20,11 +20,11 @@ import time
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from aoa_rescue.reproduction import PAPER, sweep
 from aoa_rescue.science.angles import wrap_pi
 from aoa_rescue.science.formation import Formation, drf
 from aoa_rescue.science.measurement import DtoaNoise, noisy_delays_m
 from aoa_rescue.science.montecarlo import evaluate, evaluate_direct
+from aoa_rescue.studies.figures import PAPER, sweep
 
 
 def naive_variance_deg2(form: Formation, noise: DtoaNoise, trials: int, seed: int) -> float:

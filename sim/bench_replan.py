@@ -19,9 +19,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from aoa_rescue.ground import Ground
-from aoa_rescue.scenario import parse_scenario
-from aoa_rescue.simfleet import SimulatedFleet
+from aoa_rescue.ground.service import Ground, prepare_operation
+from aoa_rescue.plan.scenario import parse_scenario
+from aoa_rescue.simulation.fleet import SimulatedFleet
 
 ROOT = Path(__file__).resolve().parents[1]
 LINE = re.compile(r"designed in ([\d.]+) s, uploaded and verified ([\d.]+) s after stop (\d+)")
@@ -38,7 +38,7 @@ async def one(autopilot: str, out: Path, extend: bool = False) -> tuple[list[tup
         text = text.replace("stops = 4\n", "stops = 3\nstop_at_std_deg = 0.25\n")
         text = text.replace("speedup = 50", "speedup = 10\nnoise_factor = 2")
     s = parse_scenario(tomllib.loads(text), name="bench-replan")
-    async with Ground(s, out, fleet=SimulatedFleet(s), fresh=True) as g:
+    async with Ground(prepare_operation(s, out), out, fleet=SimulatedFleet(s), fresh=True) as g:
         t0 = time.monotonic()
         await g.upload()
         first = time.monotonic() - t0

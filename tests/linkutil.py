@@ -6,11 +6,11 @@ import socket
 from functools import lru_cache
 from pathlib import Path
 
-from aoa_rescue.missions.builder import TeamMissions, build_scenario_missions
-from aoa_rescue.missions.items import Mission
-from aoa_rescue.planning import plan_scenario
-from aoa_rescue.scenario import load_scenario
-from aoa_rescue.vehicle.fake import FakeVehicleConfig
+from aoa_rescue.plan.missions.builder import TeamMissions, build_scenario_missions
+from aoa_rescue.plan.missions.items import Mission
+from aoa_rescue.plan.planning import plan_scenario
+from aoa_rescue.plan.scenario import load_scenario
+from aoa_rescue.simulation.autopilot.fake import FakeVehicleConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 

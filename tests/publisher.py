@@ -16,10 +16,10 @@ import numpy as np
 from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.reporter import Reporter
-from aoa_rescue.planning import plan_scenario
+from aoa_rescue.plan.planning import plan_scenario
+from aoa_rescue.plan.scenario import load_scenario
 from aoa_rescue.report import ToaReport
-from aoa_rescue.scenario import load_scenario
-from aoa_rescue.vehicle.toa_sensor import synthetic_reports
+from aoa_rescue.simulation.synthetic import synthetic_reports
 
 
 async def main() -> None:

@@ -15,7 +15,7 @@ from scipy import stats
 from aoa_rescue.science import design
 from aoa_rescue.science.adaptive import AdaptiveConfig, simulate_operations
 from aoa_rescue.science.measurement import DtoaNoise
-from aoa_rescue.study import _legs, _static_stops
+from aoa_rescue.studies.adaptive import _legs, _static_stops
 
 N = 2000
 LO, HI = (float(x) / N for x in stats.binom.ppf([0.0005, 0.9995], N, 0.95))

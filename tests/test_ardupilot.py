@@ -12,17 +12,20 @@ from typing import Any
 
 import pytest
 
-from aoa_rescue import ground, simfleet, vclock
-from aoa_rescue.ground import Ground
+from aoa_rescue import vclock
+from aoa_rescue.ground import vehicles as ground
+from aoa_rescue.ground.inflight import InFlight
+from aoa_rescue.ground.service import Ground, prepare_operation
 from aoa_rescue.link.commands import VehicleControl
 from aoa_rescue.link.errors import CommandError, NotReadyError
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.transport import MavEndpoint, Message
-from aoa_rescue.missions import builder
-from aoa_rescue.missions.items import Mission
-from aoa_rescue.scenario import Autopilot, load_scenario
-from aoa_rescue.simfleet import SimulatedFleet
-from aoa_rescue.vehicle.fake import FakeVehicle
+from aoa_rescue.plan.missions import builder
+from aoa_rescue.plan.missions.items import Mission
+from aoa_rescue.plan.scenario import Autopilot, load_scenario
+from aoa_rescue.simulation import fleet as simfleet
+from aoa_rescue.simulation.autopilot.fake import FakeVehicle
+from aoa_rescue.simulation.fleet import SimulatedFleet
 
 from .linkutil import example_missions, fake_for, free_udp_port
 from .test_run import with_free_ports
@@ -187,7 +190,7 @@ def _slow_explorers(monkeypatch: pytest.MonkeyPatch, jerk_m_s3: float) -> None:
 
 async def _fly(path: Path, out: Path) -> tuple[Ground, Any]:
     sc = load_scenario(path)
-    async with Ground(sc, out, fleet=SimulatedFleet(sc), fresh=True) as g:
+    async with Ground(prepare_operation(sc, out), out, fleet=SimulatedFleet(sc), fresh=True) as g:
         assert all(o.ok for o in await g.upload())
         assert await g.start()
         await g.wait_complete(g.flight_timeout_s())
@@ -215,7 +218,7 @@ def test_cr_measures_every_explorer_stop_however_long_the_legs_take(
     assert g.fleet.fakes[cr_label].flight.flight_time_s < bound_track - 10.0
 
     monkeypatch.setattr(builder, "CR_HOLD_FACTOR", 1.0)
-    monkeypatch.setattr(Ground, "_release_if_done", lambda _self, _team: None)  # the link to the CR is lost
+    monkeypatch.setattr(InFlight, "release_if_done", lambda _self, _team: None)  # the link to the CR is lost
     _, control = asyncio.run(_fly(with_free_ports("single-trf", tmp_path), tmp_path / "b"))
     (team,) = control.teams
     assert len(team.stops_used) < k or not math.isfinite(team.std_rad)
@@ -241,7 +244,7 @@ def test_ground_says_which_vehicle_sends_no_telemetry(
 
     async def main() -> list[str]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
-        async with Ground(sc, tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
+        async with Ground(prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
             await asyncio.sleep(ground.TELEMETRY_CHECK_S + 2.5)
             return [e.text for e in g.events]
 
@@ -260,7 +263,7 @@ def test_ground_asks_again_after_a_vehicle_reboot(tmp_path: Path, monkeypatch: p
 
     async def main() -> tuple[list[str], float]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
-        async with Ground(sc, tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
+        async with Ground(prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
             er = next(label for label in g.vehicles if "/er1 " in label)
             await asyncio.sleep(2.0)
             assert "GLOBAL_POSITION_INT" in g.vehicles[er].seen_s

@@ -22,11 +22,11 @@ from aoa_rescue.bus.broker import BrokerAddress, EmbeddedBroker, free_tcp_port
 from aoa_rescue.bus.collector import Collector, Outcome
 from aoa_rescue.bus.reporter import Reporter
 from aoa_rescue.errors import ScenarioError
-from aoa_rescue.planning import plan_scenario
+from aoa_rescue.plan.planning import plan_scenario
+from aoa_rescue.plan.scenario import Scenario, load_scenario, parse_scenario
 from aoa_rescue.report import ToaReport, estimate_topic, status_topic, toa_topic
-from aoa_rescue.scenario import Scenario, load_scenario, parse_scenario
+from aoa_rescue.simulation.synthetic import EPOCH, synthetic_reports
 from aoa_rescue.store import Store
-from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
 
 from .brokers import MOSQUITTO, Mosquitto
 from .certs import make_certs

@@ -19,9 +19,9 @@ from scipy import stats
 from aoa_rescue.fusion.operation import fuse_stops
 from aoa_rescue.fusion.team import estimate_stops, stacked, stop_data
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
-from aoa_rescue.planning import TeamPlan, plan_scenario
-from aoa_rescue.scenario import LatLon, Scenario, load_scenario
-from aoa_rescue.vehicle.toa_sensor import SyntheticStops, synthetic_reports
+from aoa_rescue.plan.planning import TeamPlan, plan_scenario
+from aoa_rescue.plan.scenario import LatLon, Scenario, load_scenario
+from aoa_rescue.simulation.synthetic import SyntheticStops, synthetic_reports
 
 from .linkutil import ROOT
 from .test_fusion import truth_bearing

@@ -161,7 +161,7 @@ def test_figures_write_png_and_csv(tmp_path: Path) -> None:
 
 def test_parallel_sweeps_equal_the_serial_sweep() -> None:
     """Each (sweep, K) job draws from its own seed: two processes give the serial result bit for bit."""
-    from aoa_rescue.reproduction import PAPER, sweep, sweeps_parallel
+    from aoa_rescue.studies.figures import PAPER, sweep, sweeps_parallel
 
     ks = (3, 5)
     par = sweeps_parallel(
@@ -174,7 +174,7 @@ def test_parallel_sweeps_equal_the_serial_sweep() -> None:
 def test_claims_table_reads_the_committed_summary() -> None:
     """The table `figures` ends with, from docs/figures/summary.json: the verdicts docs/reproduction.md
     states (K differs from the paper's 7 and 9, ξ_opt agrees, the TRF does not beat the optimised DRF)."""
-    from aoa_rescue.reproduction import claims_table
+    from aoa_rescue.studies.figures import claims_table
 
     summary = json.loads((ROOT / "docs" / "figures" / "summary.json").read_text())
     rows = {claim: (paper, ours, verdict) for claim, paper, ours, verdict in claims_table(summary)}

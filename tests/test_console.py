@@ -13,9 +13,9 @@ import pytest
 from textual.widgets import DataTable, RichLog, Static
 
 from aoa_rescue.console.app import Confirm, ConsoleApp
-from aoa_rescue.ground import Ground
-from aoa_rescue.scenario import load_scenario
-from aoa_rescue.simfleet import SimulatedFleet
+from aoa_rescue.ground.service import Ground, prepare_operation
+from aoa_rescue.plan.scenario import load_scenario
+from aoa_rescue.simulation.fleet import SimulatedFleet
 from aoa_rescue.web.server import WebConfig
 
 from .linkutil import ROOT, free_udp_port
@@ -51,7 +51,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
     path = scenario_file("demo", tmp_path)
     s = load_scenario(path)
     out = tmp_path / "out"
-    app = ConsoleApp(lambda: Ground(s, out, fleet=SimulatedFleet(s)))
+    app = ConsoleApp(lambda: Ground(prepare_operation(s, out), out, fleet=SimulatedFleet(s)))
     async with app.run_test(size=(80, 24)) as pilot:
         await app.wait_ready()
         g = app.ground
@@ -116,7 +116,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
 
 async def test_a_vehicle_going_offline_is_highlighted_within_two_heartbeats(tmp_path: Path) -> None:
     s = load_scenario(scenario_file("single-trf", tmp_path))
-    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", fleet=SimulatedFleet(s)))
+    app = ConsoleApp(lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s)))
     async with app.run_test(size=(80, 24)) as pilot:
         await app.wait_ready()
         g = app.ground
@@ -144,7 +144,7 @@ async def test_a_vehicle_going_offline_is_highlighted_within_two_heartbeats(tmp_
 async def test_console_shows_a_start_up_error_instead_of_a_traceback(tmp_path: Path) -> None:
     s = load_scenario(scenario_file("single-trf", tmp_path))
     app = ConsoleApp(
-        lambda: Ground(s, tmp_path / "out", fleet=SimulatedFleet(s), broker="mqtt://127.0.0.1:1")
+        lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s), broker="mqtt://127.0.0.1:1")
     )
     async with app.run_test(size=(80, 24)) as pilot:
         await asyncio.wait_for(app.wait_ready(), 30)
@@ -193,7 +193,7 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
             text=True,
         )
         s = load_scenario(path)
-        app = ConsoleApp(lambda: Ground(s, out, attach=True), web=WebConfig(port=0))
+        app = ConsoleApp(lambda: Ground(prepare_operation(s, out, write=False), out, attach=True), web=WebConfig(port=0))
         async with app.run_test(size=(80, 24)) as pilot:
             await app.wait_ready()
             g = app.ground
@@ -210,7 +210,7 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
             from aoa_rescue.bus.collector import GroundConflictError
 
             with pytest.raises(GroundConflictError, match="is already driven by a ground station"):
-                async with Ground(s, out):
+                async with Ground(prepare_operation(s, out), out):
                     pass
             await until(pilot, lambda: proc.poll() is not None, 90)
             assert proc.returncode == 0, proc.stderr.read() if proc.stderr else ""
@@ -224,7 +224,7 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
         final = json.loads(proc.stdout.read() if proc.stdout else "{}")
         bearing = final["teams"][0]["bearing_deg"]
         # a new console after the run: the picture comes back from the store
-        again = ConsoleApp(lambda: Ground(s, out, attach=True))
+        again = ConsoleApp(lambda: Ground(prepare_operation(s, out, write=False), out, attach=True))
         async with again.run_test(size=(80, 24)) as pilot:
             await again.wait_ready()
             g2 = again.ground
@@ -241,7 +241,7 @@ async def test_a_safety_refusal_is_shown_in_the_event_log(tmp_path: Path) -> Non
     path = scenario_file("single-trf", tmp_path)
     path.write_text(path.read_text().replace("altitude_m = 30", "altitude_m = 130"))
     s = load_scenario(path)
-    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", fleet=SimulatedFleet(s)))
+    app = ConsoleApp(lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s)))
     async with app.run_test(size=(80, 24)) as pilot:
         await asyncio.wait_for(app.wait_ready(), 30)
         await pilot.pause(0.2)
@@ -253,7 +253,7 @@ async def test_a_safety_refusal_is_shown_in_the_event_log(tmp_path: Path) -> Non
 
 async def test_start_is_refused_without_a_verified_upload(tmp_path: Path) -> None:
     s = load_scenario(scenario_file("single-trf", tmp_path))
-    app = ConsoleApp(lambda: Ground(s, tmp_path / "out", fleet=SimulatedFleet(s)))
+    app = ConsoleApp(lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s)))
     async with app.run_test(size=(80, 24)) as pilot:
         await app.wait_ready()
         g = app.ground
@@ -278,9 +278,9 @@ async def test_a_simulation_never_resumes_an_unfinished_store(tmp_path: Path) ->
     path = scenario_file("single-trf", tmp_path)
     s = load_scenario(path)
     out = tmp_path / "out"
-    async with Ground(s, out, fleet=SimulatedFleet(s)) as g:
+    async with Ground(prepare_operation(s, out), out, fleet=SimulatedFleet(s)) as g:
         first = g.op
-    async with Ground(s, out, fleet=SimulatedFleet(s)) as g2:
+    async with Ground(prepare_operation(s, out), out, fleet=SimulatedFleet(s)) as g2:
         assert g2.op != first
         assert any(e.text.startswith("previous operation kept as operation-") for e in g2.events)
         assert g2.collector is not None and g2.collector.counts["resumed"] == 0

@@ -28,12 +28,12 @@ from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.collector import MAX_STORED_REJECTIONS, Collector, GroundConflictError, Outcome
 from aoa_rescue.bus.reporter import Reporter
 from aoa_rescue.fusion.operation import fuse
-from aoa_rescue.planning import plan_scenario
+from aoa_rescue.plan.planning import plan_scenario
+from aoa_rescue.plan.scenario import Scenario, load_scenario, parse_scenario
 from aoa_rescue.report import MAX_PAYLOAD_BYTES, ToaReport, toa_topic
-from aoa_rescue.scenario import Scenario, load_scenario, parse_scenario
-from aoa_rescue.simfleet import SimulatedFleet
+from aoa_rescue.simulation.fleet import SimulatedFleet
+from aoa_rescue.simulation.synthetic import EPOCH, synthetic_reports
 from aoa_rescue.store import Store
-from aoa_rescue.vehicle.toa_sensor import EPOCH, synthetic_reports
 
 from .brokers import MOSQUITTO, Mosquitto
 from .linkutil import ROOT, free_udp_port
@@ -525,7 +525,7 @@ async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
     """The same team keys in two operations. Between them an attacker holds operation 1's reports; once
     operation 2 starts (its id is on the bus) it replays them on operation 2's topics, as they are and with
     the operation id rewritten. Operation 2 rejects every one and its fix is right."""
-    from aoa_rescue.operation import run_operation
+    from aoa_rescue.ground.run import run_operation
 
     monkeypatch.setenv("AOA_REPORT_KEY_ALPHA", "5a" * 32)
     broker = Mosquitto(tmp_path)
@@ -579,7 +579,7 @@ async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
 @needs_mosquitto
 async def test_a_broker_outage_longer_than_the_flight_is_an_incomplete_result(tmp_path: Path) -> None:
     from aoa_rescue.cli import _say_incomplete
-    from aoa_rescue.operation import Progress, run_operation
+    from aoa_rescue.ground.run import Progress, run_operation
 
     broker = Mosquitto(tmp_path)
     broker.start()
@@ -606,7 +606,7 @@ async def test_a_collector_that_cannot_store_takes_the_operation_down(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from aoa_rescue.errors import AoaRescueError
-    from aoa_rescue.operation import run_operation
+    from aoa_rescue.ground.run import run_operation
 
     real = Store.add_report
     calls = {"n": 0}

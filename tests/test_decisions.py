@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from aoa_rescue.decisions import (
+from aoa_rescue.fusion.team import NOISE_TEST_P, estimate_stops
+from aoa_rescue.ground.decisions import (
     Decision,
     design,
     design_outcome,
@@ -21,12 +22,11 @@ from aoa_rescue.decisions import (
     terminate,
     termination_outcome,
 )
-from aoa_rescue.fusion.team import NOISE_TEST_P, estimate_stops
-from aoa_rescue.planning import TeamPlan, plan_scenario
+from aoa_rescue.plan.planning import TeamPlan, plan_scenario
+from aoa_rescue.plan.scenario import Scenario, TeamConfig, load_scenario
 from aoa_rescue.report import ToaReport
-from aoa_rescue.scenario import Scenario, TeamConfig, load_scenario
 from aoa_rescue.science.angles import bearing_deg_to_phi_rad
-from aoa_rescue.vehicle.toa_sensor import SyntheticStops, synthetic_reports
+from aoa_rescue.simulation.synthetic import SyntheticStops, synthetic_reports
 
 from .linkutil import ROOT
 from .test_calibration import far_field

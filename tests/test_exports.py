@@ -15,14 +15,14 @@ from fastkml import kml
 from pyproj import Geod
 from shapely.geometry import Point, shape
 
-from aoa_rescue.actions import write_map
 from aoa_rescue.fusion.fix import Fix
 from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.fusion.team import EstimateStatus, TeamEstimate
 from aoa_rescue.geodesy import geodetic_to_enu
-from aoa_rescue.mapping import WEDGE_REACH, operation_geojson
-from aoa_rescue.missions.output import MissionSet, prepare
-from aoa_rescue.scenario import LatLon, load_scenario
+from aoa_rescue.ground.actions import write_map
+from aoa_rescue.ground.mapping import WEDGE_REACH, operation_geojson
+from aoa_rescue.plan.missions.output import MissionSet, prepare
+from aoa_rescue.plan.scenario import LatLon, load_scenario
 
 from .linkutil import ROOT
 

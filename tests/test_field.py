@@ -10,13 +10,14 @@ from typing import Any
 
 import pytest
 
-from aoa_rescue import simfleet
 from aoa_rescue.bus.reporter import Reporter
 from aoa_rescue.cli import main
-from aoa_rescue.ground import Ground
+from aoa_rescue.ground.events import EventLog
+from aoa_rescue.ground.service import Ground, prepare_operation
+from aoa_rescue.plan.scenario import load_scenario
 from aoa_rescue.report import ToaReport
-from aoa_rescue.scenario import load_scenario
-from aoa_rescue.simfleet import SimulatedFleet
+from aoa_rescue.simulation import fleet as simfleet
+from aoa_rescue.simulation.fleet import SimulatedFleet
 
 from .test_run import with_free_ports
 
@@ -44,13 +45,13 @@ def test_a_vehicle_that_delivers_nothing_is_said_in_flight_and_fails_the_run(
 
     monkeypatch.setattr(Reporter, "send_numbered", dead_er1)
     said: list[str] = []
-    log = Ground.log
+    log = EventLog.log
 
-    def keep(self: Ground, level: str, text: str) -> None:
+    def keep(self: EventLog, level: str, text: str, *, decision: bool = False) -> None:
         said.append(text)
-        log(self, level, text)
+        log(self, level, text, decision=decision)
 
-    monkeypatch.setattr(Ground, "log", keep)
+    monkeypatch.setattr(EventLog, "log", keep)
     scenario = with_free_ports("single-drf", tmp_path)
     assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "o")]) == 1
     out = capsys.readouterr()
@@ -78,7 +79,7 @@ def test_a_drone_away_from_its_takeoff_point_is_not_armed(
 
     async def run() -> tuple[bool, list[str], bool]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
-        async with Ground(sc, tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
+        async with Ground(prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
             assert all(o.ok for o in await g.upload())
             started = await g.start()
             return started, [e.text for e in g.events], any(f.flight.armed for f in g.fleet.fakes.values())

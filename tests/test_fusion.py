@@ -12,12 +12,12 @@ from aoa_rescue.fusion.fix import BearingLine, triangulate
 from aoa_rescue.fusion.operation import fuse
 from aoa_rescue.fusion.team import EstimateStatus, estimate_team, stacked, stop_data
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
-from aoa_rescue.planning import ScenarioPlan, plan_scenario
-from aoa_rescue.scenario import LatLon, Scenario, TeamConfig, load_scenario
+from aoa_rescue.plan.planning import ScenarioPlan, plan_scenario
+from aoa_rescue.plan.scenario import LatLon, Scenario, TeamConfig, load_scenario
 from aoa_rescue.science import estimators as E
 from aoa_rescue.science.formation import trf
 from aoa_rescue.science.measurement import ToaNoise, covariance, noisy_delays_m
-from aoa_rescue.vehicle.toa_sensor import synthetic_reports
+from aoa_rescue.simulation.synthetic import synthetic_reports
 
 from .linkutil import ROOT
 
@@ -163,8 +163,8 @@ def test_triangulation_against_brute_force() -> None:
 
 def test_sensor_clock_offset_and_gnss_error() -> None:
     """A clock offset shifts every ToA by offset/c; a GNSS error moves the reported (not the true) position."""
-    from aoa_rescue.scenario import Role, VehicleConfig
-    from aoa_rescue.vehicle.toa_sensor import ToaSensor
+    from aoa_rescue.plan.scenario import Role, VehicleConfig
+    from aoa_rescue.simulation.synthetic import ToaSensor
 
     s = load_scenario(ROOT / "missions" / "single-trf.toml")
     assert s.simulation.emitter is not None

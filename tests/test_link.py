@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from aoa_rescue import vclock
+from aoa_rescue.errors import EndpointError
 from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.link.commands import VehicleControl
 from aoa_rescue.link.errors import (
@@ -25,11 +26,11 @@ from aoa_rescue.link.fleet import upload_all
 from aoa_rescue.link.mission import MissionClient, items_equal
 from aoa_rescue.link.policy import TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint, load_signing_key, parse_endpoint
-from aoa_rescue.missions.items import Frame, MavCmd, Mission, MissionItem
-from aoa_rescue.missions.storage import stored_hold_s, stored_item
-from aoa_rescue.scenario import Autopilot
-from aoa_rescue.vehicle.fake import FakeVehicle
-from aoa_rescue.vehicle.flight import FlightMode, MissionState
+from aoa_rescue.plan.missions.items import Frame, MavCmd, Mission, MissionItem
+from aoa_rescue.plan.missions.storage import stored_hold_s, stored_item
+from aoa_rescue.plan.scenario import Autopilot
+from aoa_rescue.simulation.autopilot.fake import FakeVehicle
+from aoa_rescue.simulation.autopilot.flight import FlightMode, MissionState
 
 from .linkutil import example_missions, fake_for, free_udp_port
 
@@ -482,7 +483,7 @@ def test_endpoint_lifecycle() -> None:
                 await clash.open()
 
     vclock.run(main())
-    with pytest.raises(LinkError, match="expected udpin:HOST:PORT"):
+    with pytest.raises(EndpointError, match="expected udpin:HOST:PORT"):
         parse_endpoint("serial:/dev/ttyACM0")
     with pytest.raises(LinkError, match="loss must be"):
         MavEndpoint("udpin:127.0.0.1:1", loss=1.5)

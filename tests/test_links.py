@@ -16,11 +16,12 @@ from pathlib import Path
 import pytest
 
 from aoa_rescue.cli import main
+from aoa_rescue.errors import EndpointError
 from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.fleet import upload_with
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.transport import MavEndpoint, parse_endpoint
-from aoa_rescue.vehicle.fake import FakeVehicle
+from aoa_rescue.simulation.autopilot.fake import FakeVehicle
 
 from .linkutil import ROOT, example_missions, fake_for, free_udp_port
 
@@ -35,9 +36,9 @@ def test_link_forms() -> None:
     assert parse_endpoint("/dev/ttyUSB0:57600").mode == "serial"
     assert parse_endpoint("serial:/dev/ttyAMA0:921600").port == 921600
     assert parse_endpoint("tcp:127.0.0.1:5760").mode == "tcp"
-    with pytest.raises(LinkError, match="baud rate 12345"):
+    with pytest.raises(EndpointError, match="baud rate 12345"):
         parse_endpoint("/dev/ttyUSB0:12345")
-    with pytest.raises(LinkError, match="expected udpin:HOST:PORT"):
+    with pytest.raises(EndpointError, match="expected udpin:HOST:PORT"):
         parse_endpoint("tcp:127.0.0.1")
 
 

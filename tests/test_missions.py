@@ -17,14 +17,14 @@ from pymavlink import mavwp
 
 from aoa_rescue.errors import SafetyError
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
-from aoa_rescue.missions.builder import (
+from aoa_rescue.plan.missions.builder import (
     CR_HOLD_FACTOR,
     TeamMissions,
     build_scenario_missions,
     cr_hold_bound_s,
     measuring_span_s,
 )
-from aoa_rescue.missions.formats import (
+from aoa_rescue.plan.missions.formats import (
     MissionFileError,
     plan_json,
     read_plan,
@@ -33,14 +33,14 @@ from aoa_rescue.missions.formats import (
     write_plan,
     write_waypoints,
 )
-from aoa_rescue.missions.items import Frame, MavCmd, Mission, e7
-from aoa_rescue.missions.kinematics import LegProfile, leg_time_s
-from aoa_rescue.missions.maps import team_geojson, team_kml
-from aoa_rescue.missions.output import prepare, write_mission_set
-from aoa_rescue.missions.safety import check
-from aoa_rescue.missions.schedule import Kinematics, Track, closest_approach, fly
-from aoa_rescue.planning import plan_scenario
-from aoa_rescue.scenario import Autopilot, SafetyConfig, Scenario, parse_scenario
+from aoa_rescue.plan.missions.items import Frame, MavCmd, Mission, e7
+from aoa_rescue.plan.missions.kinematics import LegProfile, leg_time_s
+from aoa_rescue.plan.missions.maps import team_geojson, team_kml
+from aoa_rescue.plan.missions.output import prepare, write_mission_set
+from aoa_rescue.plan.missions.safety import check
+from aoa_rescue.plan.missions.schedule import Kinematics, Track, closest_approach, fly
+from aoa_rescue.plan.planning import plan_scenario
+from aoa_rescue.plan.scenario import Autopilot, SafetyConfig, Scenario, parse_scenario
 
 from .test_scenario import BASE
 

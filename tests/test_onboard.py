@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from aoa_rescue.missions.output import prepare
-from aoa_rescue.planning import plan_scenario
-from aoa_rescue.scenario import load_scenario
+from aoa_rescue.plan.missions.output import prepare
+from aoa_rescue.plan.planning import plan_scenario
+from aoa_rescue.plan.scenario import load_scenario
 from aoa_rescue.store import Store
 
 from .brokers import MOSQUITTO, Mosquitto

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from aoa_rescue.onboard.outbox import Outbox
-from aoa_rescue.onboard.sensors import DW1000_TICK_PS, T0_PS, SerialReceiver, TickClock
+from aoa_rescue.onboard.receivers import DW1000_TICK_PS, T0_PS, SerialReceiver, TickClock
 from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
 from aoa_rescue.report import Measurement
 
@@ -180,8 +180,8 @@ def test_simulated_receiver_noise_is_per_pulse_and_honest() -> None:
     """A pulse heard gets the same noise whatever was heard before it (so the speed-up, which changes
     which pulses a hover catches, does not reshuffle the noise of the others), and the noise has the
     team's σ: 4000 pulses, sample σ within its band at α = 0.001 (1 ± 3.29/√(2·3999) = ±3.7 %)."""
-    from aoa_rescue.onboard.sensors import C_M_S, SimulatedReceiver
-    from aoa_rescue.scenario import LatLon
+    from aoa_rescue.onboard.receivers import C_M_S, SimulatedReceiver
+    from aoa_rescue.plan.scenario import LatLon
 
     em = LatLon(46.52, 6.57)
     where = Sample(0, 46.5190, 6.5668, 30.0)
@@ -204,7 +204,7 @@ def _agent(tmp_path: Path, receiver: str = "simulated") -> object:
     from aoa_rescue.bus.broker import BrokerAddress
     from aoa_rescue.bus.reporter import Reporter
     from aoa_rescue.onboard.agent import Agent, AgentConfig
-    from aoa_rescue.scenario import load_scenario
+    from aoa_rescue.plan.scenario import load_scenario
 
     from .linkutil import ROOT
 
@@ -225,9 +225,9 @@ def _agent(tmp_path: Path, receiver: str = "simulated") -> object:
 def test_replayed_arrivals_become_reports_only_on_a_steady_hover(tmp_path: Path) -> None:
     """Arrivals from a JSON-lines log against a known flight: the approach (moving) is not measured, the hover
     is, each report carries its stop, the log's pulse and ToA, and the position interpolated to its instant."""
-    from aoa_rescue.missions.items import Frame, MavCmd, MissionItem, e7
     from aoa_rescue.onboard.agent import _Mission
-    from aoa_rescue.onboard.sensors import ReplayReceiver
+    from aoa_rescue.onboard.receivers import ReplayReceiver
+    from aoa_rescue.plan.missions.items import Frame, MavCmd, MissionItem, e7
 
     a: Any = _agent(tmp_path, "replay:x")
     lat0, lon0 = 46.5190, 6.5670

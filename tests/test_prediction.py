@@ -11,10 +11,10 @@ import pytest
 
 from aoa_rescue.fusion.team import StopData, estimate_stops, stacked
 from aoa_rescue.geodesy import enu_to_geodetic
-from aoa_rescue.planning import plan_scenario, plan_team
-from aoa_rescue.scenario import LatLon, load_scenario
+from aoa_rescue.plan.planning import plan_scenario, plan_team
+from aoa_rescue.plan.scenario import LatLon, load_scenario
 from aoa_rescue.science.prediction import bearing_information, predicted_std_deg, stop_covariance
-from aoa_rescue.vehicle.toa_sensor import SyntheticStops
+from aoa_rescue.simulation.synthetic import SyntheticStops
 
 from .linkutil import ROOT
 

@@ -16,9 +16,9 @@ from aoa_rescue.link.commands import VehicleControl
 from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.transport import MavEndpoint
-from aoa_rescue.missions.items import Mission, e7
-from aoa_rescue.scenario import Autopilot
-from aoa_rescue.vehicle.fake import FakeVehicle
+from aoa_rescue.plan.missions.items import Mission, e7
+from aoa_rescue.plan.scenario import Autopilot
+from aoa_rescue.simulation.autopilot.fake import FakeVehicle
 
 from .linkutil import example_missions, fake_for, free_udp_port
 

@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 
 from aoa_rescue.errors import ScenarioError
-from aoa_rescue.scenario import Autopilot, FormationKind, Role, load_scenario, parse_scenario
+from aoa_rescue.plan.scenario import Autopilot, FormationKind, Role, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -16,10 +16,10 @@ import takproto
 from pyproj import Geod
 
 from aoa_rescue.fusion.operation import OperationEstimate
-from aoa_rescue.mapping import WEDGE_REACH
-from aoa_rescue.missions.output import MissionSet, prepare
-from aoa_rescue.scenario import ScenarioError, TakConfig, load_scenario, parse_scenario
-from aoa_rescue.tak import FIX_TYPE, LINE_TYPE, TakFeed, cot_events
+from aoa_rescue.ground.mapping import WEDGE_REACH
+from aoa_rescue.ground.tak import FIX_TYPE, LINE_TYPE, TakFeed, cot_events
+from aoa_rescue.plan.missions.output import MissionSet, prepare
+from aoa_rescue.plan.scenario import ScenarioError, TakConfig, load_scenario, parse_scenario
 
 from .certs import make_certs
 from .linkutil import ROOT

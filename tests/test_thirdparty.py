@@ -20,9 +20,9 @@ from aoa_rescue.cli import plan_mission_main
 from aoa_rescue.link.mavsdk_backend import MavsdkBackend
 from aoa_rescue.link.mission import MissionClient, items_equal
 from aoa_rescue.link.transport import MavEndpoint
-from aoa_rescue.missions.formats import plan_json, read_waypoints, write_plan, write_waypoints
-from aoa_rescue.scenario import Autopilot
-from aoa_rescue.vehicle.fake import FakeVehicle, FakeVehicleConfig
+from aoa_rescue.plan.missions.formats import plan_json, read_waypoints, write_plan, write_waypoints
+from aoa_rescue.plan.scenario import Autopilot
+from aoa_rescue.simulation.autopilot.fake import FakeVehicle, FakeVehicleConfig
 
 from .linkutil import ROOT, example_missions, fake_for, free_udp_port
 

@@ -19,10 +19,10 @@ import pytest
 import takproto
 
 from aoa_rescue.errors import AoaRescueError
-from aoa_rescue.ground import Ground
-from aoa_rescue.scenario import LatLon, load_scenario
-from aoa_rescue.simfleet import SimulatedFleet
-from aoa_rescue.tak import FIX_TYPE
+from aoa_rescue.ground.service import Ground, prepare_operation
+from aoa_rescue.ground.tak import FIX_TYPE
+from aoa_rescue.plan.scenario import LatLon, load_scenario
+from aoa_rescue.simulation.fleet import SimulatedFleet
 from aoa_rescue.web.server import MAX_STREAMS, MapServer, MBTiles, WebConfig, parse_listen
 
 from .linkutil import ROOT
@@ -79,7 +79,7 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
     s = load_scenario(path)
     operator = LatLon(46.5200, 6.5600)
     async with (
-        Ground(s, tmp_path / "out", fleet=SimulatedFleet(s)) as g,
+        Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s)) as g,
         MapServer(g, WebConfig(port=0, operator=operator)) as srv,
         async_playwright() as pw,
     ):
@@ -194,7 +194,7 @@ async def test_the_page_guards_its_actions_and_its_data(tmp_path: Path) -> None:
     tiles = tmp_path / "base.mbtiles"
     _mbtiles(tiles)
     async with (
-        Ground(s, tmp_path / "out", fleet=SimulatedFleet(s)) as g,
+        Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s)) as g,
         MapServer(g, WebConfig(port=0, tiles=tiles, require_token=True)) as srv,
         aiohttp.ClientSession() as http,
     ):

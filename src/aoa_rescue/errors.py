@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["AoaRescueError", "PlanError", "SafetyError", "SafetyViolation", "ScenarioError"]
+__all__ = ["AoaRescueError", "EndpointError", "PlanError", "SafetyError", "SafetyViolation", "ScenarioError"]
 
 from dataclasses import dataclass
 
@@ -26,6 +26,10 @@ class ScenarioError(AoaRescueError):
     def lines(self) -> list[str]:
         """``source: key.path: reason`` for each problem."""
         return [f"{self.source}: {p}" for p in self.problems]
+
+
+class EndpointError(AoaRescueError):
+    """A link address (scenario, command line) that is none of the forms ``endpoints`` parses."""
 
 
 class PlanError(AoaRescueError):

@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from typing import Any
 
-from .errors import AoaRescueError
+from aoa_rescue.errors import AoaRescueError
 
 __all__ = [
     "MAX_PAYLOAD_BYTES",

@@ -19,8 +19,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from .errors import AoaRescueError
-from .report import ToaReport
+from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.report import ToaReport
 
 __all__ = ["Store", "StoreError"]
 

@@ -18,7 +18,7 @@ from urllib.parse import urlparse
 import aiomqtt
 from amqtt.broker import Broker
 
-from ..errors import AoaRescueError
+from aoa_rescue.errors import AoaRescueError
 
 __all__ = ["BrokerAddress", "BusError", "EmbeddedBroker", "free_tcp_port"]
 

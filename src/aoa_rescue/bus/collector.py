@@ -37,11 +37,13 @@ from dataclasses import dataclass
 
 import aiomqtt
 
-from ..aio import cancel_and_wait
-from ..errors import AoaRescueError
-from ..fusion.operation import OperationEstimate, fuse
-from ..geodesy import geodetic_to_enu
-from ..report import (
+from aoa_rescue.aio import cancel_and_wait
+from aoa_rescue.bus.broker import BrokerAddress
+from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.fusion.operation import OperationEstimate, fuse
+from aoa_rescue.geodesy import geodetic_to_enu
+from aoa_rescue.plan.scenario import Role, Scenario
+from aoa_rescue.report import (
     MAX_PAYLOAD_BYTES,
     PREFIX,
     RejectReason,
@@ -54,9 +56,7 @@ from ..report import (
     resend_topic,
     sign_claim,
 )
-from ..scenario import Role, Scenario
-from ..store import Store
-from .broker import BrokerAddress
+from aoa_rescue.store import Store
 
 __all__ = ["Collector", "GroundConflictError", "Outcome", "VehicleGaps", "check_claim"]
 

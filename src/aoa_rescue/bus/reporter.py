@@ -21,8 +21,8 @@ from collections.abc import Callable
 
 import aiomqtt
 
-from ..report import Measurement, ToaReport, status_topic, toa_topic
-from .broker import BrokerAddress
+from aoa_rescue.bus.broker import BrokerAddress
+from aoa_rescue.report import Measurement, ToaReport, status_topic, toa_topic
 
 __all__ = ["Reporter", "status_payload"]
 

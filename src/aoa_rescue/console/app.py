@@ -1,6 +1,6 @@
 """The operator console (textual): vehicles, estimates, the fix on a map, events; keys drive the operation.
 
-It drives a :class:`~aoa_rescue.ground.Ground`, the same service ``aoa-rescue run`` uses, and only
+It drives a :class:`~aoa_rescue.ground.service.Ground`, the same service ``aoa-rescue run`` uses, and only
 renders its state. Laid out for 80×24 and the keyboard alone: u upload, s start, h hold, r return to
 launch (the last three with a confirmation), m toggles the right panel between the estimates (bearing ± σ, the
 95 % interval, σ after each stop against the plan's) and the map, x exports the fix, q quits.
@@ -24,13 +24,13 @@ from textual.css.query import NoMatches
 from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Header, RichLog, Static
 
-from ..actions import ACTIONS, export_map, perform
-from ..errors import AoaRescueError
-from ..geodesy import geodetic_to_enu
-from ..ground import LOST_AFTER_S, Ground
-from ..scenario import LatLon, Role
-from ..web.server import MapServer, WebConfig
-from .canvas import compass, fix_map, rose_with_geometry
+from aoa_rescue.console.canvas import compass, fix_map, rose_with_geometry
+from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.geodesy import geodetic_to_enu
+from aoa_rescue.ground.actions import ACTIONS, export_map, perform
+from aoa_rescue.ground.service import LOST_AFTER_S, Ground
+from aoa_rescue.plan.scenario import LatLon, Role
+from aoa_rescue.web.server import MapServer, WebConfig
 
 __all__ = ["Confirm", "ConsoleApp"]
 

@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 
-from ..fusion.operation import OperationEstimate
-from ..geodesy import geodetic_to_enu
-from ..planning import TeamPlan
-from ..scenario import Scenario
+from aoa_rescue.fusion.operation import OperationEstimate
+from aoa_rescue.geodesy import geodetic_to_enu
+from aoa_rescue.plan.planning import TeamPlan
+from aoa_rescue.plan.scenario import Scenario
 
 __all__ = ["compass", "fix_map", "rose_with_geometry"]
 

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geodesy import enu_to_geodetic
-from ..scenario import LatLon
-from ..science.angles import wrap_pi
+from aoa_rescue.geodesy import enu_to_geodetic
+from aoa_rescue.plan.scenario import LatLon
+from aoa_rescue.science.angles import wrap_pi
 
 __all__ = [
     "BearingLine",

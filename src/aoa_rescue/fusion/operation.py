@@ -14,11 +14,18 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..geodesy import enu_to_geodetic, geodetic_to_enu
-from ..report import ToaReport
-from ..scenario import Scenario, TeamConfig
-from .fix import BearingLine, Fix, SphericalTeam, refine_spherical, spherical_bearing, triangulate
-from .team import EstimateStatus, StopData, TeamEstimate, estimate_stops, stacked, stop_data
+from aoa_rescue.fusion.fix import (
+    BearingLine,
+    Fix,
+    SphericalTeam,
+    refine_spherical,
+    spherical_bearing,
+    triangulate,
+)
+from aoa_rescue.fusion.team import EstimateStatus, StopData, TeamEstimate, estimate_stops, stacked, stop_data
+from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
+from aoa_rescue.plan.scenario import Scenario, TeamConfig
+from aoa_rescue.report import ToaReport
 
 __all__ = ["NEAR_FIELD_BASELINES", "OperationEstimate", "fuse", "fuse_stops"]
 

@@ -37,12 +37,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import stats
 
-from ..geodesy import geodetic_to_enu
-from ..report import ToaReport
-from ..scenario import LatLon, Role, TeamConfig
-from ..science.angles import phi_rad_to_bearing_deg
-from ..science.estimators import mle_design
-from ..science.measurement import ToaNoise
+from aoa_rescue.geodesy import geodetic_to_enu
+from aoa_rescue.plan.scenario import LatLon, Role, TeamConfig
+from aoa_rescue.report import ToaReport
+from aoa_rescue.science.angles import phi_rad_to_bearing_deg
+from aoa_rescue.science.estimators import mle_design
+from aoa_rescue.science.measurement import ToaNoise
 
 __all__ = [
     "EstimateStatus",

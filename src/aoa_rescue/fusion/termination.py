@@ -16,9 +16,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import stats
 
-from ..scenario import TeamConfig
-from ..science.adaptive import NU_MIN, Z95
-from .team import StopData, estimate_stops
+from aoa_rescue.fusion.team import StopData, estimate_stops
+from aoa_rescue.plan.scenario import TeamConfig
+from aoa_rescue.science.adaptive import NU_MIN, Z95
 
 __all__ = ["Termination", "check_target"]
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..missions.items import MissionItem
-from .transport import Message
+from aoa_rescue.link.transport import Message
+from aoa_rescue.plan.missions.items import MissionItem
 
 __all__ = ["encode_item", "item_of"]
 

@@ -11,11 +11,11 @@ import enum
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
-from ..scenario import Autopilot
-from .errors import CommandError, LinkTimeoutError, MavResult, NotReadyError
-from .health import STREAMS, TELEMETRY, Readiness
-from .policy import DEFAULT_POLICY, TransferPolicy
-from .transport import MavEndpoint, Message
+from aoa_rescue.link.errors import CommandError, LinkTimeoutError, MavResult, NotReadyError
+from aoa_rescue.link.health import STREAMS, TELEMETRY, Readiness
+from aoa_rescue.link.policy import DEFAULT_POLICY, TransferPolicy
+from aoa_rescue.link.transport import MavEndpoint, Message
+from aoa_rescue.plan.scenario import Autopilot
 
 __all__ = ["MissionState", "Progress", "VehicleControl", "statustext"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import enum
 
-from ..errors import AoaRescueError
+from aoa_rescue.errors import AoaRescueError
 
 __all__ = [
     "CommandError",

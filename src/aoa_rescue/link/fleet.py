@@ -11,11 +11,11 @@ import contextlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
-from ..missions.items import Mission
-from .errors import LinkError
-from .mission import MissionClient
-from .policy import DEFAULT_POLICY, TransferPolicy
-from .transport import MavEndpoint
+from aoa_rescue.link.errors import LinkError
+from aoa_rescue.link.mission import MissionClient
+from aoa_rescue.link.policy import DEFAULT_POLICY, TransferPolicy
+from aoa_rescue.link.transport import MavEndpoint
+from aoa_rescue.plan.missions.items import Mission
 
 __all__ = ["UploadOutcome", "upload_all", "upload_with"]
 

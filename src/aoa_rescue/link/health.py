@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .transport import Message
+from aoa_rescue.link.transport import Message
 
 __all__ = ["STREAMS", "TELEMETRY", "Readiness"]
 

@@ -24,11 +24,11 @@ from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
 from mavsdk.plugins.mission_raw import MissionItem as RawItem
 from mavsdk.plugins.mission_raw import MissionRawError, MissionRawResult
 
-from ..missions.items import Mission, MissionItem
-from .errors import LinkError
-from .fleet import UploadOutcome
-from .mission import check_download
-from .transport import parse_endpoint
+from aoa_rescue.link.errors import LinkError
+from aoa_rescue.link.fleet import UploadOutcome
+from aoa_rescue.link.mission import check_download
+from aoa_rescue.link.transport import parse_endpoint
+from aoa_rescue.plan.missions.items import Mission, MissionItem
 
 __all__ = ["MavsdkBackend", "mavsdk_upload_all"]
 

@@ -15,13 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..missions.items import FLOAT_FRAME, Mission, MissionItem, WireItem
-from ..missions.storage import stored_item
-from ..scenario import Autopilot
-from .codec import encode_item, item_of
-from .errors import LinkError, LinkTimeoutError, MavMissionResult, MissionAckError, VerifyError
-from .policy import DEFAULT_POLICY, TransferPolicy
-from .transport import MavEndpoint, Message
+from aoa_rescue.link.codec import encode_item, item_of
+from aoa_rescue.link.errors import LinkError, LinkTimeoutError, MavMissionResult, MissionAckError, VerifyError
+from aoa_rescue.link.policy import DEFAULT_POLICY, TransferPolicy
+from aoa_rescue.link.transport import MavEndpoint, Message
+from aoa_rescue.plan.missions.items import FLOAT_FRAME, Mission, MissionItem, WireItem
+from aoa_rescue.plan.missions.storage import stored_item
+from aoa_rescue.plan.scenario import Autopilot
 
 __all__ = ["MissionClient", "check_download", "items_equal"]
 

@@ -34,8 +34,9 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .endpoints import Endpoint, parse_endpoint
-from .errors import LinkError
+from aoa_rescue.endpoints import Endpoint, parse_endpoint
+from aoa_rescue.errors import EndpointError
+from aoa_rescue.link.errors import LinkError
 
 __all__ = ["Endpoint", "MavEndpoint", "Message", "load_signing_key", "parse_endpoint"]
 
@@ -149,7 +150,10 @@ class MavEndpoint:
         if not 0.0 <= loss < 1.0:
             raise LinkError(f"loss must be in [0, 1), got {loss}")
         self.url = url
-        self.endpoint = parse_endpoint(url)
+        try:
+            self.endpoint = parse_endpoint(url)
+        except EndpointError as exc:
+            raise LinkError(str(exc)) from None
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid, use_native=False)
         self.mav.robust_parsing = True
         self.loss = loss

@@ -34,20 +34,20 @@ from pathlib import Path
 
 import aiomqtt
 
-from ..aio import cancel_and_wait
-from ..bus.broker import BrokerAddress
-from ..bus.reporter import Reporter
-from ..geodesy import geodetic_to_enu
-from ..link.commands import VehicleControl
-from ..link.errors import LinkError
-from ..link.mission import MissionClient
-from ..link.transport import MavEndpoint, Message
-from ..missions.items import MavCmd, MissionItem
-from ..report import MAX_PAYLOAD_BYTES, PREFIX, Measurement, control_signed, resend_topic
-from ..scenario import Scenario, TeamConfig, VehicleConfig
-from .outbox import Outbox
-from .sensors import Arrival, ReplayReceiver, SerialReceiver, SimulatedReceiver
-from .track import PositionTrack, Sample, TimeBase
+from aoa_rescue.aio import cancel_and_wait
+from aoa_rescue.bus.broker import BrokerAddress
+from aoa_rescue.bus.reporter import Reporter
+from aoa_rescue.geodesy import geodetic_to_enu
+from aoa_rescue.link.commands import VehicleControl
+from aoa_rescue.link.errors import LinkError
+from aoa_rescue.link.mission import MissionClient
+from aoa_rescue.link.transport import MavEndpoint, Message
+from aoa_rescue.onboard.outbox import Outbox
+from aoa_rescue.onboard.receivers import Arrival, ReplayReceiver, SerialReceiver, SimulatedReceiver
+from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
+from aoa_rescue.plan.missions.items import MavCmd, MissionItem
+from aoa_rescue.plan.scenario import Scenario, TeamConfig, VehicleConfig
+from aoa_rescue.report import MAX_PAYLOAD_BYTES, PREFIX, Measurement, control_signed, resend_topic
 
 __all__ = ["Agent", "AgentConfig", "find_operation"]
 

@@ -14,7 +14,7 @@ import sqlite3
 from pathlib import Path
 from types import TracebackType
 
-from ..report import Measurement, ToaReport
+from aoa_rescue.report import Measurement, ToaReport
 
 __all__ = ["Outbox"]
 

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
-from .prediction import std_at_bearing_deg
+from aoa_rescue.science.prediction import std_at_bearing_deg
 
 __all__ = [
     "ANGLES",

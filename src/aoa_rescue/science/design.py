@@ -22,11 +22,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize, minimize_scalar
 
-from . import _checks
-from .estimators import crlb, crlb_uniform, fisher_matrix
-from .formation import Formation, drf, isotropic, pair, trf
-from .measurement import NoiseModel
-from .montecarlo import MonteCarloResult, evaluate
+from aoa_rescue.science import _checks
+from aoa_rescue.science.estimators import crlb, crlb_uniform, fisher_matrix
+from aoa_rescue.science.formation import Formation, drf, isotropic, pair, trf
+from aoa_rescue.science.measurement import NoiseModel
+from aoa_rescue.science.montecarlo import MonteCarloResult, evaluate
 
 __all__ = [
     "DesignResult",

@@ -25,10 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import _secular
-from .angles import phi_rad_to_bearing_deg
-from .formation import Formation
-from .measurement import NoiseModel, covariance
+from aoa_rescue.science import _secular
+from aoa_rescue.science.angles import phi_rad_to_bearing_deg
+from aoa_rescue.science.formation import Formation
+from aoa_rescue.science.measurement import NoiseModel, covariance
 
 __all__ = [
     "AoaEstimate",

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import _checks
-from .angles import unit
+from aoa_rescue.science import _checks
+from aoa_rescue.science.angles import unit
 
 __all__ = ["Formation", "drf", "isotropic", "pair", "trf"]
 

@@ -14,9 +14,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import block_diag
 
-from . import _checks
-from .angles import unit
-from .formation import Formation
+from aoa_rescue.science import _checks
+from aoa_rescue.science.angles import unit
+from aoa_rescue.science.formation import Formation
 
 __all__ = [
     "DtoaNoise",

@@ -21,11 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _checks, _secular
-from .angles import wrap_pi
-from .estimators import AoaEstimate, blue_quadrature, gls, mle
-from .formation import Formation
-from .measurement import NoiseModel, covariance, noisy_delays_m
+from aoa_rescue.science import _checks, _secular
+from aoa_rescue.science.angles import wrap_pi
+from aoa_rescue.science.estimators import AoaEstimate, blue_quadrature, gls, mle
+from aoa_rescue.science.formation import Formation
+from aoa_rescue.science.measurement import NoiseModel, covariance, noisy_delays_m
 
 __all__ = ["Estimator", "MonteCarloResult", "evaluate", "evaluate_direct", "evaluate_many"]
 

@@ -1,4 +1,4 @@
-"""The map page: an aiohttp server over the same :class:`~aoa_rescue.ground.Ground` the console drives.
+"""The map page: an aiohttp server over the same :class:`~aoa_rescue.ground.service.Ground` the console drives.
 
 ``GET /`` is the page (Leaflet, shipped in ``static/``, no CDN); ``GET /api/state`` one snapshot and
 ``GET /api/stream`` the same as server-sent events whenever it changes; ``POST /api/action/NAME`` runs an
@@ -33,10 +33,10 @@ from typing import Any
 
 from aiohttp import web
 
-from ..actions import ACTIONS, perform
-from ..errors import AoaRescueError
-from ..ground import LOST_AFTER_S, Ground
-from ..scenario import LatLon, Role
+from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.ground.actions import ACTIONS, perform
+from aoa_rescue.ground.service import LOST_AFTER_S, Ground
+from aoa_rescue.plan.scenario import LatLon, Role
 
 __all__ = ["MAX_STREAMS", "MBTiles", "MapServer", "WebConfig", "parse_listen"]
 

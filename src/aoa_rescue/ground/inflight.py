@@ -1,0 +1,161 @@
+"""The in-flight decisions, driven by what the vehicles report: when an explorer completes a stop, say at
+once if its reports (or the CR's of the same pulses) are missing, apply the termination rule and, if the
+team flies on, re-plan (``replan``); when every explorer has completed its last stop, release the CR.
+
+Each decision is a pure function of the reports held when it is made (``decisions``), recorded in the
+store for ``replay``; any refusal or failure is said, and the plan flies on."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Coroutine
+from typing import Any
+
+from aoa_rescue.aio import cancel_and_wait
+from aoa_rescue.ground.decisions import Decision, terminate, termination_outcome
+from aoa_rescue.ground.replan import Replanner
+from aoa_rescue.ground.state import OperationState
+from aoa_rescue.ground.vehicles import VehicleState
+from aoa_rescue.link.errors import LinkError
+
+__all__ = ["STOP_REPORT_GRACE_S", "InFlight"]
+
+STOP_REPORT_GRACE_S = 2.0  # after an explorer completes a stop, reports of it may still be on the way
+
+
+class InFlight:
+    """The decisions of one operation (module docstring); ``close`` cancels what is still running."""
+
+    def __init__(self, state: OperationState) -> None:
+        self.state = state
+        self.replanner = Replanner(state)
+        self._released: set[str] = set()  # teams whose CR's hold the ground station has ended
+        self._terminated: set[str] = set()  # teams whose measuring ended on their target
+        self._judged: set[tuple[str, int]] = set()  # (team, stop) after which the termination rule ran
+        self._side: list[asyncio.Task[None]] = []  # one-shot actions: cancelled at exit
+
+    def _later(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+        self._side.append(asyncio.get_running_loop().create_task(coro, name=name))
+
+    async def close(self) -> None:
+        """Cancel the actions still running (the service is ending)."""
+        await cancel_and_wait(self._side)
+        self._side.clear()
+
+    # --- what the telemetry says ---------------------------------------------------------------------
+
+    def reached(self, v: VehicleState, seq: int) -> None:
+        """A vehicle reached mission item ``seq``: an explorer's stop starts the checks and decisions."""
+        self.release_if_done(v.mission.team)
+        stops = v.mission.stop_seqs()
+        if seq in stops and len(v.mission.stop_items) > 1:
+            k = stops.index(seq)
+            self._later(self._heard_stop(v, k), f"reports of {v.label} stop {k + 1}")
+            self._later(self._terminate_safely(v.mission.team, k), f"decide {v.mission.team} {k + 1}")
+
+    def mission_changed(self, v: VehicleState) -> None:
+        """A vehicle's MISSION_CURRENT (it may have moved past its last stop)."""
+        self.release_if_done(v.mission.team)
+
+    async def _heard_stop(self, er: VehicleState, k: int) -> None:
+        """An explorer has completed stop k: say so at once, while it flies, if the ground has no report of
+        that stop from it, or none from its team's CR of the same pulses (a sensor, agent or bus failure
+        must not wait for the end of the flight to show)."""
+        await asyncio.sleep(STOP_REPORT_GRACE_S)
+        col = self.state.collector
+        if col is None:
+            return
+        team = er.mission.team
+        cr = self.state.cr_name(team)
+        mine = {
+            r.pulse for r in col.reports if r.team == team and r.vehicle == er.mission.vehicle and r.stop == k
+        }
+        log = self.state.events.log
+        if not mine:
+            log("error", f"{er.label}: no reports for stop {k + 1} (the whole hover)")
+            return
+        # the CR must have heard the same pulses: a DToA needs both (counting reports between two checks
+        # raised false alarms when a fast simulation flew several stops within the grace)
+        cr_pulses = {r.pulse for r in col.reports if r.team == team and r.vehicle == cr}
+        if not mine & cr_pulses:
+            log("error", f"{team}/{cr}: no reports of the pulses {er.mission.vehicle} heard at stop {k + 1}")
+
+    # --- termination ---------------------------------------------------------------------------------
+
+    async def _terminate_safely(self, team: str, k: int) -> None:
+        try:
+            await self._terminate_if_met(team, k)
+        except Exception as exc:  # a rule that cannot be applied must say so, and the plan flies on
+            self.state.events.decide(
+                "error", f"{team}: the termination rule failed after stop {k + 1} ({exc!r}); flying the plan"
+            )
+
+    async def _terminate_if_met(self, team: str, k: int) -> None:
+        """With ``stop_at_std_deg``: once every explorer has completed stop k, end the team's measuring if
+        the honest interval meets it (``fusion.termination``): every explorer to its RTL item, the CR
+        released with them. Stops after k are then no longer planned (no "missing stop" warnings). It runs
+        at once (the explorers fly on meanwhile) on the reports stored so far: a report still on its way
+        only makes the interval wider, never the decision bolder."""
+        s = self.state
+        cfg = s.team(team)
+        target = cfg.stop_at_std_deg
+        if team in self._terminated or s.read_only or s.collector is None:
+            return
+        if target is None:
+            await self.replanner.replan_if_due(team, k)
+            return
+        ers = s.explorers(team)
+        if not all(v.mission.stop_seqs()[k] in v.reached for v in ers) or k + 1 >= s.planned[team]:
+            return
+        if (team, k) in self._judged:  # each explorer's completion of stop k asks: judged once
+            return
+        self._judged.add((team, k))
+        reports = s.collector.reports
+        verdict = terminate(cfg, reports, k, target)
+        s.record(Decision("termination", team, k, len(reports), target, outcome=termination_outcome(verdict)))
+        s.events.decide("info", verdict.line(team, target, k + 1))
+        if not verdict.met:
+            await self.replanner.replan_if_due(team, k)
+            return
+        self._terminated.add(team)
+        s.set_planned(team, k + 1)
+        for v in ers:
+            rtl_seq = len(v.mission.wire_items()) - 1
+            try:
+                await s.client(v).set_current(v.mission.sysid, rtl_seq)
+            except LinkError as exc:
+                s.events.decide(
+                    "error", f"{v.label}: could not end its mission ({exc}); it flies its remaining stops"
+                )
+                continue
+            v.terminated_at = k + 1
+        s.events.decide(
+            "warning",
+            f"{team}: measuring ended after stop {k + 1} of {len(ers[0].mission.stop_items)}: explorers returning",
+        )
+
+    # --- the team stays together in time -------------------------------------------------------------
+
+    def release_if_done(self, team: str) -> None:
+        """Once every explorer of ``team`` has completed its last stop, end the CR's hold: its measurements
+        were needed until then, however long the legs took (``missions.builder``)."""
+        s = self.state
+        if team in self._released or s.read_only or not s.clients:
+            return
+        cr, ers = s.cr(team), s.explorers(team)
+        if cr is None or not ers or not all(v.explorer_done() for v in ers):
+            return
+        self._released.add(team)
+        self._later(self._release(cr), f"release {cr.label}")
+
+    async def _release(self, cr: VehicleState) -> None:
+        """MISSION_SET_CURRENT to the CR's RTL item; on failure it still returns when its hold bound ends."""
+        m = cr.mission
+        rtl_seq = len(m.wire_items()) - 1
+        log = self.state.events.log
+        try:
+            await self.state.client(cr).set_current(m.sysid, rtl_seq)
+        except LinkError as exc:
+            log("error", f"{cr.label}: could not end its hold ({exc}); it returns when its hold bound ends")
+            return
+        log("info", f"{cr.label}: every explorer of {m.team} has completed its last stop; CR returning")

@@ -1,0 +1,283 @@
+"""``aoa-rescue run``: plan → missions → (simulate: fake vehicles, embedded broker) → upload → start → collect → fuse.
+
+With ``simulate`` each vehicle of the scenario is a fake vehicle listening where the scenario's link
+points, flying at ``simulation.speedup``, with a ToA sensor that publishes through its own reporter.
+The ground station side (uploader, mission start, collector, fusion) is the same code a real operation
+uses. Progress goes to a callback; the result carries the final estimate and, in simulation, the truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from aoa_rescue.bus.collector import VehicleGaps
+from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.fusion.operation import OperationEstimate, fuse
+from aoa_rescue.geodesy import geodetic_to_enu
+from aoa_rescue.ground.actions import export_map
+from aoa_rescue.ground.decisions import META_PREFIX as DECISION_PREFIX
+from aoa_rescue.ground.decisions import Decision
+from aoa_rescue.ground.decisions import replay as replay_decision
+from aoa_rescue.ground.decisions import same as same_outcome
+from aoa_rescue.ground.fleet import Fleet
+from aoa_rescue.ground.service import Ground, prepare_operation
+from aoa_rescue.link.errors import LinkError
+from aoa_rescue.link.policy import TransferPolicy
+from aoa_rescue.plan.missions.output import MissionSet
+from aoa_rescue.plan.scenario import Scenario, parse_scenario
+from aoa_rescue.store import Store
+
+__all__ = ["DecisionReplay", "OperationResult", "Progress", "replay", "run_operation"]
+
+
+@dataclass
+class Progress:
+    """What the live display shows: per vehicle the item reached, and the latest estimate."""
+
+    stage: str = "planning"
+    reached: dict[str, int] = field(default_factory=dict)
+    totals: dict[str, int] = field(default_factory=dict)
+    stops: dict[str, tuple[int, int]] = field(default_factory=dict)  # label → (stops done, stops planned)
+    estimate: OperationEstimate | None = None
+    reports: int = 0
+    events: list[tuple[str, str]] = field(default_factory=list)  # warnings and errors since the last call
+
+
+@dataclass(frozen=True)
+class OperationResult:
+    """The outcome: the estimate, collector counters, what never arrived, and (simulation) the truth per
+    team and the fix error. ``complete`` is False when a vehicle that was not lost made reports the
+    ground does not have: the estimate then rests on less than was measured and must say so."""
+
+    missions: MissionSet
+    estimate: OperationEstimate | None
+    counts: dict[str, int]
+    truth_bearing_deg: dict[str, float]
+    fix_error_m: float | None
+    db_path: Path
+    op: str = ""
+    gaps: tuple[VehicleGaps, ...] = ()
+    lost: tuple[str, ...] = ()
+    landings: tuple[tuple[str, bool, str], ...] = ()  # per vehicle: label, landed and complete, its state
+    bus_down_at_end: bool = False  # the broker was unreachable when the flight ended: counts unverifiable
+    decisions: tuple[str, ...] = ()  # the ground's re-plans and terminations, as the event log said them
+    alarms: tuple[tuple[str, str], ...] = ()  # every warning and error of the event log: (level, text)
+
+    @property
+    def incomplete(self) -> list[VehicleGaps]:
+        """Vehicles, not lost, whose reports did not all arrive."""
+        return [g for g in self.gaps if g.missing and f"{g.team}/{g.vehicle}" not in self.lost]
+
+    @property
+    def silent(self) -> list[str]:
+        """Vehicles, not lost, from which the ground received no report at all (nothing may have said how
+        many it made: a vehicle whose sensor or agent never reached the bus)."""
+        return [
+            f"{g.team}/{g.vehicle}"
+            for g in self.gaps
+            if g.received == 0 and f"{g.team}/{g.vehicle}" not in self.lost
+        ]
+
+    @property
+    def complete(self) -> bool:
+        """True when every vehicle that was not lost delivered every report it made, and each delivered
+        some. Only the vehicles' own counts (their status on the bus) can say so: with the broker
+        unreachable at the end nothing can, and the result is not complete."""
+        return not self.incomplete and not self.silent and not self.bus_down_at_end
+
+    def to_json(self) -> dict[str, object]:
+        """``aoa-rescue run --json``."""
+        teams = []
+        for t in self.estimate.teams if self.estimate else ():
+            d: dict[str, object] = {
+                "name": t.team,
+                "bearing_deg": round(t.bearing_deg, 4) if math.isfinite(t.phi_rad) else None,
+                "std_deg": round(t.std_deg, 4) if math.isfinite(t.std_rad) else None,
+                "ci95_deg": [round(x, 4) for x in t.ci95_deg] if math.isfinite(t.phi_rad) else None,
+                "stops_used": len(t.stops_used),
+                "missing_stops": list(t.missing_stops),
+                "warnings": list(t.warnings),
+            }
+            if t.team in self.truth_bearing_deg:
+                truth = self.truth_bearing_deg[t.team]
+                d["true_bearing_deg"] = round(truth, 4)
+                if math.isfinite(t.phi_rad):
+                    d["error_sigma"] = round(math.remainder(t.bearing_deg - truth, 360.0) / t.std_deg, 3)
+            teams.append(d)
+        fix = None
+        if self.estimate is not None and self.estimate.fix is not None:
+            fix = self.estimate.fix.to_json()
+            if self.fix_error_m is not None:
+                fix["error_m"] = round(self.fix_error_m, 3)
+        return {
+            "operation": self.op,
+            "complete": self.complete,
+            "teams": teams,
+            "fix": fix,
+            "reports": self.counts,
+            "missing_by_vehicle": {f"{g.team}/{g.vehicle}": g.missing for g in self.gaps},
+            "silent": self.silent,
+            "bus_down_at_end": self.bus_down_at_end,
+            "decisions": list(self.decisions),
+            "events": [{"level": lv, "text": tx} for lv, tx in self.alarms],
+            "gaps": [g.to_json() for g in self.gaps if g.missing],
+            "lost": list(self.lost),
+            "landed": {label: {"landed": ok, "state": text} for label, ok, text in self.landings},
+            "db": str(self.db_path),
+        }
+
+
+@dataclass(frozen=True)
+class DecisionReplay:
+    """One recorded in-flight decision and what recomputing it from the store gives."""
+
+    decision: Decision
+    replayed: dict[str, object]
+
+    @property
+    def same(self) -> bool:
+        """The recomputed outcome is the recorded one."""
+        return same_outcome(self.decision.outcome, self.replayed)
+
+
+def replay(
+    db_path: Path,
+) -> tuple[OperationEstimate, list[dict[str, object]], list[DecisionReplay]]:
+    """Recompute the estimates and the in-flight decisions from a store; return them with the last
+    estimates stored per team."""
+    if db_path.is_dir():
+        db_path = db_path / "operation.db"
+    if not db_path.is_file():
+        raise AoaRescueError(f"{db_path}: no such store")
+    with Store(db_path) as store:
+        if store.is_empty() and store.meta("scenario_toml") is None:
+            raise AoaRescueError(f"{db_path}: the store is empty (no operation was recorded in it)")
+        text, planned = store.meta("scenario_toml"), store.meta("planned_stops")
+        if text is None or planned is None:
+            raise AoaRescueError(
+                f"{db_path}: no scenario recorded in this store (written by aoa-rescue run?)"
+            )
+        scenario = parse_scenario(
+            tomllib.loads(text), source=str(db_path), name=store.meta("scenario_name") or "replay"
+        )
+        reports = store.reports()
+        est = fuse(scenario, reports, json.loads(planned))
+        last = {}
+        for e in store.estimates():
+            last[str(e["team"])] = e
+        teams = {t.name: t for t in scenario.teams}
+        decisions = []
+        for key, value in store.meta_items(DECISION_PREFIX):
+            try:
+                dec = Decision.from_json(value)
+                cfg = teams[dec.team]
+            except (ValueError, KeyError) as exc:
+                raise AoaRescueError(f"{db_path}: {key}: {exc}") from None
+            decisions.append(DecisionReplay(dec, replay_decision(cfg, dec, reports)))
+        decisions.sort(key=lambda r: (r.decision.team, r.decision.stop, r.decision.kind != "termination"))
+        return est, [last[t.name] for t in scenario.teams if t.name in last], decisions
+
+
+def _truth(scenario: Scenario) -> tuple[dict[str, float], tuple[float, float] | None]:
+    em = scenario.simulation.emitter
+    if em is None:
+        return {}, None
+    out = {}
+    for t in scenario.teams:
+        e, n, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, t.center.lat_deg, t.center.lon_deg)
+        out[t.name] = math.degrees(math.atan2(float(e), float(n))) % 360.0
+    ref = scenario.teams[0].center
+    e, n, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
+    return out, (float(e), float(n))
+
+
+async def run_operation(
+    scenario: Scenario,
+    out_dir: Path,
+    *,
+    fleet: Fleet | None = None,
+    on_progress: Callable[[Progress], None] | None = None,
+    policy: TransferPolicy | None = None,
+    signing_key: bytes | None = None,
+) -> OperationResult:
+    """The whole operation (module docstring); ``fleet``: vehicles to start first (``simfleet``). Raises
+    :class:`AoaRescueError` subclasses for user errors."""
+    progress = Progress()
+    simulate = fleet is not None
+    async with Ground(
+        prepare_operation(scenario, out_dir),
+        out_dir,
+        fleet=fleet,
+        policy=policy,
+        fresh=True,
+        signing_key=signing_key,
+    ) as g:
+        said = [0]  # events logged so far, of g.event_count
+
+        def tick() -> None:
+            fresh = min(g.event_count - said[0], len(g.events))
+            said[0] = g.event_count
+            progress.events = [
+                (e.level, e.text)
+                for e in list(g.events)[len(g.events) - fresh :]
+                if e.level in ("warning", "error") and not e.decision
+            ]
+            progress.reached = {
+                label: (max(v.reached) if v.reached else 0) for label, v in g.vehicles.items()
+            }
+            progress.stops = {label: (v.stop(), len(v.mission.stop_items)) for label, v in g.vehicles.items()}
+            progress.estimate = g.estimate
+            progress.reports = g.collector.counts["accepted"] if g.collector else 0
+            if on_progress is not None:
+                on_progress(progress)
+
+        progress.totals = {m.label: m.wire_items()[-1].seq for m, _ in g.jobs}
+        g.on_change = tick
+        for stage, action in (("uploading", g.upload), ("starting", g.start)):
+            progress.stage = stage
+            tick()
+            result = await action()
+            if result is False or (isinstance(result, list) and not all(o.ok for o in result)):
+                failed = [e.text for e in g.events if e.level == "error"]
+                raise LinkError("; ".join(failed) or f"{stage} failed")
+        progress.stage = "flying"
+        tick()
+        await g.wait_complete(g.flight_timeout_s())
+        landings = tuple(g.landing_report())
+        for label, _, text in landings:
+            g.log("info", f"{label}: landed and complete ({text})")
+        progress.stage = "collecting"
+        tick()
+        estimate = await g.drain()
+        export_map(g)  # operation.geojson / .kml: plan, flown tracks, wedges, the fix and its ellipse
+        bus_down = g.collector is None or not g.collector.connected.is_set()
+        gaps = tuple(g.gaps())
+        status = g.collector.vehicle_status if g.collector else {}
+        lost = tuple(
+            f"{v.mission.team}/{v.mission.vehicle}"
+            for v in g.vehicles.values()
+            if v.lost or status.get((v.mission.team, v.mission.vehicle)) == "offline"
+        )
+        decisions = tuple(e.text for e in g.events if e.decision)
+        alarms = tuple(
+            (e.level, e.text) for e in g.events if e.level in ("warning", "error") and not e.decision
+        )
+        await g.finish()
+        progress.stage = "done"
+        tick()
+        counts = dict(g.collector.counts) if g.collector else {}
+        db_path = g.db_path
+        ms = g.missions
+        op = g.op
+    truth, em_en = _truth(scenario) if simulate else ({}, None)
+    err = None
+    if em_en is not None and estimate.fix is not None:
+        err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
+    return OperationResult(
+        ms, estimate, counts, truth, err, db_path, op, gaps, lost, landings, bus_down, decisions, alarms
+    )

@@ -1,0 +1,498 @@
+"""The ground station as one service: links, telemetry, collector, the in-flight decisions, the TAK feed.
+
+``aoa-rescue run`` and the console both drive a :class:`Ground`; neither has a copy of its logic. Inside:
+one MAVLink endpoint per link (with a ground-station heartbeat) shared by the uploader, the commands
+(``commands``) and the telemetry (``vehicles``); the collector on the broker (the embedded one when the
+scenario names none and the vehicles are local); the decisions made in flight (``inflight``, ``replan``).
+The operation is prepared (planned, its missions written: :func:`prepare_operation`) before the service
+starts. It holds no simulation: what differs there is asked of the :class:`~aoa_rescue.ground.fleet.Fleet`
+it is given, which it starts at the right moment and then reaches only as real drones are reached.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import json
+import time
+from collections.abc import Callable, Coroutine
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from aoa_rescue.aio import cancel_and_wait
+from aoa_rescue.bus.broker import BrokerAddress, BusError, EmbeddedBroker
+from aoa_rescue.bus.collector import Collector, VehicleGaps
+from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.fusion.operation import OperationEstimate
+from aoa_rescue.ground.commands import READY_TIMEOUT_S, Commands
+from aoa_rescue.ground.events import Event, EventLog
+from aoa_rescue.ground.fleet import FieldFleet, Fleet, FleetContext, OperationClock, decode_keys, encode_keys
+from aoa_rescue.ground.inflight import InFlight
+from aoa_rescue.ground.mapping import operation_geojson
+from aoa_rescue.ground.opening import (
+    archive_previous,
+    attach_copy,
+    new_operation_id,
+    refuse_if_driven,
+    remember,
+)
+from aoa_rescue.ground.progress import TeamProgress
+from aoa_rescue.ground.state import OperationState
+from aoa_rescue.ground.tak import TakFeed
+from aoa_rescue.ground.vehicles import LOST_AFTER_S, Telemetry, VehicleState
+from aoa_rescue.link.commands import MissionState
+from aoa_rescue.link.errors import LinkError
+from aoa_rescue.link.fleet import UploadOutcome
+from aoa_rescue.link.mission import MissionClient
+from aoa_rescue.link.policy import TransferPolicy
+from aoa_rescue.link.transport import MavEndpoint
+from aoa_rescue.plan.missions.output import MissionSet, prepare, write_mission_set
+from aoa_rescue.plan.scenario import LatLon, Scenario
+from aoa_rescue.store import Store
+
+__all__ = [
+    "LOST_AFTER_S",
+    "Event",
+    "Ground",
+    "OperationFailedError",
+    "VehicleState",
+    "new_operation_id",
+    "prepare_operation",
+    "remember",
+]
+
+ATTACH_WAIT_S = 30.0  # --attach started with (or just before) the run: how long to wait for its store
+QUIET_S = 1.0  # the end of an operation: no report nor status for this long means none is on its way
+CONNECT_S = 10.0  # how long the broker may take to accept the collector
+
+
+class OperationFailedError(AoaRescueError):
+    """A part of the ground station stopped (collector, link watch): the operation cannot go on unseen."""
+
+
+def prepare_operation(scenario: Scenario, out_dir: Path, *, write: bool = True) -> MissionSet:
+    """Plan every team, build and safety-check its missions and (``write``) write their files: what the
+    service flies. An attached console prepares the same plan and writes nothing."""
+    missions = prepare(scenario)
+    if write:
+        write_mission_set(missions, out_dir)
+    return missions
+
+
+class Ground:
+    """The ground-station service (module docstring); use as ``async with Ground(...) as g:``."""
+
+    def __init__(
+        self,
+        missions: MissionSet,
+        out_dir: Path,
+        *,
+        fleet: Fleet | None = None,
+        policy: TransferPolicy | None = None,
+        broker: str | None = None,
+        attach: bool = False,
+        fresh: bool = False,
+        signing_key: bytes | None = None,
+    ) -> None:
+        scenario = missions.scenario
+        named = broker or scenario.bus.broker
+        if attach and fleet is not None:
+            raise AoaRescueError("--attach watches an operation another process runs: it cannot --simulate")
+        if attach and not named:
+            raise AoaRescueError(
+                "--attach needs a named broker (an embedded one lives inside the other process)"
+            )
+        self.fleet: Fleet = fleet or FieldFleet()
+        if not attach and not named and not self.fleet.local:
+            raise AoaRescueError(
+                "the scenario names no broker ([bus].broker or --broker): real vehicles cannot reach the "
+                "embedded one, which listens on 127.0.0.1 only"
+            )
+        self.attached = attach
+        self.fresh = fresh or not self.fleet.resumable
+        self.signing_key = signing_key  # MAVLink 2 signing of every link (and of the fake vehicles)
+        self.op = ""
+        self.failure: BaseException | None = None
+        self.scenario, self.out_dir = scenario, out_dir
+        self.policy = policy or TransferPolicy()
+        self.broker_url = named
+        self.log_ = EventLog()
+        self.state = OperationState.of(missions, out_dir, self.log_, read_only=attach)
+        links = {(t.name, v.name): v.link for t, v in scenario.all_vehicles()}
+        self.jobs = [(m, links[(m.team, m.vehicle)]) for _, m in missions.missions()]  # as first planned
+        self.state.urls.update({m.sysid: u for m, u in self.jobs})
+        self.keys: dict[str, bytes] = {}
+        self.db_path = out_dir / "operation.db"
+        self.tak: TakFeed | None = None
+        self.op_clock = OperationClock(0.0)
+        self.inflight = InFlight(self.state)
+        self.telemetry = Telemetry(
+            self.state.vehicles,
+            self.log_,
+            listen_only=attach,
+            on_reached=self.inflight.reached,
+            on_mission=self.inflight.mission_changed,
+        )
+        self._links: dict[str, MavEndpoint] = {}
+        self.commands = Commands(self.state, self._links, self.policy, self.check)
+        self.progress = TeamProgress(self.state)
+        self._stack = contextlib.AsyncExitStack()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._collector_task: asyncio.Task[None] | None = None
+
+    # --- what the front ends read --------------------------------------------------------------------
+
+    @property
+    def missions(self) -> MissionSet:
+        """The missions as flown so far."""
+        return self.state.missions
+
+    @property
+    def vehicles(self) -> dict[str, VehicleState]:
+        """Each vehicle's state, by label."""
+        return self.state.vehicles
+
+    @property
+    def planned(self) -> dict[str, int]:
+        """Stops planned per team (a decision changes it)."""
+        return self.state.planned
+
+    @property
+    def stop_range(self) -> dict[str, int]:
+        """Stops the missions have, per team."""
+        return self.state.stop_range
+
+    @property
+    def collector(self) -> Collector | None:
+        """The collector (None before the start)."""
+        return self.state.collector
+
+    @property
+    def events(self) -> collections.deque[Event]:
+        """The event log's last lines."""
+        return self.log_.events
+
+    @property
+    def event_count(self) -> int:
+        """Lines logged so far."""
+        return self.log_.count
+
+    @property
+    def on_change(self) -> Callable[[], None] | None:
+        """Called whenever something the front ends show has changed."""
+        return self.log_.on_change
+
+    @on_change.setter
+    def on_change(self, hook: Callable[[], None] | None) -> None:
+        self.log_.on_change = hook
+
+    def log(self, level: str, text: str, *, decision: bool = False) -> None:
+        """Add a line to the event log (``decision``: a re-plan or termination, which ``run`` prints)."""
+        self.log_.log(level, text, decision=decision)
+
+    @property
+    def estimate(self) -> OperationEstimate | None:
+        """The collector's latest estimate."""
+        return None if self.collector is None else self.collector.estimate
+
+    def sigma_by_stop(self, team: str) -> list[float | None]:
+        """The team's σ from its first k stops, k = 1…K (``progress``)."""
+        return self.progress.sigma_by_stop(team)
+
+    def pulses_heard(self, team: str) -> list[int]:
+        """Pulses heard at each stop with data so far (``progress``)."""
+        return self.progress.pulses_heard(team)
+
+    def map_geojson(self, operator: LatLon | None = None) -> dict[str, Any]:
+        """The operation as GeoJSON (``mapping``): plan, stops reached, flown tracks, wedges and the fix."""
+        return operation_geojson(
+            self.missions,
+            self.estimate,
+            flown={v.label: v.track for v in self.vehicles.values()},
+            reached={v.label: v.reached for v in self.vehicles.values()},
+            operator=operator,
+        )
+
+    def clock(self) -> float:
+        """The operation's time now (Unix seconds): the fleet's clock, kept in the store, so an attached
+        console shares it."""
+        return self.op_clock.now()
+
+    # --- lifetime ------------------------------------------------------------------------------------
+
+    async def __aenter__(self) -> Ground:
+        try:
+            await self._start()
+        except BaseException:
+            await self.__aexit__(None, None, None)
+            raise
+        return self
+
+    async def _address(self) -> BrokerAddress:
+        bus = self.scenario.bus
+        if self.broker_url:
+            return BrokerAddress.parse(self.broker_url, bus.username, bus.tls_ca_file)
+        return (await self._stack.enter_async_context(EmbeddedBroker())).address
+
+    async def _open_attached(self) -> tuple[Store, float]:
+        """A private copy of the driving run's store, its operation, keys, clock and links."""
+        store = self._stack.enter_context(Store(":memory:"))
+        a = await attach_copy(self.db_path, store, ATTACH_WAIT_S)
+        if not a.op:
+            raise AoaRescueError(f"--attach: {self.db_path} names no operation")
+        self.op = a.op
+        self.keys = (
+            decode_keys(a.keys_text) if a.keys_text else self.fleet.report_keys(self.scenario, None)[0]
+        )
+        self.op_clock = (
+            OperationClock.from_json(a.clock_text) if a.clock_text else OperationClock(a.started_s)
+        )
+        self._use_links(a.links)
+        return store, a.started_s
+
+    async def _open_driven(self, address: BrokerAddress) -> tuple[Store, float]:
+        """This operation's store (a new one, or an unfinished one resumed), its keys and the fleet's clock."""
+        said = archive_previous(self.db_path, self.scenario, self.fresh)
+        if said:
+            self.log("info", said)
+        await refuse_if_driven(self.db_path, address)
+        store = self._stack.enter_context(Store(self.db_path))
+        self.op = store.meta("operation_id") or new_operation_id()
+        started = float(store.meta("operation_started_s") or time.time())
+        self.keys, keep = self.fleet.report_keys(self.scenario, store.meta("simulation_keys"))
+        if keep:  # keys made for this run: an attached console needs them
+            store.set_meta("simulation_keys", encode_keys(self.keys))
+        store.set_meta("operation_id", self.op)
+        store.set_meta("operation_started_s", repr(started))
+        remember(store, self.scenario, self.planned)
+        self.op_clock = self.fleet.clock()  # a fresh clock: the fleet's vehicles start now
+        store.set_meta("clock", self.op_clock.to_json())
+        store.set_meta("links", json.dumps(self.fleet.links))
+        self._use_links(self.fleet.links)
+        self.state.store = store
+        return store, started
+
+    async def _start(self) -> None:
+        s = self._stack
+        address = await self._address()
+        store, started = await (self._open_attached() if self.attached else self._open_driven(address))
+        loop = asyncio.get_running_loop()
+        col = Collector(
+            self.scenario,
+            store,
+            address,
+            self.planned,
+            op=self.op,
+            started_s=started,
+            keys=self.keys,
+            allow_unsigned=self.scenario.bus.allow_unsigned,
+            clock=self.clock,
+            on_event=self.log,
+            read_only=self.attached,
+            stop_range=self.stop_range,
+        )
+        col.on_estimate = lambda _est: self.log_.changed()
+        self.state.collector = col
+        self._collector_task = self._spawn(col.run(), "collector")
+        if self.scenario.tak.url and not self.attached:  # one feed per operation: the driving ground's
+            self.tak = await s.enter_async_context(
+                TakFeed(self.scenario.tak, self.scenario.teams, self.op, lambda: self.estimate, self.log)
+            )
+        ctx = FleetContext(
+            self.op,
+            address,
+            self.keys,
+            self.op_clock.epoch_loop_s(loop),
+            self.op_clock.epoch_s,
+            self.signing_key,
+            self.out_dir,
+            started,
+        )
+        s.push_async_callback(self.fleet.stop)
+        await self.fleet.start(ctx, self.missions)
+        for task in self.fleet.tasks:
+            task.add_done_callback(self._ended)
+            self._tasks.append(task)
+        await self._open_links()
+        self._spawn(self._watch(), "link watch")
+        connected = asyncio.create_task(col.connected.wait())
+        await asyncio.wait([connected, *self._tasks], timeout=CONNECT_S, return_when=asyncio.FIRST_COMPLETED)
+        connected.cancel()
+        self.check()
+        if not col.connected.is_set():
+            raise BusError(f"broker {address.url}: not reachable within {CONNECT_S:.0f} s")
+        self.log(
+            "info", f"ground station up: operation {self.op}, {len(self.jobs)} vehicles, broker {address.url}"
+        )
+        for m, _ in self.jobs:
+            self.log(
+                "info", f"{m.label}: take-off point {m.home_lat_e7 / 1e7:.7f}, {m.home_lon_e7 / 1e7:.7f}"
+            )
+
+    async def _open_links(self) -> None:
+        """One endpoint (and mission client) per link, shared by every vehicle on it."""
+        for sysid, url in self.state.urls.items():
+            if url not in self._links:
+                link = await self._stack.enter_async_context(
+                    MavEndpoint(url, heartbeat_s=1.0, signing_key=self.signing_key)
+                )
+                link.add_handler(self.telemetry.handle)
+                self._links[url] = link
+                self.state.clients[url] = MissionClient(link, self.policy)
+            self.telemetry.links[sysid] = self._links[url]
+
+    def _use_links(self, links: dict[str, str]) -> None:
+        """Reach the vehicles on other links than the scenario's (a simulated fleet's free ports)."""
+        self.jobs = [(m, links.get(u, u)) for m, u in self.jobs]
+        self.state.urls.update({m.sysid: u for m, u in self.jobs})
+
+    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> asyncio.Task[None]:
+        """Run a background part; if it ends, the operation fails loudly (``check``)."""
+        task = asyncio.create_task(coro, name=name)
+        task.add_done_callback(self._ended)
+        self._tasks.append(task)
+        return task
+
+    def _ended(self, task: asyncio.Task[None]) -> None:
+        if task.cancelled() or self.failure is not None:
+            return
+        exc = task.exception()
+        self.failure = exc or OperationFailedError(f"{task.get_name()} stopped")
+        self.log("error", f"{task.get_name()} stopped: {self.failure}")
+
+    def check(self) -> None:
+        """Raise if a background part of the ground station has stopped."""
+        if self.failure is not None:
+            if isinstance(self.failure, AoaRescueError):
+                raise self.failure
+            raise OperationFailedError(
+                f"ground station failed: {type(self.failure).__name__}: {self.failure}"
+            )
+
+    async def finish(self) -> None:
+        """Record that the operation is over (a later run or console then starts a new store) and end its
+        broker session, so the broker queues nothing more for it."""
+        if self.state.store is not None:
+            self.state.store.set_meta("finished", "1")
+        if self.collector is not None:
+            if self._collector_task is not None:
+                self._collector_task.remove_done_callback(self._ended)
+                await cancel_and_wait([self._collector_task])
+            await self.collector.release()
+
+    async def __aexit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        for task in self._tasks:
+            task.remove_done_callback(self._ended)
+        await cancel_and_wait(self._tasks)
+        await self.inflight.close()
+        self._tasks.clear()
+        await self._stack.aclose()
+
+    async def _watch(self) -> None:
+        """Twice a second, the vehicles' health (``Telemetry.check``); every 5 s, ask the agents for the
+        reports the ground misses (in flight, not only at the end)."""
+        rounds = 0
+        while True:
+            await asyncio.sleep(0.5)
+            rounds += 1
+            if rounds % 10 == 0 and self.collector is not None and not self.attached:
+                missing = [g for g in self.gaps() if g.missing]
+                if missing:
+                    await self.collector.request_resend(missing)
+            self.telemetry.check()
+
+    # --- the operator's commands (``commands``) ------------------------------------------------------
+
+    async def upload(self) -> list[UploadOutcome]:
+        """Upload and verify every mission; log one line per vehicle."""
+        return await self.commands.upload()
+
+    async def start(self) -> bool:
+        """Arm and start every mission together (refused without a verified upload, away from the
+        take-off points, or not ready)."""
+        return await self.commands.start()
+
+    async def hold(self) -> bool:
+        """Every vehicle stops and hovers where it is."""
+        return await self.commands.hold()
+
+    async def rtl(self) -> bool:
+        """Every vehicle returns to launch."""
+        return await self.commands.rtl()
+
+    async def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> bool:
+        """Until every vehicle is ready to arm (False after ``timeout_s``, each one's reason logged)."""
+        return await self.commands.wait_ready(timeout_s)
+
+    def takeoff_offsets_m(self) -> dict[str, float | None]:
+        """Per vehicle, its distance from its planned take-off point (None: no position yet)."""
+        return self.commands.takeoff_offsets_m()
+
+    # --- the end of the flight -----------------------------------------------------------------------
+
+    def complete(self) -> bool:
+        """True once every vehicle reports its mission complete and has landed and disarmed (ArduCopter
+        stays in AUTO after landing; the mission state and the disarm say it is over)."""
+        return all(v.landed() for v in self.vehicles.values())
+
+    def landing_report(self) -> list[tuple[str, bool, str]]:
+        """Per vehicle: label, landed and complete, and what it last reported (for the end of a run)."""
+        out = []
+        for v in self.vehicles.values():
+            known = v.mission_state in {int(m) for m in MissionState}
+            state = MissionState(v.mission_state).name.lower() if known else "?"
+            alt = "?" if v.alt_m is None else f"{v.alt_m:.1f} m"
+            text = f"{'disarmed' if not v.armed else 'ARMED'}, altitude {alt}, mission {state}, mode {v.mode}"
+            out.append((v.label, v.landed(), text))
+        return out
+
+    async def wait_complete(self, timeout_s: float) -> None:
+        """Until every mission is complete (LinkError after ``timeout_s``)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while not self.complete():
+            self.check()
+            if loop.time() > deadline:
+                late = [v.label for v in self.vehicles.values() if not v.landed()]
+                raise LinkError(f"missions not complete after {timeout_s:.0f} s: {', '.join(late)}")
+            await asyncio.sleep(0.05)
+
+    def flight_timeout_s(self) -> float:
+        """How long the flight may take (the fleet's bound on the longest planned schedule)."""
+        duration = max(self.missions.check.track_of(m).duration_s for m, _ in self.jobs)
+        return self.fleet.flight_bound_s(duration)
+
+    async def drain(self, timeout_s: float = 30.0) -> OperationEstimate:
+        """Wait (bounded) until the collector has every report the vehicles say they made and the bus has
+        been quiet for ``QUIET_S`` (a count still on its way would otherwise look complete), asking the
+        agents for what is missing; then fuse and record."""
+        c = self.collector
+        assert c is not None
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        await self.fleet.flush(timeout_s)
+
+        def waiting() -> bool:
+            quiet = time.monotonic() - c.last_message_s >= QUIET_S
+            return not quiet or any(g.missing for g in self.gaps())
+
+        asked = -1.0
+        while waiting() and loop.time() < deadline:
+            self.check()
+            if loop.time() - asked >= 1.0:  # onboard agents send again what the ground misses
+                await c.request_resend([g for g in self.gaps() if g.missing])
+                asked = loop.time()
+            await asyncio.sleep(0.05)
+        self.check()
+        est = c.fuse_now()
+        c.record(est)
+        return est
+
+    def gaps(self) -> list[VehicleGaps]:
+        """Per vehicle, the reports it made (as its status says) that the ground has not stored."""
+        assert self.collector is not None
+        return self.collector.gaps()

@@ -1,0 +1,1 @@
+"""A fake autopilot that speaks real MAVLink (ArduCopter and PX4 dialects), judged by recorded SITL traffic."""

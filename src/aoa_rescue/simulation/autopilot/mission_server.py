@@ -1,0 +1,247 @@
+"""The fake vehicle's side of the mission protocol, in either dialect.
+
+ArduPilot (as observed on ArduCopter SITL): refuses uploads with NO_SPACE until it is
+ready (~2.4 s after boot); requests items with the legacy MISSION_REQUEST; stores seq 0 as home and
+answers a download with the actual home at seq 0; keeps of each item only what AP_Mission stores
+(``missions.storage``: a waypoint's hold in whole seconds and nothing else of params 2–4, frames as
+their non-INT variants, 0 for commands without a position), and flies what it kept. PX4: MISSION_REQUEST_INT, no home item, frames as uploaded.
+The vehicle drives an upload: it re-requests an item every ``rerequest_s`` until it arrives, and cancels
+the transfer after ``max_rerequests`` silent periods.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+from aoa_rescue.link.codec import encode_item, item_of
+from aoa_rescue.link.errors import MavMissionResult
+from aoa_rescue.link.transport import Message
+from aoa_rescue.plan.missions.items import FLOAT_FRAME, Frame, MavCmd, MissionItem
+from aoa_rescue.plan.missions.storage import stored_item
+from aoa_rescue.plan.scenario import Autopilot
+
+__all__ = ["MissionServer"]
+
+log = logging.getLogger(__name__)
+
+CAPACITY = 700
+_POSITION_FRAMES = {
+    int(Frame.GLOBAL),
+    int(Frame.GLOBAL_RELATIVE_ALT),
+    int(Frame.GLOBAL_INT),
+    int(Frame.GLOBAL_RELATIVE_ALT_INT),
+}
+_POSITION_CMDS = {int(MavCmd.NAV_WAYPOINT), int(MavCmd.NAV_TAKEOFF), int(MavCmd.NAV_LAND)}
+
+
+@dataclass
+class _Upload:
+    partner: tuple[int, int]
+    count: int
+    items: list[MissionItem]
+    task: asyncio.Task[None] | None = None
+    progress: int = 0
+    current: int | None = None  # the seq uploaded with current = 1 (PX4 continues from it)
+
+
+class MissionServer:
+    """Holds the mission and answers the protocol; ``send(msg, to_sysid)`` is the vehicle's sender."""
+
+    def __init__(
+        self,
+        send: Callable[[Message, int], None],
+        mav: Any,
+        autopilot: Autopilot,
+        home: Callable[[], MissionItem],
+        on_loaded: Callable[[list[MissionItem], int | None], None],
+        ready_at_s: float = 0.0,
+        rerequest_s: float = 0.25,
+        max_rerequests: int = 40,
+    ) -> None:
+        self.send = send
+        self.mav: Any = mav
+        self.autopilot = autopilot
+        self.home = home
+        self.on_loaded = on_loaded
+        self.ready_at_s = ready_at_s
+        self.rerequest_s = rerequest_s
+        self.max_rerequests = max_rerequests
+        self.items: list[MissionItem] = []
+        self._upload: _Upload | None = None
+        self._last_done: tuple[tuple[int, int], int] | None = None
+        self._int_partners: set[tuple[int, int]] = set()
+
+    @property
+    def ardupilot(self) -> bool:
+        """True for the ArduPilot dialect."""
+        return self.autopilot is Autopilot.ARDUPILOT
+
+    def handle(self, msg: Message) -> bool:
+        """Answer one mission-protocol message; False if it is not one."""
+        t = msg.get_type()
+        if getattr(msg, "mission_type", 0) != 0 and t.startswith("MISSION_") and t != "MISSION_ACK":
+            self._ack(msg, MavMissionResult.UNSUPPORTED, getattr(msg, "mission_type", 0))
+            return True
+        handler = {
+            "MISSION_COUNT": self._on_count,
+            "MISSION_ITEM_INT": self._on_item,
+            "MISSION_ITEM": self._on_item,
+            "MISSION_REQUEST_LIST": self._on_request_list,
+            "MISSION_REQUEST_INT": self._on_request,
+            "MISSION_REQUEST": self._on_request,
+            "MISSION_CLEAR_ALL": self._on_clear,
+            "MISSION_ACK": self._on_ack,
+        }.get(t)
+        if handler is None:
+            return False
+        handler(msg)
+        return True
+
+    # --- helpers -------------------------------------------------------------------------------------
+
+    def _ack(self, msg: Message, result: int, mission_type: int = 0) -> None:
+        self.send(
+            self.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type),
+            msg.get_srcSystem(),
+        )
+
+    def _request(self, partner: tuple[int, int], seq: int) -> None:
+        legacy = self.ardupilot and partner not in self._int_partners
+        enc = self.mav.mission_request_encode if legacy else self.mav.mission_request_int_encode
+        self.send(enc(partner[0], partner[1], seq, 0), partner[0])
+
+    def close(self) -> None:
+        """Stop serving: an upload in progress is abandoned (its re-request task ends)."""
+        self._cancel_upload()
+
+    def _cancel_upload(self) -> None:
+        if self._upload is not None and self._upload.task is not None:
+            self._upload.task.cancel()
+        self._upload = None
+
+    def _on_ack(self, msg: Message) -> None:
+        """A GCS that refuses the legacy MISSION_REQUEST (MAVSDK does) gets MISSION_REQUEST_INT from now on."""
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        up = self._upload
+        refused = up is not None and up.partner == partner and int(msg.type) == MavMissionResult.UNSUPPORTED
+        if refused and self.ardupilot and partner not in self._int_partners and up is not None:
+            self._int_partners.add(partner)
+            self._request(partner, len(up.items))
+
+    # --- upload --------------------------------------------------------------------------------------
+
+    def _on_count(self, msg: Message) -> None:
+        loop = asyncio.get_running_loop()
+        if self.ardupilot and loop.time() < self.ready_at_s:
+            self._ack(msg, MavMissionResult.NO_SPACE)
+            return
+        count = int(msg.count)
+        if count > CAPACITY:
+            self._ack(msg, MavMissionResult.NO_SPACE)
+            return
+        self._cancel_upload()
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        if count == 0:
+            self._store([])
+            self._ack(msg, MavMissionResult.ACCEPTED)
+            return
+        up = _Upload(partner, count, [])
+        self._upload = up
+        up.task = loop.create_task(self._drive(up), name=f"mission upload from {partner}")
+        self._request(partner, 0)
+
+    async def _drive(self, up: _Upload) -> None:
+        """Re-request the awaited item while the sender is silent; cancel after too many silent periods."""
+        silent = 0
+        seen = up.progress
+        while self._upload is up:
+            await asyncio.sleep(self.rerequest_s)
+            if self._upload is not up:
+                return
+            if up.progress != seen:
+                seen, silent = up.progress, 0
+            silent += 1
+            if silent > self.max_rerequests:
+                self.send(
+                    self.mav.mission_ack_encode(
+                        up.partner[0], up.partner[1], MavMissionResult.OPERATION_CANCELLED, 0
+                    ),
+                    up.partner[0],
+                )
+                self._upload = None
+                return
+            self._request(up.partner, len(up.items))
+
+    def _on_item(self, msg: Message) -> None:
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        seq = int(msg.seq)
+        up = self._upload
+        if up is None or up.partner != partner:
+            if self._last_done == (partner, seq):
+                self._ack(msg, MavMissionResult.ACCEPTED)  # our final ACK was lost: say it again
+            return
+        expected = len(up.items)
+        if seq < expected:
+            return  # a duplicate
+        if seq > expected:
+            self._cancel_upload()
+            self._ack(msg, MavMissionResult.INVALID_SEQUENCE)
+            return
+        frame, cmd = int(msg.frame), int(msg.command)
+        if (cmd in _POSITION_CMDS and frame not in _POSITION_FRAMES) or frame not in _POSITION_FRAMES | {2}:
+            self._cancel_upload()
+            self._ack(msg, MavMissionResult.UNSUPPORTED_FRAME)
+            return
+        up.items.append(stored_item(item_of(msg), self.autopilot))  # only what the autopilot keeps
+        if int(msg.current) == 1 and not self.ardupilot:
+            up.current = seq
+        up.progress += 1
+        if len(up.items) < up.count:
+            self._request(partner, len(up.items))
+            return
+        self._cancel_upload()
+        self._last_done = (partner, seq)
+        self._store(up.items, up.current)
+        self._ack(msg, MavMissionResult.ACCEPTED)
+
+    def _store(self, items: list[MissionItem], current: int | None = None) -> None:
+        """Keep the mission whole once the upload is complete (PX4 writes into its inactive slot and
+        switches then; ArduPilot writes each item as it arrives, which this fake does not model)."""
+        self.items = list(items)
+        log.debug("mission of %d items stored", len(items))
+        self.on_loaded(self.items, current)
+
+    def _on_clear(self, msg: Message) -> None:
+        self._cancel_upload()
+        self._store([])
+        self._ack(msg, MavMissionResult.ACCEPTED)
+
+    # --- download ------------------------------------------------------------------------------------
+
+    def _on_request_list(self, msg: Message) -> None:
+        self.send(
+            self.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), len(self.items), 0),
+            msg.get_srcSystem(),
+        )
+
+    def _stored(self, seq: int) -> MissionItem:
+        it = self.items[seq]
+        if not self.ardupilot:
+            return it
+        if seq == 0:
+            return self.home()
+        frame = FLOAT_FRAME.get(int(it.frame), int(it.frame)) if it.command in _POSITION_CMDS else 0
+        return replace(it, frame=frame)
+
+    def _on_request(self, msg: Message) -> None:
+        seq = int(msg.seq)
+        if not 0 <= seq < len(self.items):
+            self._ack(msg, MavMissionResult.INVALID_SEQUENCE)
+            return
+        it = self._stored(seq)
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        self.send(encode_item(self.mav, partner, seq, seq == 0, it), msg.get_srcSystem())

@@ -1,0 +1,207 @@
+"""``aoa-rescue study adaptive``: the static plan against the adaptive operation, on the fast synthetic path.
+
+For each formation (DRF, TRF), target σ (0.5°, 1°, 2°), planned one-pulse DToA noise (53.8 and 107.6 cm)
+and true noise (0.5×, 1×, 2× the planned one): ``operations`` seeded operations toward uniformly drawn
+bearings, once flying the static plan (the smallest K whose predicted σ meets the target at the planned
+noise, all K flown) and once adaptive (``science.adaptive``: terminate on the honest interval, re-plan
+toward the estimate). Both estimate the noise from the data. Flight time is the schedule's: S-curve legs
+(``missions.kinematics``) between stops, the hovers, the return, and the take-off climb and landing.
+Writes ``adaptive.csv``, ``summary.json`` and ``adaptive.png`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from aoa_rescue.plan.missions.kinematics import Kinematics, leg_time_s, leg_time_table
+from aoa_rescue.science import design
+from aoa_rescue.science.adaptive import AdaptiveConfig, simulate_operations
+from aoa_rescue.science.measurement import DtoaNoise
+from aoa_rescue.science.prediction import predicted_std_deg
+
+__all__ = ["Row", "run_adaptive_study"]
+
+FORMATIONS = ("drf", "trf")
+TARGETS_DEG = (0.5, 1.0, 2.0)
+PLANNED_M = (0.538, 1.076)
+TRUE_FACTORS = (0.5, 1.0, 2.0)
+RADIUS_M = STEP_M = 10.7
+HOVER_S = 5.0
+PULSES = 5  # a 5 s hover at one pulse per second
+ALTITUDE_M = 30.0
+ALPHA = 0.001  # two-sided, for the coverage band
+
+
+@dataclass(frozen=True)
+class Row:
+    """One configuration and method's outcome over its operations."""
+
+    formation: str
+    target_deg: float
+    planned_m: float
+    true_factor: float
+    method: str
+    operations: int
+    stops: float
+    flight_s: float
+    met: float
+    rmse_deg: float
+    coverage: float
+    band: tuple[float, float]
+
+    @property
+    def covered_ok(self) -> bool:
+        """Coverage inside its binomial band."""
+        return self.band[0] <= self.coverage <= self.band[1]
+
+
+def _legs() -> Callable[[np.ndarray], np.ndarray]:
+    return leg_time_table(Kinematics(5.0, 2.5))
+
+
+def _static_stops(kind: str, sigma_m: float, target_deg: float) -> np.ndarray:
+    """The static plan: the smallest K whose predicted σ (pulses counted) meets the target."""
+    for K in range(1 if kind == "trf" else 2, 41):
+        make = design.crlb_design if kind == "drf" else design.trf_design
+        X = make(RADIUS_M, STEP_M, K, DtoaNoise(sigma_m), seed=1, trials=200).formation.stops_m
+        if predicted_std_deg(X, PULSES, sigma_m) <= target_deg:
+            return np.asarray(X)
+    raise ValueError(f"no K ≤ 40 meets {target_deg}° ({kind}, {sigma_m} m)")
+
+
+def _band(n: int) -> tuple[float, float]:
+    lo, hi = stats.binom.ppf([ALPHA / 2, 1 - ALPHA / 2], n, 0.95)
+    return float(lo) / n, float(hi) / n
+
+
+def run_adaptive_study(
+    out_dir: Path, operations: int, seed: int, progress: Callable[[str], None] | None = None
+) -> list[Row]:
+    """Every configuration, static and adaptive; writes the files and returns the rows."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    legs = _legs()
+    overhead = 2.0 * leg_time_s(0.0, ALTITUDE_M, Kinematics(5.0, 2.5))  # climb and descent
+    rows: list[Row] = []
+    configs = [(f, t, p, x) for f in FORMATIONS for t in TARGETS_DEG for p in PLANNED_M for x in TRUE_FACTORS]
+    statics: dict[tuple[str, float, float], np.ndarray] = {}
+    for i, (kind, target, planned, factor) in enumerate(configs):
+        X = statics.setdefault((kind, target, planned), _static_stops(kind, planned, target))
+        for method in ("static", "adaptive"):
+            cfg = AdaptiveConfig(
+                X, RADIUS_M, STEP_M, planned, planned * factor, PULSES, target, HOVER_S,
+                adaptive=method == "adaptive", initial=2 if kind == "drf" else 1,
+            )  # fmt: skip
+            rng = np.random.default_rng([seed, i, method == "adaptive"])
+            r = simulate_operations(cfg, operations, rng, legs)
+            rows.append(
+                Row(
+                    kind, target, planned, factor, method, operations,
+                    float(r.stops.mean()), float(r.flight_s.mean() + overhead), float(r.met.mean()),
+                    float(np.sqrt(np.mean(r.error_deg**2))), float(r.covered.mean()), _band(operations),
+                )
+            )  # fmt: skip
+        if progress is not None:
+            progress(f"{i + 1}/{len(configs)} {kind} target {target}° planned {planned} m × {factor}")
+    _write(out_dir, rows)
+    return rows
+
+
+def savings(rows: list[Row]) -> dict[tuple[str, float, float], float]:
+    """Per (formation, target, planned noise): 1 − adaptive/static flight time, averaged over true noises."""
+    out = {}
+    keys = sorted({(r.formation, r.target_deg, r.planned_m) for r in rows})
+    for k in keys:
+        mine = [r for r in rows if (r.formation, r.target_deg, r.planned_m) == k]
+        s = np.mean([r.flight_s for r in mine if r.method == "static"])
+        a = np.mean([r.flight_s for r in mine if r.method == "adaptive"])
+        out[k] = float(1.0 - a / s)
+    return out
+
+
+def summary(rows: list[Row]) -> dict[str, Any]:
+    """The headline numbers: savings, target met, coverage in band."""
+    sv = savings(rows)
+    pairs = [
+        (s, a)
+        for s in rows
+        if s.method == "static"
+        for a in rows
+        if a.method == "adaptive"
+        and (a.formation, a.target_deg, a.planned_m, a.true_factor)
+        == (s.formation, s.target_deg, s.planned_m, s.true_factor)
+    ]
+    return {
+        "operations_per_configuration": rows[0].operations if rows else 0,
+        "mean_saving": float(np.mean(list(sv.values()))) if sv else math.nan,
+        "savings": {f"{k[0]}-{k[1]}deg-{k[2]}m": round(v, 4) for k, v in sv.items()},
+        "target_met_at_least_as_often": all(a.met >= s.met for s, a in pairs),
+        "coverage_in_band": {
+            "static": sum(r.covered_ok for r in rows if r.method == "static"),
+            "adaptive": sum(r.covered_ok for r in rows if r.method == "adaptive"),
+            "of": len(pairs),
+        },
+    }
+
+
+def _write(out_dir: Path, rows: list[Row]) -> None:
+    with (out_dir / "adaptive.csv").open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(
+            ["formation", "target_deg", "planned_m", "true_factor", "method", "operations", "stops",
+             "flight_s", "met", "rmse_deg", "coverage", "band_lo", "band_hi"]
+        )  # fmt: skip
+        for r in rows:
+            w.writerow(
+                [r.formation, r.target_deg, r.planned_m, r.true_factor, r.method, r.operations,
+                 f"{r.stops:.3f}", f"{r.flight_s:.1f}", f"{r.met:.4f}", f"{r.rmse_deg:.4f}",
+                 f"{r.coverage:.4f}", f"{r.band[0]:.4f}", f"{r.band[1]:.4f}"]
+            )  # fmt: skip
+    (out_dir / "summary.json").write_text(json.dumps(summary(rows), indent=1) + "\n", encoding="utf-8")
+    _plot(out_dir / "adaptive.png", rows)
+
+
+def _plot(path: Path, rows: list[Row]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for ax, kind in zip(axes, FORMATIONS, strict=True):
+        labels, xs = [], 0
+        for target in TARGETS_DEG:
+            for planned in PLANNED_M:
+                for factor in TRUE_FACTORS:
+                    s, a = (
+                        next(
+                            r for r in rows
+                            if (r.formation, r.target_deg, r.planned_m, r.true_factor, r.method)
+                            == (kind, target, planned, factor, m)
+                        )
+                        for m in ("static", "adaptive")
+                    )  # fmt: skip
+                    ax.bar(xs - 0.2, s.flight_s, 0.4, color="#999", label="static" if xs == 0 else None)
+                    ax.bar(xs + 0.2, a.flight_s, 0.4, color="#1f6fd1", label="adaptive" if xs == 0 else None)
+                    if s.met < 0.95:
+                        ax.text(
+                            xs - 0.2, s.flight_s + 2, f"{s.met:.0%}", ha="center", fontsize=6, rotation=90
+                        )
+                    labels.append(f"{target:g}°/{planned * 100:.0f}cm/×{factor:g}")
+                    xs += 1
+        ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=6)
+        ax.set_title(f"{kind.upper()}: flight time (static: % = target met, when below 95 %)", fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("mean flight time per operation (s)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
