@@ -578,7 +578,7 @@ async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
 
 @needs_mosquitto
 async def test_a_broker_outage_longer_than_the_flight_is_an_incomplete_result(tmp_path: Path) -> None:
-    from aoa_rescue.cli import _say_incomplete
+    from aoa_rescue.cli.run import _say_incomplete
     from aoa_rescue.ground.run import Progress, run_operation
 
     broker = Mosquitto(tmp_path)

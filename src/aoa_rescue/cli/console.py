@@ -1,0 +1,74 @@
+"""``aoa-rescue console``: the operator console (and the map page with ``--web``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+from aoa_rescue.cli.common import home_lat_lon
+
+
+def cmd_console(args: argparse.Namespace, _console: Console) -> int:
+    """The operator console on a scenario (``--simulate``: fake vehicles)."""
+    from aoa_rescue.console.app import ConsoleApp
+    from aoa_rescue.ground.service import Ground, prepare_operation
+    from aoa_rescue.link.transport import load_signing_key
+    from aoa_rescue.plan.scenario import LatLon, load_scenario
+    from aoa_rescue.simulation.fleet import SimulatedFleet
+
+    scenario = load_scenario(args.scenario)
+    key = load_signing_key(args.signing_key)
+    out = Path(args.out or f"out/{scenario.name}")
+    operator = None
+    if args.operator:
+        lat, lon = home_lat_lon(args.operator)
+        operator = LatLon(lat, lon)
+
+    web = None
+    if args.web or args.listen or args.tiles:
+        from aoa_rescue.web.server import MBTiles, WebConfig, parse_listen
+
+        host, port = parse_listen(args.listen or "127.0.0.1:8080")
+        tiles = Path(args.tiles) if args.tiles else None
+        if tiles is not None:
+            MBTiles(tiles).close()  # a bad archive is a one-line error before the console starts
+        web = WebConfig(host, port, tiles, operator)
+
+    def ground() -> Ground:
+        fleet = SimulatedFleet(scenario) if args.simulate else None
+        missions = prepare_operation(scenario, out, write=not args.attach)
+        return Ground(missions, out, fleet=fleet, broker=args.broker, attach=args.attach, signing_key=key)
+
+    ConsoleApp(ground, operator, web).run()  # a safety refusal or broker error is shown in the event log
+    return 0
+
+
+def add_parser(sub: Any) -> None:
+    """The ``console`` subcommand's arguments."""
+    c = sub.add_parser(
+        "console", help="the operator console (keys: u upload, s start, h hold, r RTL, x export)"
+    )
+    c.add_argument("scenario")
+    c.add_argument(
+        "--simulate", action="store_true", help="fake vehicles and, with no broker named, the embedded one"
+    )
+    c.add_argument("--broker", help="mqtt://HOST[:PORT] (overrides the scenario's)")
+    c.add_argument(
+        "--attach",
+        action="store_true",
+        help="watch an operation `aoa-rescue run` drives (its store, the bus, telemetry); read-only",
+    )
+    c.add_argument("--operator", help="LAT,LON of the operator, for distance and bearing to the fix")
+    c.add_argument("--out", help="directory for missions, store and exports (default out/<scenario>)")
+    c.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
+    c.add_argument(
+        "--web", action="store_true", help="also serve the map page (its address is in the event log)"
+    )
+    c.add_argument(
+        "--listen", help="IP:PORT of the map page (default 127.0.0.1:8080; other addresses need its token)"
+    )
+    c.add_argument("--tiles", help="offline raster basemap for the map page (MBTiles file)")
+    c.set_defaults(func=cmd_console)
