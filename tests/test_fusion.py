@@ -162,21 +162,36 @@ def test_triangulation_against_brute_force() -> None:
 
 
 def test_sensor_clock_offset_and_gnss_error() -> None:
-    """A clock offset shifts every ToA by offset/c; a GNSS error moves the reported (not the true) position."""
+    """A clock offset shifts every ToA by offset/c; a GNSS error moves the reported (not the true) position.
+    The sensor is the flights' receiver (``SimulatedReceiver``) with its noise set by ``ReceiverNoise``."""
+    from aoa_rescue.onboard.receivers import ReceiverNoise, SimulatedReceiver
     from aoa_rescue.plan.scenario import Role, VehicleConfig
+    from aoa_rescue.report import Measurement
     from aoa_rescue.simulation.synthetic import ToaSensor
 
     s = load_scenario(ROOT / "missions" / "single-trf.toml")
-    assert s.simulation.emitter is not None
+    em = s.simulation.emitter
+    assert em is not None
     v = VehicleConfig("er1", Role.EXPLORER, 2, "udpout:127.0.0.1:1", s.teams[0].vehicles[1].autopilot)
-    out: list[object] = []
-    args = ("alpha", v, s.simulation.emitter, s.simulation, {5: 0}, out.append)
-    plain = ToaSensor(*args, np.random.default_rng(1), 1e-12)  # type: ignore[arg-type]
-    offset = ToaSensor(*args, np.random.default_rng(1), 1e-12, clock_offset_m=2.99792458)  # type: ignore[arg-type]
-    gnss = ToaSensor(*args, np.random.default_rng(1), 1e-12, gnss_sigma_m=3.0)  # type: ignore[arg-type]
-    for sensor in (plain, offset, gnss):
+    out: list[Measurement] = []
+    sensors = [
+        ToaSensor(
+            "alpha",
+            v,
+            SimulatedReceiver(em, s.simulation.pulse_period_s, 0.0, noise, (1,)),
+            {5: 0},
+            out.append,
+        )
+        for noise in (
+            ReceiverNoise(1e-12),
+            ReceiverNoise(1e-12, clock_offset_sigma_m=3.0),
+            ReceiverNoise(1e-12, gnss_sigma_m=3.0),
+        )
+    ]
+    for sensor in sensors:
         sensor.on_position(0.5, 46.519, 6.5669, 30.0, None)
         sensor.on_position(1.5, 46.519, 6.5669, 30.0, 5)
     a, b, c = out
-    assert b.toa_ps - a.toa_ps == 10_000  # 2.998 m / c = 10 ns  # type: ignore[attr-defined]
-    assert abs(c.toa_ps - a.toa_ps) <= 1 and (c.lat_deg, c.lon_deg) != (a.lat_deg, a.lon_deg)  # type: ignore[attr-defined]
+    offset_m = sensors[1].clock_offset_m
+    assert offset_m != 0.0 and abs(b.toa_ps - a.toa_ps - offset_m / 299_792_458.0 * 1e12) <= 1
+    assert abs(c.toa_ps - a.toa_ps) <= 1 and (c.lat_deg, c.lon_deg) != (a.lat_deg, a.lon_deg)

@@ -180,14 +180,14 @@ def test_simulated_receiver_noise_is_per_pulse_and_honest() -> None:
     """A pulse heard gets the same noise whatever was heard before it (so the speed-up, which changes
     which pulses a hover catches, does not reshuffle the noise of the others), and the noise has the
     team's σ: 4000 pulses, sample σ within its band at α = 0.001 (1 ± 3.29/√(2·3999) = ±3.7 %)."""
-    from aoa_rescue.onboard.receivers import C_M_S, SimulatedReceiver
+    from aoa_rescue.onboard.receivers import C_M_S, ReceiverNoise, SimulatedReceiver
     from aoa_rescue.plan.scenario import LatLon
 
     em = LatLon(46.52, 6.57)
     where = Sample(0, 46.5190, 6.5668, 30.0)
 
     def rx() -> SimulatedReceiver:
-        return SimulatedReceiver(em, 1.0, 1_800_000_000.0, 0.38, 0.0, (7, 2))
+        return SimulatedReceiver(em, 1.0, 1_800_000_000.0, ReceiverNoise(0.38), (7, 2))
 
     a, b = rx(), rx()
     forward = {p: a.hear(p, where).toa_ps for p in range(4000)}

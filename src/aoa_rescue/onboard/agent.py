@@ -43,7 +43,13 @@ from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.transport import MavEndpoint, Message
 from aoa_rescue.onboard.outbox import Outbox
-from aoa_rescue.onboard.receivers import Arrival, ReplayReceiver, SerialReceiver, SimulatedReceiver
+from aoa_rescue.onboard.receivers import (
+    Arrival,
+    ReceiverNoise,
+    ReplayReceiver,
+    SerialReceiver,
+    SimulatedReceiver,
+)
 from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
 from aoa_rescue.plan.missions.items import MavCmd, MissionItem
 from aoa_rescue.plan.scenario import Scenario, TeamConfig, VehicleConfig
@@ -261,8 +267,7 @@ class Agent:
             sim.emitter,
             sim.pulse_period_s,
             self.base_s,
-            sim.noise_factor * cfg.team.dtoa_sigma_m / math.sqrt(2.0),
-            cfg.team.clock_offset_sigma_m,
+            ReceiverNoise.of_team(cfg.team, sim.noise_factor),
             (cfg.seed, cfg.vehicle.sysid),
         )
 
@@ -410,7 +415,7 @@ class Agent:
                 if where is None:
                     self.state.uncovered += 1
                     continue
-                self._measure(self.simulated.hear(p, where), where)
+                self._measure(self.simulated.hear(p, where), where, self.simulated.reported(p, where))
             self._heard_until = now
         waiting = []
         for a in self._pending:
@@ -428,7 +433,9 @@ class Agent:
         self._pending.append(a)
         self._process()
 
-    def _measure(self, a: Arrival, where: Sample) -> None:
+    def _measure(self, a: Arrival, where: Sample, reported: Sample | None = None) -> None:
+        """Keep and publish one arrival, if the vehicle was steady at a stop (``where``); the report
+        carries ``reported`` (a simulated GNSS error), else ``where``."""
         stop = self._steady_stop(where)
         if stop is None:
             self.state.not_steady += 1
@@ -442,9 +449,9 @@ class Agent:
             stop,
             a.pulse,
             a.toa_ps,
-            round(where.lat_deg, 9),
-            round(where.lon_deg, 9),
-            round(where.alt_m, 3),
+            round((reported or where).lat_deg, 9),
+            round((reported or where).lon_deg, 9),
+            round((reported or where).alt_m, 3),
             when,
         )
         assert self.outbox is not None and self.reporter is not None

@@ -19,20 +19,21 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-from aoa_rescue.geodesy import geodetic_to_enu
+from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.onboard.track import Sample
-from aoa_rescue.plan.scenario import LatLon
+from aoa_rescue.plan.scenario import LatLon, TeamConfig
 
 __all__ = [
     "C_M_S",
     "T0_PS",
     "Arrival",
+    "ReceiverNoise",
     "ReplayReceiver",
     "SerialReceiver",
     "SimulatedReceiver",
@@ -55,31 +56,48 @@ class Arrival:
     toa_ps: int
 
 
+@dataclass(frozen=True)
+class ReceiverNoise:
+    """The simulated receiver's errors, as lengths: each arrival's ToA noise (σ), the σ of its constant
+    clock offset (drawn once per receiver), and each reported horizontal position's error per axis."""
+
+    toa_sigma_m: float
+    clock_offset_sigma_m: float = 0.0
+    gnss_sigma_m: float = 0.0
+
+    @classmethod
+    def of_team(cls, team: TeamConfig, noise_factor: float = 1.0) -> ReceiverNoise:
+        """The team's noise model (``dtoa_sigma_m`` is the DToA's: each ToA carries 1/√2 of it), the ToA
+        noise ``noise_factor`` times the planned one (``simulation.noise_factor``)."""
+        return cls(
+            noise_factor * team.dtoa_sigma_m / math.sqrt(2.0), team.clock_offset_sigma_m, team.gnss_sigma_m
+        )
+
+
 class SimulatedReceiver:
-    """The scenario's transmitter seen from where the autopilot says the vehicle is.
+    """The scenario's transmitter seen from where the autopilot says the vehicle is: the one simulated
+    receiver of flights, synthetic reports (``simulation.synthetic``) and calibration tests.
 
     The transmitter emits pulse n at ``base + n · period`` (GNSS time). At that instant the agent asks for
     the vehicle's position (interpolated, :class:`~aoa_rescue.onboard.track.PositionTrack`); the pulse
-    arrives ``|r − s| / c`` later, plus the receiver's ToA noise (σ = ``toa_sigma_m`` as a length) and its
-    constant clock offset (drawn once from ``clock_offset_sigma_m``). Each pulse's noise is drawn from its
-    own generator, seeded by ``(seed…, pulse)``: a pulse heard gets the same noise whatever was heard
-    before it, at any speed-up."""
+    arrives ``|r − s| / c`` later, plus the receiver's ToA noise and its constant clock offset
+    (``ReceiverNoise``); the position reported with it carries the GNSS error. Each pulse's errors are
+    drawn from its own generator, seeded by ``(seed…, pulse)``: a pulse heard gets the same noise whatever
+    was heard before it, at any speed-up."""
 
     def __init__(
         self,
         emitter: LatLon,
         period_s: float,
         base_unix_s: float,
-        toa_sigma_m: float,
-        clock_offset_sigma_m: float,
+        noise: ReceiverNoise,
         seed: tuple[int, ...],
     ) -> None:
         self.emitter, self.period_s, self.base_unix_s = emitter, period_s, base_unix_s
-        self.toa_sigma_m, self.seed = toa_sigma_m, seed
+        self.noise, self.seed = noise, seed
         offset_rng = np.random.default_rng([*seed, 2**32 - 1])
-        self.clock_offset_m = (
-            float(offset_rng.normal(0.0, clock_offset_sigma_m)) if clock_offset_sigma_m else 0.0
-        )
+        sigma = noise.clock_offset_sigma_m
+        self.clock_offset_m = float(offset_rng.normal(0.0, sigma)) if sigma else 0.0
 
     def pulses_between(self, after_unix_s: float, until_unix_s: float) -> range:
         """The pulse numbers emitted in ``(after, until]``."""
@@ -98,7 +116,7 @@ class SimulatedReceiver:
             where.lat_deg, where.lon_deg, where.alt_m, self.emitter.lat_deg, self.emitter.lon_deg, 0.0
         )
         d = math.sqrt(float(e) ** 2 + float(n) ** 2 + float(u) ** 2)
-        noise = float(np.random.default_rng([*self.seed, pulse]).normal(0.0, self.toa_sigma_m))
+        noise = float(np.random.default_rng([*self.seed, pulse]).normal(0.0, self.noise.toa_sigma_m))
         t_emit = self.emitted_s(pulse)
         toa = (
             T0_PS
@@ -106,6 +124,15 @@ class SimulatedReceiver:
             + round((d + noise + self.clock_offset_m) / C_M_S * 1e12)
         )
         return Arrival(pulse, t_emit + d / C_M_S, toa)
+
+    def reported(self, pulse: int, where: Sample) -> Sample:
+        """The position reported with ``pulse``'s arrival: ``where`` with the GNSS error (East, North)."""
+        g = self.noise.gnss_sigma_m
+        if not g:
+            return where
+        de, dn = np.random.default_rng([*self.seed, pulse, 1]).normal(0.0, g, 2)
+        lat, lon, _ = enu_to_geodetic(float(de), float(dn), 0.0, where.lat_deg, where.lon_deg)
+        return replace(where, lat_deg=float(lat), lon_deg=float(lon))
 
 
 class ReplayReceiver:

@@ -1,12 +1,8 @@
-"""The simulated UWB receiver: the true spherical-wave time of arrival of each pulse, plus noise.
-
-The emitter (on the ground at a true WGS84 position) emits pulse n at t = n · period in the team's time
-base. A receiver at true position r hears it at t + |r − s|/c, plus its ToA noise (``toa_sigma_m`` as a
-length: the team's ``dtoa_sigma_m`` / √2, the one noise model the design and the fusion use too), plus its
-constant clock offset (drawn once per operation with the team's ``clock_offset_sigma_m``). It needs only a position stream. The reported position can carry a GNSS error.
-Flights use the onboard agent's receiver (``onboard.sensors.SimulatedReceiver``, same model); this one
-makes reports without a flight: :func:`synthetic_reports` a whole team's from the plan with no MAVLink,
-and :class:`SyntheticStops` thousands of operations' stops for the calibration tests.
+"""Reports and stops made without a flight, from the one simulated receiver the flights use
+(``onboard.receivers.SimulatedReceiver``, its noise ``ReceiverNoise.of_team``): :func:`synthetic_reports`
+a whole team's reports from the plan with no MAVLink, and :class:`SyntheticStops` thousands of
+operations' averaged stops for the calibration tests, drawn directly with the same statistics (a test
+holds the two against each other).
 """
 
 from __future__ import annotations
@@ -20,30 +16,20 @@ import numpy as np
 
 from aoa_rescue.fusion.team import StopData
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
+from aoa_rescue.onboard.receivers import ReceiverNoise, SimulatedReceiver
+from aoa_rescue.onboard.track import Sample
 from aoa_rescue.plan.planning import TeamPlan
 from aoa_rescue.plan.scenario import LatLon, SimulationConfig, TeamConfig, VehicleConfig
 from aoa_rescue.report import Measurement, ToaReport
 
-__all__ = ["SyntheticStops", "ToaSensor", "synthetic_reports", "toa_ps"]
+__all__ = ["EPOCH", "SyntheticStops", "ToaSensor", "synthetic_reports"]
 
-C_M_S = 299_792_458.0
-EPOCH = datetime(2026, 1, 1, tzinfo=UTC)
-T0_PS = 10**12  # the time base starts 1 s before pulse 0, so every ToA is positive
-
-
-def toa_ps(t_emit_s: float, distance_m: float, noise_m: float, clock_offset_m: float = 0.0) -> int:
-    """Integer picoseconds of arrival: emission + (distance + noise + clock offset) / c."""
-    return T0_PS + round(t_emit_s * 1e12) + round((distance_m + noise_m + clock_offset_m) / C_M_S * 1e12)
-
-
-def _distance_m(lat: float, lon: float, alt: float, emitter: LatLon) -> float:
-    e, n, u = geodetic_to_enu(lat, lon, alt, emitter.lat_deg, emitter.lon_deg, 0.0)
-    return float(math.sqrt(float(e) ** 2 + float(n) ** 2 + float(u) ** 2))
+EPOCH = datetime(2026, 1, 1, tzinfo=UTC)  # the UTC time of pulse 0 in synthetic reports
 
 
 @dataclass
 class ToaSensor:
-    """Turns a vehicle's position stream into ToA measurements, one per pulse heard while hovering at a stop.
+    """One vehicle's reports, one per pulse heard while hovering at a stop, from the simulated receiver.
 
     ``stop_of_seq`` maps the mission's hover waypoint sequence numbers to stop indices; the CR's single
     hover point is stop 0. ``publish`` receives each measurement. ``epoch_utc`` is the UTC time of
@@ -52,14 +38,9 @@ class ToaSensor:
 
     team: str
     vehicle: VehicleConfig
-    emitter: LatLon
-    sim: SimulationConfig
+    receiver: SimulatedReceiver
     stop_of_seq: dict[int, int]
     publish: Callable[[Measurement], object]
-    rng: np.random.Generator
-    toa_sigma_m: float  # this receiver's ToA error as a length: the team's dtoa_sigma_m / √2
-    gnss_sigma_m: float = 0.0
-    clock_offset_m: float = 0.0
     sent: int = 0
     epoch_utc: datetime = EPOCH
     _last_pulse: int = field(default=-1)
@@ -73,24 +54,20 @@ class ToaSensor:
         sim: SimulationConfig,
         stop_of_seq: dict[int, int],
         publish: Callable[[Measurement], object],
-        rng: np.random.Generator,
+        seed: tuple[int, ...],
         epoch_utc: datetime = EPOCH,
     ) -> ToaSensor:
-        """The sensor with the team's noise model; its clock offset is drawn here, once, from ``rng``."""
-        offset = float(rng.normal(0.0, team.clock_offset_sigma_m)) if team.clock_offset_sigma_m else 0.0
-        return cls(
-            team.name,
-            vehicle,
-            emitter,
-            sim,
-            stop_of_seq,
-            publish,
-            rng,
-            team.dtoa_sigma_m / math.sqrt(2.0),
-            gnss_sigma_m=team.gnss_sigma_m,
-            clock_offset_m=offset,
-            epoch_utc=epoch_utc,
+        """The sensor with the team's noise model (``ReceiverNoise.of_team``, the simulation's
+        ``noise_factor``), its generators seeded by ``seed``."""
+        receiver = SimulatedReceiver(
+            emitter, sim.pulse_period_s, 0.0, ReceiverNoise.of_team(team, sim.noise_factor), seed
         )
+        return cls(team.name, vehicle, receiver, stop_of_seq, publish, epoch_utc=epoch_utc)
+
+    @property
+    def clock_offset_m(self) -> float:
+        """This receiver's constant clock offset, as a length."""
+        return self.receiver.clock_offset_m
 
     def on_position(
         self,
@@ -103,27 +80,24 @@ class ToaSensor:
     ) -> None:
         """Called after every physics step: report each pulse emitted since the last step while hovering
         (``hover_since_s``: when the hold began, so a long step that started mid-leg adds no early pulse)."""
-        pulse = math.floor(t_sim_s / self.sim.pulse_period_s)
+        period = self.receiver.period_s
+        pulse = math.floor(t_sim_s / period)
         if hovering_seq is None or hovering_seq not in self.stop_of_seq:
             self._last_pulse = pulse
             return
         if hover_since_s is not None:
-            self._last_pulse = max(
-                self._last_pulse, math.ceil(hover_since_s / self.sim.pulse_period_s - 1e-9) - 1
-            )
+            self._last_pulse = max(self._last_pulse, math.ceil(hover_since_s / period - 1e-9) - 1)
         for p in range(self._last_pulse + 1, pulse + 1):
-            self.publish(self._report(p, lat, lon, alt, self.stop_of_seq[hovering_seq]))
+            self.publish(self.report(p, lat, lon, alt, self.stop_of_seq[hovering_seq]))
         self._last_pulse = pulse
 
-    def _report(self, pulse: int, lat: float, lon: float, alt: float, stop: int) -> Measurement:
-        t_emit = pulse * self.sim.pulse_period_s
-        d = _distance_m(lat, lon, alt, self.emitter)
-        toa = toa_ps(t_emit, d, float(self.rng.normal(0.0, self.toa_sigma_m)), self.clock_offset_m)
-        if self.gnss_sigma_m > 0:
-            de, dn = self.rng.normal(0.0, self.gnss_sigma_m, 2)
-            la, lo, _ = enu_to_geodetic(de, dn, 0.0, lat, lon)
-            lat, lon = float(la), float(lo)
+    def report(self, pulse: int, lat: float, lon: float, alt: float, stop: int) -> Measurement:
+        """The measurement of ``pulse`` heard at (lat, lon, alt) at ``stop``."""
+        where = Sample(0, lat, lon, alt)
+        arrival = self.receiver.hear(pulse, where)
+        shown = self.receiver.reported(pulse, where)
         self.sent += 1
+        t_emit = pulse * self.receiver.period_s
         when = (self.epoch_utc + timedelta(seconds=t_emit)).isoformat().replace("+00:00", "Z")
         return Measurement(
             self.team,
@@ -131,9 +105,9 @@ class ToaSensor:
             self.vehicle.role.value,
             stop,
             pulse,
-            toa,
-            round(lat, 9),
-            round(lon, 9),
+            arrival.toa_ps,
+            round(shown.lat_deg, 9),
+            round(shown.lon_deg, 9),
             round(alt, 3),
             when,
         )
@@ -154,8 +128,12 @@ def synthetic_reports(
     c = team.center
     reports: list[Measurement] = []
     cr = team.center_vehicle
+    base = tuple(
+        int(x) for x in rng.integers(0, 2**32, 2)
+    )  # the receivers' seeds, from the caller's generator
     sensors = {
-        v.name: ToaSensor.for_team(team, v, emitter, sim, {0: 0}, reports.append, rng) for v in team.vehicles
+        v.name: ToaSensor.for_team(team, v, emitter, sim, {0: 0}, reports.append, (*base, v.sysid))
+        for v in team.vehicles
     }
     pulse = 0
     for k in range(plan.stops):
@@ -167,9 +145,9 @@ def synthetic_reports(
             e, n = plan.stops_en_m[k, m]
             lat, lon, _ = enu_to_geodetic(e, n, 0.0, c.lat_deg, c.lon_deg)
             for p in pulses:
-                reports.append(sensors[er.name]._report(p, float(lat), float(lon), team.altitude_m, k))
+                reports.append(sensors[er.name].report(p, float(lat), float(lon), team.altitude_m, k))
         for p in pulses:
-            reports.append(sensors[cr.name]._report(p, c.lat_deg, c.lon_deg, team.altitude_m, 0))
+            reports.append(sensors[cr.name].report(p, c.lat_deg, c.lon_deg, team.altitude_m, 0))
     seqs: dict[str, int] = {}
     out = []
     for meas in reports:
@@ -190,6 +168,7 @@ class SyntheticStops:
     cr_true: np.ndarray  # (3,)
     emitter: np.ndarray  # (3,)
     per_stop: int
+    noise_factor: float = 1.0  # ``simulation.noise_factor``: the ToA noise in multiples of the planned one
 
     @classmethod
     def of(
@@ -215,13 +194,15 @@ class SyntheticStops:
             _enu(c.lat_deg, c.lon_deg, team.altitude_m, ref),
             _enu(emitter.lat_deg, emitter.lon_deg, 0.0, ref),
             max(1, int(team.hover_s // sim.pulse_period_s)),
+            sim.noise_factor,
         )
 
     def draw(self, rng: np.random.Generator) -> list[StopData]:
         """One operation's averaged stops."""
         t = self.team
         K, M, _ = self.er_true.shape
-        sigma, g, b = t.dtoa_sigma_m / math.sqrt(2.0), t.gnss_sigma_m, t.clock_offset_sigma_m
+        noise = ReceiverNoise.of_team(t, self.noise_factor)
+        sigma, g, b = noise.toa_sigma_m, noise.gnss_sigma_m, noise.clock_offset_sigma_m
         offsets = rng.normal(0.0, b, M + 1) if b else np.zeros(M + 1)  # [CR, ER 1, …]
         per_pulse = rng.normal(0.0, sigma, (K, M + 1, self.per_stop))
         toa_err = per_pulse.mean(axis=2)
