@@ -4,6 +4,7 @@ station drives, or (an attached console) wait for the driving run's store and co
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import secrets
 import time
@@ -15,10 +16,11 @@ import aiomqtt
 from aoa_rescue.bus.broker import BrokerAddress, BusError
 from aoa_rescue.bus.collector import check_claim
 from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.ground.fleet import Fleet, OperationClock, decode_keys, encode_keys
 from aoa_rescue.plan.scenario import Scenario
 from aoa_rescue.store import Store
 
-__all__ = ["Attached", "archive_previous", "attach_copy", "new_operation_id", "refuse_if_driven", "remember"]
+__all__ = ["Opened", "new_operation_id", "open_attached", "open_driven", "remember"]
 
 
 def new_operation_id(now_s: float | None = None) -> str:
@@ -103,3 +105,59 @@ async def attach_copy(db_path: Path, into: Store, timeout_s: float) -> Attached:
             theirs.meta("clock") or theirs.meta("simulation_clock"),
             json.loads(links) if links else {},
         )
+
+
+ATTACH_WAIT_S = 30.0  # --attach started with (or just before) the run: how long to wait for its store
+
+
+@dataclass(frozen=True)
+class Opened:
+    """An operation's store and what it says: its id, its start, the report keys, the operation clock,
+    the links to reach the vehicles on, and what the opening did (to log)."""
+
+    store: Store
+    op: str
+    started_s: float
+    keys: dict[str, bytes]
+    clock: OperationClock
+    links: dict[str, str]
+    said: str | None = None
+
+
+async def open_attached(
+    db_path: Path, scenario: Scenario, fleet: Fleet, stack: contextlib.ExitStack | contextlib.AsyncExitStack
+) -> Opened:
+    """A private copy of the driving run's store (its reports), its operation, keys, clock and links."""
+    store = stack.enter_context(Store(":memory:"))
+    a = await attach_copy(db_path, store, ATTACH_WAIT_S)
+    if not a.op:
+        raise AoaRescueError(f"--attach: {db_path} names no operation")
+    keys = decode_keys(a.keys_text) if a.keys_text else fleet.report_keys(scenario, None)[0]
+    clock = OperationClock.from_json(a.clock_text) if a.clock_text else OperationClock(a.started_s)
+    return Opened(store, a.op, a.started_s, keys, clock, a.links)
+
+
+async def open_driven(
+    db_path: Path,
+    scenario: Scenario,
+    fleet: Fleet,
+    fresh: bool,
+    address: BrokerAddress,
+    stack: contextlib.ExitStack | contextlib.AsyncExitStack,
+) -> Opened:
+    """This operation's store (a new one, or an unfinished one resumed unless ``fresh``), with its id, its
+    start, the fleet's keys (kept when the fleet made them) and a fresh clock of the fleet's."""
+    said = archive_previous(db_path, scenario, fresh)
+    await refuse_if_driven(db_path, address)
+    store = stack.enter_context(Store(db_path))
+    op = store.meta("operation_id") or new_operation_id()
+    started = float(store.meta("operation_started_s") or time.time())
+    keys, keep = fleet.report_keys(scenario, store.meta("simulation_keys"))
+    if keep:  # keys made for this run: an attached console needs them
+        store.set_meta("simulation_keys", encode_keys(keys))
+    store.set_meta("operation_id", op)
+    store.set_meta("operation_started_s", repr(started))
+    clock = fleet.clock()  # a fresh clock: the fleet's vehicles start now
+    store.set_meta("clock", clock.to_json())
+    store.set_meta("links", json.dumps(fleet.links))
+    return Opened(store, op, started, keys, clock, fleet.links, said)

@@ -14,8 +14,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import json
-import time
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from types import TracebackType
@@ -27,23 +25,16 @@ from aoa_rescue.bus.collector import Collector, VehicleGaps
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.ground.commands import READY_TIMEOUT_S, Commands
+from aoa_rescue.ground.ending import all_landed, drain, landing_report, wait_landed
 from aoa_rescue.ground.events import Event, EventLog
-from aoa_rescue.ground.fleet import FieldFleet, Fleet, FleetContext, OperationClock, decode_keys, encode_keys
+from aoa_rescue.ground.fleet import FieldFleet, Fleet, FleetContext, OperationClock
 from aoa_rescue.ground.inflight import InFlight
 from aoa_rescue.ground.mapping import operation_geojson
-from aoa_rescue.ground.opening import (
-    archive_previous,
-    attach_copy,
-    new_operation_id,
-    refuse_if_driven,
-    remember,
-)
+from aoa_rescue.ground.opening import Opened, new_operation_id, open_attached, open_driven, remember
 from aoa_rescue.ground.progress import TeamProgress
 from aoa_rescue.ground.state import OperationState
 from aoa_rescue.ground.tak import TakFeed
 from aoa_rescue.ground.vehicles import LOST_AFTER_S, Telemetry, VehicleState
-from aoa_rescue.link.commands import MissionState
-from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.fleet import UploadOutcome
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.policy import TransferPolicy
@@ -63,8 +54,6 @@ __all__ = [
     "remember",
 ]
 
-ATTACH_WAIT_S = 30.0  # --attach started with (or just before) the run: how long to wait for its store
-QUIET_S = 1.0  # the end of an operation: no report nor status for this long means none is on its way
 CONNECT_S = 10.0  # how long the broker may take to accept the collector
 
 
@@ -236,48 +225,27 @@ class Ground:
             return BrokerAddress.parse(self.broker_url, bus.username, bus.tls_ca_file)
         return (await self._stack.enter_async_context(EmbeddedBroker())).address
 
-    async def _open_attached(self) -> tuple[Store, float]:
-        """A private copy of the driving run's store, its operation, keys, clock and links."""
-        store = self._stack.enter_context(Store(":memory:"))
-        a = await attach_copy(self.db_path, store, ATTACH_WAIT_S)
-        if not a.op:
-            raise AoaRescueError(f"--attach: {self.db_path} names no operation")
-        self.op = a.op
-        self.keys = (
-            decode_keys(a.keys_text) if a.keys_text else self.fleet.report_keys(self.scenario, None)[0]
-        )
-        self.op_clock = (
-            OperationClock.from_json(a.clock_text) if a.clock_text else OperationClock(a.started_s)
-        )
-        self._use_links(a.links)
-        return store, a.started_s
-
-    async def _open_driven(self, address: BrokerAddress) -> tuple[Store, float]:
-        """This operation's store (a new one, or an unfinished one resumed), its keys and the fleet's clock."""
-        said = archive_previous(self.db_path, self.scenario, self.fresh)
-        if said:
-            self.log("info", said)
-        await refuse_if_driven(self.db_path, address)
-        store = self._stack.enter_context(Store(self.db_path))
-        self.op = store.meta("operation_id") or new_operation_id()
-        started = float(store.meta("operation_started_s") or time.time())
-        self.keys, keep = self.fleet.report_keys(self.scenario, store.meta("simulation_keys"))
-        if keep:  # keys made for this run: an attached console needs them
-            store.set_meta("simulation_keys", encode_keys(self.keys))
-        store.set_meta("operation_id", self.op)
-        store.set_meta("operation_started_s", repr(started))
-        remember(store, self.scenario, self.planned)
-        self.op_clock = self.fleet.clock()  # a fresh clock: the fleet's vehicles start now
-        store.set_meta("clock", self.op_clock.to_json())
-        store.set_meta("links", json.dumps(self.fleet.links))
-        self._use_links(self.fleet.links)
-        self.state.store = store
-        return store, started
+    def _opened(self, o: Opened) -> tuple[Store, float]:
+        """Take the store's operation, keys, clock and links."""
+        self.op, self.keys, self.op_clock = o.op, o.keys, o.clock
+        self._use_links(o.links)
+        if not self.attached:
+            self.state.store = o.store
+        return o.store, o.started_s
 
     async def _start(self) -> None:
         s = self._stack
         address = await self._address()
-        store, started = await (self._open_attached() if self.attached else self._open_driven(address))
+        if self.attached:
+            opened = await open_attached(self.db_path, self.scenario, self.fleet, self._stack)
+        else:
+            opened = await open_driven(
+                self.db_path, self.scenario, self.fleet, self.fresh, address, self._stack
+            )
+            remember(opened.store, self.scenario, self.planned)
+            if opened.said:
+                self.log("info", opened.said)
+        store, started = self._opened(opened)
         loop = asyncio.get_running_loop()
         col = Collector(
             self.scenario,
@@ -435,31 +403,16 @@ class Ground:
     # --- the end of the flight -----------------------------------------------------------------------
 
     def complete(self) -> bool:
-        """True once every vehicle reports its mission complete and has landed and disarmed (ArduCopter
-        stays in AUTO after landing; the mission state and the disarm say it is over)."""
-        return all(v.landed() for v in self.vehicles.values())
+        """True once every vehicle reports its mission complete and has landed and disarmed."""
+        return all_landed(self.vehicles)
 
     def landing_report(self) -> list[tuple[str, bool, str]]:
         """Per vehicle: label, landed and complete, and what it last reported (for the end of a run)."""
-        out = []
-        for v in self.vehicles.values():
-            known = v.mission_state in {int(m) for m in MissionState}
-            state = MissionState(v.mission_state).name.lower() if known else "?"
-            alt = "?" if v.alt_m is None else f"{v.alt_m:.1f} m"
-            text = f"{'disarmed' if not v.armed else 'ARMED'}, altitude {alt}, mission {state}, mode {v.mode}"
-            out.append((v.label, v.landed(), text))
-        return out
+        return landing_report(self.vehicles)
 
     async def wait_complete(self, timeout_s: float) -> None:
         """Until every mission is complete (LinkError after ``timeout_s``)."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
-        while not self.complete():
-            self.check()
-            if loop.time() > deadline:
-                late = [v.label for v in self.vehicles.values() if not v.landed()]
-                raise LinkError(f"missions not complete after {timeout_s:.0f} s: {', '.join(late)}")
-            await asyncio.sleep(0.05)
+        await wait_landed(self.vehicles, self.check, timeout_s)
 
     def flight_timeout_s(self) -> float:
         """How long the flight may take (the fleet's bound on the longest planned schedule)."""
@@ -467,30 +420,9 @@ class Ground:
         return self.fleet.flight_bound_s(duration)
 
     async def drain(self, timeout_s: float = 30.0) -> OperationEstimate:
-        """Wait (bounded) until the collector has every report the vehicles say they made and the bus has
-        been quiet for ``QUIET_S`` (a count still on its way would otherwise look complete), asking the
-        agents for what is missing; then fuse and record."""
-        c = self.collector
-        assert c is not None
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
-        await self.fleet.flush(timeout_s)
-
-        def waiting() -> bool:
-            quiet = time.monotonic() - c.last_message_s >= QUIET_S
-            return not quiet or any(g.missing for g in self.gaps())
-
-        asked = -1.0
-        while waiting() and loop.time() < deadline:
-            self.check()
-            if loop.time() - asked >= 1.0:  # onboard agents send again what the ground misses
-                await c.request_resend([g for g in self.gaps() if g.missing])
-                asked = loop.time()
-            await asyncio.sleep(0.05)
-        self.check()
-        est = c.fuse_now()
-        c.record(est)
-        return est
+        """Every report the vehicles say they made, or the bound (``ending.drain``); then fuse and record."""
+        assert self.collector is not None
+        return await drain(self.collector, self.fleet, self.check, timeout_s)
 
     def gaps(self) -> list[VehicleGaps]:
         """Per vehicle, the reports it made (as its status says) that the ground has not stored."""
