@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint figures bench missions clean
+.PHONY: demo test test-all lint figures bench missions clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -20,10 +20,15 @@ demo: $(STAMP)
 missions: $(STAMP)
 	for s in single-drf single-trf demo; do rm -rf missions/$$s; $(BIN)/plan-mission missions/$$s.toml --out missions/$$s || exit 1; done
 
+# the default tier: lint, types and every test not marked slow (one of each path end to end, ≤ 5 min)
 test: $(STAMP)
 	$(BIN)/ruff check src tests sim
 	$(BIN)/mypy src/aoa_rescue
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
+
+# the rest: the long flights, the 20-kill and 50 k-flood versions, both dialects, third-party peers
+test-all: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m slow
 
 figures: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/aoa-rescue figures --out docs/figures

@@ -44,6 +44,7 @@ def test_the_final_interval_covers_despite_stopping_on_the_data(kind: str, facto
     assert r.met.all()  # it flies on until the target is met (within the endurance bound)
 
 
+@pytest.mark.slow
 def test_termination_saves_stops_at_low_noise_and_extends_at_high_noise() -> None:
     legs = _legs()
     static = simulate_operations(_cfg("drf", 1.076, 1.0, 0.5, False), N, np.random.default_rng(8), legs)
@@ -71,6 +72,7 @@ def test_a_designed_drf_is_not_ambiguous_after_its_initial_stops() -> None:
     assert np.percentile(np.abs(r.error_deg), 99.9) < 5.0  # no mirror solutions at the end
 
 
+@pytest.mark.slow
 def test_the_study_command_writes_its_table(tmp_path: Path) -> None:
     p = subprocess.run(
         [sys.executable, "-m", "aoa_rescue.cli", "study", "adaptive", "--out", str(tmp_path), "--operations", "100"],

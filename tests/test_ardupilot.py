@@ -199,6 +199,7 @@ async def _fly(path: Path, out: Path) -> tuple[Ground, Any]:
     return g, est
 
 
+@pytest.mark.slow
 def test_cr_measures_every_explorer_stop_however_long_the_legs_take(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -224,6 +225,7 @@ def test_cr_measures_every_explorer_stop_however_long_the_legs_take(
     assert len(team.stops_used) < k or not math.isfinite(team.std_rad)
 
 
+@pytest.mark.slow
 def test_ground_says_which_vehicle_sends_no_telemetry(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -244,7 +246,9 @@ def test_ground_says_which_vehicle_sends_no_telemetry(
 
     async def main() -> list[str]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
-        async with Ground(prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
+        async with Ground(
+            prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True
+        ) as g:
             await asyncio.sleep(ground.TELEMETRY_CHECK_S + 2.5)
             return [e.text for e in g.events]
 
@@ -254,6 +258,7 @@ def test_ground_says_which_vehicle_sends_no_telemetry(
     assert "GLOBAL_POSITION_INT" in said[0] and "MISSION_CURRENT" in said[0]
 
 
+@pytest.mark.slow
 def test_ground_asks_again_after_a_vehicle_reboot(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A reboot forgets what was asked (every stream back to 0): the ground notices the silence, names the
     vehicle, asks again, and the telemetry comes back (the onboard agents, which ask too, are kept quiet)."""
@@ -263,7 +268,9 @@ def test_ground_asks_again_after_a_vehicle_reboot(tmp_path: Path, monkeypatch: p
 
     async def main() -> tuple[list[str], float]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
-        async with Ground(prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
+        async with Ground(
+            prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True
+        ) as g:
             er = next(label for label in g.vehicles if "/er1 " in label)
             await asyncio.sleep(2.0)
             assert "GLOBAL_POSITION_INT" in g.vehicles[er].seen_s

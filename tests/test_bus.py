@@ -212,8 +212,7 @@ async def test_broker_restart_mid_mission_loses_nothing(
                 mosquitto.stop()
                 for r in reports[half:]:  # published while the broker is down: buffered in the vehicles
                     reps[r.vehicle].submit(r)
-                await asyncio.sleep(0.5)
-                assert sum(r.pending for r in reps.values()) > 0
+                await until(lambda: sum(r.pending for r in reps.values()) > 0, 5)
                 mosquitto.start()
                 await until(lambda: col.counts["accepted"] == len(reports), 30)
             finally:

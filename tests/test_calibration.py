@@ -96,6 +96,7 @@ def test_far_field_bearings_are_calibrated(name: str) -> None:
     assert Band(N_TEAM).problems(z / 1.12) and Band(N_TEAM).problems(z * 1.12)
 
 
+@pytest.mark.slow
 def test_gnss_error_and_clock_offsets_are_in_the_covariance() -> None:
     """Reported positions off by 0.3 m per axis and clocks off by 0.3 m (as lengths): still calibrated; the
     same data judged as if those errors were not there is not (the intervals would be too narrow)."""
@@ -115,6 +116,7 @@ def test_gnss_error_and_clock_offsets_are_in_the_covariance() -> None:
     assert np.mean(np.abs(zn) < 1.96) < Band(N_TEAM).coverage[0]
 
 
+@pytest.mark.slow
 def test_operation_bearings_and_fix_are_calibrated_with_every_noise_on() -> None:
     """The demo's three teams 300–630 m from the emitter, GNSS error and clock offsets on: each bearing
     (spherical model at the fix's range) and the 95 % fix ellipse."""
@@ -149,6 +151,7 @@ def test_operation_bearings_and_fix_are_calibrated_with_every_noise_on() -> None
     assert lo <= float(np.mean(np.array(m2) < stats.chi2.ppf(0.95, 2))) <= hi
 
 
+@pytest.mark.slow
 def test_synthetic_stops_match_the_report_path() -> None:
     """The fast path is the report path without the reports: equal without noise, the same covariance with."""
     s = load_scenario(ROOT / "missions" / "demo.toml")

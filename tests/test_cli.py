@@ -143,6 +143,7 @@ def test_bad_input_is_one_line_and_exit_2(args: list[str], needle: str) -> None:
     assert p.stdout == ""
 
 
+@pytest.mark.slow
 def test_figures_write_png_and_csv(tmp_path: Path) -> None:
     p = run("figures", "--out", str(tmp_path), "--trials", "2000", "--no-claims")
     assert p.returncode == 0, p.stderr
@@ -159,6 +160,7 @@ def test_figures_write_png_and_csv(tmp_path: Path) -> None:
     assert len(lines) == 44 and lines[-1].startswith("sweeps: 44/44 rows")
 
 
+@pytest.mark.slow
 def test_parallel_sweeps_equal_the_serial_sweep() -> None:
     """Each (sweep, K) job draws from its own seed: two processes give the serial result bit for bit."""
     from aoa_rescue.studies.figures import PAPER, sweep, sweeps_parallel
@@ -185,6 +187,7 @@ def test_claims_table_reads_the_committed_summary() -> None:
     assert rows["var[Â0] = 2c²σn²/ΣL²(k) for the TRF (eq. 10)"][2] == "agrees"
 
 
+@pytest.mark.slow
 def test_bad_files_and_keys_are_one_line_and_exit_2(tmp_path: Path) -> None:
     """Each case a new user hit as a traceback: now one line naming the thing, exit 2, nothing on stdout."""
     scenario = str(ROOT / "missions" / "single-trf.toml")

@@ -45,6 +45,7 @@ async def until(pilot: object, cond: object, timeout_s: float = 30.0) -> None:
         await pilot.pause(0.05)  # type: ignore[attr-defined]
 
 
+@pytest.mark.slow
 async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
     # at the demo's 10×: vehicles started a moment apart on a loaded machine stay together, because the
     # ground ends each CR's hold only once its explorers are done
@@ -53,7 +54,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
     out = tmp_path / "out"
     app = ConsoleApp(lambda: Ground(prepare_operation(s, out), out, fleet=SimulatedFleet(s)))
     async with app.run_test(size=(80, 24)) as pilot:
-        await app.wait_ready()
+        await asyncio.wait_for(app.wait_ready(), 30)
         g = app.ground
         assert g is not None
         await pilot.press("u")
@@ -62,7 +63,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await pilot.press("y")  # "Arm and launch ALL vehicles?"
         await until(pilot, g.complete, 130)  # about 20 s alone at 10×; a loaded CI machine slows it
         await g.drain()
-        await pilot.pause(0.5)
+        await until(pilot, lambda: "fix 46.52" in str(app.query_one("#estimate", Static).render()), 10)
         text = str(app.query_one("#estimate", Static).render())
         # alpha flies adaptively (missions/demo.toml) and ends measuring on its target after 2 or 3 stops
         # (with what an explorer had begun of the next one when the command reached it, under load)
@@ -74,7 +75,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         assert "fix 46.52" in text and "you→fix" in text and " plan " in text
         assert re.search(r" σ    (\d\.\d\d ){3}\d\.\d\d", text), text  # σ after each of the 4 stops
         await pilot.press("m")
-        await pilot.pause(0.4)
+        await until(pilot, lambda: "X fix" in str(app.query_one("#estimate", Static).render()), 5)
         shown = str(app.query_one("#estimate", Static).render())
         assert "X fix" in shown and "compass" in shown and "A" in shown
         assert "+ CR, 1/2 ER stops, * bearing" in shown and "*" in shown.split("alpha:")[0]
@@ -87,13 +88,12 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         assert g.collector is not None
         made = next(x for x in g.gaps() if x.vehicle == "er1" and x.team == "bravo").announced
         g.collector.announced_seq[("bravo", "er1")] = made + 5
-        await pilot.pause(0.6)
-        assert str(table.get_cell("bravo/er1 (sysid 5)", "rep")).endswith("-5")
+        await until(pilot, lambda: str(table.get_cell("bravo/er1 (sysid 5)", "rep")).endswith("-5"), 5)
         # RTL asks first: "n" cancels, "y" sends it
         await pilot.press("r")
         assert isinstance(app.screen, Confirm)
         await pilot.press("n")
-        await pilot.pause(0.2)
+        await until(pilot, lambda: not isinstance(app.screen, Confirm), 5)  # the "no" has been taken
         assert not any("return to launch" in e for e in events(app))
         await pilot.press("r")
         await pilot.press("y")
@@ -114,11 +114,14 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
     assert "alpha" in final and "fix" in final
 
 
+@pytest.mark.slow
 async def test_a_vehicle_going_offline_is_highlighted_within_two_heartbeats(tmp_path: Path) -> None:
     s = load_scenario(scenario_file("single-trf", tmp_path))
-    app = ConsoleApp(lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s)))
+    app = ConsoleApp(
+        lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s))
+    )
     async with app.run_test(size=(80, 24)) as pilot:
-        await app.wait_ready()
+        await asyncio.wait_for(app.wait_ready(), 30)
         g = app.ground
         assert g is not None
         await until(pilot, lambda: all(v.last_heartbeat_s is not None for v in g.vehicles.values()), 10)
@@ -141,21 +144,27 @@ async def test_a_vehicle_going_offline_is_highlighted_within_two_heartbeats(tmp_
         assert any("link back" in e for e in events(app))
 
 
+@pytest.mark.slow
 async def test_console_shows_a_start_up_error_instead_of_a_traceback(tmp_path: Path) -> None:
     s = load_scenario(scenario_file("single-trf", tmp_path))
     app = ConsoleApp(
-        lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s), broker="mqtt://127.0.0.1:1")
+        lambda: Ground(
+            prepare_operation(s, tmp_path / "out"),
+            tmp_path / "out",
+            fleet=SimulatedFleet(s),
+            broker="mqtt://127.0.0.1:1",
+        )
     )
     async with app.run_test(size=(80, 24)) as pilot:
         await asyncio.wait_for(app.wait_ready(), 30)
-        await pilot.pause(0.2)
-        log = app.query_one("#events", RichLog)
-        assert any(
-            "cannot start: broker mqtt://127.0.0.1:1: not reachable within 10 s" in str(line.text)
-            for line in log.lines
+        await until(
+            pilot,
+            lambda: "cannot start: broker mqtt://127.0.0.1:1: not reachable within 10 s" in events_text(app),
+            5,
         )
 
 
+@pytest.mark.slow
 async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) -> None:
     """`aoa-rescue run` drives the operation; the console watches it (store, bus, telemetry), read-only;
     a console started after the run still shows the final picture from the store."""
@@ -193,9 +202,11 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
             text=True,
         )
         s = load_scenario(path)
-        app = ConsoleApp(lambda: Ground(prepare_operation(s, out, write=False), out, attach=True), web=WebConfig(port=0))
+        app = ConsoleApp(
+            lambda: Ground(prepare_operation(s, out, write=False), out, attach=True), web=WebConfig(port=0)
+        )
         async with app.run_test(size=(80, 24)) as pilot:
-            await app.wait_ready()
+            await asyncio.wait_for(app.wait_ready(), 30)
             g = app.ground
             assert g is not None, events_text(app)
             assert app.page is not None  # the map page of the attached console: no actions, refused
@@ -226,7 +237,7 @@ async def test_console_attaches_to_a_run_and_survives_a_restart(tmp_path: Path) 
         # a new console after the run: the picture comes back from the store
         again = ConsoleApp(lambda: Ground(prepare_operation(s, out, write=False), out, attach=True))
         async with again.run_test(size=(80, 24)) as pilot:
-            await again.wait_ready()
+            await asyncio.wait_for(again.wait_ready(), 30)
             g2 = again.ground
             assert g2 is not None
             await until(pilot, lambda: g2.estimate is not None, 10)
@@ -241,27 +252,34 @@ async def test_a_safety_refusal_is_shown_in_the_event_log(tmp_path: Path) -> Non
     path = scenario_file("single-trf", tmp_path)
     path.write_text(path.read_text().replace("altitude_m = 30", "altitude_m = 130"))
     s = load_scenario(path)
-    app = ConsoleApp(lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s)))
+    app = ConsoleApp(
+        lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s))
+    )
     async with app.run_test(size=(80, 24)) as pilot:
         await asyncio.wait_for(app.wait_ready(), 30)
-        await pilot.pause(0.2)
-        text = "".join(str(line.text) for line in app.query_one("#events", RichLog).lines)  # the log wraps
-        assert (
-            "cannot start: safety: alpha/er1 (sysid 2) item 1: altitude 130 m (max_altitude_m = 120)" in text
+        want = "cannot start: safety: alpha/er1 (sysid 2) item 1: altitude 130 m (max_altitude_m = 120)"
+        # the log wraps long lines: read it joined
+        await until(
+            pilot,
+            lambda: want in "".join(str(line.text) for line in app.query_one("#events", RichLog).lines),
+            5,
         )
 
 
+@pytest.mark.slow
 async def test_start_is_refused_without_a_verified_upload(tmp_path: Path) -> None:
     s = load_scenario(scenario_file("single-trf", tmp_path))
-    app = ConsoleApp(lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s)))
+    app = ConsoleApp(
+        lambda: Ground(prepare_operation(s, tmp_path / "out"), tmp_path / "out", fleet=SimulatedFleet(s))
+    )
     async with app.run_test(size=(80, 24)) as pilot:
-        await app.wait_ready()
+        await asyncio.wait_for(app.wait_ready(), 30)
         g = app.ground
         assert g is not None
         await pilot.press("s")
-        await pilot.pause(0.3)
+        await until(pilot, lambda: isinstance(app.screen, Confirm), 5)
         await pilot.press("n")  # a "no" launches nothing and says nothing
-        await pilot.pause(0.5)
+        await until(pilot, lambda: not isinstance(app.screen, Confirm), 5)  # the "no" has been taken
         assert not any(e.startswith("start") for e in events(app))
         await pilot.press("s")
         await pilot.press("y")
@@ -271,6 +289,7 @@ async def test_start_is_refused_without_a_verified_upload(tmp_path: Path) -> Non
         assert not any(f.flight.armed for f in g.fleet.fakes.values())
 
 
+@pytest.mark.slow
 async def test_a_simulation_never_resumes_an_unfinished_store(tmp_path: Path) -> None:
     """A simulated console killed mid-operation leaves an unfinished store; the next simulated one on the
     same directory starts a new operation (its fake vehicles start on the ground again, its clock at

@@ -335,9 +335,12 @@ def _wait_for(cond: object, timeout_s: float) -> bool:
 
 
 @needs_mosquitto
-def test_collector_sigkilled_at_20_moments_loses_nothing_acknowledged(tmp_path: Path) -> None:
-    """A stream of ~550 reports; the collector is SIGKILLed 20 times at random moments and restarted; at
-    the end every report the broker acknowledged to a vehicle is in the store exactly once."""
+@pytest.mark.parametrize(
+    "times", [pytest.param(2, id="2-kills"), pytest.param(20, id="20-kills", marks=pytest.mark.slow)]
+)
+def test_collector_sigkilled_at_random_moments_loses_nothing_acknowledged(tmp_path: Path, times: int) -> None:
+    """A stream of ~550 reports; the collector is SIGKILLed ``times`` times at random moments and
+    restarted; at the end every report the broker acknowledged to a vehicle is in the store exactly once."""
     broker = Mosquitto(tmp_path, durable=True)
     broker.start()
     try:
@@ -354,7 +357,7 @@ def test_collector_sigkilled_at_20_moments_loses_nothing_acknowledged(tmp_path: 
         rng = random.Random(20)
         kills = 0
         try:
-            for _ in range(20):
+            for _ in range(times):
                 time.sleep(rng.uniform(0.1, 0.6))
                 col.send_signal(signal.SIGKILL)
                 col.wait(10)
@@ -373,11 +376,12 @@ def test_collector_sigkilled_at_20_moments_loses_nothing_acknowledged(tmp_path: 
             pub.kill()
             pub.wait(10)
         stored = _stored(db)
-        assert len(stored) == len(set(stored)) == len(sent) and kills == 20
+        assert len(stored) == len(set(stored)) == len(sent) and kills == times
     finally:
         broker.stop()
 
 
+@pytest.mark.slow
 @needs_mosquitto
 def test_mosquitto_sigkilled_with_a_queue_for_the_collector_loses_nothing(tmp_path: Path) -> None:
     broker = Mosquitto(tmp_path, durable=True)
@@ -436,6 +440,7 @@ async def test_a_second_driving_ground_station_is_refused(
         broker.stop()
 
 
+@pytest.mark.slow
 @needs_mosquitto
 async def test_a_flood_of_50k_forged_reports_changes_nothing(tmp_path: Path) -> None:
     """While genuine signed reports stream in, another process floods the operation's topic with 50 000
@@ -518,6 +523,7 @@ def _operation_scenario(port: int | None, speedup: int = 50) -> Scenario:
     return parse_scenario(tomllib.loads(text), name="op")
 
 
+@pytest.mark.slow
 @needs_mosquitto
 async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
@@ -576,6 +582,7 @@ async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
         broker.stop()
 
 
+@pytest.mark.slow
 @needs_mosquitto
 async def test_a_broker_outage_longer_than_the_flight_is_an_incomplete_result(tmp_path: Path) -> None:
     from aoa_rescue.cli.run import _say_incomplete
@@ -602,6 +609,7 @@ async def test_a_broker_outage_longer_than_the_flight_is_an_incomplete_result(tm
     assert "INCOMPLETE" in text and "broker was unreachable when the flight ended" in text
 
 
+@pytest.mark.slow
 async def test_a_collector_that_cannot_store_takes_the_operation_down(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

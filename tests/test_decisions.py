@@ -45,6 +45,7 @@ def _band(p: float) -> tuple[float, float]:
     return float(lo) / N, float(hi) / N
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("factor", [1.0, 2.0])
 def test_the_interval_stays_honest_when_the_noise_is_not_the_planned_one(factor: float) -> None:
     """True noise ``factor`` × the planned one, 2000 operations. At the planned noise the scatter test
@@ -82,6 +83,7 @@ def _reports(team: TeamConfig, plan: TeamPlan, sc: Scenario, factor: float, seed
     return synthetic_reports(true, plan, sc.simulation.emitter, sc.simulation, np.random.default_rng(seed))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("factor", "low", "high"), [(0.5, 0.0, 0.0), (2.0, 0.9, 1.0)])
 def test_a_re_plan_extends_the_stops_only_when_the_noise_is_larger_than_planned(
     factor: float, low: float, high: float

@@ -131,6 +131,7 @@ def test_kml_read_by_fastkml_matches_the_geojson(demo: MissionSet, tmp_path: Pat
     assert sum("bearing" in n and "(2σ)" in n for n in names) == 3
 
 
+@pytest.mark.slow
 def test_plan_mission_writes_the_whole_operation_for_mapping_tools(tmp_path: Path) -> None:
     p = subprocess.run(
         [str(Path(sys.executable).parent / "plan-mission"), str(ROOT / "missions" / "demo.toml"), "--out", str(tmp_path)],

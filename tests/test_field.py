@@ -33,6 +33,7 @@ def test_run_without_a_reachable_broker_is_refused(
     assert "names no broker" in err and "127.0.0.1" in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_a_vehicle_that_delivers_nothing_is_said_in_flight_and_fails_the_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -79,7 +80,9 @@ def test_a_drone_away_from_its_takeoff_point_is_not_armed(
 
     async def run() -> tuple[bool, list[str], bool]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
-        async with Ground(prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True) as g:
+        async with Ground(
+            prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True
+        ) as g:
             assert all(o.ok for o in await g.upload())
             started = await g.start()
             return started, [e.text for e in g.events], any(f.flight.armed for f in g.fleet.fakes.values())

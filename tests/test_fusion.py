@@ -55,6 +55,7 @@ def test_design_estimators_equal_the_formation_ones() -> None:
         E.mle_design(np.zeros(3), np.zeros(3), np.eye(3))
 
 
+@pytest.mark.slow
 def test_stop_covariance_matches_brute_force(demo: tuple[Scenario, ScenarioPlan]) -> None:
     """The analytic covariance of the pulse-averaged DToAs against 3000 simulated data sets."""
     s, plan = demo

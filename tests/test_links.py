@@ -147,6 +147,7 @@ def test_one_serial_radio_carries_two_vehicles() -> None:
         assert asyncio.run(run(path)) == [True, True]
 
 
+@pytest.mark.slow
 def test_run_simulates_tcp_links(tmp_path: Path) -> None:
     """A scenario whose vehicles are reached by ``tcp:`` flies end to end in simulation (the fake vehicles
     are TCP servers, as SITL is)."""

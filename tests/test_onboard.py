@@ -210,6 +210,7 @@ def _until_measured(f: Field, run: subprocess.Popen[str], n: int) -> None:
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_agent_sigkilled_mid_stop_and_restarted_loses_nothing(tmp_path: Path) -> None:
     """SIGKILL er1's agent once it has measured a few pulses of its stops, restart it on the same outbox:
     numbering continues, what was never acknowledged is sent again, nothing is stored twice."""
@@ -226,6 +227,7 @@ def test_agent_sigkilled_mid_stop_and_restarted_loses_nothing(tmp_path: Path) ->
         assert f.outbox_count("er1") > before  # it went on measuring after the restart
 
 
+@pytest.mark.slow
 def test_broker_gone_for_a_stop_and_back_without_its_store(tmp_path: Path) -> None:
     """mosquitto killed for about one hover and restarted empty (its sessions and queues gone): the agents
     buffer, publish their backlog when it returns, and whatever reached nobody (the ground was not yet
@@ -249,6 +251,7 @@ def test_broker_gone_for_a_stop_and_back_without_its_store(tmp_path: Path) -> No
         assert reports.get("resend_requests", 0) >= 1
 
 
+@pytest.mark.slow
 def test_a_failed_receiver_is_said_through_the_autopilot_while_the_team_flies(tmp_path: Path) -> None:
     """er1's UWB receiver cannot be opened: its agent says so in a STATUSTEXT to its autopilot, the fake
     vehicle routes it to the ground station as ArduPilot routes between its ports, and ``run`` prints it

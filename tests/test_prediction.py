@@ -43,6 +43,7 @@ def test_the_prediction_uses_the_fusions_covariance() -> None:
     assert math.isinf(predicted_std_deg(tp.stops_en_m[:0], 1, team.dtoa_sigma_m))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "noise"),
     [("single-drf", {}), ("single-trf", {"gnss_sigma_m": 0.2, "clock_offset_sigma_m": 0.1})],

@@ -45,6 +45,7 @@ def test_demo_end_to_end_json_and_replay(tmp_path: Path, capsys: pytest.CaptureF
     assert "replay matches the recorded estimates and decisions" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_run_table_output_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     scenario = with_free_ports("single-drf", tmp_path)
     assert main(["run", str(scenario), "--simulate", "--out", str(tmp_path / "o")]) == 0
@@ -61,6 +62,7 @@ def test_run_table_output_and_errors(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "no such store" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_second_run_starts_a_new_store(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """Pulses of an earlier flight never mix with a new one: the old store is kept aside."""
     scenario = with_free_ports("single-trf", tmp_path)
@@ -75,6 +77,7 @@ def test_a_second_run_starts_a_new_store(tmp_path: Path, capsys: pytest.CaptureF
     assert len(list(out.glob("operation-*.db"))) == 1
 
 
+@pytest.mark.slow
 def test_run_signs_its_mavlink_links(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`run --signing-key`: every link signed, and the fake vehicles (which then ignore unsigned commands)
     get the same key; the operation completes. Without the key on our side the same vehicles would not
@@ -101,6 +104,7 @@ def test_run_signs_its_mavlink_links(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert doc["complete"] and doc["teams"][0]["stops_used"] == 3 and doc["operation"]
 
 
+@pytest.mark.slow
 def test_a_team_stops_measuring_once_its_target_is_met(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -125,6 +129,7 @@ def test_a_team_stops_measuring_once_its_target_is_met(
     assert "replay matches the recorded estimates and decisions" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_a_team_re_plans_its_stops_in_flight(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], autopilot: str
@@ -168,6 +173,7 @@ def test_a_team_re_plans_its_stops_in_flight(
     assert "in-flight decisions" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_a_noise_larger_than_planned_extends_the_stops_and_replays(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -214,6 +220,7 @@ def _measured(out: Path) -> tuple[set[tuple[object, ...]], set[tuple[object, ...
     return ers, {tuple(r) for r in rows if r[0] == "cr" and r[2] in heard}
 
 
+@pytest.mark.slow
 def test_a_simulation_repeats_exactly_at_any_speed_up(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

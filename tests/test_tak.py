@@ -129,7 +129,7 @@ async def test_udp_feed_sends_new_estimates_at_once_and_unchanged_ones_each_peri
         async with TakFeed(
             cfg, demo.scenario.teams, "op2", lambda: state["est"], lambda _l, t: logs.append(t)
         ) as feed:
-            await asyncio.sleep(0.6)
+            await until(lambda: feed.looks >= 3, 5)  # connected, and it has looked (and found nothing) thrice
             assert got.events == []  # nothing to say before there is an estimate
             state["est"] = _estimate(demo, std_deg=1.0)
             await until(lambda: len(got.fixes()) == 1, 5)
@@ -146,6 +146,7 @@ async def test_udp_feed_sends_new_estimates_at_once_and_unchanged_ones_each_peri
         transport.close()
 
 
+@pytest.mark.slow
 @needs_openssl
 async def test_tls_feed_with_a_client_certificate_and_a_reconnect(demo: MissionSet, tmp_path: Path) -> None:
     c = make_certs(tmp_path)
@@ -184,6 +185,7 @@ async def test_tls_feed_with_a_client_certificate_and_a_reconnect(demo: MissionS
     server.close()
 
 
+@pytest.mark.slow
 @needs_openssl
 async def test_a_client_without_the_certificate_is_refused_and_retried_not_fatal(
     demo: MissionSet, tmp_path: Path

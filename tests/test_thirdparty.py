@@ -31,6 +31,7 @@ def er1():  # type: ignore[no-untyped-def]
     return example_missions()[0].missions[1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("autopilot", [Autopilot.ARDUPILOT, Autopilot.PX4])
 async def test_mavsdk_uploads_to_and_downloads_from_the_fake(autopilot: Autopilot) -> None:
     m = replace(er1(), autopilot=autopilot)
@@ -97,6 +98,7 @@ def fake_in_thread(config: FakeVehicleConfig) -> Iterator[FakeVehicle]:
 MAVPROXY = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(
     MAVPROXY is None, reason="MAVProxy is not installed (make test installs it with --no-deps)"
 )
@@ -160,6 +162,7 @@ def _scenario_with_ports(tmp_path: Path, ports: list[int]) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_plan_mission_upload_against_three_fake_vehicle_processes(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -124,7 +124,10 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             assert any(e.text == "Start from the map page: done" for e in g.events)
             await until(g.complete, 90)
             await g.drain()
-            await asyncio.sleep(1.5)  # one more stream period
+            deadline = time.monotonic() + 10
+            while "m (95 %)" not in (await page.text_content("#fix") or ""):  # the next stream period
+                assert time.monotonic() < deadline, await page.text_content("#fix")
+                await asyncio.sleep(0.2)
             label = await page.text_content("#fix")
             assert label is not None and "±" in label and "m (95 %)" in label
             assert await page.evaluate(VISIBLE_JS, "path.aoa-flown") == 6  # the CRs go up and down only
@@ -286,6 +289,7 @@ async def test_a_vector_or_broken_tile_archive_is_refused(tmp_path: Path) -> Non
             parse_listen(bad)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("flags", "says"),
     [

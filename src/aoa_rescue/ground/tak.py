@@ -148,6 +148,7 @@ class TakFeed:
     ) -> None:
         self.config, self.teams, self.op, self.estimate, self.log = config, teams, op, estimate, log
         self.sent = 0  # events written
+        self.looks = 0  # times the feed has looked at the estimate while connected
         self.failures = 0  # connection attempts or writes that failed
         self._task: asyncio.Task[None] | None = None
         self._said_down = False
@@ -244,6 +245,7 @@ class TakFeed:
                 self.log("info", f"TAK {self.config.url}: connected")
                 self._said_down = False
             est = self.estimate()
+            self.looks += 1
             if est is not None and (est is not last or now - sent_at >= self.config.period_s):
                 for event in cot_events(self.teams, est, self.op, self.config.stale_s):
                     await tx.send_data(event)
