@@ -122,7 +122,7 @@ def ground_status_topic(op: str) -> str:
 
 
 def control_sig(key: bytes, topic: str, body: dict[str, Any]) -> str:
-    """HMAC-SHA256 (hex) of a control message from the ground (the operation claim, a resend request):
+    """HMAC-SHA256 (hex) of a control message (the ground's operation claim and resend requests, a vehicle's status):
     over its topic and its body without ``sig``/``sigs``, compact JSON with sorted keys, so a claim
     cannot be moved to another operation's topic nor a request to another vehicle's."""
     fields = {k: v for k, v in body.items() if k not in ("sig", "sigs")}

@@ -34,6 +34,7 @@ import socket
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import aiomqtt
 
@@ -50,6 +51,7 @@ from aoa_rescue.report import (
     ReportError,
     ToaReport,
     control_sig,
+    control_signed,
     estimate_topic,
     ground_status_topic,
     parse_toa_topic,
@@ -67,6 +69,7 @@ LOGGED_REJECTIONS = 10  # per reason; then one line every LOG_EVERY
 LOG_EVERY = 1000
 TIME_MARGIN_S = 120.0  # clock disagreement allowed between a vehicle's GNSS time and the ground's
 BATCH = 500
+RESEND_AGAIN_S = 3.0  # a range the ground asked for is asked again only after this long
 
 
 class Outcome(enum.Enum):
@@ -119,10 +122,13 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-async def check_claim(address: BrokerAddress, op: str, token: str = "") -> None:
+async def check_claim(
+    address: BrokerAddress, op: str, token: str = "", keys: Mapping[str, bytes] | None = None
+) -> None:
     """Raise :class:`GroundConflictError` if a live ground station other than ``token`` holds operation ``op``
     (its retained status says ``online``). A claim by a process of this machine that no longer exists (its
-    last will never reached the broker, say because the broker was killed too) is stale and ignored."""
+    last will never reached the broker, say because the broker was killed too) is stale and ignored, and
+    so is, with ``keys``, a claim no team's key signed (anyone on the broker can publish one)."""
     topic = ground_status_topic(op)
     got: dict[str, object] = {}
     async with address.client(f"aoa-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True) as c:
@@ -135,6 +141,9 @@ async def check_claim(address: BrokerAddress, op: str, token: str = "") -> None:
                         got = body if isinstance(body, dict) else {}
                     break
     if got.get("state") != "online" or (token and got.get("token") == token):
+        return
+    if keys and not any(control_signed(k, topic, got, team) for team, k in keys.items()):
+        log.warning("operation %s: a claim no team's key signed is retained on the broker: ignored", op)
         return
     pid, host = got.get("pid"), got.get("host")
     if host == socket.gethostname() and isinstance(pid, int) and not _pid_alive(pid):
@@ -188,6 +197,7 @@ class Collector:
             "started_s": started_s,  # the onboard agents' time base (``onboard``)
         }
         self.counts: collections.Counter[str] = collections.Counter()
+        self._asked: dict[tuple[str, str, int, int], float] = {}  # resend range → when last asked
         self.vehicle_status: dict[tuple[str, str], str] = {}
         self.vehicle_health: dict[tuple[str, str], str] = {}
         self._live: aiomqtt.Client | None = None
@@ -400,20 +410,38 @@ class Collector:
         return out
 
     async def _fuser(self, c: aiomqtt.Client) -> None:
+        """Fuse whenever new reports came (at most every ``fuse_interval_s``) and publish the estimates. A
+        fusion that fails is said (ERROR, the event log) and tried again with the next report: the
+        estimate must never freeze in silence while collection goes on."""
         while True:
             await asyncio.sleep(self.fuse_interval_s)
             if not self._dirty:
                 continue
             self._dirty = False
-            reports, version = list(self._reports.values()), self._version
-            est = self._fused(await asyncio.to_thread(fuse, self.scenario, reports, self.planned), version)
-            if est is not self.estimate or version < self._estimate_version:
-                continue
-            if not self.read_only:
-                for team, body in self.record(est).items():
-                    await c.publish(
-                        estimate_topic(self.op, team), json.dumps(body).encode(), qos=1, retain=True
+            try:
+                await self._fuse_and_publish(c)
+            except aiomqtt.MqttError as exc:  # the publish timed out: the connection's owner will notice
+                self.counts["estimate_publish_failed"] += 1
+                log.warning("collector: estimate not published (%s)", exc)
+            except Exception as exc:  # a bug in the fusion: loud, counted, and the collection goes on
+                self.counts["fusion_failed"] += 1
+                log.exception("collector: the fusion failed")
+                if self.on_event is not None and self.counts["fusion_failed"] in (1, 10, 100):
+                    self.on_event(
+                        "error",
+                        f"the fusion failed ({type(exc).__name__}: {exc}); the estimate is not current",
                     )
+
+    async def _fuse_and_publish(self, c: aiomqtt.Client) -> None:
+        reports, version = list(self._reports.values()), self._version
+        est = self._fused(await asyncio.to_thread(fuse, self.scenario, reports, self.planned), version)
+        if est is not self.estimate or version < self._estimate_version:
+            return
+        if not self.read_only:
+            for team, body in self.record(est).items():
+                await c.publish(
+                    estimate_topic(self.op, team), json.dumps(body).encode(), qos=1, retain=True, timeout=5.0
+                )
 
     # --- the loop ------------------------------------------------------------------------------------
 
@@ -424,8 +452,12 @@ class Collector:
         if c is None or self.read_only:
             return 0
         asked = 0
+        now = time.monotonic()
         for g in gaps:
             for first, last, _, _ in g.ranges[:max_ranges]:
+                if now - self._asked.get((g.team, g.vehicle, first, last), -math.inf) < RESEND_AGAIN_S:
+                    continue  # asked a moment ago: its answer may be on its way
+                self._asked[(g.team, g.vehicle, first, last)] = now
                 topic = resend_topic(self.op, g.team, g.vehicle)
                 request: dict[str, object] = {"first": first, "last": last}
                 key = self.keys.get(g.team)
@@ -439,7 +471,7 @@ class Collector:
 
     async def check_claim(self) -> None:
         """Raise :class:`GroundConflictError` if another live ground station holds this operation."""
-        await check_claim(self.address, self.op, str(self.claim["token"]))
+        await check_claim(self.address, self.op, str(self.claim["token"]), self.keys)
 
     async def release(self) -> None:
         """End the operation's broker session (a clean connect with its id), so nothing more is queued for it;
@@ -520,30 +552,61 @@ class Collector:
     def _on_message(self, topic: str, payload: bytes, qos: int) -> Outcome | None:
         parts = topic.split("/")
         if len(parts) == 6 and parts[5] == "status":
-            self._on_status((parts[3], parts[4]), payload)
+            self._on_status(topic, (parts[3], parts[4]), payload)
             return None
         return self.handle(topic, payload, qos)
 
-    def _on_status(self, key: tuple[str, str], payload: bytes) -> None:
+    def _status_body(self, topic: str, key: tuple[str, str], payload: bytes) -> dict[str, Any] | None:
+        """A vehicle's status, parsed and checked: None (and counted) when it is a cleared retained
+        message, malformed, or not signed with its team's key (a forged status must not announce reports
+        that were never made, nor make the ground ask for ranges an attacker chose)."""
+        if not payload:
+            self.counts["ignored:status_cleared"] += 1  # how MQTT clears a retained message
+            return None
+        try:
+            body = json.loads(payload[:MAX_PAYLOAD_BYTES])
+        except (ValueError, TypeError, RecursionError):
+            body = None
+        if not isinstance(body, dict) or not isinstance(body.get("state"), str):
+            self.counts["rejected:status_malformed"] += 1
+            return None
+        team_key = self.keys.get(key[0])
+        if team_key is not None and not control_signed(team_key, topic, body):
+            self.counts["rejected:status_unsigned" if "sig" not in body else "rejected:status_forged"] += 1
+            if self.counts["rejected:status_unsigned"] + self.counts["rejected:status_forged"] in (
+                1,
+                100,
+                10_000,
+            ):
+                log.warning("%s/%s: a status not signed with its team's key, ignored", *key)
+            return None
+        if team_key is None and not self.allow_unsigned:
+            self.counts["rejected:status_unsigned"] += 1
+            return None
+        return body
+
+    def _on_status(self, topic: str, key: tuple[str, str], payload: bytes) -> None:
         if key not in self._roles:
             self.counts["ignored:status_of_unknown_vehicle"] += 1
             return
-        try:
-            body = json.loads(payload[:MAX_PAYLOAD_BYTES])
-            state = str(body["state"])[:20]
-            seq = body.get("last_seq")
-        except (ValueError, TypeError, KeyError, RecursionError, AttributeError):
-            state, seq = payload[:20].decode(errors="replace"), None
-        if isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq < 2**53:
+        body = self._status_body(topic, key, payload)
+        if body is None:
+            return
+        state = str(body["state"])[:20]
+        seq = body.get("last_seq")
+        cap = self._cap[key] * max(1, self.stop_range.get(key[0], 1))  # more than it could ever have made
+        if isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= cap:
             self.announced_seq[key] = max(seq, self.announced_seq.get(key, 0))
+        elif seq is not None:
+            self.counts["rejected:status_seq"] += 1
         if self.vehicle_status.get(key) != state:
             log.info("%s/%s is %s", key[0], key[1], state)
             if self.on_event is not None:
                 self.on_event("error" if state == "offline" else "info", f"{key[0]}/{key[1]} is {state}")
         self.vehicle_status[key] = state
-        health = body.get("health") if isinstance(body, dict) else None
+        health = body.get("health")
         if isinstance(health, dict):
-            text = ", ".join(f"{str(k)[:20]}: {str(v)[:60]}" for k, v in sorted(health.items())[:5])
+            text = ", ".join(f"{str(k)[:20]}: {str(v)[:60]}" for k, v in sorted(health.items(), key=str)[:5])
             if self.vehicle_health.get(key) != text and self.on_event is not None:
                 bad = any(str(v) != "ok" for v in health.values())
                 self.on_event("warning" if bad else "info", f"{key[0]}/{key[1]} {text}")

@@ -22,20 +22,31 @@ from collections.abc import Callable
 import aiomqtt
 
 from aoa_rescue.bus.broker import BrokerAddress
-from aoa_rescue.report import Measurement, ToaReport, status_topic, toa_topic
+from aoa_rescue.report import Measurement, ToaReport, control_sig, status_topic, toa_topic
 
 __all__ = ["Reporter", "status_payload"]
 
 log = logging.getLogger(__name__)
 
 
-def status_payload(state: str, last_seq: int | None = None, health: dict[str, str] | None = None) -> bytes:
-    """The JSON of a vehicle's status topic (``health``: the onboard agent's sensor and time source)."""
+def status_payload(
+    state: str,
+    last_seq: int | None = None,
+    health: dict[str, str] | None = None,
+    *,
+    key: bytes | None = None,
+    topic: str = "",
+) -> bytes:
+    """The JSON of a vehicle's status topic (``health``: the onboard agent's sensor and time source),
+    signed with the team's ``key`` over ``topic`` and body: the ground trusts a status (the count of
+    reports made, which drives completeness and resend requests) only when its team's key signed it."""
     body: dict[str, object] = {"state": state}
     if last_seq is not None:
         body["last_seq"] = last_seq
     if health:
         body["health"] = dict(health)
+    if key is not None:
+        body["sig"] = control_sig(key, topic, body)
     return json.dumps(body, sort_keys=True).encode()
 
 
@@ -56,6 +67,8 @@ class Reporter:
         self.address, self.op, self.team, self.vehicle = address, op, team, vehicle
         self.key, self.retry_s, self.window, self.on_acked = key, retry_s, window, on_acked
         self._pending: collections.deque[ToaReport] = collections.deque()
+        self._queued: collections.Counter[int] = collections.Counter()  # seq → times in ``_pending``
+        self.skipped_resends = 0  # asked again while still queued: not queued twice
         self._wake = asyncio.Event()
         self.last_seq = 0
         self.published = 0
@@ -75,8 +88,7 @@ class Reporter:
         self.last_seq += 1
         r = ToaReport.of(m, self.op, self.last_seq)
         r = r.signed(self.key) if self.key is not None else r
-        self._pending.append(r)
-        self._wake.set()
+        self._queue(r)
         return r
 
     def send_numbered(self, r: ToaReport) -> None:
@@ -90,13 +102,22 @@ class Reporter:
         self._wake.set()
 
     def resend(self, r: ToaReport) -> None:
-        """Queue an already numbered report again (the ground asked for it, or it may not have arrived)."""
+        """Queue an already numbered report again (the ground asked for it, or it may not have arrived);
+        one still waiting in the queue is not queued twice (replayed or repeated requests cost nothing)."""
+        if self._queued[r.seq]:
+            self.skipped_resends += 1
+            return
+        self._queue(r)
+
+    def _queue(self, r: ToaReport) -> None:
         self._pending.append(r)
+        self._queued[r.seq] += 1
         self._wake.set()
 
     async def run(self) -> None:
         """Connect, publish the status, drain the buffer; reconnect on any broker error. Runs until cancelled."""
-        will = aiomqtt.Will(self._status, status_payload("offline"), qos=1, retain=True)
+        offline = status_payload("offline", key=self.key, topic=self._status)
+        will = aiomqtt.Will(self._status, offline, qos=1, retain=True)
         while True:
             try:
                 async with self.address.client(self.client_id, clean_session=True, will=will) as c:
@@ -123,7 +144,7 @@ class Reporter:
     async def _announce(self, c: aiomqtt.Client) -> None:
         now = (self.last_seq, json.dumps(self.health, sort_keys=True))
         if self._announced != now:
-            body = status_payload("online", now[0], self.health)
+            body = status_payload("online", now[0], self.health, key=self.key, topic=self._status)
             await c.publish(self._status, body, qos=1, retain=True, timeout=5.0)
             self._announced = now
 
@@ -135,6 +156,9 @@ class Reporter:
                 await asyncio.gather(*(c.publish(topic, r.to_json(), qos=1, timeout=5.0) for r in batch))
                 for r in batch:
                     self._pending.popleft()
+                    self._queued[r.seq] -= 1
+                    if not self._queued[r.seq]:
+                        del self._queued[r.seq]
                     if self.on_acked is not None:
                         self.on_acked(r)
                 self.published += len(batch)

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import re
 from typing import Any
 
 from rich.console import Console
 
 from aoa_rescue.cli.common import UserError
+
+OP_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 def cmd_collect(args: argparse.Namespace, console: Console) -> int:
@@ -31,6 +34,8 @@ def cmd_collect(args: argparse.Namespace, console: Console) -> int:
     keys = report_keys_from_env([t.name for t in scenario.teams], required=not scenario.bus.allow_unsigned)
     planned = {tp.team.name: tp.stops for tp in plan_scenario(scenario).teams}
     with Store(args.db) as store:
+        if args.op is not None and not OP_ID.fullmatch(args.op):
+            raise UserError(f"--op {args.op!r}: an operation id is letters, digits, '-' and '_' (at most 64)")
         op = store.meta("operation_id") or args.op
         if op is None:
             raise UserError(f"{args.db} names no operation: give --op")
@@ -51,8 +56,47 @@ def cmd_collect(args: argparse.Namespace, console: Console) -> int:
             allow_unsigned=scenario.bus.allow_unsigned,
         )
         console.print(f"collecting operation {op} from {address.url} into {args.db}", highlight=False)
-        asyncio.run(col.run())
+        asyncio.run(_collect(col, console))
     return 0
+
+
+RECOVER_EVERY_S = 5.0  # how often the collector alone asks the agents for what it misses
+
+
+async def _collect(col: Any, console: Console) -> None:
+    """The collector and, beside it, what ``run`` does for it: every ``RECOVER_EVERY_S`` the agents are
+    asked for the reports their statuses say they made and the store lacks, and a change in what is
+    missing is said (a collector restarted after a broker lost its queues must not stay silent on gaps)."""
+    import asyncio
+
+    from aoa_rescue.aio import cancel_and_wait
+
+    said: dict[str, int] = {}
+
+    async def recover() -> None:
+        while True:
+            await asyncio.sleep(RECOVER_EVERY_S)
+            gaps = col.gaps()
+            await col.request_resend([g for g in gaps if g.missing])
+            for g in gaps:
+                label = f"{g.team}/{g.vehicle}"
+                if said.get(label, 0) != g.missing:
+                    text = (
+                        f"{label}: {g.missing} of {g.announced} reports missing, asked again"
+                        if g.missing
+                        else f"{label}: all {g.announced} reports stored"
+                    )
+                    console.print(text, style="yellow" if g.missing else None, highlight=False)
+                    said[label] = g.missing
+
+    run = asyncio.create_task(col.run(), name="collector")
+    helper = asyncio.create_task(recover(), name="collector recovery")
+    try:
+        done, _ = await asyncio.wait([run, helper], return_when=asyncio.FIRST_COMPLETED)
+        for task in done:
+            task.result()  # a part that ended raises here: the process ends loudly
+    finally:
+        await cancel_and_wait([run, helper])
 
 
 def add_parser(sub: Any) -> None:

@@ -57,7 +57,7 @@ def archive_previous(db_path: Path, scenario: Scenario, fresh: bool) -> str | No
     return f"previous operation kept as {target.name}"
 
 
-async def refuse_if_driven(db_path: Path, address: BrokerAddress) -> None:
+async def refuse_if_driven(db_path: Path, address: BrokerAddress, keys: dict[str, bytes]) -> None:
     """Resuming an operation another live ground station drives: refuse before touching its store."""
     if not db_path.is_file():
         return
@@ -65,7 +65,7 @@ async def refuse_if_driven(db_path: Path, address: BrokerAddress) -> None:
         op = peek.meta("operation_id")
     if op:
         try:
-            await check_claim(address, op)
+            await check_claim(address, op, keys=keys)
         except aiomqtt.MqttError as exc:
             raise BusError(f"broker {address.url}: {exc}") from None
 
@@ -148,7 +148,7 @@ async def open_driven(
     """This operation's store (a new one, or an unfinished one resumed unless ``fresh``), with its id, its
     start, the fleet's keys (kept when the fleet made them) and a fresh clock of the fleet's."""
     said = archive_previous(db_path, scenario, fresh)
-    await refuse_if_driven(db_path, address)
+    await refuse_if_driven(db_path, address, fleet.report_keys(scenario, None)[0])
     store = stack.enter_context(Store(db_path))
     op = store.meta("operation_id") or new_operation_id()
     started = float(store.meta("operation_started_s") or time.time())

@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import random
 import time
@@ -41,6 +42,9 @@ from aoa_rescue.link.errors import LinkError
 __all__ = ["Endpoint", "MavEndpoint", "Message", "load_signing_key", "parse_endpoint"]
 
 log = logging.getLogger(__name__)
+
+MAX_PEERS = 64  # addresses a datagram link answers: every sender of valid MAVLink, up to this many
+REBIND_AFTER_S = 3.0  # a system id moves to a new address only once its old one has been silent this long
 
 Message = Any  # a pymavlink MAVLink_message; the generated classes carry no useful static types
 Address = tuple[str, int]
@@ -93,6 +97,9 @@ class LinkStats:
     dropped_out: int = 0
     bad_signature: int = 0
     bad_data: int = 0
+    handler_errors: int = 0  # a message handler raised: counted and logged, the other handlers still run
+    rebinds_refused: int = 0  # a system id heard from another address while its own is alive (a spoofer)
+    peers_refused: int = 0  # senders beyond ``MAX_PEERS``: never answered
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -165,6 +172,7 @@ class MavEndpoint:
         self._serial: Any = None  # serial.Serial for serial links
         self._opened = False
         self._peers: dict[Address, None] = {}
+        self._heard_at: dict[Address, float] = {}  # when each peer last sent a valid message (monotonic)
         self._addr_of: dict[int, Address] = {}
         self._waiters: list[_Waiter] = []
         self._handlers: list[Callable[[Message], None]] = []
@@ -363,7 +371,6 @@ class MavEndpoint:
         if self.loss and self._rng.random() < self.loss:
             self.stats.dropped_in += 1
             return
-        self._peers.setdefault(addr, None)
         try:
             msgs = self.mav.parse_buffer(data) or []
         except mavlink.MAVError as exc:
@@ -378,12 +385,39 @@ class MavEndpoint:
                     self.stats.bad_data += 1
                 continue
             self.stats.received += 1
-            self._addr_of[msg.get_srcSystem()] = addr
+            self._learn(addr, msg.get_srcSystem())
             for w in list(self._waiters):
                 if w.match(msg):
                     w.queue.put_nowait(msg)
             for h in list(self._handlers):
-                h(msg)
+                try:
+                    h(msg)
+                except Exception:  # one handler's bug must not drop the others' messages, nor the link
+                    self.stats.handler_errors += 1
+                    if self.stats.handler_errors <= 3 or self.stats.handler_errors % 1000 == 0:
+                        log.exception(
+                            "%s: a handler failed on %s (%d so far)",
+                            self.url,
+                            msg.get_type(),
+                            self.stats.handler_errors,
+                        )
+
+    def _learn(self, addr: Address, sysid: int) -> None:
+        """A valid message (signed, when signing is on) from ``addr``: it becomes a peer (up to ``MAX_PEERS``)
+        and, unless its system id is alive at another address, that id's return address (a spoofed
+        HEARTBEAT cannot take a live vehicle's commands and mission items)."""
+        now = time.monotonic()
+        if addr not in self._peers:
+            if len(self._peers) >= MAX_PEERS:
+                self.stats.peers_refused += 1
+                return
+            self._peers[addr] = None
+        self._heard_at[addr] = now
+        bound = self._addr_of.get(sysid)
+        if bound is None or bound == addr or now - self._heard_at.get(bound, -math.inf) > REBIND_AFTER_S:
+            self._addr_of[sysid] = addr
+        else:
+            self.stats.rebinds_refused += 1
 
     # --- sending -----------------------------------------------------------------------------------
 

@@ -31,6 +31,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import aiomqtt
 
@@ -67,6 +68,21 @@ POSITION_HZ = 20.0
 TIME_LOST_S = 5.0  # no SYSTEM_TIME with GNSS time for this long: the time source has failed
 STATUS_REPEAT_S = 10.0  # a failure that lasts is said again this often (a ground station may join late)
 MAV_SEVERITY_WARNING = 4
+
+
+def _resend_body(payload: object) -> dict[str, Any] | None:
+    """A resend request's body if it is one: a JSON object whose ``first`` ≤ ``last`` are whole numbers
+    of reports (1 … 2⁵³), else None."""
+    raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
+    try:
+        body = json.loads(bytes(raw)[:400])
+    except (ValueError, RecursionError):
+        return None
+    if not isinstance(body, dict):
+        return None
+    first, last = body.get("first"), body.get("last")
+    ok = all(isinstance(x, int) and not isinstance(x, bool) and 1 <= x < 2**53 for x in (first, last))
+    return body if ok and first <= last else None  # type: ignore[operator]
 
 
 @dataclass(frozen=True)
@@ -115,6 +131,9 @@ async def find_operation(
     raise TimeoutError(f"no ground station claims an operation on {broker.url}")
 
 
+RESEND_RATE_PER_S = 5.0  # resend requests served per second (the ground asks every 1–5 s per range) …
+RESEND_BURST = 40.0  # … with this many at once (one per missing range after an outage)
+RESEND_MAX_REPORTS = 10_000  # reports one request may ask for
 CLAIMS_GATHER_S = 0.5  # after the first valid claim, how long the other retained ones may take to arrive
 
 
@@ -168,6 +187,8 @@ class AgentState:
     not_steady: int = 0
     uncovered: int = 0
     refused_requests: int = 0  # resend requests malformed, unsigned or forged
+    invalid_arrivals: int = 0  # arrivals that cannot be a measurement (a pulse < 0, a ToA before the base)
+    no_time: int = 0  # pulses not measured while GNSS time was lost
     health: dict[str, str] = field(default_factory=lambda: {"receiver": "ok", "time": "waiting"})
 
 
@@ -179,6 +200,7 @@ class Agent:
         self.track = PositionTrack()
         self.time = TimeBase()
         self.state = AgentState()
+        self._resend_budget, self._resend_at = RESEND_BURST, time.monotonic()  # the resend rate limit
         self.op = ""
         self.base_s = 0.0
         self.outbox: Outbox | None = None
@@ -408,6 +430,9 @@ class Agent:
         if newest is None or not self.time.valid:
             return
         now = self.time.unix_s(newest)
+        if asyncio.get_running_loop().time() - self._last_time_s >= TIME_LOST_S:
+            self._without_time(now)  # the pairing is stale: no measuring until GNSS time is back
+            return
         if self.simulated is not None:
             start = now if self._heard_until is None else self._heard_until
             for p in self.simulated.pulses_between(start, now):
@@ -419,17 +444,41 @@ class Agent:
             self._heard_until = now
         waiting = []
         for a in self._pending:
-            where = self.track.at(round(self.time.boot_ms(a.unix_s)))
-            if where is not None:
-                self._measure(a, where)
-            elif self.time.boot_ms(a.unix_s) > newest:
-                waiting.append(a)  # not covered yet
-            else:
-                self.state.uncovered += 1
+            try:
+                where = self.track.at(round(self.time.boot_ms(a.unix_s)))
+                if where is not None:
+                    self._measure(a, where)
+                elif self.time.boot_ms(a.unix_s) > newest:
+                    waiting.append(a)  # not covered yet
+                else:
+                    self.state.uncovered += 1
+            except (ValueError, OverflowError) as exc:  # one bad arrival is dropped; the others measured
+                self._invalid(a, exc)
         self._pending = waiting
 
+    def _without_time(self, now_s: float) -> None:
+        """GNSS time lost: what was heard meanwhile is counted, not measured (a stale pairing would place
+        it wrongly, and the serial receiver's extrapolation grows without bound)."""
+        self.state.no_time += len(self._pending)
+        self._pending = []
+        if self.simulated is not None:
+            start = now_s if self._heard_until is None else self._heard_until
+            self.state.no_time += len(self.simulated.pulses_between(start, now_s))
+            self._heard_until = now_s
+
+    def _invalid(self, a: Arrival, exc: BaseException) -> None:
+        self.state.invalid_arrivals += 1
+        n = self.state.invalid_arrivals
+        if n <= 3 or n % 1000 == 0:
+            log.warning("dropped an arrival that cannot be a measurement (%s): %s (%d so far)", a, exc, n)
+
     def hear(self, a: Arrival) -> None:
-        """An arrival from a receiver driver (replay, serial); measured once the track covers it."""
+        """An arrival from a receiver driver (replay, serial); measured once the track covers it. One that
+        cannot be a measurement (a pulse < 0, a ToA at or before the operation's base, a time that is not
+        finite) is counted and dropped here."""
+        if a.pulse < 0 or a.toa_ps <= 0 or not math.isfinite(a.unix_s):
+            self._invalid(a, ValueError("pulse < 0 or ToA before the base"))
+            return
         self._pending.append(a)
         self._process()
 
@@ -529,24 +578,37 @@ class Agent:
                 await asyncio.sleep(0.5)
 
     def _resend(self, payload: object) -> None:
-        """One request: ``{"first", "last", "sig"}``, signed with the team's key when it has one (a forged
-        or replayed-to-another-vehicle request is refused and counted)."""
+        """One request: ``{"first", "last", "sig"}``, signed with the team's key when it has one. Anything
+        else (malformed, out of range, unsigned, forged, for another vehicle, or beyond the rate limit) is
+        refused and counted, and a bounded sample of refusals is logged; it never ends the agent."""
         assert self.outbox is not None and self.reporter is not None
         cfg = self.cfg
-        try:
-            raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
-            body = json.loads(bytes(raw)[:400])
-            first, last = int(body["first"]), int(body["last"])
-        except (ValueError, TypeError, KeyError, RecursionError, AttributeError):
-            self.state.refused_requests += 1
-            return
+        body = _resend_body(payload)
         topic = resend_topic(self.op, cfg.team.name, cfg.vehicle.name)
-        if cfg.key is not None and not control_signed(cfg.key, topic, body):
-            self.state.refused_requests += 1
-            log.warning("refused a resend request not signed with the team's key")
+        if body is None:
+            self._refuse("malformed")
             return
-        for r in self.outbox.range(max(first, 1), min(last, first + 10_000)):
+        if cfg.key is not None and not control_signed(cfg.key, topic, body):
+            self._refuse("not signed with the team's key")
+            return
+        now = time.monotonic()
+        self._resend_budget = min(
+            RESEND_BURST, self._resend_budget + (now - self._resend_at) * RESEND_RATE_PER_S
+        )
+        self._resend_at = now
+        if self._resend_budget < 1.0:
+            self._refuse("over the rate limit")
+            return
+        self._resend_budget -= 1.0
+        first, last = int(body["first"]), int(body["last"])
+        for r in self.outbox.range(max(first, 1), min(last, first + RESEND_MAX_REPORTS)):
             self.reporter.resend(r)
+
+    def _refuse(self, why: str) -> None:
+        self.state.refused_requests += 1
+        n = self.state.refused_requests
+        if n <= 3 or n % 1000 == 0:
+            log.warning("refused a resend request: %s (%d refused so far)", why, n)
 
     async def _health(self) -> None:
         """The time source's health into the status and, when it changes for the worse, a STATUSTEXT;

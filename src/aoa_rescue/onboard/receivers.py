@@ -37,6 +37,7 @@ __all__ = [
     "ReplayReceiver",
     "SerialReceiver",
     "SimulatedReceiver",
+    "SyncError",
     "TickClock",
 ]
 
@@ -44,6 +45,11 @@ C_M_S = 299_792_458.0
 T0_PS = 10**12  # the base starts 1 s before the operation, so every ToA is positive
 DW1000_TICK_PS = 15.65  # 1 / (128 · 499.2 MHz)
 DW1000_BITS = 40
+MAX_RATE_PPM = 100.0  # a SYNC pair whose rate is further off nominal is refused (a crystal is ±20 ppm)
+
+
+class SyncError(ValueError):
+    """A SYNC line that cannot be a PPS edge of the same receiver clock."""
 
 
 @dataclass(frozen=True)
@@ -157,10 +163,12 @@ class ReplayReceiver:
 class TickClock:
     """A wrapping tick counter mapped to GNSS time.
 
-    ``unwrap`` extends the ``bits``-bit counter to an unbounded integer (each reading must come less than
-    one wrap period, 17.2 s for DW1000, after the previous one). ``sync(ticks, unix_s)`` records that the
-    counter read ``ticks`` at GNSS second ``unix_s``; from two syncs on, ``unix_of(ticks)`` uses their rate
-    (receiver ticks per GNSS second, in exact integer arithmetic until the final division).
+    ``unwrap`` extends the ``bits``-bit counter to an unbounded integer by the signed modular difference
+    from the previous reading (each reading must come within half a wrap period, 8.6 s for DW1000, of the
+    previous one; a reading a little earlier than the last stays a little earlier, across a wrap too).
+    ``sync(ticks, unix_s)`` records that the counter read ``ticks`` at GNSS second ``unix_s``; a pair is
+    refused (``SyncError``) unless both advance and their rate is within ``MAX_RATE_PPM`` of nominal. From
+    two syncs on, ``unix_of(ticks)`` uses their rate (exact integer arithmetic until the final division).
     """
 
     def __init__(self, tick_ps: float = DW1000_TICK_PS, bits: int = DW1000_BITS) -> None:
@@ -169,22 +177,33 @@ class TickClock:
         self._syncs: list[tuple[int, Fraction]] = []
 
     def unwrap(self, raw: int) -> int:
-        """The raw counter reading as a monotonic tick count."""
+        """The raw counter reading as an unwrapped tick count."""
         if not 0 <= raw < self.modulus:
             raise ValueError(f"tick reading {raw} outside the {self.modulus.bit_length() - 1}-bit counter")
         if self._last is None:
             self._last = raw
             return raw
-        base = self._last - self._last % self.modulus
-        value = base + raw
-        if value < self._last - self.modulus // 2:
-            value += self.modulus  # wrapped since the last reading
-        self._last = max(self._last, value)
-        return value
+        delta = (raw - self._last) % self.modulus
+        if delta >= self.modulus // 2:
+            delta -= self.modulus  # a little earlier than the last reading (jitter, reordering)
+        self._last += delta
+        return self._last
 
     def sync(self, ticks: int, unix_s: Fraction | int) -> None:
-        """An unwrapped tick count at a GNSS instant (keeps the last two)."""
-        self._syncs = [*self._syncs[-1:], (ticks, Fraction(unix_s))]
+        """An unwrapped tick count at a GNSS instant (keeps the last two); ``SyncError`` for a pair whose
+        ticks or seconds do not advance, or whose rate is off nominal by more than ``MAX_RATE_PPM``."""
+        when = Fraction(unix_s)
+        if self._syncs:
+            t0, u0 = self._syncs[-1]
+            if ticks <= t0 or when <= u0:
+                raise SyncError(f"SYNC {ticks} at {when}: does not advance from {t0} at {u0}")
+            nominal = (when - u0) * Fraction(10**12) / Fraction(str(self.tick_ps))
+            ppm = abs(float(Fraction(ticks - t0) / nominal) - 1.0) * 1e6
+            if ppm > MAX_RATE_PPM:
+                raise SyncError(
+                    f"SYNC {ticks} at {when}: rate {ppm:.0f} ppm off nominal (at most {MAX_RATE_PPM:g})"
+                )
+        self._syncs = [*self._syncs[-1:], (ticks, when)]
 
     @property
     def ready(self) -> bool:
@@ -219,13 +238,18 @@ class SerialReceiver:
         self.clock = clock or TickClock()
         self.ignored = 0
         self.unsynced = 0
+        self.bad_syncs = 0  # SYNC lines refused (``TickClock.sync``)
+        self.invalid = 0  # RX lines that cannot be a measurement (a pulse < 0, before the base)
 
     def feed(self, line: str) -> Arrival | None:
         """One line from the receiver."""
         parts = line.split()
         try:
             if len(parts) == 3 and parts[0] == "SYNC":
-                self.clock.sync(self.clock.unwrap(int(parts[1])), int(parts[2]))
+                try:
+                    self.clock.sync(self.clock.unwrap(int(parts[1])), int(parts[2]))
+                except SyncError:
+                    self.bad_syncs += 1
                 return None
             if len(parts) == 3 and parts[0] == "RX":
                 pulse, ticks = int(parts[1]), self.clock.unwrap(int(parts[2]))
@@ -234,6 +258,9 @@ class SerialReceiver:
                     return None
                 when = self.clock.unix_of(ticks)
                 ps = T0_PS + round((when - Fraction(str(self.base_unix_s))) * 10**12)
+                if pulse < 0 or ps <= 0:
+                    self.invalid += 1
+                    return None
                 return Arrival(pulse, float(when), int(ps))
         except ValueError:
             pass
