@@ -26,11 +26,11 @@ from hypothesis import strategies as st
 from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.collector import MAX_STORED_REJECTIONS, Collector, GroundConflictError, Outcome
-from aoa_rescue.bus.reporter import Reporter
+from aoa_rescue.bus.reporter import Reporter, status_payload
 from aoa_rescue.fusion.operation import fuse
 from aoa_rescue.plan.planning import plan_scenario
 from aoa_rescue.plan.scenario import Scenario, load_scenario, parse_scenario
-from aoa_rescue.report import MAX_PAYLOAD_BYTES, ToaReport, toa_topic
+from aoa_rescue.report import MAX_PAYLOAD_BYTES, ToaReport, status_topic, toa_topic
 from aoa_rescue.simulation.fleet import SimulatedFleet
 from aoa_rescue.simulation.synthetic import EPOCH, synthetic_reports
 from aoa_rescue.store import Store
@@ -225,8 +225,42 @@ def test_status_of_vehicles_outside_the_scenario_is_not_kept(
         col = make(s, store, planned)
         for i in range(2000):
             col._on_message(f"aoa/v2/{OP}/alpha/x{i}/status", b'{"state": "online"}', 1)
-        col._on_message(f"aoa/v2/{OP}/alpha/er1/status", b'{"state": "online", "last_seq": 7}', 1)
+        topic = status_topic(OP, "alpha", "er1")
+        col._on_message(topic, status_payload("online", 7, key=KEY, topic=topic), 1)
         assert list(col.vehicle_status) == [("alpha", "er1")] and col.announced_seq[("alpha", "er1")] == 7
+
+
+@pytest.mark.parametrize(
+    ("payload", "counted"),
+    [
+        (b"", "ignored:status_cleared"),  # an administrator clears the retained status (issue 19, H1)
+        (b"not json", "rejected:status_malformed"),
+        (b"[1, 2]", "rejected:status_malformed"),
+        (b'{"state": 5}', "rejected:status_malformed"),
+        (b'{"state": "online", "last_seq": 9007199254740992}', "rejected:status_unsigned"),  # M1
+        (b'{"state": "online", "last_seq": 99, "sig": "00"}', "rejected:status_forged"),
+    ],
+)
+def test_a_status_that_is_not_a_signed_status_is_counted_and_changes_nothing(
+    trf: tuple[Scenario, list[ToaReport], dict[str, int]], payload: bytes, counted: str
+) -> None:
+    """On main (9581009) the first three raised UnboundLocalError and stopped the ground; the forged ones
+    announced 2⁵³ reports (run waited, then said 9 × 10¹⁵ missing) and chose the resend ranges."""
+    s, _, planned = trf
+    topic = status_topic(OP, "alpha", "er1")
+    with Store(":memory:") as store:
+        col = make(s, store, planned)
+        col._on_message(topic, status_payload("online", 3, key=KEY, topic=topic), 1)  # the genuine one
+        col._on_message(topic, payload, 1)
+        assert col.counts[counted] == 1
+        assert col.vehicle_status == {("alpha", "er1"): "online"} and col.announced_seq[("alpha", "er1")] == 3
+        # a genuine status signed for another vehicle's topic is not this vehicle's
+        moved = status_payload("online", 50, key=KEY, topic=status_topic(OP, "alpha", "er2"))
+        col._on_message(topic, moved, 1)
+        assert col.counts["rejected:status_forged"] >= 1 and col.announced_seq[("alpha", "er1")] == 3
+        # signed, but more reports than the vehicle could ever have made
+        col._on_message(topic, status_payload("online", 10**9, key=KEY, topic=topic), 1)
+        assert col.counts["rejected:status_seq"] == 1 and col.announced_seq[("alpha", "er1")] == 3
 
 
 # --- against mosquitto, as processes ----------------------------------------------------------------

@@ -63,7 +63,7 @@ def cmd_collect(args: argparse.Namespace, console: Console) -> int:
 RECOVER_EVERY_S = 5.0  # how often the collector alone asks the agents for what it misses
 
 
-async def _collect(col: Any, console: Console) -> None:
+async def _collect(col: Any, console: Console, recover_every_s: float = RECOVER_EVERY_S) -> None:
     """The collector and, beside it, what ``run`` does for it: every ``RECOVER_EVERY_S`` the agents are
     asked for the reports their statuses say they made and the store lacks, and a change in what is
     missing is said (a collector restarted after a broker lost its queues must not stay silent on gaps)."""
@@ -75,7 +75,7 @@ async def _collect(col: Any, console: Console) -> None:
 
     async def recover() -> None:
         while True:
-            await asyncio.sleep(RECOVER_EVERY_S)
+            await asyncio.sleep(recover_every_s)
             gaps = col.gaps()
             await col.request_resend([g for g in gaps if g.missing])
             for g in gaps:

@@ -430,7 +430,7 @@ class Agent:
         if newest is None or not self.time.valid:
             return
         now = self.time.unix_s(newest)
-        if asyncio.get_running_loop().time() - self._last_time_s >= TIME_LOST_S:
+        if self._time_lost():
             self._without_time(now)  # the pairing is stale: no measuring until GNSS time is back
             return
         if self.simulated is not None:
@@ -455,6 +455,12 @@ class Agent:
             except (ValueError, OverflowError) as exc:  # one bad arrival is dropped; the others measured
                 self._invalid(a, exc)
         self._pending = waiting
+
+    def _time_lost(self) -> bool:
+        """GNSS time came over the link, then stopped for ``TIME_LOST_S``: the pairing is stale."""
+        if not math.isfinite(self._last_time_s):
+            return False
+        return asyncio.get_running_loop().time() - self._last_time_s >= TIME_LOST_S
 
     def _without_time(self, now_s: float) -> None:
         """GNSS time lost: what was heard meanwhile is counted, not measured (a stale pairing would place

@@ -1,0 +1,442 @@
+"""What a broker client, a radio peer or a receiver sends cannot stop the operation or change its answer
+(issue 19): each case here raised, hung or was believed on main (9581009); now it is a counted rejection.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from dataclasses import replace
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from rich.console import Console
+
+from aoa_rescue.bus.broker import EmbeddedBroker
+from aoa_rescue.bus.collector import Collector, GroundConflictError, check_claim
+from aoa_rescue.bus.reporter import status_payload
+from aoa_rescue.onboard.receivers import DW1000_TICK_PS, Arrival, SerialReceiver, TickClock
+from aoa_rescue.onboard.track import Sample
+from aoa_rescue.plan.scenario import load_scenario
+from aoa_rescue.report import control_sig, ground_status_topic, resend_topic, sign_claim, status_topic
+from aoa_rescue.store import Store
+
+from .linkutil import ROOT
+from .test_onboard_parts import _agent, _m
+
+KEY = b"k" * 32
+OP = "20261217-120000-abcdef"
+PPS_TICKS = round(1e12 / DW1000_TICK_PS)  # ticks per GNSS second of a perfect DW1000 clock
+WRAP = 1 << 40
+
+
+# --- the agent: resend requests -------------------------------------------------------------------
+
+
+def test_a_resend_request_with_huge_numbers_is_refused_not_fatal(tmp_path: Path) -> None:
+    """H2: ``{"first": 1e999, "last": 1}`` raised OverflowError before the signature check and ended the
+    agent; any value that is not a whole number of reports is refused and counted."""
+    a: Any = _agent(tmp_path)
+    a.cfg = replace(a.cfg, key=KEY)
+    for p in range(1, 4):
+        a.outbox.add(_m(p))
+    mine = resend_topic(a.op, a.cfg.team.name, a.cfg.vehicle.name)
+    for raw in (
+        b'{"first": 1e999, "last": 1}',
+        b'{"first": -5, "last": 2}',
+        b'{"first": true, "last": 2}',
+        b'{"first": 3, "last": 1}',
+        b'{"first": 9007199254740993, "last": 2}',
+        b"[]",
+        b"\xff" * 50,
+    ):
+        a._resend(raw)
+    assert a.state.refused_requests == 7
+    body = {"first": 1, "last": 3}
+    a._resend(json.dumps(body | {"sig": control_sig(KEY, mine, body)}).encode())
+    assert a.reporter.pending == 3
+
+
+def test_replayed_resend_requests_queue_nothing_twice_and_are_rate_limited(tmp_path: Path) -> None:
+    """M1: 2,000 replays of one captured request grew the agent by 46 MB and put 3,472 duplicates on the
+    bus in 10 s. A report still queued is not queued again, and requests beyond the rate are refused."""
+    a: Any = _agent(tmp_path)
+    a.cfg = replace(a.cfg, key=KEY)
+    for p in range(1, 101):
+        a.outbox.add(_m(p))
+    mine = resend_topic(a.op, a.cfg.team.name, a.cfg.vehicle.name)
+    body = {"first": 1, "last": 100}
+    captured = json.dumps(body | {"sig": control_sig(KEY, mine, body)}).encode()
+    for _ in range(2000):
+        a._resend(captured)
+    assert a.reporter.pending == 100  # each report once, however often it was asked for
+    assert a.reporter.skipped_resends > 0 and a.state.refused_requests >= 2000 - 41  # the burst, then refused
+
+
+# --- the agent: arrivals, receiver lines, GNSS time -----------------------------------------------
+
+
+def test_an_invalid_arrival_is_dropped_and_those_behind_it_are_measured(tmp_path: Path) -> None:
+    """An arrival with pulse < 0 (or a ToA before the base) stayed at the head of the pending list and
+    raised at every position sample: nothing behind it was measured."""
+    from aoa_rescue.onboard.agent import _Mission
+    from aoa_rescue.plan.missions.items import Frame, MavCmd, MissionItem, e7
+
+    a: Any = _agent(tmp_path, "replay:x")
+    lat0, lon0 = 46.5190, 6.5670
+    wp = MissionItem(
+        MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT, 5.0, lat_e7=e7(lat0), lon_e7=e7(lon0), alt_m=30.0
+    )
+    a.state.mission = _Mission({3: 0}, [wp, wp, wp, wp])
+    a.state.current_seq = 3
+    a.time.update(int(a.base_s * 1e6), 10_000)
+    for k in range(30):  # hovering at the stop for 6 s
+        a.track.add(Sample(10_000 + k * 200, lat0, lon0, 30.0))
+    a.hear(Arrival(-1, a.base_s + 1.0, 10**12))
+    a.hear(Arrival(1, a.base_s + 1.0, -5))
+    a.hear(Arrival(2, float("nan"), 3 * 10**12))
+    for p in (2, 3, 4):
+        a.hear(Arrival(p, a.base_s + p, 10**12 + p * 10**12))
+    assert a.state.invalid_arrivals == 3
+    assert [r.pulse for r in a.outbox.range(1, 10)] == [2, 3, 4]
+
+
+def test_tick_unwrap_is_a_signed_modular_difference() -> None:
+    """A reading a few ticks earlier than the last, across a wrap, stays a few ticks earlier (on main it
+    landed a whole period, 17.2 s, ahead and every later reading stayed shifted)."""
+    clock = TickClock()
+    assert clock.unwrap(WRAP - 10) == WRAP - 10
+    assert clock.unwrap(5) == WRAP + 5  # forward across the wrap
+    assert clock.unwrap(WRAP - 3) == WRAP - 3  # 8 ticks earlier, back across the wrap
+    assert clock.unwrap(20) == WRAP + 20
+
+
+def test_sync_pairs_must_advance_at_a_plausible_rate() -> None:
+    """Two SYNC lines with the same tick count ended the agent (ZeroDivisionError); a pair whose seconds
+    do not advance, or whose rate is off nominal by more than 100 ppm, is refused and counted."""
+    rx = SerialReceiver(base_unix_s=1_800_000_000.0)
+    t0, s0 = 1_000_000, 1_800_000_001
+    rx.feed(f"SYNC {t0} {s0}")
+    rx.feed(f"SYNC {t0} {s0 + 1}")  # the same ticks
+    rx.feed(f"SYNC {t0 + PPS_TICKS} {s0}")  # the same second
+    rx.feed(f"SYNC {t0 + 2 * PPS_TICKS} {s0 + 1}")  # twice the rate
+    assert rx.bad_syncs == 3 and not rx.clock.ready
+    rx.feed(f"SYNC {t0 + PPS_TICKS + 300} {s0 + 1}")  # 4.7 ppm: a real crystal
+    assert rx.clock.ready and rx.bad_syncs == 3
+    a = rx.feed(f"RX 7 {t0 + PPS_TICKS // 2}")
+    assert a is not None and a.pulse == 7 and abs(a.unix_s - (s0 + 0.5)) < 1e-6
+    assert rx.feed(f"RX -3 {t0 + PPS_TICKS // 2}") is None and rx.invalid == 1
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.tuples(st.just("SYNC"), st.integers(-5, 2**41), st.integers(-5, 2**40)),
+            st.tuples(st.just("RX"), st.integers(-5, 2**33), st.integers(-5, 2**41)),
+            st.tuples(st.text(max_size=12), st.text(max_size=12), st.text(max_size=12)),
+        ),
+        max_size=60,
+    )
+)
+def test_any_receiver_lines_are_taken_or_counted_never_raised(lines: list[tuple[Any, Any, Any]]) -> None:
+    """Jittered, backward, repeated, gapped and garbage lines: the driver never raises, and every arrival
+    it makes could be a measurement."""
+    rx = SerialReceiver(base_unix_s=1_800_000_000.0)
+    seen = 0
+    for parts in lines:
+        a = rx.feed(" ".join(str(x) for x in parts))
+        seen += 1
+        if a is not None:
+            assert a.pulse >= 0 and a.toa_ps > 0
+    assert rx.ignored + rx.unsynced + rx.bad_syncs + rx.invalid <= seen
+
+
+def test_a_jittered_pps_maps_arrivals_within_the_jitter() -> None:
+    """SYNC edges ±20 ns off (a timing receiver's PPS), with readings reordered a little across the wrap:
+    each arrival is placed within the jitter of its true instant."""
+    import random
+
+    rng = random.Random(19)
+    rx = SerialReceiver(base_unix_s=1_800_000_000.0)
+    start = WRAP - 3 * PPS_TICKS  # the counter wraps during the run
+    for s in range(6):
+        jitter = round(rng.uniform(-20e3, 20e3) / DW1000_TICK_PS)
+        rx.feed(f"SYNC {(start + s * PPS_TICKS + jitter) % WRAP} {1_800_000_001 + s}")
+        for q in (0.25, 0.5, 0.75):
+            ticks = (start + round((s + q) * PPS_TICKS)) % WRAP
+            a = rx.feed(f"RX {s * 4 + int(q * 4)} {ticks}")
+            if s == 0:
+                assert a is None  # one edge: not synchronised yet
+                continue
+            assert a is not None
+            assert abs(Fraction(a.unix_s) - (1_800_000_001 + s + Fraction(q))) < Fraction(1, 10**7)
+    assert rx.bad_syncs == 0
+
+
+async def test_no_measuring_while_gnss_time_is_lost(tmp_path: Path) -> None:
+    """After GNSS time is lost the agent said "not measuring" and went on measuring with the stale pairing;
+    now the pulses of that time are counted, not measured."""
+    a: Any = _agent(tmp_path)
+    a._last_time_s = asyncio.get_running_loop().time() - 6.0  # SYSTEM_TIME stopped 6 s ago
+    assert a._time_lost()
+    a.time.update(int(a.base_s * 1e6), 10_000)
+    a.track.add(Sample(10_000, 46.519, 6.567, 30.0))
+    a.track.add(Sample(13_000, 46.519, 6.567, 30.0))
+    a._make_receiver()
+    a._heard_until = a.base_s
+    a._process()
+    assert a.state.no_time >= 2 and a.state.measured == 0
+
+
+# --- the ground: statuses, claims, the fusion task ------------------------------------------------
+
+
+async def test_a_forged_retained_claim_does_not_stop_the_ground() -> None:
+    """H3: anyone on the broker published an unsigned retained ``online`` claim as the ground: the ground
+    stopped on its next reconnect and ``collect --op`` was refused as long as it was retained. A claim no
+    team key signed is ignored; a genuine one from another ground station still refuses."""
+    async with EmbeddedBroker() as broker:
+        topic = ground_status_topic(OP)
+        forged = {"state": "online", "pid": 1, "host": "elsewhere", "token": "x"}
+        async with broker.address.client("attacker", clean_session=True) as c:
+            await c.publish(topic, json.dumps(forged).encode(), qos=1, retain=True)
+        await check_claim(broker.address, OP, "mine", {"alpha": KEY})  # ignored: nobody's key signed it
+        genuine = sign_claim(topic, forged, {"alpha": KEY})
+        async with broker.address.client("other-ground", clean_session=True) as c:
+            await c.publish(topic, json.dumps(genuine).encode(), qos=1, retain=True)
+        with pytest.raises(GroundConflictError):
+            await check_claim(broker.address, OP, "mine", {"alpha": KEY})
+
+
+async def test_the_fusion_failing_is_said_and_collection_goes_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The collector's fusion task died silently on an exception and the estimate froze; now the failure is
+    an ERROR in the event log, counted, and the next report is fused again."""
+    from aoa_rescue.bus import collector as collector_module
+
+    sc = load_scenario(ROOT / "missions" / "single-trf.toml")
+    said: list[tuple[str, str]] = []
+    real = collector_module.fuse
+    calls = {"n": 0}
+
+    def flaky(*args: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("a bug in the fusion")
+        return real(*args)
+
+    monkeypatch.setattr(collector_module, "fuse", flaky)
+    async with EmbeddedBroker() as broker:
+        with Store(tmp_path / "s.db") as store:
+            col = Collector(
+                sc, store, broker.address, {"alpha": 3}, op=OP, started_s=0.0, keys={"alpha": KEY},
+                on_event=lambda lv, tx: said.append((lv, tx)),
+            )  # fmt: skip
+            task = asyncio.create_task(col.run())
+            try:
+                await asyncio.wait_for(col.connected.wait(), 10)
+                col._dirty = True
+                await _until(lambda: col.counts["fusion_failed"] == 1)
+                col._dirty = True
+                await _until(lambda: calls["n"] >= 2 and col.estimate is not None)
+                assert not task.done()
+            finally:
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
+    assert any(lv == "error" and "the fusion failed" in tx for lv, tx in said)
+
+
+async def test_collect_asks_for_what_it_misses_and_says_so(tmp_path: Path) -> None:
+    """M3: ``aoa-rescue collect`` never asked agents to resend and never reported gaps. A vehicle's signed
+    status announces 5 reports the store lacks: the collector alone asks for them and says how many."""
+    from aoa_rescue.cli import collect as collect_cmd
+
+    sc = load_scenario(ROOT / "missions" / "single-trf.toml")
+    out = Console(file=open(tmp_path / "out.txt", "w"), width=200)  # noqa: SIM115
+    async with EmbeddedBroker() as broker:
+        with Store(tmp_path / "s.db") as store:
+            col = Collector(
+                sc, store, broker.address, {"alpha": 3}, op=OP, started_s=0.0, keys={"alpha": KEY}
+            )
+            asked: list[dict[str, Any]] = []
+
+            async def watch() -> None:
+                async with broker.address.client("watch", clean_session=True) as c:
+                    await c.subscribe(resend_topic(OP, "alpha", "er1"), qos=1)
+                    async for m in c.messages:
+                        asked.append(json.loads(bytes(m.payload)))  # type: ignore[arg-type]
+
+            watcher = asyncio.create_task(watch())
+            run = asyncio.create_task(collect_cmd._collect(col, out, recover_every_s=0.3))
+            try:
+                await asyncio.wait_for(col.connected.wait(), 10)
+                topic = status_topic(OP, "alpha", "er1")
+                async with broker.address.client("er1", clean_session=True) as c:
+                    await c.publish(
+                        topic, status_payload("online", 5, key=KEY, topic=topic), qos=1, retain=True
+                    )
+                await _until(lambda: bool(asked))
+            finally:
+                for t in (run, watcher):
+                    t.cancel()
+                await asyncio.gather(run, watcher, return_exceptions=True)
+    out.file.close()
+    assert asked[0]["first"] == 1 and asked[0]["last"] == 5 and "sig" in asked[0]
+    assert "alpha/er1: 5 of 5 reports missing, asked again" in (tmp_path / "out.txt").read_text()
+
+
+async def _until(cond: Any, timeout_s: float = 10.0) -> None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not cond():
+        assert loop.time() < deadline, "condition not met in time"
+        await asyncio.sleep(0.02)
+
+
+# --- MAVLink peers ----------------------------------------------------------------------------------
+
+
+async def test_a_raising_handler_drops_no_other_message_and_a_spoofer_takes_no_vehicle() -> None:
+    """A link handler that raised dropped the rest of its datagram's messages (on TCP the link flapped);
+    any UDP sender with a vehicle's system id in a HEARTBEAT took over that vehicle's return address. Now
+    the handler's error is counted, the other handlers see every message, the live vehicle keeps its
+    address, and senders of garbage never become peers."""
+    import socket
+
+    from aoa_rescue.link.transport import MavEndpoint
+
+    from .linkutil import free_udp_port
+
+    port = free_udp_port()
+    ground = await MavEndpoint(f"udpin:127.0.0.1:{port}", sysid=255).open()
+    vehicle = await MavEndpoint(f"udpout:127.0.0.1:{port}", sysid=7, compid=1).open()
+    spoofer = await MavEndpoint(f"udpout:127.0.0.1:{port}", sysid=7, compid=1).open()
+    seen: list[str] = []
+
+    def broken(_msg: Any) -> None:
+        raise RuntimeError("a bug in one handler")
+
+    ground.add_handler(broken)
+    ground.add_handler(lambda m: seen.append(m.get_type()))
+    try:
+        beat = vehicle.mav.heartbeat_encode(2, 3, 0, 0, 4)
+        for _ in range(3):
+            vehicle.send(beat)
+        await _until(lambda: seen.count("HEARTBEAT") == 3)
+        assert ground.stats.handler_errors == 3
+        home = ground._addr_of[7]
+        spoofer.send(spoofer.mav.heartbeat_encode(2, 3, 0, 0, 4))
+        await _until(lambda: seen.count("HEARTBEAT") == 4)
+        assert ground._addr_of[7] == home and ground.stats.rebinds_refused == 1
+        junk = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(20)]
+        for s in junk:
+            s.sendto(b"\x00garbage" * 10, ("127.0.0.1", port))
+        vehicle.send(beat)  # the positive event: the link has read every datagram sent before it
+        await _until(lambda: seen.count("HEARTBEAT") == 5)
+        assert len(ground._peers) == 2 and ground.stats.bad_data >= 0
+        for s in junk:
+            s.close()
+    finally:
+        for link in (ground, vehicle, spoofer):
+            link.close()
+
+
+# --- every topic fuzzed -----------------------------------------------------------------------------
+
+TOPIC_KINDS = ("toa", "status")
+JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    vehicle=st.sampled_from(["cr", "er1", "er2", "x", ""]),
+    kind=st.sampled_from(TOPIC_KINDS),
+    payload=st.one_of(st.binary(max_size=300), JSON.map(lambda v: json.dumps(v).encode())),
+    qos=st.sampled_from([0, 1]),
+)
+def test_any_message_on_any_topic_is_taken_or_counted(
+    vehicle: str, kind: str, payload: bytes, qos: int
+) -> None:
+    """Any bytes and any JSON on a vehicle's report or status topic (QoS 0 or 1): the ground never raises,
+    its estimate and announced counts are unchanged, and what it did not take is counted."""
+    sc = load_scenario(ROOT / "missions" / "single-trf.toml")
+    with Store(":memory:") as store:
+        col = Collector(sc, store, _Address(), {"alpha": 3}, op=OP, started_s=0.0, keys={"alpha": KEY})
+        before = sum(col.counts.values())
+        col._on_message(f"aoa/v2/{OP}/alpha/{vehicle}/{kind}", payload, qos)
+        assert col.announced_seq == {} and col.reports == []
+        assert sum(col.counts.values()) == before + 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(payload=st.one_of(st.binary(max_size=300), JSON.map(lambda v: json.dumps(v).encode())))
+def test_any_resend_request_is_served_or_counted(payload: bytes) -> None:
+    """Any bytes and any JSON on a vehicle's resend topic: the agent never raises, serves nothing unsigned."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        a: Any = _agent(Path(d))
+        a.cfg = replace(a.cfg, key=KEY)
+        a.outbox.add(_m(1))
+        a._resend(payload)
+        assert a.reporter.pending == 0 and a.state.refused_requests == 1
+        a.outbox.close()
+
+
+class _Address:
+    """The broker address a collector is built with when no message goes through a broker."""
+
+    url = "mqtt://127.0.0.1:9"
+
+
+async def test_junk_on_every_topic_of_a_live_operation_stops_nothing() -> None:
+    """Through a broker: junk, retained and not, at QoS 0 and 1, on every topic of the operation's tree
+    (reports, statuses, the ground's claim, resend requests, estimates). The ground keeps running and
+    counts each message it reads; a genuine status sent afterwards (the positive event) is taken."""
+    sc = load_scenario(ROOT / "missions" / "single-trf.toml")
+    async with EmbeddedBroker() as broker:
+        with Store(":memory:") as store:
+            col = Collector(
+                sc, store, broker.address, {"alpha": 3}, op=OP, started_s=0.0, keys={"alpha": KEY}
+            )
+            task = asyncio.create_task(col.run())
+            try:
+                await asyncio.wait_for(col.connected.wait(), 10)
+                junk = [
+                    b"",
+                    b"\x00\xff",
+                    b"[]",
+                    b'{"state": null}',
+                    b'{"first": 1e999, "last": 1}',
+                    b"{" * 500,
+                ]
+                topics = [
+                    f"aoa/v2/{OP}/alpha/{v}/{k}"
+                    for v in ("cr", "er1", "er2")
+                    for k in ("toa", "status", "resend", "estimate")
+                ]
+                topics += [ground_status_topic(OP) + "x", f"aoa/v2/{OP}/alpha/estimate"]
+                async with broker.address.client("attacker", clean_session=True) as c:
+                    for t in topics:
+                        for i, j in enumerate(junk):
+                            await c.publish(t, j, qos=i % 2, retain=i % 3 == 0)
+                topic = status_topic(OP, "alpha", "er1")
+                async with broker.address.client("er1", clean_session=True) as c:
+                    await c.publish(topic, status_payload("online", 4, key=KEY, topic=topic), qos=1)
+                await _until(lambda: col.announced_seq.get(("alpha", "er1")) == 4)
+                assert not task.done() and col.reports == []
+                rejected = sum(v for k, v in col.counts.items() if k.startswith(("rejected", "ignored")))
+                assert rejected >= 6 * 6  # every junk message on a report or status topic, counted
+            finally:
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
