@@ -296,3 +296,84 @@ def test_bad_files_and_keys_are_one_line_and_exit_2(tmp_path: Path) -> None:
         )
         assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
         assert needle in p.stderr.strip().splitlines()[-1], p.stderr
+
+
+def _edited(tmp_path: Path, name: str, old: str, new: str) -> str:
+    text = (ROOT / "missions" / f"{name}.toml").read_text()
+    assert old in text
+    path = tmp_path / f"{name}-{len(list(tmp_path.iterdir()))}.toml"
+    path.write_text(text.replace(old, new, 1))
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    ("case", "expect"),
+    [
+        ("dtoa", "dtoa_sigma_m: must be ≤ 1000"),
+        ("period", "pulse_period_s: must be ≥ 0.01"),
+        ("no-vehicles", "vehicles: is empty"),
+        ("a-directory", "is a directory"),
+        ("stops", "--stops must be 1–200"),
+        ("trials", "--trials must be 1–10,000,000"),
+        ("operator", "--operator out of range"),
+        ("port-0", "the port must be 1–65535"),
+        ("op-id", "--op '../../x': an operation id is"),
+    ],
+)
+def test_the_attack_rounds_bad_inputs_are_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, expect: str
+) -> None:
+    """Issue 19 §9: each was a traceback (an overflow, a 74.5 GiB allocation, an IndexError, a hang, a
+    silent port 1883, a wait for ever) on main (9581009)."""
+    from aoa_rescue.cli import main
+
+    trf = ROOT / "missions" / "single-trf.toml"
+    argv = {
+        "dtoa": [
+            "run",
+            _edited(tmp_path, "single-trf", "dtoa_sigma_m = 0.538", "dtoa_sigma_m = 1e308"),
+            "--simulate",
+        ],
+        "period": [
+            "run",
+            _edited(tmp_path, "single-trf", "[simulation]", "[simulation]\npulse_period_s = 1e-9"),
+            "--simulate",
+        ],
+        "no-vehicles": ["run", _no_vehicles(tmp_path), "--simulate"],
+        "a-directory": ["run", str(tmp_path), "--simulate"],
+        "stops": ["design", "--formation", "drf", "--stops", "100000", *BASE],
+        "trials": ["design", "--formation", "drf", "--stops", "3", "--trials", "0", *BASE],
+        "operator": ["console", str(trf), "--operator", "nan,nan"],
+        "port-0": [
+            "collect",
+            str(trf),
+            "--db",
+            str(tmp_path / "c.db"),
+            "--op",
+            "x",
+            "--broker",
+            "mqtt://127.0.0.1:0",
+        ],
+        "op-id": [
+            "collect",
+            str(trf),
+            "--db",
+            str(tmp_path / "c.db"),
+            "--op",
+            "../../x",
+            "--broker",
+            "mqtt://127.0.0.1:1",
+        ],
+    }[case]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert expect in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
+def _no_vehicles(tmp_path: Path) -> str:
+    text = (ROOT / "missions" / "single-drf.toml").read_text()
+    start = text.index("vehicles = [")
+    end = text.index("]\n", start) + 2
+    path = tmp_path / "none.toml"
+    path.write_text(text[:start] + "vehicles = []\n" + text[end:])
+    return str(path)

@@ -1,4 +1,4 @@
-"""Stopping asyncio tasks for certain, within a bound.
+"""Stopping asyncio tasks for certain, within a bound; the one reconnect back-off.
 
 Python 3.11's ``asyncio.wait_for`` can swallow a cancellation that arrives as the awaited operation
 completes (CPython gh-86296); aiomqtt waits with it on every publish, so one ``task.cancel()`` may be lost
@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import random
 from collections.abc import Iterable
 
-__all__ = ["cancel_and_wait"]
+__all__ = ["Backoff", "cancel_and_wait"]
 
 log = logging.getLogger(__name__)
 
@@ -31,3 +32,28 @@ async def cancel_and_wait(tasks: Iterable[asyncio.Task[object]], timeout_s: floa
     for t in tasks:
         if t.done() and not t.cancelled() and t.exception() is not None:
             log.debug("task %s ended with %r", t.get_name(), t.exception())
+
+
+class Backoff:
+    """Delays between reconnects: exponential from ``first_s`` up to ``max_s``, each drawn uniformly below
+    its bound ("full jitter"), so nine agents that lost one broker do not hammer it in step when it comes
+    back; ``reset`` after a connection that worked."""
+
+    def __init__(self, first_s: float = 0.2, max_s: float = 2.0, rng: random.Random | None = None) -> None:
+        self.first_s, self.max_s = first_s, max_s
+        self._rng = rng or random.Random()
+        self._n = 0
+
+    def next_s(self) -> float:
+        """The next delay, seconds (at least a tenth of ``first_s``)."""
+        bound = min(self.max_s, self.first_s * 2.0**self._n)
+        self._n = min(self._n + 1, 30)
+        return max(self.first_s / 10.0, self._rng.uniform(0.0, bound))
+
+    def reset(self) -> None:
+        """A connection worked: the next failure starts again from ``first_s``."""
+        self._n = 0
+
+    async def wait(self) -> None:
+        """Sleep for the next delay."""
+        await asyncio.sleep(self.next_s())

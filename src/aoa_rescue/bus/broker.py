@@ -52,9 +52,15 @@ class BrokerAddress:
         if u.scheme not in ("mqtt", "mqtts") or not u.hostname:
             raise BusError(f"broker {url!r}: expected mqtt://HOST[:PORT] or mqtts://HOST[:PORT]")
         tls = u.scheme == "mqtts"
+        try:
+            port = u.port
+        except ValueError:  # out of range, or not a number
+            port = -1
+        if port is not None and not 0 < port < 65536:
+            raise BusError(f"broker {url!r}: the port must be 1–65535")
         return cls(
             u.hostname,
-            u.port or (8883 if tls else 1883),
+            port or (8883 if tls else 1883),
             tls,
             username or u.username,
             os.environ.get("AOA_MQTT_PASSWORD") or u.password,

@@ -38,7 +38,7 @@ from typing import Any
 
 import aiomqtt
 
-from aoa_rescue.aio import cancel_and_wait
+from aoa_rescue.aio import Backoff, cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.fusion.operation import OperationEstimate, fuse
@@ -502,12 +502,14 @@ class Collector:
     async def run(self) -> None:
         """Collect until cancelled, reconnecting to the broker with back-off. Raises :class:`GroundConflictError`,
         and whatever the store raises (a collector that cannot store must stop the operation)."""
+        backoff = Backoff()
         while True:
             try:
                 if not self.read_only:
                     await self.check_claim()
                 c = self._client()
                 async with c:
+                    backoff.reset()
                     await c.subscribe(f"{PREFIX}/{self.op}/+/+/toa", qos=1)
                     await c.subscribe(f"{PREFIX}/{self.op}/+/+/status", qos=1)
                     if not self.read_only:
@@ -526,7 +528,7 @@ class Collector:
                 self.connected.clear()
                 self.counts["reconnects"] += 1
                 log.info("collector: broker unavailable (%s); retrying", exc)
-                await asyncio.sleep(0.2)
+                await backoff.wait()
 
     async def _step_down(self, c: aiomqtt.Client) -> None:
         """Leaving on purpose (cancelled): say so, as the last will would have (best effort, bounded)."""

@@ -21,6 +21,7 @@ from collections.abc import Callable
 
 import aiomqtt
 
+from aoa_rescue.aio import Backoff
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.report import Measurement, ToaReport, control_sig, status_topic, toa_topic
 
@@ -118,10 +119,12 @@ class Reporter:
         """Connect, publish the status, drain the buffer; reconnect on any broker error. Runs until cancelled."""
         offline = status_payload("offline", key=self.key, topic=self._status)
         will = aiomqtt.Will(self._status, offline, qos=1, retain=True)
+        backoff = Backoff(self.retry_s)
         while True:
             try:
                 async with self.address.client(self.client_id, clean_session=True, will=will) as c:
                     self.connected = True
+                    backoff.reset()
                     self._announced = None
                     await self._announce(c)
                     await self._drain(c)
@@ -135,7 +138,7 @@ class Reporter:
                     exc,
                     len(self._pending),
                 )
-                await asyncio.sleep(self.retry_s)
+                await backoff.wait()
 
     @property
     def _status(self) -> str:

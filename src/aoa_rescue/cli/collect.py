@@ -26,6 +26,8 @@ def cmd_collect(args: argparse.Namespace, console: Console) -> int:
     from aoa_rescue.report import report_keys_from_env
     from aoa_rescue.store import Store
 
+    if args.op is not None and not OP_ID.fullmatch(args.op):
+        raise UserError(f"--op {args.op!r}: an operation id is letters, digits, '-' and '_' (at most 64)")
     scenario = load_scenario(args.scenario)
     url = args.broker or scenario.bus.broker
     if not url:
@@ -34,8 +36,6 @@ def cmd_collect(args: argparse.Namespace, console: Console) -> int:
     keys = report_keys_from_env([t.name for t in scenario.teams], required=not scenario.bus.allow_unsigned)
     planned = {tp.team.name: tp.stops for tp in plan_scenario(scenario).teams}
     with Store(args.db) as store:
-        if args.op is not None and not OP_ID.fullmatch(args.op):
-            raise UserError(f"--op {args.op!r}: an operation id is letters, digits, '-' and '_' (at most 64)")
         op = store.meta("operation_id") or args.op
         if op is None:
             raise UserError(f"{args.db} names no operation: give --op")

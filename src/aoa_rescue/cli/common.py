@@ -24,12 +24,13 @@ def progress_bar(console: Console) -> Progress:
     )
 
 
-def home_lat_lon(text: str) -> tuple[float, float]:
+def home_lat_lon(text: str, flag: str = "--home") -> tuple[float, float]:
+    """``LAT,LON`` in degrees, as the flag ``flag`` gave it (a bad one is a one-line error naming it)."""
     try:
         lat_s, lon_s = text.split(",")
         lat, lon = float(lat_s), float(lon_s)
     except ValueError:
-        raise UserError(f"--home must be LAT,LON in degrees, got {text!r}") from None
-    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-        raise UserError(f"--home out of range: {text!r}")
+        raise UserError(f"{flag} must be LAT,LON in degrees, got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):  # NaN fails both comparisons
+        raise UserError(f"{flag} out of range: {text!r}")
     return lat, lon

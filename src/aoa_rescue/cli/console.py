@@ -24,7 +24,7 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
     out = Path(args.out or f"out/{scenario.name}")
     operator = None
     if args.operator:
-        lat, lon = home_lat_lon(args.operator)
+        lat, lon = home_lat_lon(args.operator, "--operator")
         operator = LatLon(lat, lon)
 
     web = None

@@ -284,6 +284,12 @@ class Ground:
             task.add_done_callback(self._ended)
             self._tasks.append(task)
         await self._open_links()
+        if self.signing_key is None and not self.fleet.local and not self.attached:
+            self.log(
+                "warning",
+                "MAVLink links are not signed: anyone on the radios' network can command the vehicles "
+                "(--signing-key or $AOA_MAVLINK_KEY, docs/field.md)",
+            )
         self._spawn(self._watch(), "link watch")
         connected = asyncio.create_task(col.connected.wait())
         await asyncio.wait([connected, *self._tasks], timeout=CONNECT_S, return_when=asyncio.FIRST_COMPLETED)

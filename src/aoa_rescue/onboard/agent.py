@@ -35,7 +35,7 @@ from typing import Any
 
 import aiomqtt
 
-from aoa_rescue.aio import cancel_and_wait
+from aoa_rescue.aio import Backoff, cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.reporter import Reporter
 from aoa_rescue.geodesy import geodetic_to_enu
@@ -574,14 +574,16 @@ class Agent:
         cfg = self.cfg
         topic = resend_topic(self.op, cfg.team.name, cfg.vehicle.name)
         client_id = f"aoa-agent-{self.op}-{cfg.team.name}-{cfg.vehicle.name}-resend"
+        backoff = Backoff(0.5)
         while True:
             try:
                 async with cfg.broker.client(client_id, clean_session=True) as c:
                     await c.subscribe(topic, qos=1)
+                    backoff.reset()
                     async for m in c.messages:
                         self._resend(m.payload)
             except aiomqtt.MqttError:
-                await asyncio.sleep(0.5)
+                await backoff.wait()
 
     def _resend(self, payload: object) -> None:
         """One request: ``{"first", "last", "sig"}``, signed with the team's key when it has one. Anything

@@ -364,7 +364,7 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         r.fail("stops", "give exactly one of stops (K) and target_std_deg")
     radius = r.number("radius_m", required=True, positive=True)
     step = r.number("step_m", required=True, positive=True)
-    sigma = r.number("dtoa_sigma_m", required=True, positive=True)
+    sigma = r.number("dtoa_sigma_m", required=True, positive=True, maximum=1000.0)
     gnss = r.number("gnss_sigma_m", 0.0, minimum=0.0) or 0.0
     clock = r.number("clock_offset_sigma_m", 0.0, minimum=0.0) or 0.0
     stop_at = r.number("stop_at_std_deg", positive=True)
@@ -400,7 +400,9 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         vehicles.append(v)
     n_center = counts.get(Role.CENTER, 0)
     n_er = counts.get(Role.EXPLORER, 0)
-    if raw_vehicles and n_center != 1:
+    if not raw_vehicles and r.raw("vehicles", False) is not None:
+        r.fail("vehicles", "is empty: a team needs one vehicle with role = 'center' and its explorers")
+    elif raw_vehicles and n_center != 1:
         r.fail("vehicles", f"needs exactly one vehicle with role = 'center', got {n_center}")
     need = {
         FormationKind.DRF: (1, 1),
@@ -524,7 +526,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
             )
     simulation = SimulationConfig(
         emitter=emitter,
-        pulse_period_s=sim_r.number("pulse_period_s", 1.0, positive=True) or 1.0,
+        pulse_period_s=sim_r.number("pulse_period_s", 1.0, minimum=0.01, maximum=3600.0) or 1.0,
         speedup=sim_r.number("speedup", 1.0, positive=True, maximum=1000.0) or 1.0,
         seed=sim_r.integer("seed", 1, minimum=0) or 0,
         noise_factor=sim_r.number("noise_factor", 1.0, positive=True, maximum=10.0) or 1.0,
@@ -581,6 +583,10 @@ def _reading(path: Path) -> Iterator[None]:
         raise ScenarioError(str(path), [f"not valid TOML: {exc}"]) from None
     except UnicodeDecodeError:
         raise ScenarioError(str(path), ["not a UTF-8 text file"]) from None
+    except IsADirectoryError:
+        raise ScenarioError(str(path), ["is a directory, not a scenario file"]) from None
+    except PermissionError:
+        raise ScenarioError(str(path), ["cannot be read (permission denied)"]) from None
 
 
 def load_scenario(path: str | Path) -> Scenario:

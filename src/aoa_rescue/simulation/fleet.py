@@ -106,13 +106,16 @@ class SimulatedFleet:
         return OperationClock(time.time(), self.speedup)
 
     def report_keys(self, scenario: Scenario, kept: str | None) -> tuple[dict[str, bytes], bool]:
-        """The keys kept in the store, else those of ``$AOA_REPORT_KEY_<TEAM>`` when every team has one,
-        else made for this run; kept in the store (an attached console needs them)."""
+        """Those of ``$AOA_REPORT_KEY_<TEAM>`` when every team has one (never written anywhere: an
+        attached console reads the same environment), else the keys made for this run, kept in the store
+        (an attached console needs them; they protect nothing beyond this simulation)."""
         teams = [t.name for t in scenario.teams]
+        given = report_keys_from_env(teams, required=False)
+        if len(given) == len(teams):
+            return given, False
         if kept:
             return decode_keys(kept), True
-        given = report_keys_from_env(teams, required=False)
-        return (given if len(given) == len(teams) else {t: secrets.token_bytes(32) for t in teams}), True
+        return {t: secrets.token_bytes(32) for t in teams}, True
 
     def flight_bound_s(self, planned_s: float) -> float:
         """The field's bound on the flight, at the simulation's speed-up."""
