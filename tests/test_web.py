@@ -256,6 +256,15 @@ async def test_the_page_guards_its_actions_and_its_data(tmp_path: Path) -> None:
             base + "/api/action/export", params=auth, json={}, headers={"Origin": base}
         ) as r:
             assert r.status == 200 and (await r.json())["ok"] is True
+        # the page opened as localhost (issue 19 §9: its buttons got 403 for their Origin)
+        here = f"localhost:{srv.port}"
+        async with http.post(
+            base + "/api/action/export",
+            params=auth,
+            json={},
+            headers={"Origin": f"http://{here}", "Host": here},
+        ) as r:
+            assert r.status == 200
         assert (tmp_path / "out" / "operation.geojson").exists() and (
             tmp_path / "out" / "operation.kml"
         ).exists()
@@ -318,3 +327,17 @@ def test_bad_web_flags_are_one_line_and_exit_2(tmp_path: Path, flags: list[str],
     assert p.returncode == 2, p
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and says in lines[0], p.stderr
+
+
+def test_a_page_bound_to_every_interface_takes_any_host_but_needs_its_token() -> None:
+    """Issue 19 §9: with ``--listen 0.0.0.0`` every real Host was refused (the page was unusable); there
+    the token (always required off loopback) keeps others out, so any Host is taken."""
+    from aiohttp.test_utils import make_mocked_request
+
+    wild = MapServer(None, WebConfig(host="0.0.0.0", port=8080))  # type: ignore[arg-type]  # never started
+    assert wild.token is not None
+    assert wild._host_ok(make_mocked_request("GET", "/", headers={"Host": "192.0.2.7:8080"}))
+    local = MapServer(None, WebConfig(host="127.0.0.1", port=8080))  # type: ignore[arg-type]
+    assert local.token is None
+    assert not local._host_ok(make_mocked_request("GET", "/", headers={"Host": "evil.example:8080"}))
+    assert MapServer(None, WebConfig(require_token=True)).token is not None  # type: ignore[arg-type]

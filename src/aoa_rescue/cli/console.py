@@ -28,14 +28,14 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
         operator = LatLon(lat, lon)
 
     web = None
-    if args.web or args.listen or args.tiles:
+    if args.web or args.listen or args.tiles or args.require_token:
         from aoa_rescue.web.server import MBTiles, WebConfig, parse_listen
 
         host, port = parse_listen(args.listen or "127.0.0.1:8080")
         tiles = Path(args.tiles) if args.tiles else None
         if tiles is not None:
             MBTiles(tiles).close()  # a bad archive is a one-line error before the console starts
-        web = WebConfig(host, port, tiles, operator)
+        web = WebConfig(host, port, tiles, operator, require_token=args.require_token)
 
     def ground() -> Ground:
         fleet = SimulatedFleet(scenario) if args.simulate else None
@@ -71,4 +71,9 @@ def add_parser(sub: Any) -> None:
         "--listen", help="IP:PORT of the map page (default 127.0.0.1:8080; other addresses need its token)"
     )
     c.add_argument("--tiles", help="offline raster basemap for the map page (MBTiles file)")
+    c.add_argument(
+        "--require-token",
+        action="store_true",
+        help="the map page asks for its token on a loopback address too (a machine others log in to)",
+    )
     c.set_defaults(func=cmd_console)

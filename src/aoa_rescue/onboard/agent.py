@@ -201,6 +201,7 @@ class Agent:
         self.time = TimeBase()
         self.state = AgentState()
         self._resend_budget, self._resend_at = RESEND_BURST, time.monotonic()  # the resend rate limit
+        self._side: set[asyncio.Task[None]] = set()  # one-shot tasks (mission downloads), kept and watched
         self.op = ""
         self.base_s = 0.0
         self.outbox: Outbox | None = None
@@ -276,7 +277,7 @@ class Agent:
                 try:
                     await asyncio.gather(*self._tasks)
                 finally:
-                    await cancel_and_wait(self._tasks)
+                    await cancel_and_wait([*self._tasks, *self._side])
 
     def _make_receiver(self) -> None:
         cfg = self.cfg
@@ -356,7 +357,18 @@ class Agent:
             if (self.state.mission is None or total != self.state.mission_total) and not self._downloading:
                 self.state.mission_total = total
                 self._downloading = True
-                asyncio.get_running_loop().create_task(self._download())
+                self._download_later()
+
+    def _download_later(self) -> None:
+        """Download the mission in a task of its own, kept and watched: a failure is logged at ERROR."""
+        task = asyncio.get_running_loop().create_task(self._download(), name="mission download")
+        self._side.add(task)
+        task.add_done_callback(self._side_ended)
+
+    def _side_ended(self, task: asyncio.Task[None]) -> None:
+        self._side.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("%s failed", task.get_name(), exc_info=task.exception())
 
     async def _download(self) -> None:
         """The mission from the autopilot: its hover waypoints (hold > 0), in order, are the stops."""
@@ -419,7 +431,7 @@ class Agent:
         self._refreshed_at = seq
         self._downloading = True
         log.info("hovering at item %d away from its stored position: downloading the mission again", seq)
-        asyncio.get_running_loop().create_task(self._download())
+        self._download_later()
 
     def _process(self) -> None:
         """New position sample: the simulated receiver hears the pulses emitted up to it; arrivals from a

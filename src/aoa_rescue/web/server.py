@@ -43,6 +43,8 @@ __all__ = ["MAX_STREAMS", "MBTiles", "MapServer", "WebConfig", "parse_listen"]
 MAX_STREAMS = 16  # live connections at once; more get 503 (a flood cannot pin the ground's loop)
 STREAM_PERIOD_S = 0.5  # how often the state is compared and, when changed, sent
 KEEPALIVE_S = 15.0  # an SSE comment this often keeps proxies and the browser from dropping the stream
+STREAM_WRITE_S = 5.0  # a stream whose client does not take a write within this is dropped (an idle holder)
+STREAM_MAX_S = 300.0  # a stream ends after this long; the page's EventSource reconnects by itself
 EVENTS_SHOWN = 40
 TILE_FORMATS = {"png": "image/png", "jpg": "image/jpeg", "jpeg": "image/jpeg", "webp": "image/webp"}
 
@@ -187,11 +189,21 @@ class MapServer:
         return web.json_response({"error": why}, status=status)
 
     def _host_ok(self, request: web.Request) -> bool:
+        """The Host names this server: its address (and, on loopback, ``localhost``). Bound to every
+        interface (0.0.0.0, ::) the page is reached by any of the machine's names, so any Host is taken
+        there, and the token, always required off loopback, is what keeps others out."""
+        if ipaddress.ip_address(self.config.host).is_unspecified:
+            return True
         host = request.host.rsplit(":", 1)[0].strip("[]") if request.host else ""
         allowed = {self.config.host} | (
             {"localhost", "127.0.0.1", "::1"} if _loopback(self.config.host) else set()
         )
         return host in allowed
+
+    def _origin_ok(self, request: web.Request, origin: str) -> bool:
+        """A POST's ``Origin`` is this page: the origin of the Host it was loaded from (already checked),
+        as a browser that opened ``localhost`` rather than 127.0.0.1 sends it."""
+        return origin in (self.origin, f"http://{request.host}")
 
     def _token_ok(self, request: web.Request) -> bool:
         if self.token is None:
@@ -212,7 +224,7 @@ class MapServer:
             if request.content_type != "application/json":
                 return self._refuse(415, "actions need Content-Type: application/json")
             origin = request.headers.get("Origin")
-            if origin is not None and origin != self.origin:
+            if origin is not None and not self._origin_ok(request, origin):
                 return self._refuse(403, f"Origin {origin!r} is not this page")
         return await handler(request)
 
@@ -320,18 +332,19 @@ class MapServer:
                 headers={"Content-Type": "text/event-stream", "Cache-Control": "no-store"}
             )
             await resp.prepare(request)
-            last, quiet_s = "", 0.0
-            while True:
+            last, quiet_s, began = "", 0.0, time.monotonic()
+            while time.monotonic() - began < STREAM_MAX_S:
                 text = self._snapshot_text()
                 if text != last:
-                    await resp.write(f"data: {text}\n\n".encode())
+                    await asyncio.wait_for(resp.write(f"data: {text}\n\n".encode()), STREAM_WRITE_S)
                     last, quiet_s = text, 0.0
                 elif quiet_s >= KEEPALIVE_S:
-                    await resp.write(b": keep-alive\n\n")
+                    await asyncio.wait_for(resp.write(b": keep-alive\n\n"), STREAM_WRITE_S)
                     quiet_s = 0.0
                 await asyncio.sleep(STREAM_PERIOD_S)
                 quiet_s += STREAM_PERIOD_S
-        except (ConnectionResetError, asyncio.CancelledError):
+            return resp
+        except (ConnectionResetError, TimeoutError, asyncio.CancelledError):
             return web.StreamResponse()
         finally:
             self._streams -= 1
