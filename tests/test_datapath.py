@@ -82,7 +82,7 @@ def test_payloads_that_crashed_the_collector_are_rejected_with_a_reason(
     huge_pulse = json.dumps(asdict(good) | {"pulse": 2**63}).encode()
     cases = {
         b"[" * 1000 + b"]" * 1000: "rejected:malformed",  # RecursionError in json
-        huge_pulse: "rejected:stop_out_of_range",  # OverflowError in the SQLite insert
+        huge_pulse: "rejected:pulse_out_of_range",  # OverflowError in the SQLite insert
         b"x" * (MAX_PAYLOAD_BYTES + 1): "rejected:too_large",
         b'{"v": 2, "pulse": ' + b"9" * 5000 + b"}": "rejected:malformed",  # beyond int_max_str_digits
         b"\xff\xfe": "rejected:malformed",

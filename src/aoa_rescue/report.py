@@ -73,6 +73,7 @@ class RejectReason(enum.Enum):
     UNKNOWN_TEAM = "unknown_team"
     UNKNOWN_VEHICLE = "unknown_vehicle"
     STOP_RANGE = "stop_out_of_range"
+    PULSE_RANGE = "pulse_out_of_range"
     IMPOSSIBLE_TOA = "impossible_toa"
     UNSIGNED = "unsigned"
     BAD_SIGNATURE = "bad_signature"
@@ -187,7 +188,7 @@ class Measurement:
         if self.role not in ("center", "explorer"):
             raise _fail(f"role {self.role!r:.40} is not 'center' or 'explorer'")
         _check_int("stop", self.stop, 0, MAX_STOP, RejectReason.STOP_RANGE)
-        _check_int("pulse", self.pulse, 0, MAX_PULSE, RejectReason.STOP_RANGE)
+        _check_int("pulse", self.pulse, 0, MAX_PULSE, RejectReason.PULSE_RANGE)
         _check_int("toa_ps", self.toa_ps, 1, MAX_TOA_PS, RejectReason.IMPOSSIBLE_TOA)
         for name, lo, hi in (
             ("lat_deg", -90.0, 90.0),
