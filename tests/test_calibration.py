@@ -180,3 +180,53 @@ def test_synthetic_stops_match_the_report_path() -> None:
         # the sample covariance of 1500 draws is within ~4 % (1σ) of C; 0.2·C[0, 0] is > 5σ
         assert np.allclose(emp, C, atol=0.2 * C[0, 0])
         assert emp[0, 2] == pytest.approx(C[0, 2], rel=0.35)  # the clock offsets correlate the stops
+
+
+def _without(data: list, explorer: str) -> list:  # type: ignore[type-arg]
+    """The stops as the ground has them when ``explorer`` sent nothing (its agent down, a wrong key)."""
+    out = []
+    for d in data:
+        keep = [i for i, n in enumerate(d.explorers) if n != explorer]
+        if keep:
+            out.append(
+                replace(
+                    d,
+                    explorers=tuple(d.explorers[i] for i in keep),
+                    positions_m=d.positions_m[keep],
+                    dtoa_m=d.dtoa_m[keep],
+                    pulses=tuple(d.pulses[i] for i in keep),
+                    er_enu_m=d.er_enu_m[keep],
+                    cr_enu_m=d.cr_enu_m[keep],
+                    scatter_dof=d.scatter_dof // len(d.explorers) * len(keep),
+                )
+            )
+    return out
+
+
+N_AMBIGUITY = 2000
+
+
+@pytest.mark.parametrize("silent", ["er1", "er2"])
+def test_a_team_that_lost_an_explorer_says_both_candidates(silent: str) -> None:
+    """Issue 20 §2: a TRF whose explorer's reports never arrive printed a bearing mirrored about the other
+    explorer's line with ``ambiguous: false`` (318.9° ± 0.44° for a true 41.8°). Now, over 2,000 seeded
+    operations each (GNSS error on): the whole team is never called ambiguous; with one explorer silent it
+    always is, it names the silent explorer, and the truth is inside the 95 % interval of one of its two
+    candidates at least as often as the binomial(2000, 0.95) band's floor (0.1 %): the union of the two
+    intervals is the claim, which covers at least 95 % (measured 96.8 % and 97.0 %, seed 20)."""
+    tp, em, s, truth = far_field("single-trf", gnss_sigma_m=0.05)
+    gen = SyntheticStops.of(tp.team, tp, em, s.simulation)
+    rng = np.random.default_rng(20)
+    whole_amb = lost_amb = covered = 0
+    named = True
+    for _ in range(N_AMBIGUITY):
+        data = gen.draw(rng)
+        whole_amb += estimate_stops(tp.team, data, tp.stops).ambiguous
+        e = estimate_stops(tp.team, _without(data, silent), tp.stops)
+        lost_amb += e.ambiguous
+        named &= any(w.startswith("AMBIGUOUS") and f"no reports from {silent}" in w for w in e.warnings)
+        z = min(abs(math.remainder(c.bearing_deg - truth, 360.0)) / c.std_deg for c in e.candidates())
+        covered += z < 1.959964
+    assert whole_amb == 0 and lost_amb == N_AMBIGUITY and named
+    lo, _ = Band(N_AMBIGUITY).coverage
+    assert lo <= covered / N_AMBIGUITY <= 0.99, covered / N_AMBIGUITY

@@ -50,7 +50,10 @@ def test_round_trip_and_identity() -> None:
         ({"op": "Not An Op"}, RejectReason.MALFORMED),
         ({"seq": 0}, RejectReason.MALFORMED),
         ({"seq": 2**53}, RejectReason.MALFORMED),
-        ({"pulse": 2**63}, RejectReason.PULSE_RANGE),  # issue 19 §9: it was labelled a stop  # SQLite's INTEGER would overflow
+        (
+            {"pulse": 2**63},
+            RejectReason.PULSE_RANGE,
+        ),  # issue 19 §9: it was labelled a stop  # SQLite's INTEGER would overflow
         ({"stop": 10**6}, RejectReason.STOP_RANGE),
         ({"time_utc": "2026-12-13T10:00:00"}, RejectReason.MALFORMED),  # no time zone
         ({"sig": "00"}, RejectReason.MALFORMED),

@@ -130,9 +130,12 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     teams: list[dict[str, Any]] = result.to_json()["teams"]  # type: ignore[assignment]
     for d in teams:
         ci = d.get("ci95_deg")
+        amb = d.get("mirror_bearing_deg")
         t.add_row(
             d["name"],
-            f"{d['bearing_deg']:.2f}°" if d.get("bearing_deg") is not None else "–",
+            (f"{d['bearing_deg']:.2f}° or {amb:.2f}° ?" if amb is not None else f"{d['bearing_deg']:.2f}°")
+            if d.get("bearing_deg") is not None
+            else "–",
             f"{d['std_deg']:.2f}°" if d.get("std_deg") is not None else "–",
             f"{ci[0]:.2f}–{ci[1]:.2f}°" if ci else "–",
             str(d["stops_used"]),
@@ -154,7 +157,8 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         console.print(f"decision: {line}", style="cyan", highlight=False)
     for e in est.teams if est else ():
         for w in e.warnings:
-            console.print(f"note ({e.team}): {w}", style="yellow", highlight=False)
+            loud = w.startswith("AMBIGUOUS")  # two candidate bearings: never one confident one
+            console.print(f"note ({e.team}): {w}", style="bold red" if loud else "yellow", highlight=False)
     landed = [label for label, ok, _ in result.landings if ok]
     console.print(
         f"{len(landed)} of {len(result.landings)} vehicles landed, disarmed, mission complete",

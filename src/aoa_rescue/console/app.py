@@ -225,6 +225,8 @@ class ConsoleApp(App[None]):
                 f"{t.team[:7]:7} {t.bearing_deg:6.2f}°±{t.std_deg:.2f} {len(t.stops_used)}/{K}\n",
                 style="bold" if len(t.stops_used) == K else "",
             )
+            if t.mirror_bearing_deg is not None:  # two candidates: said as loudly as the console can
+                lines.append(f" AMBIGUOUS: or {t.mirror_bearing_deg:.1f}°\n", style="bold red")
             lines.append(f" 95% {lo:.1f}–{hi:.1f}°\n")
             got = " ".join(
                 f"{x:.2f}" if x is not None and math.isfinite(x) else "  – " for x in g.sigma_by_stop(t.team)

@@ -72,6 +72,13 @@ def _local_angle(
     return math.atan2(float(n) - float(n0), float(e) - float(e0))
 
 
+def _kept_out_if_ambiguous(e: TeamEstimate) -> TeamEstimate:
+    """An ambiguous bearing never enters a fix as one line: it says so."""
+    if e.status is not EstimateStatus.ESTIMATE or not e.ambiguous:
+        return e
+    return replace(e, warnings=(*e.warnings, "kept out of the fix until it is resolved"))
+
+
 def fuse(
     scenario: Scenario, reports: Iterable[ToaReport], planned_stops: Mapping[str, int]
 ) -> OperationEstimate:
@@ -97,9 +104,14 @@ def fuse_stops(
 ) -> OperationEstimate:
     """:func:`fuse` from each team's averaged stops: ``local`` in its own frame, ``common(team)`` in East/North/Up
     at the first team's centre (asked for only when there is a fix to make)."""
-    plane = tuple(estimate_stops(t, local[t.name], planned_stops.get(t.name)) for t in scenario.teams)
+    plane = tuple(
+        _kept_out_if_ambiguous(estimate_stops(t, local[t.name], planned_stops.get(t.name)))
+        for t in scenario.teams
+    )
     ready = [
-        (t, e) for t, e in zip(scenario.teams, plane, strict=True) if e.status is EstimateStatus.ESTIMATE
+        (t, e)
+        for t, e in zip(scenario.teams, plane, strict=True)
+        if e.status is EstimateStatus.ESTIMATE and not e.ambiguous  # two candidates are not one line
     ]
     if len(ready) < 2:
         return OperationEstimate(plane, plane, None)

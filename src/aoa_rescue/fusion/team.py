@@ -41,7 +41,7 @@ from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.plan.scenario import LatLon, Role, TeamConfig
 from aoa_rescue.report import ToaReport
 from aoa_rescue.science.angles import phi_rad_to_bearing_deg
-from aoa_rescue.science.estimators import mle_design
+from aoa_rescue.science.estimators import mirror_candidate, mle_design
 from aoa_rescue.science.measurement import ToaNoise
 
 __all__ = [
@@ -57,6 +57,7 @@ __all__ = [
 C_M_PER_PS = 299_792_458.0e-12
 Z95 = 1.959963984540054
 NOISE_TEST_P = 0.01  # the scatter's χ² test: a planned noise too small at this level is replaced by σ̂
+AMBIGUITY_DCHI2 = 10.83  # χ²₁(0.999): a mirror candidate that fits less well than this is not excluded
 
 
 class EstimateStatus(enum.Enum):
@@ -101,11 +102,25 @@ class TeamEstimate:
     ambiguous: bool = False
     estimator: str = ""
     warnings: tuple[str, ...] = field(default=())
+    mirror_phi_rad: float = math.nan  # when ambiguous: the other candidate the data cannot exclude
+
+    @property
+    def mirror_bearing_deg(self) -> float | None:
+        """When ambiguous, the other candidate bearing (degrees from North), else None."""
+        if not self.ambiguous or not math.isfinite(self.mirror_phi_rad):
+            return None
+        return float(phi_rad_to_bearing_deg(self.mirror_phi_rad))
 
     @property
     def bearing_deg(self) -> float:
         """Bearing from true North, degrees in [0, 360)."""
         return float(phi_rad_to_bearing_deg(self.phi_rad))
+
+    def candidates(self) -> tuple[TeamEstimate, ...]:
+        """The bearings the data allow: this one, and when ambiguous its mirror too (each drawn alike)."""
+        if self.mirror_bearing_deg is None:
+            return (self,)
+        return (self, replace(self, phi_rad=self.mirror_phi_rad, mirror_phi_rad=self.phi_rad))
 
     @property
     def std_deg(self) -> float:
@@ -132,6 +147,9 @@ class TeamEstimate:
             "pulses_used": self.pulses_used,
             "missing_stops": list(self.missing_stops),
             "ambiguous": self.ambiguous,
+            "mirror_bearing_deg": None
+            if self.mirror_bearing_deg is None
+            else round(self.mirror_bearing_deg, 4),
             "estimator": self.estimator,
             "warnings": list(self.warnings),
         }
@@ -254,9 +272,9 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
             widen = float(stats.t.ppf(0.975, nu)) / Z95
     P, y, C = _stacked(team, data)
     est, name = mle_design(P, y, C), "ml"
-    amb = bool(np.asarray(est.ambiguous))
+    amb, mirror = _ambiguity(P, y, C, float(est.phi_rad), bool(np.asarray(est.ambiguous)))
     if amb:
-        warnings.append("stops collinear with the CR so far: the mirror bearing fits as well")
+        warnings.append(_ambiguity_text(team, data, float(est.phi_rad), mirror))
     if missing and planned_stops is not None and len(used) < K:
         warnings.append(f"no data yet for stop(s) {', '.join(str(k + 1) for k in missing)}")
     pulses = sum(len(p) for d in data for p in d.pulses)
@@ -279,4 +297,38 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
         amb,
         name,
         tuple(warnings),
+        mirror if amb else math.nan,
     )
+
+
+def _ambiguity(
+    P: np.ndarray,
+    y: np.ndarray,
+    C: np.ndarray,
+    phi_rad: float,
+    hard_case: bool,
+) -> tuple[bool, float]:
+    """Whether the geometry flown can tell the bearing from its mirror: the cost's other local minimum
+    (``mirror_candidate``) fits within ``AMBIGUITY_DCHI2`` of the best. Returns (ambiguous, its φ)."""
+    if not (math.isfinite(phi_rad) and len(y) >= 1):
+        return hard_case, math.nan
+    cand = mirror_candidate(P, y, C, phi_rad)
+    if cand is None:
+        return hard_case, math.nan
+    phi2, dchi2 = cand
+    return hard_case or dchi2 < AMBIGUITY_DCHI2, phi2
+
+
+def _ambiguity_text(team: TeamConfig, data: list[StopData], phi_rad: float, mirror_rad: float) -> str:
+    """The warning of an ambiguous bearing: both candidates, and why (the explorers that sent nothing)."""
+    heard = {n for d in data for n in d.explorers}
+    silent = [v.name for v in team.explorers if v.name not in heard]
+    why = (
+        f"no reports from {', '.join(silent)}: the stops left are collinear with the CR"
+        if silent
+        else "the stops so far are (nearly) collinear with the CR"
+    )
+    both = f"{float(phi_rad_to_bearing_deg(phi_rad)):.1f}°"
+    if math.isfinite(mirror_rad):
+        both += f" or its mirror {float(phi_rad_to_bearing_deg(mirror_rad)):.1f}°"
+    return f"AMBIGUOUS: {both}; {why}; the data cannot tell them apart"

@@ -93,7 +93,7 @@ def _distance_m(a: LatLon, b: LatLon) -> float:
     return math.hypot(float(e), float(n))
 
 
-def _wedge(t: TeamEstimate, center: LatLon, fix: Fix | None) -> dict[str, Any]:
+def _wedge(t: TeamEstimate, center: LatLon, fix: Fix | None, candidate: int = 0) -> dict[str, Any]:
     reach = (
         WEDGE_REACH * _distance_m(center, LatLon(fix.lat_deg, fix.lon_deg))
         if fix is not None
@@ -109,6 +109,7 @@ def _wedge(t: TeamEstimate, center: LatLon, fix: Fix | None) -> dict[str, Any]:
         half_width_deg=round(half, 4),
         stops_used=len(t.stops_used),
         ambiguous=t.ambiguous,
+        candidate=candidate,  # 0: the best fit; 1: an ambiguous bearing's mirror, drawn alike
         warnings=list(t.warnings),
     )
 
@@ -171,7 +172,7 @@ def operation_geojson(
     centers = {tm.team.name: tm.team.center for tm in ms.teams}
     for t in estimate.teams if estimate is not None else ():
         if t.status is EstimateStatus.ESTIMATE and math.isfinite(t.std_deg):
-            feats.append(_wedge(t, centers[t.team], fix))
+            feats += [_wedge(c, centers[t.team], fix, i) for i, c in enumerate(t.candidates())]
     if fix is not None:
         feats += _fix_features(fix)
     if operator is not None:

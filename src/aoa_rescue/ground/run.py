@@ -102,6 +102,10 @@ class OperationResult:
                 "stops_used": len(t.stops_used),
                 "missing_stops": list(t.missing_stops),
                 "warnings": list(t.warnings),
+                "ambiguous": t.ambiguous,
+                "mirror_bearing_deg": None
+                if t.mirror_bearing_deg is None
+                else round(t.mirror_bearing_deg, 4),
             }
             if t.team in self.truth_bearing_deg:
                 truth = self.truth_bearing_deg[t.team]

@@ -77,8 +77,11 @@ def fix_event(fix: Fix, op: str, stale_s: float) -> ET.Element:
     return event
 
 
-def bearing_event(t: TeamEstimate, team: TeamConfig, op: str, stale_s: float, length_m: float) -> ET.Element:
-    """One team's bearing as an ATAK drawing line from its centre, ``length_m`` long."""
+def bearing_event(
+    t: TeamEstimate, team: TeamConfig, op: str, stale_s: float, length_m: float, candidate: int = 0
+) -> ET.Element:
+    """One team's bearing as an ATAK drawing line from its centre, ``length_m`` long; an ambiguous one is
+    two lines (``candidate`` 1: the mirror), each labelled AMBIGUOUS."""
     c = team.center
     b = math.radians(t.bearing_deg)
     lat, lon, _ = enu_to_geodetic(length_m * math.sin(b), length_m * math.cos(b), 0.0, c.lat_deg, c.lon_deg)
@@ -88,16 +91,19 @@ def bearing_event(t: TeamEstimate, team: TeamConfig, op: str, stale_s: float, le
     ET.SubElement(detail, "strokeColor", value=str(LINE_ARGB))
     ET.SubElement(detail, "strokeWeight", value="3.0")
     ET.SubElement(detail, "labels_on", value="true")
-    ET.SubElement(detail, "contact", callsign=f"{t.team} bearing {t.bearing_deg:.1f}° ± {t.std_deg:.1f}°")
+    callsign = f"{t.team} bearing {t.bearing_deg:.1f}° ± {t.std_deg:.1f}°"
+    if t.ambiguous and t.mirror_bearing_deg is not None:
+        callsign = f"{t.team} AMBIGUOUS {t.bearing_deg:.1f}° or {t.mirror_bearing_deg:.1f}°"
+    ET.SubElement(detail, "contact", callsign=callsign)
     lo95, hi95 = t.ci95_deg
     note = f"aoa-rescue {op}: 95 % interval {lo95:.1f}–{hi95:.1f}° from {len(t.stops_used)} stops"
     if t.ambiguous or t.warnings:
         note += "; WARNING: " + "; ".join(
-            (["mirror solution as good"] if t.ambiguous else []) + list(t.warnings)
+            (["the mirror bearing fits as well: two candidates"] if t.ambiguous else []) + list(t.warnings)
         )
     pytak.add_remarks(detail, [note])
     event: ET.Element = pytak.cot_event(
-        uid=f"aoa-rescue-{op}-bearing-{t.team}",
+        uid=f"aoa-rescue-{op}-bearing-{t.team}" + ("-mirror" if candidate else ""),
         stale=max(int(stale_s), 1),
         cot_type=LINE_TYPE,
         how="m-f",
@@ -122,9 +128,10 @@ def cot_events(
         return []
     by_name = {t.name: t for t in teams}
     out = [
-        bearing_event(t, by_name[t.team], op, stale_s, _range_m(by_name[t.team].center, estimate.fix))
+        bearing_event(c, by_name[t.team], op, stale_s, _range_m(by_name[t.team].center, estimate.fix), i)
         for t in estimate.teams
         if t.status is EstimateStatus.ESTIMATE and math.isfinite(t.std_deg)
+        for i, c in enumerate(t.candidates())
     ]
     if estimate.fix is not None:
         out.append(fix_event(estimate.fix, op, stale_s))

@@ -39,6 +39,7 @@ __all__ = [
     "fisher_matrix",
     "gls",
     "gls_design",
+    "mirror_candidate",
     "mle",
     "mle_design",
 ]
@@ -213,6 +214,47 @@ def mle_design(positions_m: ArrayLike, delays_m: ArrayLike, cov_m2: ArrayLike) -
     w1, w2, amb = circle_lsq(vals[0], vals[1], h[..., 0], h[..., 1])
     phi = _angle_from_eig(vecs, w1, w2)
     return AoaEstimate(phi, _std_at(S, phi), amb, P.shape[0])
+
+
+def mirror_candidate(
+    positions_m: ArrayLike, delays_m: ArrayLike, cov_m2: ArrayLike, phi_rad: float
+) -> tuple[float, float] | None:
+    """The other local minimum of the ML cost on the circle, if there is one, and how much worse it fits.
+
+    With w = (cos α, sin α) in the eigenbasis of S the cost is the trigonometric polynomial
+    J(α) = s₁cos²α + s₂sin²α − 2h₁cos α − 2h₂sin α (``circle_lsq``), and χ² = yᵀC⁻¹y + J. It has one or
+    two local minima: two when the stops are (nearly) collinear with the CR, the second then close to
+    the mirror of φ̂ about their line. Returns (φ₂, Δχ² = J(φ₂) − J(φ̂) ≥ 0), or None when φ̂ is the only
+    minimum. A small Δχ² means the data cannot tell the bearing from its mirror, however small the
+    CRLB at φ̂ is: the geometry a team actually has (an explorer silent, stops missing) decides, not the
+    plan. Minima are bracketed on a 0.1° grid and polished by Newton steps on J′.
+    """
+    P, y, C = _design_checked(positions_m, delays_m, cov_m2)
+    Cinv_P = np.linalg.solve(C, P)
+    S = P.T @ Cinv_P
+    b = y @ Cinv_P
+    vals, vecs = np.linalg.eigh(S)
+    (s1, s2), (h1, h2) = vals, b @ vecs
+    a = np.linspace(-np.pi, np.pi, 3600, endpoint=False)
+
+    def cost(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(s1 * np.cos(x) ** 2 + s2 * np.sin(x) ** 2 - 2 * h1 * np.cos(x) - 2 * h2 * np.sin(x))
+
+    J = cost(a)
+    local = np.flatnonzero((np.roll(J, 1) > J) & (np.roll(J, -1) >= J))
+    x = a[local]
+    for _ in range(8):  # Newton on J'(α) = 0 from each bracketed minimum
+        d1 = (s2 - s1) * np.sin(2 * x) + 2 * h1 * np.sin(x) - 2 * h2 * np.cos(x)
+        d2 = 2 * (s2 - s1) * np.cos(2 * x) + 2 * h1 * np.cos(x) + 2 * h2 * np.sin(x)
+        x = x - np.where(d2 > 0, d1 / np.where(d2 > 0, d2, 1.0), 0.0)
+    phis = np.asarray(_angle_from_eig(vecs, np.cos(x), np.sin(x)))
+    costs = cost(x)
+    far = np.abs(np.angle(np.exp(1j * (phis - phi_rad)))) > np.radians(0.5)  # not φ̂ itself
+    if not far.any():
+        return None
+    k = int(np.argmin(np.where(far, costs, np.inf)))
+    best = float(np.min(costs))
+    return float(phis[k]), max(float(costs[k]) - best, 0.0)
 
 
 def gls_design(positions_m: ArrayLike, delays_m: ArrayLike, cov_m2: ArrayLike) -> AoaEstimate:

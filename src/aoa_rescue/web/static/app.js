@@ -117,7 +117,7 @@ function row(cells) {
 // an ambiguous bearing is said in full; the fusion's notes (e.g. the spherical model was used) as ⚠ N,
 // their text on hover, so the table stays readable
 function notes(t) {
-  if (t.ambiguous) return badge("⚠ AMBIGUOUS: mirror solution as good", "error");
+  if (t.ambiguous) return badge(`⚠ AMBIGUOUS: ${t.bearing_deg.toFixed(1)}° or ${t.mirror_bearing_deg == null ? "its mirror" : t.mirror_bearing_deg.toFixed(1) + "°"}`, "error");
   if (!t.warnings.length) return "";
   const b = badge(`⚠ ${t.warnings.length}`, "warning");
   b.title = t.warnings.join("\n");
