@@ -510,7 +510,7 @@ async def test_a_flood_of_50k_forged_reports_changes_nothing(tmp_path: Path) -> 
                 env=_env(),
                 stdout=asyncio.subprocess.PIPE,
             )
-            reps = {v.name: Reporter(broker.address, OP, "alpha", v.name) for v in tp.team.vehicles}
+            reps = {v.name: Reporter(broker.address, OP, "alpha", v.name, key=KEY) for v in tp.team.vehicles}
             tasks = [asyncio.create_task(r.run()) for r in reps.values()]
             try:
                 for r in genuine:

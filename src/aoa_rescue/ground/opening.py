@@ -18,6 +18,7 @@ from aoa_rescue.bus.collector import check_claim
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.ground.fleet import Fleet, OperationClock, decode_keys, encode_keys
 from aoa_rescue.plan.scenario import Scenario
+from aoa_rescue.report import report_keys_from_env
 from aoa_rescue.store import Store
 
 __all__ = ["Opened", "new_operation_id", "open_attached", "open_driven", "remember"]
@@ -57,12 +58,16 @@ def archive_previous(db_path: Path, scenario: Scenario, fresh: bool) -> str | No
     return f"previous operation kept as {target.name}"
 
 
-async def refuse_if_driven(db_path: Path, address: BrokerAddress, keys: dict[str, bytes]) -> None:
-    """Resuming an operation another live ground station drives: refuse before touching its store."""
+async def refuse_if_driven(db_path: Path, address: BrokerAddress, scenario: Scenario) -> None:
+    """Resuming an operation another live ground station drives: refuse before touching its store. The
+    claim must be signed by a key the store or the environment holds (a forged one is ignored)."""
     if not db_path.is_file():
         return
     with Store(db_path) as peek:
-        op = peek.meta("operation_id")
+        op, kept = peek.meta("operation_id"), peek.meta("simulation_keys")
+    keys = (
+        decode_keys(kept) if kept else report_keys_from_env([t.name for t in scenario.teams], required=False)
+    )
     if op:
         try:
             await check_claim(address, op, keys=keys)
@@ -148,7 +153,7 @@ async def open_driven(
     """This operation's store (a new one, or an unfinished one resumed unless ``fresh``), with its id, its
     start, the fleet's keys (kept when the fleet made them) and a fresh clock of the fleet's."""
     said = archive_previous(db_path, scenario, fresh)
-    await refuse_if_driven(db_path, address, fleet.report_keys(scenario, None)[0])
+    await refuse_if_driven(db_path, address, scenario)
     store = stack.enter_context(Store(db_path))
     op = store.meta("operation_id") or new_operation_id()
     started = float(store.meta("operation_started_s") or time.time())
