@@ -240,3 +240,24 @@ def test_a_simulation_repeats_exactly_at_any_speed_up(
     assert len(ers5) >= 2 * 3 * 4 and {r[1] for r in ers5} == {0, 1, 2}  # ≥ 4 of 5 pulses per hover
     a, b = (d["teams"][0] for d in docs)
     assert (a["bearing_deg"], a["std_deg"]) == (b["bearing_deg"], b["std_deg"])
+
+
+@pytest.mark.slow
+def test_an_expired_flight_bound_still_gives_the_estimate_marked_incomplete(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 21 §4: when the flight bound expired, ``run`` exited 2 and printed no estimate though the
+    store held every stop flown. The bound here is a third of the simulated flight: the estimate of the
+    stops flown by then is printed and written, marked INCOMPLETE with the reason, and the exit is 1."""
+    from aoa_rescue.simulation.fleet import SimulatedFleet
+
+    monkeypatch.setattr(
+        SimulatedFleet, "flight_bound_s", lambda self, planned_s: planned_s / self.speedup / 2
+    )
+    scenario = with_free_ports("single-trf", tmp_path)
+    assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "out")]) == 1
+    out = capsys.readouterr()
+    doc = json.loads(out.out)
+    assert doc["complete"] is False and "missions not complete after" in doc["ended_early"]
+    assert doc["teams"][0]["bearing_deg"] is not None and doc["teams"][0]["stops_used"] >= 1
+    assert "INCOMPLETE: the flight was not followed to its end" in out.err

@@ -94,6 +94,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
                 fleet=_fleet(args, scenario),
                 on_progress=lambda p: _say_events(p, err),
                 signing_key=key,
+                broker=args.broker,
             )
         )
         print(json.dumps(result.to_json()))
@@ -113,12 +114,18 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
                     fleet=_fleet(args, scenario),
                     on_progress=show,
                     signing_key=key,
+                    broker=args.broker,
                 )
             )
     else:  # a log or a pipe: a plain line per stage and per stop, as it happens
         result = asyncio.run(
             run_operation(
-                scenario, out, fleet=_fleet(args, scenario), on_progress=_progress_lines(), signing_key=key
+                scenario,
+                out,
+                fleet=_fleet(args, scenario),
+                on_progress=_progress_lines(),
+                signing_key=key,
+                broker=args.broker,
             )
         )
     t = Table(
@@ -186,6 +193,13 @@ def _say_incomplete(result: object, console: Console) -> bool:
             style="yellow" if lost else "bold red",
             highlight=False,
         )
+    if result.ended_early:
+        console.print(
+            f"INCOMPLETE: the flight was not followed to its end ({result.ended_early}); the estimate "
+            "above is what the store held then (aoa-rescue replay and console --attach read it)",
+            style="bold red",
+            highlight=False,
+        )
     if result.bus_down_at_end:
         console.print(
             "INCOMPLETE: the broker was unreachable when the flight ended: what the vehicles measured "
@@ -201,7 +215,12 @@ def _say_incomplete(result: object, console: Console) -> bool:
         )
     if not result.complete:
         console.print(
-            "INCOMPLETE RESULT: the estimates above rest on fewer reports than were measured",
+            "INCOMPLETE RESULT: the estimates above rest on fewer reports than were measured"
+            + (
+                f" (the flight was not followed to its end: {result.ended_early})"
+                if result.ended_early
+                else ""
+            ),
             style="bold red",
             highlight=False,
         )
@@ -220,4 +239,5 @@ def add_parser(sub: Any) -> None:
     r.add_argument("--out", help="directory for missions and the store (default out/<scenario>)")
     r.add_argument("--json", action="store_true", help="print one JSON object at the end")
     r.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
+    r.add_argument("--broker", help="mqtt://HOST[:PORT] (overrides the scenario's)")
     r.set_defaults(func=cmd_run)

@@ -27,7 +27,7 @@ from textual.widgets import DataTable, Footer, Header, RichLog, Static
 from aoa_rescue.console.canvas import compass, fix_map, rose_with_geometry
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.geodesy import geodetic_to_enu
-from aoa_rescue.ground.actions import ACTIONS, export_map, perform
+from aoa_rescue.ground.actions import ACTIONS, airborne, export_map, perform, question_for
 from aoa_rescue.ground.service import LOST_AFTER_S, Ground
 from aoa_rescue.plan.scenario import LatLon, Role
 from aoa_rescue.web.server import MapServer, WebConfig
@@ -288,16 +288,29 @@ class ConsoleApp(App[None]):
         self.run_worker(go(), group="actions", name=what)
 
     def _confirmed(self, name: str) -> None:
-        """Run action ``name`` after its question (``actions.ACTIONS``), or at once when it has none."""
-        act = ACTIONS[name]
+        """Run action ``name`` after its question (``actions.question_for``), or at once when it has none."""
+        question = question_for(self.ground, name) if self.ground is not None else ACTIONS[name].question
 
         def job(g: Ground) -> object:
             return perform(g, name, self.operator)
 
-        if act.question is None:
+        if question is None:
             self._run(name, job)
         else:
-            self.push_screen(Confirm(act.question), lambda yes: self._run(name, job) if yes else None)
+            self.push_screen(Confirm(question), lambda yes: self._run(name, job) if yes else None)
+
+    async def action_quit(self) -> None:
+        """Quit; while vehicles fly, only after saying what quitting leaves flying (the collector stops
+        with the console: their reports then wait in the outboxes until a ground collects them)."""
+        flying = airborne(self.ground) if self.ground is not None else []
+        if not flying:
+            self.exit()
+            return
+        question = (
+            f"{len(flying)} vehicle(s) airborne: they fly on, and their reports wait onboard until a ground "
+            "station collects them. Quit?"
+        )
+        self.push_screen(Confirm(question), lambda yes: self.exit() if yes else None)
 
     def action_upload(self) -> None:
         """Upload and verify every mission."""

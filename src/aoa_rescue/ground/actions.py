@@ -12,10 +12,11 @@ from pathlib import Path
 from typing import Any
 
 from aoa_rescue.ground.service import Ground
+from aoa_rescue.ground.vehicles import LANDED_ALT_M
 from aoa_rescue.plan.missions.maps import features_kml
 from aoa_rescue.plan.scenario import LatLon
 
-__all__ = ["ACTIONS", "Action", "export_map", "perform", "write_map"]
+__all__ = ["ACTIONS", "Action", "airborne", "export_map", "perform", "question_for", "write_map"]
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,23 @@ ACTIONS: dict[str, Action] = {
         Action("export", "Export", "x", None),
     )
 }
+
+
+def airborne(g: Ground) -> list[str]:
+    """The vehicles that are flying now (armed, or above the landed altitude)."""
+    return [
+        v.label for v in g.vehicles.values() if v.armed or (v.alt_m is not None and v.alt_m >= LANDED_ALT_M)
+    ]
+
+
+def question_for(g: Ground, name: str) -> str | None:
+    """The question action ``name`` asks now: its own, and for an upload while vehicles fly, whether to
+    replace the missions they are flying (an experienced pilot's QGroundControl asks too)."""
+    act = ACTIONS[name]
+    flying = airborne(g)
+    if name == "upload" and flying:
+        return f"{len(flying)} vehicle(s) airborne: replace the missions they are flying?"
+    return act.question
 
 
 def write_map(out_dir: Path, doc: dict[str, Any], stem: str = "operation") -> tuple[Path, Path]:

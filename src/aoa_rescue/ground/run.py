@@ -34,6 +34,8 @@ from aoa_rescue.store import Store
 
 __all__ = ["DecisionReplay", "OperationResult", "Progress", "replay", "run_operation"]
 
+EARLY_DRAIN_S = 5.0  # a flight not followed to its end: vehicles still flying, the bus never quiet
+
 
 @dataclass
 class Progress:
@@ -67,6 +69,7 @@ class OperationResult:
     bus_down_at_end: bool = False  # the broker was unreachable when the flight ended: counts unverifiable
     decisions: tuple[str, ...] = ()  # the ground's re-plans and terminations, as the event log said them
     alarms: tuple[tuple[str, str], ...] = ()  # every warning and error of the event log: (level, text)
+    ended_early: str | None = None  # why the flight was not followed to its end (a flight bound, a link)
 
     @property
     def incomplete(self) -> list[VehicleGaps]:
@@ -88,7 +91,9 @@ class OperationResult:
         """True when every vehicle that was not lost delivered every report it made, and each delivered
         some. Only the vehicles' own counts (their status on the bus) can say so: with the broker
         unreachable at the end nothing can, and the result is not complete."""
-        return not self.incomplete and not self.silent and not self.bus_down_at_end
+        return (
+            not self.incomplete and not self.silent and not self.bus_down_at_end and self.ended_early is None
+        )
 
     def to_json(self) -> dict[str, object]:
         """``aoa-rescue run --json``."""
@@ -127,6 +132,7 @@ class OperationResult:
             "missing_by_vehicle": {f"{g.team}/{g.vehicle}": g.missing for g in self.gaps},
             "silent": self.silent,
             "bus_down_at_end": self.bus_down_at_end,
+            "ended_early": self.ended_early,
             "decisions": list(self.decisions),
             "events": [{"level": lv, "text": tx} for lv, tx in self.alarms],
             "gaps": [g.to_json() for g in self.gaps if g.missing],
@@ -208,6 +214,7 @@ async def run_operation(
     on_progress: Callable[[Progress], None] | None = None,
     policy: TransferPolicy | None = None,
     signing_key: bytes | None = None,
+    broker: str | None = None,
 ) -> OperationResult:
     """The whole operation (module docstring); ``fleet``: vehicles to start first (``simfleet``). Raises
     :class:`AoaRescueError` subclasses for user errors."""
@@ -220,6 +227,7 @@ async def run_operation(
         policy=policy,
         fresh=True,
         signing_key=signing_key,
+        broker=broker,
     ) as g:
         said = [0]  # events logged so far, of g.event_count
 
@@ -251,13 +259,24 @@ async def run_operation(
                 raise LinkError("; ".join(failed) or f"{stage} failed")
         progress.stage = "flying"
         tick()
-        await g.wait_complete(g.flight_timeout_s())
+        ended_early = None
+        try:
+            await g.wait_complete(g.flight_timeout_s())
+        except LinkError as exc:  # the reports stored so far are still an estimate: never thrown away
+            ended_early = str(exc)
+            g.log(
+                "error",
+                f"the flight was not followed to its end ({exc}): the estimate rests on what is stored",
+            )
         landings = tuple(g.landing_report())
-        for label, _, text in landings:
-            g.log("info", f"{label}: landed and complete ({text})")
+        for label, ok, text in landings:
+            g.log(
+                "info" if ok else "error",
+                f"{label}: {'landed and complete' if ok else 'NOT landed'} ({text})",
+            )
         progress.stage = "collecting"
         tick()
-        estimate = await g.drain()
+        estimate = await g.drain(EARLY_DRAIN_S if ended_early else 30.0)
         export_map(g)  # operation.geojson / .kml: plan, flown tracks, wedges, the fix and its ellipse
         bus_down = g.collector is None or not g.collector.connected.is_set()
         gaps = tuple(g.gaps())
@@ -283,5 +302,18 @@ async def run_operation(
     if em_en is not None and estimate.fix is not None:
         err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
     return OperationResult(
-        ms, estimate, counts, truth, err, db_path, op, gaps, lost, landings, bus_down, decisions, alarms
+        ms,
+        estimate,
+        counts,
+        truth,
+        err,
+        db_path,
+        op,
+        gaps,
+        lost,
+        landings,
+        bus_down,
+        decisions,
+        alarms,
+        ended_early,
     )

@@ -34,7 +34,7 @@ from typing import Any
 from aiohttp import web
 
 from aoa_rescue.errors import AoaRescueError
-from aoa_rescue.ground.actions import ACTIONS, perform
+from aoa_rescue.ground.actions import ACTIONS, perform, question_for
 from aoa_rescue.ground.service import LOST_AFTER_S, Ground
 from aoa_rescue.plan.scenario import LatLon, Role
 
@@ -306,7 +306,10 @@ class MapServer:
             else {"min_zoom": self.tiles.min_zoom, "max_zoom": self.tiles.max_zoom},
             "actions": []
             if read_only
-            else [{"name": a.name, "label": a.label, "question": a.question} for a in ACTIONS.values()],
+            else [
+                {"name": a.name, "label": a.label, "question": question_for(self.ground, a.name)}
+                for a in ACTIONS.values()
+            ],
             "vehicles": vehicles,
             "estimate": None if est is None else est.to_json(),
             "map": g.map_geojson(self.config.operator),
@@ -362,8 +365,9 @@ class MapServer:
             return self._refuse(400, "the body must be a JSON object")
         if not isinstance(body, dict):
             return self._refuse(400, "the body must be a JSON object")
-        if act.question is not None and body.get("confirm") is not True:
-            return self._refuse(409, f"{act.label} needs a confirmation: {act.question}")
+        question = question_for(self.ground, name)
+        if question is not None and body.get("confirm") is not True:
+            return self._refuse(409, f"{act.label} needs a confirmation: {question}")
         if self.busy:
             return self._refuse(409, "another action is running")
         self.busy = True
