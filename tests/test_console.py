@@ -70,9 +70,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
             assert "airborne" in app.screen.question  # type: ignore[attr-defined]
             await pilot.press("n")
             await until(pilot, lambda: not isinstance(app.screen, Confirm), 5)
-        assert app.is_running and not any(
-            e.startswith("alpha/er1 (sysid 2): uploaded") for e in events(app)[-20:]
-        )
+        assert app.is_running and sum("uploaded" in e for e in events(app)) == uploads
         await until(pilot, g.complete, 130)  # about 20 s alone at 10×; a loaded CI machine slows it
         await g.drain()
         await until(pilot, lambda: "fix 46.52" in str(app.query_one("#estimate", Static).render()), 10)
