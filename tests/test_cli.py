@@ -377,3 +377,15 @@ def _no_vehicles(tmp_path: Path) -> str:
     path = tmp_path / "none.toml"
     path.write_text(text[:start] + "vehicles = []\n" + text[end:])
     return str(path)
+
+
+def test_plan_mission_is_also_a_subcommand(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 21 §8: ``aoa-rescue plan-mission`` was an invalid choice (only the separate executable)."""
+    from aoa_rescue.cli import main
+
+    assert (
+        main(["plan-mission", str(ROOT / "missions" / "single-drf.toml"), "--out", str(tmp_path), "--json"])
+        == 0
+    )
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["scenario"] == "single-drf" and (tmp_path / "alpha-er1.plan").is_file()

@@ -11,14 +11,25 @@ from collections.abc import Callable, Sequence
 
 from rich.console import Console
 
-from aoa_rescue.cli import collect, console, design, fake_vehicle, figures, onboard, replay, run, study
+from aoa_rescue.cli import (
+    collect,
+    console,
+    design,
+    fake_vehicle,
+    figures,
+    onboard,
+    plan_mission,
+    replay,
+    run,
+    study,
+)
 from aoa_rescue.cli.common import UserError
 from aoa_rescue.errors import AoaRescueError
 
 __all__ = ["main", "plan_mission_main"]
 
 PROG = "aoa-rescue"
-COMMANDS = (design, figures, study, fake_vehicle, run, console, collect, onboard, replay)
+COMMANDS = (design, plan_mission, figures, study, fake_vehicle, run, console, collect, onboard, replay)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,9 +69,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def plan_mission_main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``plan-mission`` (see :mod:`aoa_rescue.plan.missions`)."""
-    from aoa_rescue.cli.plan_mission import build_parser as build_plan_parser
-
-    return dispatch(argv, build_plan_parser(), "plan-mission")
+    return dispatch(argv, plan_mission.build_parser(), "plan-mission")
 
 
 if __name__ == "__main__":

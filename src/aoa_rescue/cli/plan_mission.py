@@ -6,6 +6,7 @@ import argparse
 import asyncio
 import json
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -130,6 +131,18 @@ def cmd_plan(args: argparse.Namespace, console: Console) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """The ``plan-mission`` argument parser."""
     p = argparse.ArgumentParser(prog="plan-mission", description=__doc__)
+    _arguments(p)
+    return p
+
+
+def add_parser(sub: Any) -> None:
+    """``aoa-rescue plan-mission``: the same command as the ``plan-mission`` program."""
+    _arguments(
+        sub.add_parser("plan-mission", help="plan every team, write and check its missions (--upload)")
+    )
+
+
+def _arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario file (TOML, see docs/scenario.md)")
     p.add_argument("--out", required=True, help="output directory for the mission files")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -148,4 +161,3 @@ def build_parser() -> argparse.ArgumentParser:
         help="resends per protocol step before a vehicle is declared failed (spec: 5)",
     )
     p.set_defaults(func=cmd_plan)
-    return p

@@ -64,7 +64,7 @@ def fix_event(fix: Fix, op: str, stale_s: float) -> ET.Element:
         f"major axis {el.major_bearing_deg:.0f}° from north; {fix.method}"
     )
     if fix.warnings:
-        note += "; WARNING: " + "; ".join(fix.warnings)
+        note += "; note: " + "; ".join(fix.warnings)  # worded as the terminal words them
     pytak.add_remarks(detail, [note])
     event: ET.Element = pytak.cot_event(
         uid=f"aoa-rescue-{op}-fix",
@@ -97,10 +97,8 @@ def bearing_event(
     ET.SubElement(detail, "contact", callsign=callsign)
     lo95, hi95 = t.ci95_deg
     note = f"aoa-rescue {op}: 95 % interval {lo95:.1f}–{hi95:.1f}° from {len(t.stops_used)} stops"
-    if t.ambiguous or t.warnings:
-        note += "; WARNING: " + "; ".join(
-            (["the mirror bearing fits as well: two candidates"] if t.ambiguous else []) + list(t.warnings)
-        )
+    if t.warnings:
+        note += "; note: " + "; ".join(t.warnings)  # worded as the terminal words them (AMBIGUOUS is loud)
     pytak.add_remarks(detail, [note])
     event: ET.Element = pytak.cot_event(
         uid=f"aoa-rescue-{op}-bearing-{t.team}" + ("-mirror" if candidate else ""),
