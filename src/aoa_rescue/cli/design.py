@@ -33,13 +33,6 @@ def _design(args: argparse.Namespace) -> DesignResult:
         raise UserError(f"--stops must be 1–{MAX_STOPS}, got {args.stops}")
     if not 1 <= args.trials <= MAX_TRIALS:
         raise UserError(f"--trials must be 1–{MAX_TRIALS:,}, got {args.trials}")
-    for flag, value in (
-        ("--radius-m", args.radius_m),
-        ("--step-m", args.step_m),
-        ("--dtoa-sigma-m", args.dtoa_sigma_m),
-    ):
-        if not (math.isfinite(value) and 0 < value <= 1e4):
-            raise UserError(f"{flag} must be a positive length up to 10 km, got {value}")
     noise = DtoaNoise(args.dtoa_sigma_m)
     phi0 = _phi0(args)
     common = {"seed": args.seed, "trials": args.trials, "phi0_rad": phi0}
