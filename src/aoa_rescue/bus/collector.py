@@ -34,12 +34,12 @@ import socket
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import aiomqtt
 
 from aoa_rescue.aio import Backoff, cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
+from aoa_rescue.bus.statuses import StatusBook
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.fusion.operation import OperationEstimate, fuse
 from aoa_rescue.geodesy import geodetic_to_enu
@@ -198,11 +198,13 @@ class Collector:
         }
         self.counts: collections.Counter[str] = collections.Counter()
         self._asked: dict[tuple[str, str, int, int], float] = {}  # resend range → when last asked
-        self.vehicle_status: dict[tuple[str, str], str] = {}
-        self.vehicle_health: dict[tuple[str, str], str] = {}
+        self.statuses = StatusBook(keys, allow_unsigned, self.counts, lambda lv, tx: self._event(lv, tx))
+        # what the vehicles' statuses say, shared with the book (the dicts themselves)
+        self.vehicle_status = self.statuses.state
+        self.vehicle_health = self.statuses.health
+        self.announced_seq = self.statuses.announced
         self._live: aiomqtt.Client | None = None
         self.last_message_s = time.monotonic()  # when the bus last brought anything (reports, statuses)
-        self.announced_seq: dict[tuple[str, str], int] = {}
         self.estimate: OperationEstimate | None = None
         self.connected = asyncio.Event()
         self._roles = {(t.name, v.name): v.role for t, v in scenario.all_vehicles()}
@@ -551,6 +553,10 @@ class Collector:
                     c._client.ack(m.mid, m.qos)
             batch.clear()
 
+    def _event(self, level: str, text: str) -> None:
+        if self.on_event is not None:
+            self.on_event(level, text)
+
     def _on_message(self, topic: str, payload: bytes, qos: int) -> Outcome | None:
         parts = topic.split("/")
         if len(parts) == 6 and parts[5] == "status":
@@ -558,61 +564,12 @@ class Collector:
             return None
         return self.handle(topic, payload, qos)
 
-    def _status_body(self, topic: str, key: tuple[str, str], payload: bytes) -> dict[str, Any] | None:
-        """A vehicle's status, parsed and checked: None (and counted) when it is a cleared retained
-        message, malformed, or not signed with its team's key (a forged status must not announce reports
-        that were never made, nor make the ground ask for ranges an attacker chose)."""
-        if not payload:
-            self.counts["ignored:status_cleared"] += 1  # how MQTT clears a retained message
-            return None
-        try:
-            body = json.loads(payload[:MAX_PAYLOAD_BYTES])
-        except (ValueError, TypeError, RecursionError):
-            body = None
-        if not isinstance(body, dict) or not isinstance(body.get("state"), str):
-            self.counts["rejected:status_malformed"] += 1
-            return None
-        team_key = self.keys.get(key[0])
-        if team_key is not None and not control_signed(team_key, topic, body):
-            self.counts["rejected:status_unsigned" if "sig" not in body else "rejected:status_forged"] += 1
-            if self.counts["rejected:status_unsigned"] + self.counts["rejected:status_forged"] in (
-                1,
-                100,
-                10_000,
-            ):
-                log.warning("%s/%s: a status not signed with its team's key, ignored", *key)
-            return None
-        if team_key is None and not self.allow_unsigned:
-            self.counts["rejected:status_unsigned"] += 1
-            return None
-        return body
-
     def _on_status(self, topic: str, key: tuple[str, str], payload: bytes) -> None:
         if key not in self._roles:
             self.counts["ignored:status_of_unknown_vehicle"] += 1
             return
-        body = self._status_body(topic, key, payload)
-        if body is None:
-            return
-        state = str(body["state"])[:20]
-        seq = body.get("last_seq")
         cap = self._cap[key] * max(1, self.stop_range.get(key[0], 1))  # more than it could ever have made
-        if isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= cap:
-            self.announced_seq[key] = max(seq, self.announced_seq.get(key, 0))
-        elif seq is not None:
-            self.counts["rejected:status_seq"] += 1
-        if self.vehicle_status.get(key) != state:
-            log.info("%s/%s is %s", key[0], key[1], state)
-            if self.on_event is not None:
-                self.on_event("error" if state == "offline" else "info", f"{key[0]}/{key[1]} is {state}")
-        self.vehicle_status[key] = state
-        health = body.get("health")
-        if isinstance(health, dict):
-            text = ", ".join(f"{str(k)[:20]}: {str(v)[:60]}" for k, v in sorted(health.items(), key=str)[:5])
-            if self.vehicle_health.get(key) != text and self.on_event is not None:
-                bad = any(str(v) != "ok" for v in health.values())
-                self.on_event("warning" if bad else "info", f"{key[0]}/{key[1]} {text}")
-            self.vehicle_health[key] = text
+        self.statuses.take(topic, key, payload, cap)
 
 
 def _payload(m: aiomqtt.Message) -> bytes:

@@ -21,17 +21,12 @@ What it does, in order of the data:
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import json
 import logging
 import math
-import os
-import secrets
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import aiomqtt
 
@@ -43,6 +38,7 @@ from aoa_rescue.link.commands import VehicleControl
 from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.transport import MavEndpoint, Message
+from aoa_rescue.onboard.claims import find_operation
 from aoa_rescue.onboard.outbox import Outbox
 from aoa_rescue.onboard.receivers import (
     Arrival,
@@ -51,10 +47,11 @@ from aoa_rescue.onboard.receivers import (
     SerialReceiver,
     SimulatedReceiver,
 )
+from aoa_rescue.onboard.resend import RESEND_MAX_REPORTS, ResendPolicy, resend_body
 from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
 from aoa_rescue.plan.missions.items import MavCmd, MissionItem
 from aoa_rescue.plan.scenario import Scenario, TeamConfig, VehicleConfig
-from aoa_rescue.report import MAX_PAYLOAD_BYTES, PREFIX, Measurement, control_signed, resend_topic
+from aoa_rescue.report import Measurement, control_signed, resend_topic
 
 __all__ = ["Agent", "AgentConfig", "find_operation"]
 
@@ -68,21 +65,6 @@ POSITION_HZ = 20.0
 TIME_LOST_S = 5.0  # no SYSTEM_TIME with GNSS time for this long: the time source has failed
 STATUS_REPEAT_S = 10.0  # a failure that lasts is said again this often (a ground station may join late)
 MAV_SEVERITY_WARNING = 4
-
-
-def _resend_body(payload: object) -> dict[str, Any] | None:
-    """A resend request's body if it is one: a JSON object whose ``first`` ≤ ``last`` are whole numbers
-    of reports (1 … 2⁵³), else None."""
-    raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
-    try:
-        body = json.loads(bytes(raw)[:400])
-    except (ValueError, RecursionError):
-        return None
-    if not isinstance(body, dict):
-        return None
-    first, last = body.get("first"), body.get("last")
-    ok = all(isinstance(x, int) and not isinstance(x, bool) and 1 <= x < 2**53 for x in (first, last))
-    return body if ok and first <= last else None  # type: ignore[operator]
 
 
 @dataclass(frozen=True)
@@ -100,74 +82,6 @@ class AgentConfig:
     receiver: str = "simulated"  # "simulated" | "replay:FILE" | "serial:DEVICE:BAUD"
     signing_key: bytes | None = None
     seed: int = 0
-
-
-async def find_operation(
-    broker: BrokerAddress,
-    op: str | None,
-    timeout_s: float | None = None,
-    *,
-    team: str | None = None,
-    key: bytes | None = None,
-) -> tuple[str, float]:
-    """The operation to report to and its base time: ``op`` if given (its claim must carry ``started_s``),
-    else the newest live one the ground station claims. With a team ``key`` only a claim that key signed
-    counts (``report.control_signed``): an unsigned or forged one is logged and ignored. Waits for a
-    claim, and for the broker itself (an agent boots before the ground station, or the broker): bounded
-    by ``timeout_s`` when given."""
-    loop = asyncio.get_running_loop()
-    deadline = None if timeout_s is None else loop.time() + timeout_s
-    while True:
-        try:
-            async with asyncio.timeout(None if deadline is None else max(deadline - loop.time(), 0.01)):
-                return await _claimed(broker, op, team, key)
-        except aiomqtt.MqttError as exc:
-            log.info("broker %s: %s; trying again", broker.url, exc)
-        except TimeoutError:
-            break
-        if deadline is not None and loop.time() > deadline:
-            break
-        await asyncio.sleep(1.0)
-    raise TimeoutError(f"no ground station claims an operation on {broker.url}")
-
-
-RESEND_RATE_PER_S = 5.0  # resend requests served per second (the ground asks every 1–5 s per range) …
-RESEND_BURST = 40.0  # … with this many at once (one per missing range after an outage)
-RESEND_MAX_REPORTS = 10_000  # reports one request may ask for
-CLAIMS_GATHER_S = 0.5  # after the first valid claim, how long the other retained ones may take to arrive
-
-
-async def _claimed(
-    broker: BrokerAddress, op: str | None, team: str | None, key: bytes | None
-) -> tuple[str, float]:
-    topic = f"{PREFIX}/{op or '+'}/ground/status"
-    found: dict[str, float] = {}
-    async with broker.client(
-        f"aoa-agent-probe-{os.getpid()}-{secrets.token_hex(3)}", clean_session=True
-    ) as c:
-        await c.subscribe(topic, qos=1)
-        messages = aiter(c.messages)
-        while True:
-            try:
-                async with asyncio.timeout(CLAIMS_GATHER_S if found else None):
-                    m = await anext(messages)
-            except (TimeoutError, StopAsyncIteration):
-                break
-            with contextlib.suppress(ValueError, TypeError, RecursionError, AttributeError):
-                payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload).encode()
-                body = json.loads(bytes(payload)[:MAX_PAYLOAD_BYTES])
-                if body.get("state") != "online" or not isinstance(body.get("started_s"), (int, float)):
-                    continue
-                if key is not None and not control_signed(key, str(m.topic), body, team):
-                    log.warning(
-                        "ignored an operation claim on %s: not signed with team %s's key", m.topic, team
-                    )
-                    continue
-                found[str(m.topic).split("/")[2]] = float(body["started_s"])
-    if not found:
-        raise aiomqtt.MqttError("subscription ended")
-    newest = max(found, key=lambda o: found[o])  # an old claim still retained never wins over a newer one
-    return newest, found[newest]
 
 
 @dataclass
@@ -200,7 +114,7 @@ class Agent:
         self.track = PositionTrack()
         self.time = TimeBase()
         self.state = AgentState()
-        self._resend_budget, self._resend_at = RESEND_BURST, time.monotonic()  # the resend rate limit
+        self._resend_policy = ResendPolicy()
         self._side: set[asyncio.Task[None]] = set()  # one-shot tasks (mission downloads), kept and watched
         self.op = ""
         self.base_s = 0.0
@@ -598,37 +512,26 @@ class Agent:
                 await backoff.wait()
 
     def _resend(self, payload: object) -> None:
-        """One request: ``{"first", "last", "sig"}``, signed with the team's key when it has one. Anything
-        else (malformed, out of range, unsigned, forged, for another vehicle, or beyond the rate limit) is
-        refused and counted, and a bounded sample of refusals is logged; it never ends the agent."""
+        """One request (``onboard.resend``): served from the outbox when genuine and within the rate;
+        anything else refused and counted; it never ends the agent."""
         assert self.outbox is not None and self.reporter is not None
         cfg = self.cfg
-        body = _resend_body(payload)
+        body = resend_body(payload)
         topic = resend_topic(self.op, cfg.team.name, cfg.vehicle.name)
         if body is None:
             self._refuse("malformed")
-            return
-        if cfg.key is not None and not control_signed(cfg.key, topic, body):
+        elif cfg.key is not None and not control_signed(cfg.key, topic, body):
             self._refuse("not signed with the team's key")
-            return
-        now = time.monotonic()
-        self._resend_budget = min(
-            RESEND_BURST, self._resend_budget + (now - self._resend_at) * RESEND_RATE_PER_S
-        )
-        self._resend_at = now
-        if self._resend_budget < 1.0:
+        elif not self._resend_policy.allow():
             self._refuse("over the rate limit")
-            return
-        self._resend_budget -= 1.0
-        first, last = int(body["first"]), int(body["last"])
-        for r in self.outbox.range(max(first, 1), min(last, first + RESEND_MAX_REPORTS)):
-            self.reporter.resend(r)
+        else:
+            first, last = int(body["first"]), int(body["last"])
+            for r in self.outbox.range(max(first, 1), min(last, first + RESEND_MAX_REPORTS)):
+                self.reporter.resend(r)
 
     def _refuse(self, why: str) -> None:
-        self.state.refused_requests += 1
-        n = self.state.refused_requests
-        if n <= 3 or n % 1000 == 0:
-            log.warning("refused a resend request: %s (%d refused so far)", why, n)
+        self._resend_policy.refuse(why)
+        self.state.refused_requests = self._resend_policy.refused
 
     async def _health(self) -> None:
         """The time source's health into the status and, when it changes for the worse, a STATUSTEXT;

@@ -1,0 +1,86 @@
+"""What the vehicles' retained statuses say: online or offline, the reports each made (``last_seq``), the
+agent's health. A status counts only when its team's key signed it (a forged one would announce reports
+that were never made and choose the ranges the ground asks for again); everything else is counted."""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+from collections.abc import Callable
+from typing import Any
+
+from aoa_rescue.report import MAX_PAYLOAD_BYTES, control_signed
+
+__all__ = ["StatusBook"]
+
+log = logging.getLogger(__name__)
+
+Key = tuple[str, str]  # (team, vehicle)
+
+
+class StatusBook:
+    """Every vehicle's last status (module docstring); counts go into the collector's ``counts``."""
+
+    def __init__(
+        self,
+        keys: dict[str, bytes],
+        allow_unsigned: bool,
+        counts: collections.Counter[str],
+        on_event: Callable[[str, str], None],
+    ) -> None:
+        self.keys, self.allow_unsigned, self.counts, self.on_event = keys, allow_unsigned, counts, on_event
+        self.state: dict[Key, str] = {}
+        self.health: dict[Key, str] = {}
+        self.announced: dict[Key, int] = {}
+
+    def take(self, topic: str, key: Key, payload: bytes, max_seq: int) -> None:
+        """One message on a known vehicle's status topic; ``max_seq``: more reports than it could make."""
+        body = self._body(topic, key, payload)
+        if body is None:
+            return
+        state = str(body["state"])[:20]
+        seq = body.get("last_seq")
+        if isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= max_seq:
+            self.announced[key] = max(seq, self.announced.get(key, 0))
+        elif seq is not None:
+            self.counts["rejected:status_seq"] += 1
+        if self.state.get(key) != state:
+            log.info("%s/%s is %s", key[0], key[1], state)
+            self.on_event("error" if state == "offline" else "info", f"{key[0]}/{key[1]} is {state}")
+        self.state[key] = state
+        health = body.get("health")
+        if isinstance(health, dict):
+            text = ", ".join(f"{str(k)[:20]}: {str(v)[:60]}" for k, v in sorted(health.items(), key=str)[:5])
+            if self.health.get(key) != text:
+                bad = any(str(v) != "ok" for v in health.values())
+                self.on_event("warning" if bad else "info", f"{key[0]}/{key[1]} {text}")
+            self.health[key] = text
+
+    def _body(self, topic: str, key: Key, payload: bytes) -> dict[str, Any] | None:
+        """The status parsed and checked, or None (and counted): a cleared retained message, malformed,
+        or not signed with its team's key."""
+        if not payload:
+            self.counts["ignored:status_cleared"] += 1  # how MQTT clears a retained message
+            return None
+        try:
+            body = json.loads(payload[:MAX_PAYLOAD_BYTES])
+        except (ValueError, TypeError, RecursionError):
+            body = None
+        if not isinstance(body, dict) or not isinstance(body.get("state"), str):
+            self.counts["rejected:status_malformed"] += 1
+            return None
+        team_key = self.keys.get(key[0])
+        if team_key is not None and not control_signed(team_key, topic, body):
+            self.counts["rejected:status_unsigned" if "sig" not in body else "rejected:status_forged"] += 1
+            if self.counts["rejected:status_unsigned"] + self.counts["rejected:status_forged"] in (
+                1,
+                100,
+                10_000,
+            ):
+                log.warning("%s/%s: a status not signed with its team's key, ignored", *key)
+            return None
+        if team_key is None and not self.allow_unsigned:
+            self.counts["rejected:status_unsigned"] += 1
+            return None
+        return body
