@@ -332,6 +332,7 @@ def _tls_broker(tmp_path: Path) -> tuple[subprocess.Popen[bytes], int, Path]:
     return proc, port, c["ca.pem"]
 
 
+@pytest.mark.slow
 @needs_mosquitto
 @pytest.mark.skipif(
     shutil.which("openssl") is None or shutil.which("mosquitto_passwd") is None,

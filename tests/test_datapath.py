@@ -384,7 +384,7 @@ def test_collector_sigkilled_at_random_moments_loses_nothing_acknowledged(tmp_pa
         col = _collector(scenario, db, env)
         _wait_online(broker.port)  # subscribed: the persistent session exists from here on
         pub = subprocess.Popen(
-            _publisher(scenario, broker.port, acked, "0.02"),
+            _publisher(scenario, broker.port, acked, "0.02" if times > 2 else "0.005"),
             cwd=ROOT,
             env=env,
         )

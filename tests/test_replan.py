@@ -116,7 +116,9 @@ def test_px4_flagged_at_the_take_off_would_fly_the_mission_again() -> None:
     assert r["after"] <= m.stop_seqs()[0] < m.stop_seqs()[1]  # type: ignore[operator]  # back to the start
 
 
-@pytest.mark.parametrize("autopilot", [Autopilot.ARDUPILOT, Autopilot.PX4])
+@pytest.mark.parametrize(
+    "autopilot", [Autopilot.ARDUPILOT, pytest.param(Autopilot.PX4, marks=pytest.mark.slow)]
+)
 def test_a_refused_upload_leaves_the_old_plan_flying(autopilot: Autopilot) -> None:
     port = free_udp_port()
     m = _er1(autopilot)

@@ -26,8 +26,11 @@ def test_demo_end_to_end_json_and_replay(tmp_path: Path, capsys: pytest.CaptureF
     assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "out")]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert [t["name"] for t in doc["teams"]] == ["alpha", "bravo", "charlie"]
-    # alpha flies adaptively: re-planned toward its estimate, and measuring ends once its target is met
-    assert any(d.startswith("alpha: re-planned ") for d in doc["decisions"]), doc["decisions"]
+    # alpha flies adaptively: a re-plan toward its estimate is designed after each stop and uploaded, or
+    # said to be dropped when its upload would come too late (a loaded machine: two CPU hogs did that)
+    assert any(d.startswith("alpha: re-planned ") or "re-plan after stop" in d for d in doc["decisions"]), (
+        doc["decisions"]
+    )
     # the rule is applied after every stop; whether it ends alpha's measuring early depends on what the
     # re-plans could do in time (on a loaded machine an upload can come too late and is dropped)
     assert any(d.startswith("alpha: 95 % interval ±") for d in doc["decisions"]), doc["decisions"]

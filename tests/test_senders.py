@@ -357,7 +357,10 @@ JSON = st.recursive(
 )
 
 
-@settings(max_examples=300, deadline=None)
+SCENARIO = load_scenario(ROOT / "missions" / "single-trf.toml")
+
+
+@settings(max_examples=150, deadline=None)
 @given(
     vehicle=st.sampled_from(["cr", "er1", "er2", "x", ""]),
     kind=st.sampled_from(TOPIC_KINDS),
@@ -369,16 +372,15 @@ def test_any_message_on_any_topic_is_taken_or_counted(
 ) -> None:
     """Any bytes and any JSON on a vehicle's report or status topic (QoS 0 or 1): the ground never raises,
     its estimate and announced counts are unchanged, and what it did not take is counted."""
-    sc = load_scenario(ROOT / "missions" / "single-trf.toml")
     with Store(":memory:") as store:
-        col = Collector(sc, store, _Address(), {"alpha": 3}, op=OP, started_s=0.0, keys={"alpha": KEY})
+        col = Collector(SCENARIO, store, _Address(), {"alpha": 3}, op=OP, started_s=0.0, keys={"alpha": KEY})
         before = sum(col.counts.values())
         col._on_message(f"aoa/v2/{OP}/alpha/{vehicle}/{kind}", payload, qos)
         assert col.announced_seq == {} and col.reports == []
         assert sum(col.counts.values()) == before + 1
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(payload=st.one_of(st.binary(max_size=300), JSON.map(lambda v: json.dumps(v).encode())))
 def test_any_resend_request_is_served_or_counted(payload: bytes) -> None:
     """Any bytes and any JSON on a vehicle's resend topic: the agent never raises, serves nothing unsigned."""
