@@ -29,6 +29,7 @@ from aoa_rescue.ground.ending import all_landed, drain, landing_report, wait_lan
 from aoa_rescue.ground.events import Event, EventLog
 from aoa_rescue.ground.fleet import FieldFleet, Fleet, FleetContext, OperationClock
 from aoa_rescue.ground.inflight import InFlight
+from aoa_rescue.ground.links import open_links
 from aoa_rescue.ground.mapping import operation_geojson
 from aoa_rescue.ground.opening import Opened, new_operation_id, open_attached, open_driven, remember
 from aoa_rescue.ground.progress import TeamProgress
@@ -36,7 +37,6 @@ from aoa_rescue.ground.state import OperationState
 from aoa_rescue.ground.tak import TakFeed
 from aoa_rescue.ground.vehicles import LOST_AFTER_S, Telemetry, VehicleState
 from aoa_rescue.link.fleet import UploadOutcome
-from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.policy import TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint
 from aoa_rescue.plan.missions.output import MissionSet, prepare, write_mission_set
@@ -70,6 +70,19 @@ def prepare_operation(scenario: Scenario, out_dir: Path, *, write: bool = True) 
     return missions
 
 
+def _check_arguments(fleet: Fleet, simulate: bool, attach: bool, broker: str | None) -> None:
+    """The combinations of a fleet, ``--attach`` and a broker that cannot work, each said in one line."""
+    if attach and simulate:
+        raise AoaRescueError("--attach watches an operation another process runs: it cannot --simulate")
+    if attach and not broker:
+        raise AoaRescueError("--attach needs a named broker (an embedded one lives inside the other process)")
+    if not attach and not broker and not fleet.local:
+        raise AoaRescueError(
+            "the scenario names no broker ([bus].broker or --broker): real vehicles cannot reach the "
+            "embedded one, which listens on 127.0.0.1 only"
+        )
+
+
 class Ground:
     """The ground-station service (module docstring); use as ``async with Ground(...) as g:``."""
 
@@ -87,18 +100,8 @@ class Ground:
     ) -> None:
         scenario = missions.scenario
         named = broker or scenario.bus.broker
-        if attach and fleet is not None:
-            raise AoaRescueError("--attach watches an operation another process runs: it cannot --simulate")
-        if attach and not named:
-            raise AoaRescueError(
-                "--attach needs a named broker (an embedded one lives inside the other process)"
-            )
         self.fleet: Fleet = fleet or FieldFleet()
-        if not attach and not named and not self.fleet.local:
-            raise AoaRescueError(
-                "the scenario names no broker ([bus].broker or --broker): real vehicles cannot reach the "
-                "embedded one, which listens on 127.0.0.1 only"
-            )
+        _check_arguments(self.fleet, fleet is not None, attach, named)
         self.attached = attach
         self.fresh = fresh or not self.fleet.resumable
         self.signing_key = signing_key  # MAVLink 2 signing of every link (and of the fake vehicles)
@@ -147,11 +150,6 @@ class Ground:
     def planned(self) -> dict[str, int]:
         """Stops planned per team (a decision changes it)."""
         return self.state.planned
-
-    @property
-    def stop_range(self) -> dict[str, int]:
-        """Stops the missions have, per team."""
-        return self.state.stop_range
 
     @property
     def collector(self) -> Collector | None:
@@ -259,7 +257,7 @@ class Ground:
             clock=self.clock,
             on_event=self.log,
             read_only=self.attached,
-            stop_range=self.stop_range,
+            stop_range=self.state.stop_range,
         )
         col.on_estimate = lambda _est: self.log_.changed()
         self.state.collector = col
@@ -283,7 +281,7 @@ class Ground:
         for task in self.fleet.tasks:
             task.add_done_callback(self._ended)
             self._tasks.append(task)
-        await self._open_links()
+        await open_links(self.state, self.telemetry, self._links, self._stack, self.policy, self.signing_key)
         if self.signing_key is None and not self.fleet.local and not self.attached:
             self.log(
                 "warning",
@@ -304,18 +302,6 @@ class Ground:
             self.log(
                 "info", f"{m.label}: take-off point {m.home_lat_e7 / 1e7:.7f}, {m.home_lon_e7 / 1e7:.7f}"
             )
-
-    async def _open_links(self) -> None:
-        """One endpoint (and mission client) per link, shared by every vehicle on it."""
-        for sysid, url in self.state.urls.items():
-            if url not in self._links:
-                link = await self._stack.enter_async_context(
-                    MavEndpoint(url, heartbeat_s=1.0, signing_key=self.signing_key)
-                )
-                link.add_handler(self.telemetry.handle)
-                self._links[url] = link
-                self.state.clients[url] = MissionClient(link, self.policy)
-            self.telemetry.links[sysid] = self._links[url]
 
     def _use_links(self, links: dict[str, str]) -> None:
         """Reach the vehicles on other links than the scenario's (a simulated fleet's free ports)."""
@@ -379,19 +365,18 @@ class Ground:
                     await self.collector.request_resend(missing)
             self.telemetry.check()
 
-    # --- the operator's commands (``commands``) ------------------------------------------------------
+    # --- the operator's commands (``commands``: each refused, and said, on an attached console) ------
 
     async def upload(self) -> list[UploadOutcome]:
-        """Upload and verify every mission; log one line per vehicle."""
+        """Upload and verify every mission; one line per vehicle."""
         return await self.commands.upload()
 
     async def start(self) -> bool:
-        """Arm and start every mission together (refused without a verified upload, away from the
-        take-off points, or not ready)."""
+        """Arm and start every mission together (only with a verified upload, ready, at the take-off points)."""
         return await self.commands.start()
 
     async def hold(self) -> bool:
-        """Every vehicle stops and hovers where it is."""
+        """Every vehicle hovers where it is."""
         return await self.commands.hold()
 
     async def rtl(self) -> bool:
@@ -401,10 +386,6 @@ class Ground:
     async def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> bool:
         """Until every vehicle is ready to arm (False after ``timeout_s``, each one's reason logged)."""
         return await self.commands.wait_ready(timeout_s)
-
-    def takeoff_offsets_m(self) -> dict[str, float | None]:
-        """Per vehicle, its distance from its planned take-off point (None: no position yet)."""
-        return self.commands.takeoff_offsets_m()
 
     # --- the end of the flight -----------------------------------------------------------------------
 
