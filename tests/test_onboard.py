@@ -92,8 +92,13 @@ class Field:
             ],
             env=self.env,
             stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
+            stderr=self.log(name).open("ab"),  # what the agent says, as the journal would keep it
         )
+
+    def log(self, name: str) -> Path:
+        """The agent's log (its stderr)."""
+        self.data.mkdir(parents=True, exist_ok=True)
+        return self.data / f"{name}.log"
 
     def outbox_count(self, name: str) -> int:
         files = list((self.data / name).glob("outbox-*.db"))
@@ -200,6 +205,9 @@ def test_field_processes_end_to_end(tmp_path: Path) -> None:
         for name in ("cr", "er1"):
             seqs = _stored(tmp_path / "out", name)
             assert seqs == list(range(1, f.outbox_count(name) + 1)) and seqs, name
+        # the agent says what it does (issue 21 §3): the operation it joined, its mission, each stop
+        said = f.log("er1").read_text()
+        assert "joined operation" in said and "mission of" in said and "measuring stop 1 " in said, said
 
 
 def _until_measured(f: Field, run: subprocess.Popen[str], n: int) -> None:

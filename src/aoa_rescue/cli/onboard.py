@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,8 @@ def cmd_onboard(args: argparse.Namespace, console: Console) -> int:
         f"receiver {args.receiver}, outbox in {args.data_dir}",
         highlight=False,
     )
+    # what the agent does goes to stderr at INFO (the journal under systemd): joined, mission, stops, counts
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     asyncio.run(Agent(cfg).run())
     return 0
 

@@ -63,6 +63,7 @@ STEADY_M_S = 0.3  # a hover is steady below this speed
 REFRESH_AFTER_S = 1.0  # a steady hover away from its stored item this long: the mission changed
 POSITION_HZ = 20.0
 TIME_LOST_S = 5.0  # no SYSTEM_TIME with GNSS time for this long: the time source has failed
+COUNTS_EVERY_S = 60.0  # the agent's counts go to its log this often
 STATUS_REPEAT_S = 10.0  # a failure that lasts is said again this often (a ground station may join late)
 MAV_SEVERITY_WARNING = 4
 
@@ -115,6 +116,7 @@ class Agent:
         self.time = TimeBase()
         self.state = AgentState()
         self._resend_policy = ResendPolicy()
+        self._said_stop: int | None = None
         self._side: set[asyncio.Task[None]] = set()  # one-shot tasks (mission downloads), kept and watched
         self.op = ""
         self.base_s = 0.0
@@ -155,7 +157,13 @@ class Agent:
         """Find the operation, open the outbox, the link and the publisher; run until cancelled."""
         cfg = self.cfg
         self.op, self.base_s = await find_operation(cfg.broker, cfg.op, team=cfg.team.name, key=cfg.key)
-        log.info("%s/%s: reporting to operation %s", cfg.team.name, cfg.vehicle.name, self.op)
+        log.info(
+            "%s/%s: joined operation %s (claimed by its ground station; ToA base %.3f)",
+            cfg.team.name,
+            cfg.vehicle.name,
+            self.op,
+            self.base_s,
+        )
         path = cfg.data_dir / f"outbox-{self.op}-{cfg.team.name}-{cfg.vehicle.name}.db"
         with Outbox(path, self.op, cfg.team.name, cfg.vehicle.name, cfg.key) as outbox:
             self.outbox = outbox
@@ -192,6 +200,7 @@ class Agent:
                     await asyncio.gather(*self._tasks)
                 finally:
                     await cancel_and_wait([*self._tasks, *self._side])
+                    log.info("stopping: %s", self.counts_line())
 
     def _make_receiver(self) -> None:
         cfg = self.cfg
@@ -438,6 +447,9 @@ class Agent:
         assert self.outbox is not None and self.reporter is not None
         r = self.outbox.add(m)  # committed before it is published
         self.reporter.send_numbered(r)
+        if stop != self._said_stop:  # what the pilot reads over SSH, or in the journal
+            self._said_stop = stop
+            log.info("measuring stop %d (pulse %d)", stop + 1, a.pulse)
         self.state.measured += 1
 
     async def _serial(self, spec: str) -> None:
@@ -533,14 +545,28 @@ class Agent:
         self._resend_policy.refuse(why)
         self.state.refused_requests = self._resend_policy.refused
 
+    def counts_line(self) -> str:
+        """What the agent has done so far, in one line (every minute, and at the end)."""
+        s, ob = self.state, self.outbox
+        waiting = 0 if ob is None else len(ob.unacked())
+        made = 0 if ob is None else ob.last_seq
+        return (
+            f"operation {self.op or '(none yet)'}: {s.measured} measured, {made} in the outbox, "
+            f"{made - waiting} acknowledged by the broker, {waiting} waiting; not steady {s.not_steady}, no GNSS time "
+            f"{s.no_time}, invalid {s.invalid_arrivals}, resend requests refused {s.refused_requests}"
+        )
+
     async def _health(self) -> None:
         """The time source's health into the status and, when it changes for the worse, a STATUSTEXT;
         every failure that lasts is said again each ``STATUS_REPEAT_S`` (a STATUSTEXT reaches only the
         ground stations the autopilot knows when it is sent)."""
         loop = asyncio.get_running_loop()
-        last_said = loop.time()
+        last_said = counted = loop.time()
         while True:
             await asyncio.sleep(1.0)
+            if loop.time() - counted >= COUNTS_EVERY_S:
+                counted = loop.time()
+                log.info("%s", self.counts_line())
             ok = self.time.valid and loop.time() - self._last_time_s < TIME_LOST_S
             state = "ok" if ok else ("no GNSS time" if self.time.valid else "waiting")
             if state != self.state.health.get("time"):
