@@ -78,25 +78,31 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
 
     from rich.live import Live
 
-    from aoa_rescue.ground.run import run_operation
+    from aoa_rescue.ground.run import OperationResult, run_operation
     from aoa_rescue.link.transport import load_signing_key
     from aoa_rescue.plan.scenario import load_scenario
+    from aoa_rescue.simulation.truth import with_truth
 
     scenario = load_scenario(args.scenario)
     out = Path(args.out or f"out/{scenario.name}")
     key = load_signing_key(args.signing_key)
-    if args.json:  # stdout is the document; what the ground says while it flies goes to stderr, live
-        err = Console(stderr=True)
+
+    def operate(on_progress: Callable[[object], None]) -> OperationResult:
         result = asyncio.run(
             run_operation(
                 scenario,
                 out,
                 fleet=_fleet(args, scenario),
-                on_progress=lambda p: _say_events(p, err),
+                on_progress=on_progress,
                 signing_key=key,
                 broker=args.broker,
             )
         )
+        return with_truth(result, scenario) if args.simulate else result  # the simulation knows the truth
+
+    if args.json:  # stdout is the document; what the ground says while it flies goes to stderr, live
+        err = Console(stderr=True)
+        result = operate(lambda p: _say_events(p, err))
         print(json.dumps(result.to_json()))
         _say_incomplete(result, Console(stderr=True))
         return 0 if result.complete else 1
@@ -107,27 +113,9 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
                 live.update(_live_table(p))
                 _say_events(p, live.console)
 
-            result = asyncio.run(
-                run_operation(
-                    scenario,
-                    out,
-                    fleet=_fleet(args, scenario),
-                    on_progress=show,
-                    signing_key=key,
-                    broker=args.broker,
-                )
-            )
+            result = operate(show)
     else:  # a log or a pipe: a plain line per stage and per stop, as it happens
-        result = asyncio.run(
-            run_operation(
-                scenario,
-                out,
-                fleet=_fleet(args, scenario),
-                on_progress=_progress_lines(),
-                signing_key=key,
-                broker=args.broker,
-            )
-        )
+        result = operate(_progress_lines())
     t = Table(
         title=f"{scenario.name}: final estimates ({result.counts.get('accepted', 0)} reports accepted, "
         f"{sum(v for k, v in result.counts.items() if k.startswith('rejected'))} rejected)"

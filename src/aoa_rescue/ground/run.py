@@ -1,9 +1,8 @@
-"""``aoa-rescue run``: plan → missions → (simulate: fake vehicles, embedded broker) → upload → start → collect → fuse.
+"""``aoa-rescue run``: plan → missions → upload → start → collect → fuse, on the fleet it is given.
 
-With ``simulate`` each vehicle of the scenario is a fake vehicle listening where the scenario's link
-points, flying at ``simulation.speedup``, with a ToA sensor that publishes through its own reporter.
-The ground station side (uploader, mission start, collector, fusion) is the same code a real operation
-uses. Progress goes to a callback; the result carries the final estimate and, in simulation, the truth.
+The ground station side (uploader, mission start, collector, fusion) is the same code whatever the fleet
+(``ground.fleet``): drones, or a simulation's fake vehicles and agents. Progress goes to a callback; the
+result carries the final estimate (a simulation adds the truth to it: ``simulation.truth``).
 """
 
 from __future__ import annotations
@@ -18,7 +17,6 @@ from pathlib import Path
 from aoa_rescue.bus.collector import VehicleGaps
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.fusion.operation import OperationEstimate, fuse
-from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.ground.actions import export_map
 from aoa_rescue.ground.decisions import META_PREFIX as DECISION_PREFIX
 from aoa_rescue.ground.decisions import Decision
@@ -193,19 +191,6 @@ def replay(
         return est, [last[t.name] for t in scenario.teams if t.name in last], decisions
 
 
-def _truth(scenario: Scenario) -> tuple[dict[str, float], tuple[float, float] | None]:
-    em = scenario.simulation.emitter
-    if em is None:
-        return {}, None
-    out = {}
-    for t in scenario.teams:
-        e, n, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, t.center.lat_deg, t.center.lon_deg)
-        out[t.name] = math.degrees(math.atan2(float(e), float(n))) % 360.0
-    ref = scenario.teams[0].center
-    e, n, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
-    return out, (float(e), float(n))
-
-
 async def run_operation(
     scenario: Scenario,
     out_dir: Path,
@@ -219,7 +204,6 @@ async def run_operation(
     """The whole operation (module docstring); ``fleet``: vehicles to start first (``simfleet``). Raises
     :class:`AoaRescueError` subclasses for user errors."""
     progress = Progress()
-    simulate = fleet is not None
     async with Ground(
         prepare_operation(scenario, out_dir),
         out_dir,
@@ -297,16 +281,12 @@ async def run_operation(
         db_path = g.db_path
         ms = g.missions
         op = g.op
-    truth, em_en = _truth(scenario) if simulate else ({}, None)
-    err = None
-    if em_en is not None and estimate.fix is not None:
-        err = math.hypot(estimate.fix.east_m - em_en[0], estimate.fix.north_m - em_en[1])
     return OperationResult(
         ms,
         estimate,
         counts,
-        truth,
-        err,
+        {},
+        None,
         db_path,
         op,
         gaps,

@@ -70,9 +70,10 @@ def prepare_operation(scenario: Scenario, out_dir: Path, *, write: bool = True) 
     return missions
 
 
-def _check_arguments(fleet: Fleet, simulate: bool, attach: bool, broker: str | None) -> None:
-    """The combinations of a fleet, ``--attach`` and a broker that cannot work, each said in one line."""
-    if attach and simulate:
+def _check_arguments(fleet: Fleet, given: bool, attach: bool, broker: str | None) -> None:
+    """The combinations of a fleet (``given``: one of its own to start), ``--attach`` and a broker that
+    cannot work, each said in one line."""
+    if attach and given:
         raise AoaRescueError("--attach watches an operation another process runs: it cannot --simulate")
     if attach and not broker:
         raise AoaRescueError("--attach needs a named broker (an embedded one lives inside the other process)")
