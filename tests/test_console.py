@@ -63,14 +63,17 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await pilot.press("y")  # "Arm and launch ALL vehicles?"
         await until(pilot, lambda: any(v.armed for v in g.vehicles.values()), 60)
         # flying: an upload would replace the missions in flight, quitting would leave them flying: both ask
-        uploads = sum("uploaded" in e for e in events(app))
+        def uploads_said() -> int:  # the upload action's per-vehicle lines (a re-plan says "re-planned")
+            return sum(bool(re.match(r"\w+/\w+ \(sysid \d+\): upload", e)) for e in events(app))
+
+        uploads = uploads_said()
         for key in ("u", "q"):
             await pilot.press(key)
             await until(pilot, lambda: isinstance(app.screen, Confirm), 5)
             assert "airborne" in app.screen.question  # type: ignore[attr-defined]
             await pilot.press("n")
             await until(pilot, lambda: not isinstance(app.screen, Confirm), 5)
-        assert app.is_running and sum("uploaded" in e for e in events(app)) == uploads
+        assert app.is_running and uploads_said() == uploads == 9
         await until(pilot, g.complete, 130)  # about 20 s alone at 10×; a loaded CI machine slows it
         await g.drain()
         await until(pilot, lambda: "fix 46.52" in str(app.query_one("#estimate", Static).render()), 10)
