@@ -33,6 +33,7 @@ from aoa_rescue.plan.scenario import Scenario, load_scenario, parse_scenario
 from aoa_rescue.report import MAX_PAYLOAD_BYTES, ToaReport, status_topic, toa_topic
 from aoa_rescue.simulation.fleet import SimulatedFleet
 from aoa_rescue.simulation.synthetic import EPOCH, synthetic_reports
+from aoa_rescue.simulation.truth import with_truth
 from aoa_rescue.store import Store
 
 from .brokers import MOSQUITTO, Mosquitto
@@ -601,6 +602,7 @@ async def test_reports_of_an_earlier_operation_cannot_enter_the_next(
         assert sent == 2 * len(held)
         assert second.counts["rejected:other_operation"] == len(held)
         assert second.counts["rejected:bad_signature"] == len(held)
+        second = with_truth(second, s2)  # what the simulation knows, as `run --simulate` adds it
         assert second.complete and second.fix_error_m is None  # one team: a bearing, no fix
         (team,) = second.to_json()["teams"]  # type: ignore[misc]
         assert abs(team["error_sigma"]) < 4.5 and team["stops_used"] == second.missions.plan.teams[0].stops
