@@ -62,6 +62,7 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await pilot.press("s")
         await pilot.press("y")  # "Arm and launch ALL vehicles?"
         await until(pilot, lambda: any(v.armed for v in g.vehicles.values()), 60)
+
         # flying: an upload would replace the missions in flight, quitting would leave them flying: both ask
         def uploads_said() -> int:  # the upload action's per-vehicle lines (a re-plan says "re-planned")
             return sum(bool(re.match(r"\w+/\w+ \(sysid \d+\): upload", e)) for e in events(app))
