@@ -16,11 +16,13 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from aoa_rescue.fusion.fix import level_2d
 from aoa_rescue.fusion.operation import fuse_stops
-from aoa_rescue.fusion.team import estimate_stops, stacked, stop_data
+from aoa_rescue.fusion.team import Z95, estimate_stops, stacked, stop_data
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.plan.planning import TeamPlan, plan_scenario
 from aoa_rescue.plan.scenario import LatLon, Scenario, load_scenario
+from aoa_rescue.science.estimators import mle_design
 from aoa_rescue.simulation.synthetic import SyntheticStops, synthetic_reports
 
 from .linkutil import ROOT
@@ -68,10 +70,11 @@ class Band:
 
 
 def far_field(name: str, **noise: float) -> tuple[TeamPlan, LatLon, Scenario, float]:
-    """A team and an emitter 100 km away (the paper's plane-wave model holds), with the team's noise model."""
+    """A team and an emitter 100 km away (the paper's plane-wave model holds: the scenario says 50–200 km, where
+    its bias is below 0.3 σ), with the team's noise model."""
     s = load_scenario(ROOT / "missions" / f"{name}.toml")
     tp = plan_scenario(s).teams[0]
-    tp = replace(tp, team=replace(tp.team, **noise))
+    tp = replace(tp, team=replace(tp.team, range_min_m=5e4, range_max_m=2e5, **noise))
     c = tp.team.center
     lat, lon, _ = enu_to_geodetic(1e5 * math.sin(0.7), 1e5 * math.cos(0.7), 0.0, c.lat_deg, c.lon_deg)
     return tp, LatLon(float(lat), float(lon)), s, math.degrees(0.7)
@@ -143,12 +146,12 @@ def test_operation_bearings_and_fix_are_calibrated_with_every_noise_on() -> None
         for te in op.teams:
             z[te.team].append(math.remainder(te.bearing_deg - truth[te.team], 360.0) / te.std_deg)
         assert op.fix is not None
-        m2.append(op.fix.mahalanobis2(float(ex), float(ny)))
+        m2.append(op.fix.mahalanobis2(float(ex), float(ny)) / level_2d(op.fix.dof))
     band = Band(N_OPERATION)
     for team, values in z.items():
         assert band.problems(np.array(values)) == [], team
     lo, hi = band.coverage
-    assert lo <= float(np.mean(np.array(m2) < stats.chi2.ppf(0.95, 2))) <= hi
+    assert lo <= float(np.mean(np.array(m2) < 1.0)) <= hi  # inside the printed 95 % ellipse
 
 
 @pytest.mark.slow
@@ -213,7 +216,7 @@ def test_a_team_that_lost_an_explorer_says_both_candidates(silent: str) -> None:
     operations each (GNSS error on): the whole team is never called ambiguous; with one explorer silent it
     always is, it names the silent explorer, and the truth is inside the 95 % interval of one of its two
     candidates at least as often as the binomial(2000, 0.95) band's floor (0.1 %): the union of the two
-    intervals is the claim, which covers at least 95 % (measured 96.8 % and 97.0 %, seed 20)."""
+    intervals is the claim, which covers at least 95 % (measured 99.3 % and 99.1 % with σ̂ from a silent team's 12–16 degrees of freedom, seed 20)."""
     tp, em, s, truth = far_field("single-trf", gnss_sigma_m=0.05)
     gen = SyntheticStops.of(tp.team, tp, em, s.simulation)
     rng = np.random.default_rng(20)
@@ -229,4 +232,64 @@ def test_a_team_that_lost_an_explorer_says_both_candidates(silent: str) -> None:
         covered += z < 1.959964
     assert whole_amb == 0 and lost_amb == N_AMBIGUITY and named
     lo, _ = Band(N_AMBIGUITY).coverage
-    assert lo <= covered / N_AMBIGUITY <= 0.99, covered / N_AMBIGUITY
+    assert lo <= covered / N_AMBIGUITY <= 0.998, covered / N_AMBIGUITY
+
+
+def near(name: str, range_m: float, **team: object) -> tuple[TeamPlan, LatLon, Scenario, float]:
+    """A lone team and an emitter ``range_m`` away on the ground, bearing 40°, the scenario's default
+    range span (50 m–2 km) and ground height tolerance (±10 m)."""
+    s = load_scenario(ROOT / "missions" / f"{name}.toml")
+    s = replace(s, teams=(replace(s.teams[0], **team),))
+    tp = plan_scenario(s).teams[0]
+    c, b = tp.team.center, math.radians(40.0)
+    lat, lon, _ = enu_to_geodetic(range_m * math.sin(b), range_m * math.cos(b), 0.0, c.lat_deg, c.lon_deg)
+    return tp, LatLon(float(lat), float(lon)), s, 40.0
+
+
+def coverage(
+    tp: TeamPlan, em: LatLon, s: Scenario, truth: float, n: int, seed: int, noise: float = 1.0
+) -> tuple[float, float, float]:
+    """(coverage of the printed 95 % interval, mean half-width °, the plane wave's coverage) over n operations."""
+    gen = replace(SyntheticStops.of(tp.team, tp, em, s.simulation), noise_factor=noise)
+    rng = np.random.default_rng(seed)
+    inside = pw_inside = 0
+    width = 0.0
+    for _ in range(n):
+        data = gen.draw(rng)
+        e = estimate_stops(tp.team, data, tp.stops)
+        inside += abs(math.remainder(e.bearing_deg - truth, 360.0)) <= Z95 * e.std_deg
+        width += Z95 * e.std_deg / n
+        pw = mle_design(*stacked(tp.team, data))
+        pw_inside += abs(math.remainder(float(pw.bearing_deg) - truth, 360.0)) <= Z95 * float(pw.std_deg)
+    return inside / n, width, pw_inside / n
+
+
+N_NEAR_QUICK = 400
+
+
+@pytest.mark.parametrize("range_m", [150.0, 600.0])
+def test_a_lone_team_near_the_emitter_prints_an_interval_that_covers(range_m: float) -> None:
+    """Issue 20 §1: ``single-trf`` (K = 4) with the transmitter 150 m and 600 m away. The plane wave's
+    interval covered 0 % here; the printed one (the spherical model, the range unknown in 50 m–2 km,
+    the ground's height ±10 m) covers at least the binomial(400, 0.95) floor at 0.1 %, and it says the
+    range is unknown. The full sweep of ranges, formations and noises is the slow tier's."""
+    tp, em, s, truth = near("single-trf", range_m, stops=4, target_std_deg=None)
+    cov, width, pw = coverage(tp, em, s, truth, N_NEAR_QUICK, seed=int(range_m))
+    assert cov >= Band(N_NEAR_QUICK).coverage[0], (cov, width)
+    assert pw < 0.5  # the old interval, on the same data, is wrong
+    e = estimate_stops(
+        tp.team, SyntheticStops.of(tp.team, tp, em, s.simulation).draw(np.random.default_rng(1)), 4
+    )
+    assert any(w.startswith("range 50 m–2 km unknown: ±") for w in e.warnings), e.warnings
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["single-drf", "single-trf"])
+@pytest.mark.parametrize("range_m", [50.0, 100.0, 150.0, 300.0, 600.0, 1000.0, 2000.0])
+def test_lone_team_coverage_at_every_range(name: str, range_m: float) -> None:
+    """Issue 20 §1 and §3 at every range of a rescue: 2,000 seeded operations per case, the team's
+    planned K, the range unknown in 50 m–2 km; coverage ≥ the binomial(2000, 0.95) floor at 0.1 %."""
+    tp, em, s, truth = near(name, range_m)
+    n = 2000
+    cov, width, pw = coverage(tp, em, s, truth, n, seed=int(range_m) + 7)
+    assert cov >= Band(n).coverage[0], (cov, width, pw)

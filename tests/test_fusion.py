@@ -91,24 +91,29 @@ def test_noise_free_operation_is_exact(demo: tuple[Scenario, ScenarioPlan]) -> N
         assert math.remainder(t.bearing_deg - truth_bearing(s, t.team), 360.0) == pytest.approx(0.0, abs=1e-3)
 
 
-def test_plane_wave_bias_falls_as_one_over_range() -> None:
-    """The paper's plane wave is biased by the wavefront's curvature: the bias halves when the range doubles."""
+def test_plane_wave_bias_falls_as_one_over_range_and_the_team_estimate_has_none() -> None:
+    """The paper's plane wave is biased by the wavefront's curvature (the bias halves when the range
+    doubles); the team's estimate, the spherical model with the range as a nuisance, is not."""
     s = load_scenario(ROOT / "missions" / "single-drf.toml")
     tp = plan_scenario(s).teams[0]
     c = tp.team.center
     sim = s.simulation
-    bias = []
-    for r_m in (2e3, 4e3, 8e3):
+    bias, team_bias = [], []
+    for r_m in (400.0, 800.0, 1600.0):
         lat, lon, _ = enu_to_geodetic(r_m * math.sin(1.0), r_m * math.cos(1.0), 0.0, c.lat_deg, c.lon_deg)
         far = LatLon(float(lat), float(lon))
-        est = estimate_team(
-            tp.team, synthetic_reports(quiet(tp.team), tp, far, sim, np.random.default_rng(1)), tp.stops
-        )
+        reports = synthetic_reports(quiet(tp.team), tp, far, sim, np.random.default_rng(1))
+        pw = E.mle_design(*stacked(tp.team, stop_data(tp.team, reports)))
+        est = estimate_team(tp.team, reports, tp.stops)
         e, n, _ = geodetic_to_enu(far.lat_deg, far.lon_deg, 0.0, c.lat_deg, c.lon_deg)
-        bias.append(math.remainder(est.bearing_deg - math.degrees(math.atan2(float(e), float(n))), 360.0))
+        truth = math.degrees(math.atan2(float(e), float(n)))
+        bias.append(math.remainder(float(pw.bearing_deg) - truth, 360.0))
+        team_bias.append(math.remainder(est.bearing_deg - truth, 360.0))
+        assert est.estimator == "ml+range-profile"
     assert bias[0] / bias[1] == pytest.approx(2.0, rel=0.05) and bias[1] / bias[2] == pytest.approx(
         2.0, rel=0.05
     )
+    assert abs(bias[0]) > 1.0 and max(abs(b) for b in team_bias) < 0.02  # reports round positions to 1 cm
 
 
 def test_missing_stops_and_no_data(demo: tuple[Scenario, ScenarioPlan]) -> None:

@@ -6,16 +6,19 @@ the teams sit a few hundred metres from the emitter, the plane wave of eq. 1 is 
 has a curvature term ≈ L² sin²(θ − φ)/(2R), metres at our baselines); so the fix is refined by ML on
 every team's averaged DToAs with the exact spherical model d = |x − r_C| − |x − r_E| (emitter on the
 ground, vehicles at their reported heights), and each team's bearing is re-estimated at the fix's range.
-The covariance is the inverse Fisher information at the solution; the 95 % ellipse scales it by χ²₂(0.95).
+The covariance is the inverse Fisher information at the solution; the 95 % ellipse scales it by χ²₂(0.95),
+or by 2·F(2, ν)(0.95) when the teams' noise was estimated from their data (ν: the fewest degrees of freedom
+among them), which is the exact level for a Gaussian model whose noise scale is estimated.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy import stats
 
 from aoa_rescue.geodesy import enu_to_geodetic
 from aoa_rescue.plan.scenario import LatLon
@@ -26,12 +29,17 @@ __all__ = [
     "Ellipse",
     "Fix",
     "SphericalTeam",
+    "level_2d",
     "refine_spherical",
-    "spherical_bearing",
     "triangulate",
 ]
 
 CHI2_2_95 = 5.991464547107979
+
+
+def level_2d(dof: float) -> float:
+    """Δχ² of a 95 % region in the plane: χ²₂(0.95) for a known noise, 2·F(2, ν)(0.95) for an estimated one."""
+    return CHI2_2_95 if not math.isfinite(dof) else 2.0 * float(stats.f.ppf(0.95, 2, dof))
 
 
 @dataclass(frozen=True)
@@ -54,13 +62,14 @@ class Ellipse:
     confidence: float = 0.95
 
     @classmethod
-    def of(cls, cov_m2: np.ndarray) -> Ellipse:
-        """The 95 % ellipse of a 2×2 East/North covariance."""
+    def of(cls, cov_m2: np.ndarray, dof: float = math.inf) -> Ellipse:
+        """The 95 % ellipse of a 2×2 East/North covariance (``dof``: of the noise estimate behind it)."""
         vals, vecs = np.linalg.eigh(cov_m2)
         major = vecs[:, 1]
+        q = level_2d(dof)
         return cls(
-            math.sqrt(CHI2_2_95 * max(vals[1], 0.0)),
-            math.sqrt(CHI2_2_95 * max(vals[0], 0.0)),
+            math.sqrt(q * max(vals[1], 0.0)),
+            math.sqrt(q * max(vals[0], 0.0)),
             math.degrees(math.atan2(major[0], major[1])) % 180.0,
         )
 
@@ -78,11 +87,12 @@ class Fix:
     iterations: int
     converged: bool
     warnings: tuple[str, ...] = ()
+    dof: float = math.inf  # degrees of freedom of the noise estimate behind cov_m2 (∞: the planned noise)
 
     @property
     def ellipse(self) -> Ellipse:
         """The 95 % error ellipse."""
-        return Ellipse.of(self.cov_m2)
+        return Ellipse.of(self.cov_m2, self.dof)
 
     def to_json(self) -> dict[str, object]:
         """For ``--json`` and the console."""
@@ -169,8 +179,11 @@ class SphericalTeam:
         return rc - re, (dc / rc[:, None] - de / re[:, None])[:, :2]
 
 
-def refine_spherical(teams: Sequence[SphericalTeam], start: Fix, ref: LatLon, max_iter: int = 50) -> Fix:
-    """ML position from every team's DToAs with the spherical model (step 2), from ``start``."""
+def refine_spherical(
+    teams: Sequence[SphericalTeam], start: Fix, ref: LatLon, max_iter: int = 50, dof: float = math.inf
+) -> Fix:
+    """ML position from every team's DToAs with the spherical model (step 2), from ``start``; ``dof``
+    of the noise estimate in the teams' covariances."""
     x = np.array([start.east_m, start.north_m])
     Cinv = [np.linalg.inv(t.cov_m2) for t in teams]
     ok, nit = False, 0
@@ -189,23 +202,5 @@ def refine_spherical(teams: Sequence[SphericalTeam], start: Fix, ref: LatLon, ma
     for t, W in zip(teams, Cinv, strict=True):
         _, J = t.model(x)
         H += J.T @ W @ J
-    return _to_fix(x, np.linalg.inv(H), ref, "spherical DToA ML", nit, ok, list(start.warnings))
-
-
-def spherical_bearing(
-    team: SphericalTeam, range_m: float, phi0_rad: float, max_iter: int = 30
-) -> tuple[float, float]:
-    """(φ, σ_φ): the team's bearing by ML with the spherical model at a known range from its CR."""
-    c = team.cr_enu_m[:, :2].mean(axis=0)
-    W = np.linalg.inv(team.cov_m2)
-    phi = phi0_rad
-    g = np.zeros(len(team.dtoa_m))
-    for _ in range(max_iter):
-        x = c + range_m * np.array([math.cos(phi), math.sin(phi)])
-        h, J = team.model(x)
-        g = J @ (range_m * np.array([-math.sin(phi), math.cos(phi)]))
-        step = float(g @ W @ (team.dtoa_m - h)) / float(g @ W @ g)
-        phi += step
-        if abs(step) < 1e-12:
-            break
-    return float(wrap_pi(phi)), 1.0 / math.sqrt(float(g @ W @ g))
+    fix = _to_fix(x, np.linalg.inv(H), ref, "spherical DToA ML", nit, ok, list(start.warnings))
+    return replace(fix, dof=dof)

@@ -1,9 +1,11 @@
 """Fuse a whole operation: every team's bearing and, with two or more teams, the emitter's fix.
 
-Each team first gets the paper's plane-wave estimate (``team.estimate_team``). With two or more teams the
-bearings are crossed and the fix refined with the spherical model (``fix``); each team's bearing is then
-re-estimated at the fix's range, which removes the plane-wave bias near the emitter, and that is the
-bearing reported. A team within ``NEAR_FIELD_BASELINES`` baselines of the fix gets a warning.
+Each team first gets its own estimate (``team.estimate_stops``: the plane wave where it is unbiased over
+the scenario's range span, else the spherical model with the range as a nuisance). With two or more teams
+the bearings are crossed and the fix refined with the spherical model (``fix``), each team's covariance
+built with the noise its data show; each team's bearing is then re-estimated with the range pinned by the
+fix, and that is the bearing reported. A team within ``NEAR_FIELD_BASELINES`` baselines of the fix gets a
+note.
 """
 
 from __future__ import annotations
@@ -19,17 +21,28 @@ from aoa_rescue.fusion.fix import (
     Fix,
     SphericalTeam,
     refine_spherical,
-    spherical_bearing,
     triangulate,
 )
-from aoa_rescue.fusion.team import EstimateStatus, StopData, TeamEstimate, estimate_stops, stacked, stop_data
+from aoa_rescue.fusion.team import (
+    Z95,
+    EstimateStatus,
+    StopData,
+    TeamEstimate,
+    estimate_stops,
+    interval_level,
+    stacked,
+    stop_data,
+    team_span,
+)
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.plan.scenario import Scenario, TeamConfig
 from aoa_rescue.report import ToaReport
+from aoa_rescue.science.nearfield import profile_bearing
 
 __all__ = ["NEAR_FIELD_BASELINES", "OperationEstimate", "fuse", "fuse_stops"]
 
 NEAR_FIELD_BASELINES = 20.0
+FIX_RANGE_SIGMAS = 3.0  # a team's range, once there is a fix: the fix's ± this many σ along its line of sight
 
 
 @dataclass(frozen=True)
@@ -118,10 +131,14 @@ def fuse_stops(
     ref_team = scenario.teams[0]
     ref = ref_team.center
     lines = [BearingLine(t.name, _origin(t, ref_team), e.phi_rad, e.std_rad) for t, e in ready]
+    honest = [
+        replace(t, dtoa_sigma_m=e.noise_sigma_m) if math.isfinite(e.noise_sigma_m) else t for t, e in ready
+    ]
+    dof = min(e.noise_dof for _, e in ready)
     try:
         first = triangulate(lines, ref)
         sph = []
-        for t, _ in ready:
+        for t in honest:
             data = common(t)
             _, y, C = stacked(t, data)
             sph.append(
@@ -133,24 +150,37 @@ def fuse_stops(
                     C,
                 )
             )
-        fix = refine_spherical(sph, first, ref)
+        fix = refine_spherical(sph, first, ref, dof=dof)
     except np.linalg.LinAlgError:
         return OperationEstimate(plane, plane, None)
     out = list(plane)
     for (t, e), st in zip(ready, sph, strict=True):
-        c = st.cr_enu_m[:, :2].mean(axis=0)
-        rng_m = math.hypot(fix.east_m - c[0], fix.north_m - c[1])
-        phi_common, sd = spherical_bearing(st, rng_m, e.phi_rad)
-        phi = _local_angle(t, ref_team, c, rng_m, phi_common)
-        baseline = float(np.max(np.linalg.norm(st.er_enu_m[:, :2] - st.cr_enu_m[:, :2], axis=1)))
-        warn = list(e.warnings)
-        if rng_m < NEAR_FIELD_BASELINES * baseline:
-            warn.append(
-                f"the fix is {rng_m:.0f} m away, {rng_m / baseline:.1f} baselines: the plane-wave bearing "
-                f"is biased by {math.degrees(abs(math.remainder(e.phi_rad - phi, 2 * math.pi))):.2f}°; "
-                f"the spherical model at that range is used"
-            )
-        out[scenario.teams.index(t)] = replace(
-            e, phi_rad=phi, std_rad=sd, estimator=e.estimator + "+spherical", warnings=tuple(warn)
-        )
+        out[scenario.teams.index(t)] = _at_the_fix(t, ref_team, e, st, fix)
     return OperationEstimate(tuple(out), plane, fix)
+
+
+def _at_the_fix(
+    t: TeamConfig, ref_team: TeamConfig, e: TeamEstimate, st: SphericalTeam, fix: Fix
+) -> TeamEstimate:
+    """A team's bearing with the spherical model, its range pinned by the fix: the profile over the fix's
+    range ± ``FIX_RANGE_SIGMAS`` σ (along the team's line of sight), at the one-parameter level."""
+    c = st.cr_enu_m[:, :2].mean(axis=0)
+    los = np.array([fix.east_m - c[0], fix.north_m - c[1]])
+    rng_m = float(np.linalg.norm(los))
+    sd_r = math.sqrt(float(los @ fix.cov_m2 @ los)) / rng_m
+    span = team_span(t).narrowed(rng_m - FIX_RANGE_SIGMAS * sd_r, rng_m + FIX_RANGE_SIGMAS * sd_r)
+    start = math.atan2(los[1], los[0])
+    pb = profile_bearing(
+        st.er_enu_m, st.cr_enu_m, st.dtoa_m, st.cov_m2, start, span, interval_level(e.noise_dof, 1)
+    )
+    phi = _local_angle(t, ref_team, c, rng_m, pb.centre_rad)
+    baseline = float(np.max(np.linalg.norm(st.er_enu_m[:, :2] - st.cr_enu_m[:, :2], axis=1)))
+    warn = [w for w in e.warnings if not w.startswith("range ")]  # the fix has told the range
+    if rng_m < NEAR_FIELD_BASELINES * baseline:
+        warn.append(
+            f"the fix is {rng_m:.0f} m away, {rng_m / baseline:.1f} baselines: the spherical model at that "
+            f"range is used"
+        )
+    return replace(
+        e, phi_rad=phi, std_rad=pb.half_rad / Z95, estimator="ml+spherical-at-fix", warnings=tuple(warn)
+    )

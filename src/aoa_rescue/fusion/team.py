@@ -43,6 +43,7 @@ from aoa_rescue.report import ToaReport
 from aoa_rescue.science.angles import phi_rad_to_bearing_deg
 from aoa_rescue.science.estimators import mirror_candidate, mle_design
 from aoa_rescue.science.measurement import ToaNoise
+from aoa_rescue.science.nearfield import RangeSpan, plane_wave_bias_rad, profile_bearing
 
 __all__ = [
     "EstimateStatus",
@@ -50,14 +51,18 @@ __all__ = [
     "TeamEstimate",
     "estimate_stops",
     "estimate_team",
+    "interval_level",
     "stacked",
     "stop_data",
+    "team_span",
 ]
 
 C_M_PER_PS = 299_792_458.0e-12
 Z95 = 1.959963984540054
 NOISE_TEST_P = 0.01  # the scatter's χ² test: a planned noise too small at this level is replaced by σ̂
 AMBIGUITY_DCHI2 = 10.83  # χ²₁(0.999): a mirror candidate that fits less well than this is not excluded
+PLANE_WAVE_BIAS_MAX = 0.3  # the plane wave stands in for the spherical model while its bias is below this × σ
+RANGE_WIDENS = 1.5  # say the range is unknown when it widens the interval more than this
 
 
 class EstimateStatus(enum.Enum):
@@ -103,6 +108,8 @@ class TeamEstimate:
     estimator: str = ""
     warnings: tuple[str, ...] = field(default=())
     mirror_phi_rad: float = math.nan  # when ambiguous: the other candidate the data cannot exclude
+    noise_sigma_m: float = math.nan  # the one-pulse DToA noise the interval uses (σ̂ from the scatter)
+    noise_dof: float = math.inf  # its degrees of freedom (∞: the planned noise)
 
     @property
     def mirror_bearing_deg(self) -> float | None:
@@ -250,35 +257,69 @@ def _effective_dof(data: list[StopData]) -> float:
     return sum(d.scatter_dof / (1.0 + (len(d.explorers) - 1) / 4.0) for d in data)
 
 
+def team_span(team: TeamConfig) -> RangeSpan:
+    """Where the scenario says the team's emitter can be: its range span and the ground's height."""
+    tol = team.ground_height_tolerance_m
+    return RangeSpan(team.range_min_m, team.range_max_m, -tol, tol)
+
+
+def _honest_noise(team: TeamConfig, data: list[StopData], warnings: list[str]) -> tuple[TeamConfig, float]:
+    """The team with the one-pulse noise its data show (σ̂ from the pulses' scatter, which does not depend
+    on the bearing) and ν′, that estimate's degrees of freedom; the planned noise and ν′ = ∞ when the
+    stops have fewer than two pulses' scatter. Says so when σ̂ rejects the planned σ at 1 %."""
+    dof = sum(d.scatter_dof for d in data)
+    nu = _effective_dof(data)
+    if dof < 2:
+        return team, math.inf
+    ratio = sum(d.scatter_m2 for d in data) / dof / team.dtoa_sigma_m**2
+    if ratio > float(stats.chi2.ppf(1.0 - NOISE_TEST_P, nu)) / nu:
+        warnings.append(
+            f"the pulses scatter {math.sqrt(ratio) * team.dtoa_sigma_m * 100:.1f} cm, more than the "
+            f"planned dtoa_sigma_m {team.dtoa_sigma_m * 100:.1f} cm: the interval uses the measured noise"
+        )
+    return replace(team, dtoa_sigma_m=max(math.sqrt(ratio) * team.dtoa_sigma_m, 1e-6)), nu
+
+
+def interval_level(nu: float, dims: int) -> float:
+    """Δχ² of a 95 % region in ``dims`` parameters: χ²_dims(0.95) with a known noise, dims·F(dims, ν)(0.95)
+    when the noise is estimated with ν degrees of freedom (t² for one parameter)."""
+    if not math.isfinite(nu):
+        return float(stats.chi2.ppf(0.95, dims))
+    return dims * float(stats.f.ppf(0.95, dims, nu))
+
+
+def _span_text(span: RangeSpan) -> str:
+    def m(x: float) -> str:
+        return f"{x / 1000:g} km" if x >= 1000 else f"{x:.0f} m"
+
+    return f"{m(span.range_min_m)}–{m(span.range_max_m)}"
+
+
 def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | None = None) -> TeamEstimate:
-    """The team's estimate from its averaged stops (:func:`stop_data`, or a synthetic equivalent)."""
+    """The team's estimate from its averaged stops (:func:`stop_data`, or a synthetic equivalent).
+
+    One rule for the interval: the noise the data show (:func:`_honest_noise`) with its degrees of
+    freedom; the plane wave where its bias over the scenario's range span is below
+    ``PLANE_WAVE_BIAS_MAX`` σ, else the spherical model with the range as a nuisance
+    (``science.nearfield``). The bearing printed is the interval's centre, σ its half-width / 1.96.
+    """
     K = planned_stops if planned_stops is not None else (team.stops or 0)
     used = tuple(d.stop for d in data)
     missing = tuple(k for k in range(K) if k not in used)
     if not data:
         return TeamEstimate(team.name, EstimateStatus.NO_DATA, missing_stops=missing)
     warnings: list[str] = []
-    dof = sum(d.scatter_dof for d in data)
-    nu = _effective_dof(data)
-    widen = 1.0
-    if dof >= 2:
-        ratio = sum(d.scatter_m2 for d in data) / dof / team.dtoa_sigma_m**2
-        if ratio > float(stats.chi2.ppf(1.0 - NOISE_TEST_P, nu)) / nu:
-            warnings.append(
-                f"the pulses scatter {math.sqrt(ratio) * team.dtoa_sigma_m * 100:.1f} cm, more than the "
-                f"planned dtoa_sigma_m {team.dtoa_sigma_m * 100:.1f} cm: σ is computed with the measured noise"
-            )
-            team = replace(team, dtoa_sigma_m=math.sqrt(ratio) * team.dtoa_sigma_m)
-            widen = float(stats.t.ppf(0.975, nu)) / Z95
-    P, y, C = _stacked(team, data)
-    est, name = mle_design(P, y, C), "ml"
-    amb, mirror = _ambiguity(P, y, C, float(est.phi_rad), bool(np.asarray(est.ambiguous)))
+    honest, nu = _honest_noise(team, data, warnings)
+    P, y, C = _stacked(honest, data)
+    est = mle_design(P, y, C)
+    phi, std = float(est.phi_rad), float(est.std_rad)
+    amb, mirror = _ambiguity(P, y, C, phi, bool(np.asarray(est.ambiguous)))
     if amb:
-        warnings.append(_ambiguity_text(team, data, float(est.phi_rad), mirror))
+        warnings.append(_ambiguity_text(team, data, phi, mirror))
     if missing and planned_stops is not None and len(used) < K:
         warnings.append(f"no data yet for stop(s) {', '.join(str(k + 1) for k in missing)}")
     pulses = sum(len(p) for d in data for p in d.pulses)
-    if not (math.isfinite(float(est.phi_rad)) and math.isfinite(float(est.std_rad))):
+    if not (math.isfinite(phi) and math.isfinite(std)):
         # one stop of one explorer fixes no bearing: say there is none rather than print a NaN or an ∞
         return TeamEstimate(
             team.name,
@@ -286,11 +327,27 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
             missing_stops=missing,
             warnings=(*warnings, "not enough stops yet to fix a bearing"),
         )
+    half = math.sqrt(interval_level(nu, 1)) * std
+    name = "ml"
+    er = np.concatenate([d.er_enu_m for d in data])
+    cr = np.concatenate([d.cr_enu_m for d in data])
+    span = team_span(team)
+    if plane_wave_bias_rad(er, cr, C, phi, span) >= PLANE_WAVE_BIAS_MAX * std:
+        q = interval_level(nu, 2)
+        pb = profile_bearing(er, cr, y, C, phi, span, q)
+        phi, half, name = pb.centre_rad, pb.half_rad, "ml+range-profile"
+        if amb and math.isfinite(mirror):
+            mirror = profile_bearing(er, cr, y, C, mirror, span, q).centre_rad
+        if pb.half_rad > RANGE_WIDENS * pb.conditional_half_rad:
+            warnings.append(
+                f"range {_span_text(span)} unknown: ±{math.degrees(half):.1f}° "
+                f"(±{math.degrees(pb.conditional_half_rad):.1f}° were the range known)"
+            )
     return TeamEstimate(
         team.name,
         EstimateStatus.ESTIMATE,
-        float(est.phi_rad),
-        float(est.std_rad) * widen,
+        float(math.remainder(phi, 2 * math.pi)),
+        half / Z95,
         used,
         pulses,
         missing,
@@ -298,6 +355,8 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
         name,
         tuple(warnings),
         mirror if amb else math.nan,
+        honest.dtoa_sigma_m,
+        nu,
     )
 
 

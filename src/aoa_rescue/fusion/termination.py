@@ -1,20 +1,17 @@
 """When a team may stop measuring: the termination rule of ``science.adaptive`` on a team's real stops.
 
-The noise is estimated from the data, σ̂² = Σ scatter / ν (each stop's pulses around their mean: it does
-not depend on the bearing), with ν = Σ (pulses − 1) over the stops and explorers. The team's covariance
-is rebuilt with σ̂ in place of the planned ``dtoa_sigma_m`` (GNSS and clock errors as the scenario says:
-the scatter cannot see them), the bearing estimated by exact ML, and the 95 % interval is
-φ̂ ± t₀.₉₇₅(ν)·σ̂_φ. The rule: that half-width ≤ 1.96 × ``target_std_deg``, the mirror resolved, and
-ν ≥ ``NU_MIN``; the study (``docs/adaptive.md``) measured this interval's coverage under the rule.
+The rule judges the interval the team publishes (``fusion.team.estimate_stops``: the noise the pulses'
+scatter shows, its degrees of freedom, the range as a nuisance where the plane wave would be biased):
+its half-width ≤ 1.96 × ``target_std_deg``, the mirror resolved, and ν ≥ ``NU_MIN`` pulses' degrees of
+freedom. The study (``docs/adaptive.md``) measures that interval's coverage under the rule.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
 
 from aoa_rescue.fusion.team import StopData, estimate_stops
 from aoa_rescue.plan.scenario import TeamConfig
@@ -42,16 +39,16 @@ class Termination:
 
 
 def check_target(team: TeamConfig, data: list[StopData], target_deg: float) -> Termination:
-    """The termination rule on a team's averaged stops (module docstring)."""
+    """The termination rule on a team's averaged stops (module docstring): it judges the interval the
+    team publishes (``estimate_stops``), nothing narrower."""
     dof = sum(d.scatter_dof for d in data)
     if dof < 1:
         return Termination(False, math.inf, math.nan, dof, "no pulse scatter yet: keep measuring")
-    sigma_hat = math.sqrt(sum(d.scatter_m2 for d in data) / dof)
-    honest = replace(team, dtoa_sigma_m=max(sigma_hat, 1e-6))
-    est = estimate_stops(honest, data)
+    est = estimate_stops(team, data)
+    sigma_hat = est.noise_sigma_m
     if est.status.value != "estimate":
         return Termination(False, math.inf, sigma_hat, dof, "no bearing yet: keep measuring")
-    half = float(stats.t.ppf(0.975, dof)) * est.std_deg
+    half = Z95 * est.std_deg
     if est.ambiguous:
         return Termination(False, half, sigma_hat, dof, "the mirror bearing fits as well: keep measuring")
     if dof < NU_MIN:

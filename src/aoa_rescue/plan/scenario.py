@@ -107,6 +107,9 @@ class TeamConfig:
     jerk_m_s3: float = 1.0  # jerk limit of the S-curve legs (WPNAV_JERK)
     stop_at_std_deg: float | None = None  # end measuring once the honest interval meets this σ
     replan_after_stops: int | None = None  # from then on, re-plan the remaining stops toward the estimate
+    range_min_m: float = 50.0  # the nearest the emitter can plausibly be (horizontal, from the CR)
+    range_max_m: float = 2000.0  # the farthest: the receivers' reach
+    ground_height_tolerance_m: float = 10.0  # the emitter's ground height, ± this about the take-off point
 
     @property
     def center_vehicle(self) -> VehicleConfig:
@@ -369,6 +372,11 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
     clock = r.number("clock_offset_sigma_m", 0.0, minimum=0.0) or 0.0
     stop_at = r.number("stop_at_std_deg", positive=True)
     replan = r.integer("replan_after_stops", minimum=1, maximum=200)
+    range_min = r.number("range_min_m", 50.0, positive=True, maximum=1e6) or 50.0
+    range_max = r.number("range_max_m", 2000.0, positive=True, maximum=1e6) or 2000.0
+    if range_max < range_min:
+        r.fail("range_max_m", f"must be at least range_min_m ({range_min:g} m), got {range_max:g}")
+    height_tol = r.number("ground_height_tolerance_m", 10.0, minimum=0.0, maximum=2000.0)
     altitude = r.number("altitude_m", required=True, positive=True)
     hover = r.number("hover_s", required=True, positive=True)
     speed = r.number("speed_m_s", 5.0, positive=True, maximum=30.0)
@@ -457,6 +465,9 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         jerk_m_s3=jerk,
         stop_at_std_deg=stop_at,
         replan_after_stops=replan,
+        range_min_m=range_min,
+        range_max_m=range_max,
+        ground_height_tolerance_m=10.0 if height_tol is None else height_tol,
     )
 
 
