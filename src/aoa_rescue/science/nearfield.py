@@ -34,7 +34,7 @@ __all__ = ["CHI2_2_95", "ProfileBearing", "RangeSpan", "plane_wave_bias_rad", "p
 
 KAPPA_POINTS = 64  # the coarse grid in 1/R
 KAPPA_REFINE = 33  # the fine grid between the best coarse point's neighbours
-HEIGHT_POINTS = 5  # the emitter's height, from z_min to z_max
+HEIGHT_POINTS = 3  # the emitter's height, from z_min to z_max
 GN_ITERATIONS = 12
 GN_MAX_STEP_RAD = 0.25
 CHI2_2_95 = 5.991464547107979
@@ -69,8 +69,10 @@ class RangeSpan:
         return RangeSpan(lo, hi, self.height_min_m, self.height_max_m)
 
     def kappas(self, n: int) -> NDArray[np.float64]:
-        """n values of 1/R, evenly spaced from 1/range_max_m to 1/range_min_m."""
-        return np.linspace(1.0 / self.range_max_m, 1.0 / self.range_min_m, n)
+        """Up to n values of 1/R, evenly spaced from 1/range_max_m to 1/range_min_m (fewer, down to 5,
+        when the span is narrow: a fix's range ± a few σ)."""
+        lo, hi = 1.0 / self.range_max_m, 1.0 / self.range_min_m
+        return np.linspace(lo, hi, int(np.clip(math.ceil(n * (hi - lo) / hi), 5, n)))
 
     def heights(self) -> NDArray[np.float64]:
         """The heights tried: one when the height is known."""
@@ -127,8 +129,8 @@ def _model(
     """Delays (G, N) at emitters s (G, 3) and their derivative along the horizontal direction perp (G, 2)."""
     dc = s[:, None, :] - c[None]
     de = s[:, None, :] - e[None]
-    rc = np.linalg.norm(dc, axis=2)
-    re = np.linalg.norm(de, axis=2)
+    rc = np.sqrt(np.einsum("gni,gni->gn", dc, dc))
+    re = np.sqrt(np.einsum("gni,gni->gn", de, de))
     grad = dc[..., :2] / rc[..., None] - de[..., :2] / re[..., None]
     return rc - re, np.einsum("gni,gi->gn", grad, perp)
 
@@ -158,7 +160,7 @@ def _fit_phi(
         info = np.maximum(np.einsum("gn,gn->g", JW, J), 1e-300)
         step = np.clip(np.einsum("gn,gn->g", JW, r) / info, -GN_MAX_STEP_RAD, GN_MAX_STEP_RAD)
         phi = phi + step
-        if float(np.max(np.abs(step))) < 1e-10:
+        if float(np.max(np.abs(step))) < 1e-8:
             break
     u = np.stack([np.cos(phi), np.sin(phi)], axis=1)
     s = np.column_stack([o + u * R[:, None], z])
