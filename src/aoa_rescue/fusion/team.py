@@ -29,6 +29,7 @@ noise the plan did not expect widens the interval instead of leaving it confiden
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections import defaultdict
 from collections.abc import Iterable
@@ -44,11 +45,14 @@ from aoa_rescue.science.angles import phi_rad_to_bearing_deg
 from aoa_rescue.science.estimators import mirror_candidate, mle_design
 from aoa_rescue.science.measurement import ToaNoise
 from aoa_rescue.science.nearfield import RangeSpan, plane_wave_bias_rad, profile_bearing
+from aoa_rescue.science.robust import robust_stops
 
 __all__ = [
     "EstimateStatus",
+    "PulseGroup",
     "StopData",
     "TeamEstimate",
+    "averaged",
     "estimate_stops",
     "estimate_team",
     "interval_level",
@@ -62,6 +66,7 @@ Z95 = 1.959963984540054
 NOISE_TEST_P = 0.01  # the scatter's χ² test: a planned noise too small at this level is replaced by σ̂
 AMBIGUITY_DCHI2 = 10.83  # χ²₁(0.999): a mirror candidate that fits less well than this is not excluded
 PLANE_WAVE_BIAS_MAX = 0.3  # the plane wave stands in for the spherical model while its bias is below this × σ
+IMPOSSIBLE_SIGMAS = 10.0  # a DToA beyond the receivers' distance by more than this many σ is not physics
 RANGE_WIDENS = 1.5  # say the range is unknown when it widens the interval more than this
 
 
@@ -83,8 +88,10 @@ class StopData:
     pulses: tuple[frozenset[int], ...]
     er_enu_m: np.ndarray  # (n, 3) each ER's mean position, East/North/Up at the reference point
     cr_enu_m: np.ndarray  # (n, 3) the CR's mean position over the same pulses
-    scatter_m2: float = 0.0  # Σ over ERs and pulses of (DToA − the stop's mean)²: the noise, seen by the data
+    scatter_m2: float = 0.0  # the one-pulse noise the data show (σ̂², ``science.robust``) × scatter_dof
     scatter_dof: int = 0  # Σ over ERs of (pulses − 1)
+    rejected: int = 0  # pulses the robust estimate rejected as outliers (beyond 5 σ of the pooled scale)
+    impossible: int = 0  # pulses dropped because the DToA exceeded the two receivers' distance
 
 
 @dataclass(frozen=True)
@@ -162,9 +169,63 @@ class TeamEstimate:
         }
 
 
+@dataclass(frozen=True)
+class PulseGroup:
+    """One (stop, explorer)'s paired pulses before averaging: their numbers, per-pulse DToAs (metres)
+    and the ER's and CR's mean positions (East/North/Up) over them."""
+
+    stop: int
+    explorer: str
+    pulses: tuple[int, ...]
+    dtoa_m: np.ndarray
+    er_enu_m: np.ndarray
+    cr_enu_m: np.ndarray
+    impossible: int = 0  # pulses dropped because |DToA| exceeded the receivers' distance
+
+
+def averaged(groups: list[PulseGroup]) -> list[StopData]:
+    """Each group's robust DToA (``science.robust``: a skipped Huber M-estimate on a scale pooled over the
+    team), the pulses kept and the pooled one-pulse σ carried as each stop's scatter."""
+    lost = sum(g.impossible for g in groups if not len(g.pulses))  # groups with no possible pulse
+    groups = [g for g in groups if len(g.pulses)]
+    rob = robust_stops([g.dtoa_m for g in groups])
+    sigma2 = rob.sigma_m**2 if math.isfinite(rob.sigma_m) else 0.0
+    by_stop: dict[int, list[int]] = defaultdict(list)
+    for i, g in enumerate(groups):
+        by_stop[g.stop].append(i)
+    out = []
+    for k in sorted(by_stop):
+        idx = [i for i in by_stop[k] if rob.kept[i].any()]
+        if not idx:
+            continue
+        pulses = tuple(frozenset(np.array(groups[i].pulses)[rob.kept[i]].tolist()) for i in idx)
+        dof = sum(max(len(p) - 1, 0) for p in pulses)
+        er = np.array([groups[i].er_enu_m for i in idx])
+        cr = np.array([groups[i].cr_enu_m for i in idx])
+        out.append(
+            StopData(
+                k,
+                tuple(groups[i].explorer for i in idx),
+                (er - cr)[:, :2],
+                rob.dtoa_m[idx],
+                pulses,
+                er,
+                cr,
+                sigma2 * dof,
+                dof,
+                rejected=sum(int((~rob.kept[i]).sum()) for i in idx),
+                impossible=sum(groups[i].impossible for i in idx),
+            )
+        )
+    if lost and out:
+        out[0] = replace(out[0], impossible=out[0].impossible + lost)
+    return out
+
+
 def stop_data(team: TeamConfig, reports: Iterable[ToaReport], ref: LatLon | None = None) -> list[StopData]:
     """Pair and average a team's reports per stop (see the module docstring); absolute positions are
-    given in East/North/Up at ``ref`` (default: the team's centre)."""
+    given in East/North/Up at ``ref`` (default: the team's centre). A pulse whose DToA exceeds the two
+    receivers' distance (plus 10 σ) is dropped and counted, whichever of its reports came first."""
     cr_name = team.center_vehicle.name
     er_names = [v.name for v in team.explorers]
     c = ref or team.center
@@ -177,11 +238,8 @@ def stop_data(team: TeamConfig, reports: Iterable[ToaReport], ref: LatLon | None
             cr[r.pulse] = r
         elif r.vehicle in er and r.role == Role.EXPLORER.value:
             er[r.vehicle][r.stop][r.pulse] = r
-    out = []
-    stops = sorted({k for n in er_names for k in er[n]})
-    for k in stops:
-        names, pos, dtoa, pulses, er_abs, cr_abs = [], [], [], [], [], []
-        scatter, dof = 0.0, 0
+    groups = []
+    for k in sorted({k for n in er_names for k in er[n]}):
         for n in er_names:
             got = er[n].get(k, {})
             both = sorted(p for p in got if p in cr)
@@ -192,30 +250,26 @@ def stop_data(team: TeamConfig, reports: Iterable[ToaReport], ref: LatLon | None
             alt = [got[p].alt_m for p in both] + [cr[p].alt_m for p in both]
             e, nn, u = geodetic_to_enu(lat, lon, alt, c.lat_deg, c.lon_deg)
             m = len(both)
-            er_abs.append([float(np.mean(e[:m])), float(np.mean(nn[:m])), float(np.mean(u[:m]))])
-            cr_abs.append([float(np.mean(e[m:])), float(np.mean(nn[m:])), float(np.mean(u[m:]))])
-            pos.append([er_abs[-1][0] - cr_abs[-1][0], er_abs[-1][1] - cr_abs[-1][1]])
+            er_pos = np.column_stack([e[:m], nn[:m], u[:m]])
+            cr_pos = np.column_stack([e[m:], nn[m:], u[m:]])
             per_pulse = np.array([(cr[p].toa_ps - got[p].toa_ps) * C_M_PER_PS for p in both])
-            dtoa.append(float(per_pulse.mean()))
-            scatter += float(np.sum((per_pulse - per_pulse.mean()) ** 2))
-            dof += m - 1
-            names.append(n)
-            pulses.append(frozenset(both))
-        if names:
-            out.append(
-                StopData(
+            reach = np.linalg.norm(er_pos - cr_pos, axis=1) + IMPOSSIBLE_SIGMAS * team.dtoa_sigma_m
+            ok = np.abs(per_pulse) <= reach
+            if not ok.any():
+                groups.append(PulseGroup(k, n, (), np.zeros(0), np.zeros(3), np.zeros(3), int(m)))
+                continue
+            groups.append(
+                PulseGroup(
                     k,
-                    tuple(names),
-                    np.array(pos),
-                    np.array(dtoa),
-                    tuple(pulses),
-                    np.array(er_abs),
-                    np.array(cr_abs),
-                    scatter,
-                    dof,
+                    n,
+                    tuple(int(p) for p in np.array(both)[ok]),
+                    per_pulse[ok],
+                    er_pos[ok].mean(axis=0),
+                    cr_pos[ok].mean(axis=0),
+                    int((~ok).sum()),
                 )
             )
-    return out
+    return averaged(groups)
 
 
 def stacked(team: TeamConfig, data: list[StopData]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -272,7 +326,7 @@ def _honest_noise(team: TeamConfig, data: list[StopData], warnings: list[str]) -
     if dof < 2:
         return team, math.inf
     ratio = sum(d.scatter_m2 for d in data) / dof / team.dtoa_sigma_m**2
-    if ratio > float(stats.chi2.ppf(1.0 - NOISE_TEST_P, nu)) / nu:
+    if ratio > _noise_test_level(nu):
         warnings.append(
             f"the pulses scatter {math.sqrt(ratio) * team.dtoa_sigma_m * 100:.1f} cm, more than the "
             f"planned dtoa_sigma_m {team.dtoa_sigma_m * 100:.1f} cm: the interval uses the measured noise"
@@ -280,12 +334,32 @@ def _honest_noise(team: TeamConfig, data: list[StopData], warnings: list[str]) -
     return replace(team, dtoa_sigma_m=max(math.sqrt(ratio) * team.dtoa_sigma_m, 1e-6)), nu
 
 
+@functools.lru_cache(maxsize=4096)
 def interval_level(nu: float, dims: int) -> float:
     """Δχ² of a 95 % region in ``dims`` parameters: χ²_dims(0.95) with a known noise, dims·F(dims, ν)(0.95)
     when the noise is estimated with ν degrees of freedom (t² for one parameter)."""
     if not math.isfinite(nu):
         return float(stats.chi2.ppf(0.95, dims))
     return dims * float(stats.f.ppf(0.95, dims, nu))
+
+
+@functools.lru_cache(maxsize=4096)
+def _noise_test_level(nu: float) -> float:
+    """χ²_ν(1 − NOISE_TEST_P) / ν: the scatter ratio above which the planned noise is rejected."""
+    return float(stats.chi2.ppf(1.0 - NOISE_TEST_P, nu)) / nu
+
+
+def _rejections(data: list[StopData]) -> list[str]:
+    """Say every pulse left out: outliers of the robust estimate, DToAs no geometry allows."""
+    out, total = [], sum(len(p) for d in data for p in d.pulses)
+    rejected, impossible = sum(d.rejected for d in data), sum(d.impossible for d in data)
+    if rejected:
+        out.append(
+            f"{rejected} of {total + rejected} pulses rejected as outliers (late, non-line-of-sight arrivals?)"
+        )
+    if impossible:
+        out.append(f"{impossible} pulses dropped: their DToA exceeds the distance between the two receivers")
+    return out
 
 
 def _span_text(span: RangeSpan) -> str:
@@ -318,6 +392,7 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
         warnings.append(_ambiguity_text(team, data, phi, mirror))
     if missing and planned_stops is not None and len(used) < K:
         warnings.append(f"no data yet for stop(s) {', '.join(str(k + 1) for k in missing)}")
+    warnings.extend(_rejections(data))
     pulses = sum(len(p) for d in data for p in d.pulses)
     if not (math.isfinite(phi) and math.isfinite(std)):
         # one stop of one explorer fixes no bearing: say there is none rather than print a NaN or an ∞

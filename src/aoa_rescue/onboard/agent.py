@@ -213,7 +213,7 @@ class Agent:
             sim.emitter,
             sim.pulse_period_s,
             self.base_s,
-            ReceiverNoise.of_team(cfg.team, sim.noise_factor),
+            ReceiverNoise.of_simulation(cfg.team, sim),
             (cfg.seed, cfg.vehicle.sysid),
         )
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.onboard.track import Sample
-from aoa_rescue.plan.scenario import LatLon, TeamConfig
+from aoa_rescue.plan.scenario import LatLon, SimulationConfig, TeamConfig
 
 __all__ = [
     "C_M_S",
@@ -70,14 +70,40 @@ class ReceiverNoise:
     toa_sigma_m: float
     clock_offset_sigma_m: float = 0.0
     gnss_sigma_m: float = 0.0
+    nlos_fraction: float = 0.0  # the share of arrivals that are non-line-of-sight: late by …
+    nlos_excess_m: float = 0.0  # … an exponential excess path of this mean
 
     @classmethod
-    def of_team(cls, team: TeamConfig, noise_factor: float = 1.0) -> ReceiverNoise:
+    def of_team(
+        cls,
+        team: TeamConfig,
+        noise_factor: float = 1.0,
+        nlos_fraction: float = 0.0,
+        nlos_excess_m: float = 0.0,
+    ) -> ReceiverNoise:
         """The team's noise model (``dtoa_sigma_m`` is the DToA's: each ToA carries 1/√2 of it), the ToA
-        noise ``noise_factor`` times the planned one (``simulation.noise_factor``)."""
+        noise ``noise_factor`` times the planned one (``simulation.noise_factor``), and the channel's
+        NLOS arrivals."""
         return cls(
-            noise_factor * team.dtoa_sigma_m / math.sqrt(2.0), team.clock_offset_sigma_m, team.gnss_sigma_m
+            noise_factor * team.dtoa_sigma_m / math.sqrt(2.0),
+            team.clock_offset_sigma_m,
+            team.gnss_sigma_m,
+            nlos_fraction,
+            nlos_excess_m,
         )
+
+    @classmethod
+    def of_simulation(cls, team: TeamConfig, sim: SimulationConfig) -> ReceiverNoise:
+        """The team's noise model as the scenario's ``[simulation]`` table alters it."""
+        return cls.of_team(team, sim.noise_factor, sim.nlos_fraction, sim.nlos_excess_m)
+
+    def toa_error_m(self, rng: np.random.Generator) -> float:
+        """One arrival's ToA error: the Gaussian line-of-sight error, and for a share ``nlos_fraction``
+        of arrivals a positive, exponentially distributed excess delay (a reflected path)."""
+        err = float(rng.normal(0.0, self.toa_sigma_m))
+        if self.nlos_fraction and float(rng.random()) < self.nlos_fraction:
+            err += float(rng.exponential(self.nlos_excess_m))
+        return err
 
 
 class SimulatedReceiver:
@@ -122,7 +148,7 @@ class SimulatedReceiver:
             where.lat_deg, where.lon_deg, where.alt_m, self.emitter.lat_deg, self.emitter.lon_deg, 0.0
         )
         d = math.sqrt(float(e) ** 2 + float(n) ** 2 + float(u) ** 2)
-        noise = float(np.random.default_rng([*self.seed, pulse]).normal(0.0, self.noise.toa_sigma_m))
+        noise = self.noise.toa_error_m(np.random.default_rng([*self.seed, pulse]))
         t_emit = self.emitted_s(pulse)
         toa = (
             T0_PS

@@ -177,6 +177,8 @@ class SimulationConfig:
     speedup: float
     seed: int
     noise_factor: float = 1.0  # the simulated sensors' noise in multiples of each team's dtoa_sigma_m
+    nlos_fraction: float = 0.0  # the share of simulated arrivals that are non-line-of-sight (late)
+    nlos_excess_m: float = 1.0  # the mean of their exponential excess delay, as a length
 
 
 @dataclass(frozen=True)
@@ -541,6 +543,8 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         speedup=sim_r.number("speedup", 1.0, positive=True, maximum=1000.0) or 1.0,
         seed=sim_r.integer("seed", 1, minimum=0) or 0,
         noise_factor=sim_r.number("noise_factor", 1.0, positive=True, maximum=10.0) or 1.0,
+        nlos_fraction=sim_r.number("nlos_fraction", 0.0, minimum=0.0, maximum=0.9) or 0.0,
+        nlos_excess_m=sim_r.number("nlos_excess_m", 1.0, positive=True, maximum=1000.0) or 1.0,
     )
     sim_r.finish()
     tak = _tak(top.sub("tak"))

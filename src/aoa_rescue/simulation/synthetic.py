@@ -14,7 +14,7 @@ from datetime import UTC, datetime, timedelta
 
 import numpy as np
 
-from aoa_rescue.fusion.team import StopData
+from aoa_rescue.fusion.team import PulseGroup, StopData, averaged
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.onboard.receivers import ReceiverNoise, SimulatedReceiver
 from aoa_rescue.onboard.track import Sample
@@ -60,7 +60,7 @@ class ToaSensor:
         """The sensor with the team's noise model (``ReceiverNoise.of_team``, the simulation's
         ``noise_factor``), its generators seeded by ``seed``."""
         receiver = SimulatedReceiver(
-            emitter, sim.pulse_period_s, 0.0, ReceiverNoise.of_team(team, sim.noise_factor), seed
+            emitter, sim.pulse_period_s, 0.0, ReceiverNoise.of_simulation(team, sim), seed
         )
         return cls(team.name, vehicle, receiver, stop_of_seq, publish, epoch_utc=epoch_utc)
 
@@ -169,6 +169,8 @@ class SyntheticStops:
     emitter: np.ndarray  # (3,)
     per_stop: int
     noise_factor: float = 1.0  # ``simulation.noise_factor``: the ToA noise in multiples of the planned one
+    nlos_fraction: float = 0.0  # ``simulation.nlos_fraction``: arrivals late by an exponential excess
+    nlos_excess_m: float = 0.0  # ``simulation.nlos_excess_m``: that excess's mean, as a length
 
     @classmethod
     def of(
@@ -195,45 +197,45 @@ class SyntheticStops:
             _enu(emitter.lat_deg, emitter.lon_deg, 0.0, ref),
             max(1, int(team.hover_s // sim.pulse_period_s)),
             sim.noise_factor,
+            sim.nlos_fraction,
+            sim.nlos_excess_m,
         )
 
     def draw(self, rng: np.random.Generator) -> list[StopData]:
-        """One operation's averaged stops."""
+        """One operation's averaged stops (the report path's robust average, ``fusion.team.averaged``)."""
+        return averaged(self.draw_groups(rng))
+
+    def draw_groups(self, rng: np.random.Generator) -> list[PulseGroup]:
+        """One operation's per-pulse DToAs, per stop and explorer, before averaging."""
         t = self.team
         K, M, _ = self.er_true.shape
-        noise = ReceiverNoise.of_team(t, self.noise_factor)
+        noise = ReceiverNoise.of_team(t, self.noise_factor, self.nlos_fraction, self.nlos_excess_m)
         sigma, g, b = noise.toa_sigma_m, noise.gnss_sigma_m, noise.clock_offset_sigma_m
         offsets = rng.normal(0.0, b, M + 1) if b else np.zeros(M + 1)  # [CR, ER 1, …]
         per_pulse = rng.normal(0.0, sigma, (K, M + 1, self.per_stop))
-        toa_err = per_pulse.mean(axis=2)
-        dev = per_pulse - toa_err[..., None]  # each pulse's DToA minus the stop's mean: CR's minus ER's
-        scatter = ((dev[:, :1, :] - dev[:, 1:, :]) ** 2).sum(axis=(1, 2))
+        if noise.nlos_fraction:
+            late = rng.random(per_pulse.shape) < noise.nlos_fraction
+            per_pulse = per_pulse + late * rng.exponential(noise.nlos_excess_m, per_pulse.shape)
         pos_err = np.zeros((K, M + 1, 3))
         if g:
             pos_err[..., :2] = rng.normal(0.0, g, (K, M + 1, self.per_stop, 2)).mean(axis=2)
         r_cr = float(np.linalg.norm(self.cr_true - self.emitter))
         r_er = np.linalg.norm(self.er_true - self.emitter, axis=2)  # (K, M)
         names = tuple(v.name for v in t.explorers)
-        pulses = (frozenset(range(self.per_stop)),) * M
-        out = []
+        pulses = tuple(range(self.per_stop))
+        groups = []
         for k in range(K):
             cr_pos = self.cr_true + pos_err[k, 0]
-            er_pos = self.er_true[k] + pos_err[k, 1:]
-            dtoa = (r_cr - r_er[k]) + (toa_err[k, 0] - toa_err[k, 1:]) + (offsets[0] - offsets[1:])
-            out.append(
-                StopData(
-                    k,
-                    names,
-                    (er_pos - cr_pos)[:, :2],
-                    dtoa,
-                    pulses,
-                    er_pos,
-                    np.tile(cr_pos, (M, 1)),
-                    float(scatter[k]),
-                    M * (self.per_stop - 1),
+            for m in range(M):
+                dtoa = (
+                    (r_cr - r_er[k, m])
+                    + (per_pulse[k, 0] - per_pulse[k, m + 1])
+                    + (offsets[0] - offsets[m + 1])
                 )
-            )
-        return out
+                groups.append(
+                    PulseGroup(k, names[m], pulses, dtoa, self.er_true[k, m] + pos_err[k, m + 1], cr_pos)
+                )
+        return groups
 
 
 def _enu(lat: float, lon: float, alt: float, ref: LatLon) -> np.ndarray:
