@@ -18,7 +18,7 @@ from scipy import stats
 
 from aoa_rescue.fusion.fix import level_2d
 from aoa_rescue.fusion.operation import fuse_stops
-from aoa_rescue.fusion.team import Z95, estimate_stops, stacked, stop_data
+from aoa_rescue.fusion.team import Z95, PulseGroup, StopData, averaged, estimate_stops, stacked, stop_data
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.plan.planning import TeamPlan, plan_scenario
 from aoa_rescue.plan.scenario import LatLon, Scenario, load_scenario
@@ -293,3 +293,64 @@ def test_lone_team_coverage_at_every_range(name: str, range_m: float) -> None:
     n = 2000
     cov, width, pw = coverage(tp, em, s, truth, n, seed=int(range_m) + 7)
     assert cov >= Band(n).coverage[0], (cov, width, pw)
+
+
+def _plain_mean(groups: list[PulseGroup]) -> list[StopData]:
+    """What the fusion made of a stop before issue 20 §4: the plain mean and the pulses' scatter."""
+    out = []
+    for k in sorted({g.stop for g in groups}):
+        gs = [g for g in groups if g.stop == k]
+        dof = sum(len(g.pulses) - 1 for g in gs)
+        out.append(
+            StopData(
+                k,
+                tuple(g.explorer for g in gs),
+                np.array([(g.er_enu_m - g.cr_enu_m)[:2] for g in gs]),
+                np.array([g.dtoa_m.mean() for g in gs]),
+                tuple(frozenset(g.pulses) for g in gs),
+                np.array([g.er_enu_m for g in gs]),
+                np.array([g.cr_enu_m for g in gs]),
+                float(sum(((g.dtoa_m - g.dtoa_m.mean()) ** 2).sum() for g in gs)),
+                dof,
+            )
+        )
+    return out
+
+
+def nlos_case(fraction: float, n: int, seed: int) -> tuple[float, float, float, float]:
+    """(coverage, RMSE °) of the robust stops and (coverage, RMSE °) of the plain mean, for the far-field
+    TRF (K = 4) whose arrivals are NLOS with probability ``fraction``, 2 m mean excess (≈ 5 σ of a ToA)."""
+    tp, em, s, truth = far_field("single-trf")
+    s1 = replace(s, teams=(replace(tp.team, stops=4, target_std_deg=None),))
+    tp = plan_scenario(s1).teams[0]
+    gen = replace(SyntheticStops.of(tp.team, tp, em, s.simulation), nlos_fraction=fraction, nlos_excess_m=2.0)
+    rng = np.random.default_rng(seed)
+    cover, sq = [0, 0], [0.0, 0.0]
+    for _ in range(n):
+        groups = gen.draw_groups(rng)
+        for i, data in enumerate((averaged(groups), _plain_mean(groups))):
+            e = estimate_stops(tp.team, data, 4)
+            err = math.remainder(e.bearing_deg - truth, 360.0)
+            cover[i] += abs(err) <= Z95 * e.std_deg
+            sq[i] += err**2 / n
+    return cover[0] / n, math.sqrt(sq[0]), cover[1] / n, math.sqrt(sq[1])
+
+
+def test_nlos_arrivals_are_rejected_and_the_interval_holds() -> None:
+    """Issue 20 §4, quick: 20 % NLOS arrivals, 600 operations; the robust stops cover within the
+    binomial band and beat the plain mean's RMSE. The 2,000-operation cases are the slow tier's."""
+    n = 600
+    cov, rmse, _, rmse_mean = nlos_case(0.2, n, seed=41)
+    lo, hi = Band(n).coverage
+    assert lo <= cov <= hi and rmse < 0.9 * rmse_mean, (cov, rmse, rmse_mean)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fraction", [0.05, 0.2])
+def test_nlos_coverage_and_rmse_against_the_plain_mean(fraction: float) -> None:
+    """Issue 20 §4: 2,000 seeded operations with 5 % and 20 % NLOS arrivals. Measured (seed 42): 5 %:
+    coverage 95.2 %, RMSE 0.37° against the plain mean's 0.54°; 20 %: 94.3 %, 0.75° against 0.97°."""
+    n = 2000
+    cov, rmse, _, rmse_mean = nlos_case(fraction, n, seed=42)
+    lo, hi = Band(n).coverage
+    assert lo <= cov <= hi and rmse < 0.85 * rmse_mean, (cov, rmse, rmse_mean)

@@ -201,3 +201,37 @@ def test_sensor_clock_offset_and_gnss_error() -> None:
     offset_m = sensors[1].clock_offset_m
     assert offset_m != 0.0 and abs(b.toa_ps - a.toa_ps - offset_m / 299_792_458.0 * 1e12) <= 1
     assert abs(c.toa_ps - a.toa_ps) <= 1 and (c.lat_deg, c.lon_deg) != (a.lat_deg, a.lon_deg)
+
+
+def _pulse_report(reports: list, vehicle: str, stop: int, k: int):  # type: ignore[no-untyped-def,type-arg]
+    """The k-th report of ``vehicle`` at ``stop``."""
+    return [r for r in reports if r.vehicle == vehicle and r.stop == stop][k]
+
+
+def test_a_gross_or_late_pulse_is_left_out_counted_and_said(demo: tuple[Scenario, ScenarioPlan]) -> None:
+    """Issue 20 §4: an explorer's DToA of 300 km (its report first or last: the check is made once both
+    are in) is dropped as impossible, a pulse 5 m late is rejected as an outlier, each is said, and the
+    bearing hardly moves."""
+    s, plan = demo
+    tp = plan.teams[0]
+    em = s.simulation.emitter
+    assert em is not None
+    reports = synthetic_reports(tp.team, tp, em, s.simulation, np.random.default_rng(8))
+    clean = estimate_team(tp.team, reports, tp.stops)
+    er = tp.team.explorers[0].name
+    gross = _pulse_report(reports, er, 1, 2)
+    late = _pulse_report(reports, er, 2, 1)
+    bad = [
+        replace(r, toa_ps=r.toa_ps - 10**12)  # 300 km
+        if r is gross
+        else replace(r, toa_ps=r.toa_ps + round(5.0 / 299_792_458.0 * 1e12))
+        if r is late
+        else r
+        for r in reports
+    ]
+    for order in (bad, bad[::-1]):
+        est = estimate_team(tp.team, order, tp.stops)
+        assert "1 pulses dropped: their DToA exceeds the distance between the two receivers" in est.warnings
+        assert any(w.startswith("1 of ") and "rejected as outliers" in w for w in est.warnings), est.warnings
+        assert abs(math.remainder(est.bearing_deg - clean.bearing_deg, 360.0)) < 0.5 * clean.std_deg
+        assert est.pulses_used == clean.pulses_used - 2

@@ -73,6 +73,8 @@ def test_defaults_and_types() -> None:
     assert t.center_vehicle.sysid == 1 and [v.sysid for v in t.explorers] == [2, 3]
     assert t.speed_m_s == 5.0 and t.vehicles[0].autopilot is Autopilot.ARDUPILOT
     assert s.bus.broker == "" and s.safety.max_altitude_m == 120.0 and s.simulation.emitter is None
+    assert (t.range_min_m, t.range_max_m, t.ground_height_tolerance_m) == (50.0, 2000.0, 10.0)
+    assert s.simulation.nlos_fraction == 0.0 and s.simulation.nlos_excess_m == 1.0  # the channel: off
     with pytest.raises(AttributeError):
         t.stops = 5  # type: ignore[misc]
 
@@ -125,6 +127,11 @@ def test_defaults_and_types() -> None:
         ("bus", {"broker": "http://x"}, "bus.broker: must be empty (embedded broker) or mqtt://HOST[:PORT]"),
         ("simulation", {"speedup": 5000}, "simulation.speedup: must be ≤ 1000, got 5000"),
         ("simulation", {"emitter": {"lat_deg": 46.5}}, "simulation.emitter.lon_deg: is required"),
+        ("team[0].range_min_m", 0, "team[0].range_min_m: must be positive, got 0"),
+        ("team[0].range_max_m", 20, "team[0].range_max_m: must be at least range_min_m (50 m), got 20"),
+        ("team[0].ground_height_tolerance_m", -1, "team[0].ground_height_tolerance_m: must be ≥ 0, got -1"),
+        ("simulation", {"nlos_fraction": 1.5}, "simulation.nlos_fraction: must be ≤ 0.9, got 1.5"),
+        ("simulation", {"nlos_excess_m": 0}, "simulation.nlos_excess_m: must be positive, got 0"),
         ("team", [], "team: needs at least one [[team]]"),
         ("teams", [], "teams: unknown key"),
     ],
