@@ -32,7 +32,6 @@ from aoa_rescue.fusion.team import (
     interval_level,
     stacked,
     stop_data,
-    team_span,
 )
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.plan.scenario import Scenario, TeamConfig
@@ -168,7 +167,7 @@ def _at_the_fix(
     los = np.array([fix.east_m - c[0], fix.north_m - c[1]])
     rng_m = float(np.linalg.norm(los))
     sd_r = math.sqrt(float(los @ fix.cov_m2 @ los)) / rng_m
-    span = team_span(t).narrowed(rng_m - FIX_RANGE_SIGMAS * sd_r, rng_m + FIX_RANGE_SIGMAS * sd_r)
+    span = t.range_span.narrowed(rng_m - FIX_RANGE_SIGMAS * sd_r, rng_m + FIX_RANGE_SIGMAS * sd_r)
     start = math.atan2(los[1], los[0])
     pb = profile_bearing(
         st.er_enu_m, st.cr_enu_m, st.dtoa_m, st.cov_m2, start, span, interval_level(e.noise_dof, 1)

@@ -58,7 +58,6 @@ __all__ = [
     "interval_level",
     "stacked",
     "stop_data",
-    "team_span",
 ]
 
 C_M_PER_PS = 299_792_458.0e-12
@@ -311,12 +310,6 @@ def _effective_dof(data: list[StopData]) -> float:
     return sum(d.scatter_dof / (1.0 + (len(d.explorers) - 1) / 4.0) for d in data)
 
 
-def team_span(team: TeamConfig) -> RangeSpan:
-    """Where the scenario says the team's emitter can be: its range span and the ground's height."""
-    tol = team.ground_height_tolerance_m
-    return RangeSpan(team.range_min_m, team.range_max_m, -tol, tol)
-
-
 def _honest_noise(team: TeamConfig, data: list[StopData], warnings: list[str]) -> tuple[TeamConfig, float]:
     """The team with the one-pulse noise its data show (σ̂ from the pulses' scatter, which does not depend
     on the bearing) and ν′, that estimate's degrees of freedom; the planned noise and ν′ = ∞ when the
@@ -332,6 +325,23 @@ def _honest_noise(team: TeamConfig, data: list[StopData], warnings: list[str]) -
             f"planned dtoa_sigma_m {team.dtoa_sigma_m * 100:.1f} cm: the interval uses the measured noise"
         )
     return replace(team, dtoa_sigma_m=max(math.sqrt(ratio) * team.dtoa_sigma_m, 1e-6)), nu
+
+
+def _with_known_parts(team: TeamConfig, data: list[StopData], phi: float, std: float, nu: float) -> float:
+    """The degrees of freedom of the bearing's whole variance when only its ToA part is estimated
+    (GNSS and clock errors come from the scenario, not from the scatter): Satterthwaite,
+    ν·(V / V_ToA)², V_ToA the variance the ToA noise alone would give."""
+    if not math.isfinite(nu) or not (team.gnss_sigma_m or team.clock_offset_sigma_m):
+        return nu
+    P, _, C = _stacked(replace(team, gnss_sigma_m=0.0, clock_offset_sigma_m=0.0), data)
+    u = np.array([-math.sin(phi), math.cos(phi)])
+    # the ToA part of the bearing's variance: its sandwich with the ToA covariance alone
+    _, _, C_all = _stacked(team, data)
+    g = np.linalg.solve(C_all, P @ u)
+    v_toa = float(g @ C @ g) / float((P @ u) @ g) ** 2
+    if not v_toa > 0:
+        return nu
+    return nu * (std**2 / v_toa) ** 2
 
 
 @functools.lru_cache(maxsize=4096)
@@ -387,6 +397,7 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
     P, y, C = _stacked(honest, data)
     est = mle_design(P, y, C)
     phi, std = float(est.phi_rad), float(est.std_rad)
+    nu = _with_known_parts(honest, data, phi, std, nu)
     amb, mirror = _ambiguity(P, y, C, phi, bool(np.asarray(est.ambiguous)))
     if amb:
         warnings.append(_ambiguity_text(team, data, phi, mirror))
@@ -406,7 +417,7 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
     name = "ml"
     er = np.concatenate([d.er_enu_m for d in data])
     cr = np.concatenate([d.cr_enu_m for d in data])
-    span = team_span(team)
+    span = team.range_span
     if plane_wave_bias_rad(er, cr, C, phi, span) >= PLANE_WAVE_BIAS_MAX * std:
         q = interval_level(nu, 2)
         pb = profile_bearing(er, cr, y, C, phi, span, q)

@@ -1,8 +1,9 @@
 """Scenario → plan: each team's designed trajectory in local East-North around its CR, with accuracy.
 
 Design choices: the DRF uses the CRLB designer with its mirror guard (deterministic and fast, and within
-about 1° and 1 % of the paper's Monte-Carlo OP-1, see docs/reproduction.md); the TRF is the paper's
-quadrature formation with radial steps; three or more explorers use the isotropic design. Every design is
+about 1° and 1 % of the paper's Monte-Carlo OP-1, see docs/reproduction.md); the TRF flies the
+opposed design (two explorers opposite each other, the axis turning 90° a stop: its bearing stays honest
+near the emitter, where the paper's quadrature formation with radial steps, kept for K = 1, is biased); three or more explorers use the isotropic design. Every design is
 checked by a seeded Monte Carlo of the exact ML estimator for an unknown (uniform) bearing.
 """
 
@@ -19,7 +20,9 @@ from aoa_rescue.errors import PlanError
 from aoa_rescue.plan.scenario import FormationKind, Scenario, TeamConfig
 from aoa_rescue.science import design
 from aoa_rescue.science.design import DesignResult
-from aoa_rescue.science.measurement import DtoaNoise
+from aoa_rescue.science.formation import Formation, opposed, trf
+from aoa_rescue.science.measurement import DtoaNoise, ToaNoise, covariance
+from aoa_rescue.science.nearfield import honest_std_rad
 from aoa_rescue.science.prediction import predicted_std_by_stop_deg
 
 __all__ = ["ScenarioPlan", "TeamPlan", "plan_scenario", "plan_team", "pulses_per_stop"]
@@ -92,10 +95,25 @@ def _design_at(team: TeamConfig, kind: FormationKind, stops: int, seed: int) -> 
     if kind is FormationKind.DRF:
         return design.crlb_design(team.radius_m, team.step_m, stops, noise, seed=seed, trials=TRIALS)
     if kind is FormationKind.TRF:
+        if stops >= 2 and _opposed_is_better(team, stops):
+            return design.opposed_design(team.radius_m, team.step_m, stops, noise, seed=seed, trials=TRIALS)
         return design.trf_design(team.radius_m, team.step_m, stops, noise, seed=seed, trials=TRIALS)
     return design.isotropic_design(
         team.radius_m, team.step_m, stops, len(team.explorers), noise, seed=seed, trials=TRIALS
     )
+
+
+def _opposed_is_better(team: TeamConfig, stops: int) -> bool:
+    """Whether the opposed design's honest σ (the range and the ground's height as nuisances over the
+    team's span) beats the paper's quadrature TRF with radial steps at this K (it does for K ≥ 2 at our
+    baselines: 1.04–1.14 against 2.7–4.2 times the quadrature's plane-wave CRLB)."""
+    noise = ToaNoise.matching(team.dtoa_sigma_m)
+    span = team.range_span
+
+    def honest(f: Formation) -> float:
+        return honest_std_rad(f.stops_m, covariance(f, noise), span, team.altitude_m)
+
+    return honest(opposed(team.radius_m, team.step_m, stops)) < honest(trf(team.radius_m, team.step_m, stops))
 
 
 def pulses_per_stop(team: TeamConfig, pulse_period_s: float) -> int:

@@ -21,6 +21,7 @@ from typing import Any
 from aoa_rescue.endpoints import parse_endpoint
 from aoa_rescue.errors import EndpointError, ScenarioError
 from aoa_rescue.report import key_variable
+from aoa_rescue.science.nearfield import RangeSpan
 
 __all__ = [
     "Autopilot",
@@ -110,6 +111,12 @@ class TeamConfig:
     range_min_m: float = 50.0  # the nearest the emitter can plausibly be (horizontal, from the CR)
     range_max_m: float = 2000.0  # the farthest: the receivers' reach
     ground_height_tolerance_m: float = 10.0  # the emitter's ground height, ± this about the take-off point
+
+    @property
+    def range_span(self) -> RangeSpan:
+        """Where the emitter can be for this team: its range span and the ground's height ± tolerance."""
+        tol = self.ground_height_tolerance_m
+        return RangeSpan(self.range_min_m, self.range_max_m, -tol, tol)
 
     @property
     def center_vehicle(self) -> VehicleConfig:

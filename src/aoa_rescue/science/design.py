@@ -24,7 +24,7 @@ from scipy.optimize import minimize, minimize_scalar
 
 from aoa_rescue.science import _checks
 from aoa_rescue.science.estimators import crlb, crlb_uniform, fisher_matrix
-from aoa_rescue.science.formation import Formation, drf, isotropic, pair, trf
+from aoa_rescue.science.formation import Formation, drf, isotropic, opposed, pair, trf
 from aoa_rescue.science.measurement import NoiseModel
 from aoa_rescue.science.montecarlo import MonteCarloResult, evaluate
 
@@ -37,6 +37,7 @@ __all__ = [
     "op1",
     "op1_full",
     "op2",
+    "opposed_design",
     "smallest_k",
     "trf_design",
 ]
@@ -417,6 +418,27 @@ def trf_design(
     form = trf(radius_m, step_m, stops)
     mc = evaluate(form, noise, trials=trials, rng=seed, phi0_rad=phi0_rad)
     return _result(form, noise, phi0_rad, mc, DesignStatus.ANALYTIC, "quadrature formation, radial steps")
+
+
+def opposed_design(
+    radius_m: float,
+    step_m: float,
+    stops: int,
+    noise: NoiseModel,
+    *,
+    seed: int,
+    trials: int = 100_000,
+    phi0_rad: float | None = None,
+) -> DesignResult:
+    """Two ERs opposite each other, the axis turning 90° a stop (:func:`.formation.opposed`): the design
+    whose bearing stays honest near the emitter (the range is orthogonal to it)."""
+    if stops < 2:
+        raise ValueError("the opposed design needs K ≥ 2: one stop is one line, which has a mirror bearing")
+    form = opposed(radius_m, step_m, stops)
+    mc = evaluate(form, noise, trials=trials, rng=seed, phi0_rad=phi0_rad)
+    return _result(
+        form, noise, phi0_rad, mc, DesignStatus.ANALYTIC, "opposed explorers, axis turning 90° a stop"
+    )
 
 
 def isotropic_design(

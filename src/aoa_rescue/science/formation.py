@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 from aoa_rescue.science import _checks
 from aoa_rescue.science.angles import unit
 
-__all__ = ["Formation", "drf", "isotropic", "pair", "trf"]
+__all__ = ["Formation", "drf", "isotropic", "opposed", "pair", "trf"]
 
 _HALF_PI = math.pi / 2.0
 
@@ -154,3 +154,26 @@ def isotropic(radius_m: float, step_m: float, stops: int, explorers: int) -> For
     radii = L0 + d * np.arange(K)
     stops_m = radii[:, None, None] * unit(theta)[None, :, :]
     return Formation(stops_m, kind="isotropic", psi_rad=np.full(K - 1, _HALF_PI))
+
+
+def opposed(radius_m: float, step_m: float, stops: int) -> Formation:
+    """Two ERs on opposite sides of the CR, their axis alternating between two perpendicular lines, the
+    radius growing by d a stop.
+
+    ER1 stops at L_k·u((k mod 2)·π/2), ER2 at −L_k·u((k mod 2)·π/2), L_k = L0 + k·d. Why: near the emitter each DToA is
+    p·u(φ) minus a curvature term that is even in p, so the pair's difference carries the bearing and its
+    sum the range; the bearing's information is then orthogonal to the range's (the Fisher matrix has no
+    φ–κ term), and the CR's error, common to both DToAs, cancels in the difference. The quadrature TRF
+    with radial steps has neither property: its near-field bearing is biased, and once the range is a
+    nuisance its honest σ is 2.7–4.2× its CRLB at K = 2–6, where the opposed design's is 1.04–1.14× the
+    quadrature's CRLB (``science.nearfield.honest_std_rad``, 50 m–2 km, ground ±10 m). Each stop is on one
+    line through the CR, so a single stop cannot tell the bearing from its mirror: use K ≥ 2. No leg
+    passes nearer the CR than L_k·L_{k+1}/√(L_k² + L_{k+1}²) ≥ L0/√2.
+    """
+    L0 = _checks.positive("radius_m", radius_m)
+    d = _checks.positive("step_m", step_m)
+    K = _checks.count("stops", stops)
+    radii = L0 + d * np.arange(K)
+    axis = unit((np.arange(K) % 2) * _HALF_PI)  # (K, 2): East, North, East, … (never back through the CR)
+    q1 = radii[:, None] * axis
+    return Formation(np.stack([q1, -q1], axis=1), kind="opposed")

@@ -30,7 +30,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["CHI2_2_95", "ProfileBearing", "RangeSpan", "plane_wave_bias_rad", "profile_bearing"]
+__all__ = [
+    "CHI2_2_95",
+    "ProfileBearing",
+    "RangeSpan",
+    "honest_std_rad",
+    "plane_wave_bias_rad",
+    "profile_bearing",
+]
 
 KAPPA_POINTS = 64  # the coarse grid in 1/R
 KAPPA_REFINE = 33  # the fine grid between the best coarse point's neighbours
@@ -252,3 +259,51 @@ def plane_wave_bias_rad(
             d, _ = _model(e, c, s, np.zeros((1, 2)))
             worst = max(worst, abs(float(gw @ (d[0] - P @ u)) / float(gw @ g)))
     return worst
+
+
+def honest_std_rad(
+    stops_m: ArrayLike,
+    cov_m2: ArrayLike,
+    span: RangeSpan,
+    altitude_m: float,
+    ranges: int = 12,
+    bearings: int = 36,
+) -> float:
+    """A design's honest σ of the bearing: the range and the ground's height as nuisances.
+
+    The Fisher information of θ = (φ, κ, z) for the spherical model at the design's stops ``stops_m``
+    (K, n, 2) around a CR at the origin, all at ``altitude_m``, with ``cov_m2`` the stacked DToAs'
+    covariance; κ and z carry the information of their span as a prior (uniform: variance width²/12).
+    var φ = [I⁻¹]_φφ (the Schur complement of the nuisances), averaged over a uniform bearing and taken
+    at the worst range of ``ranges`` log-spaced ones in the span. Compare with the plane-wave CRLB,
+    which takes the range as known and infinite.
+    """
+    P = np.asarray(stops_m, dtype=np.float64).reshape(-1, 2)
+    W = np.linalg.inv(np.asarray(cov_m2, dtype=np.float64))
+    e = np.column_stack([P, np.full(len(P), altitude_m)])
+    c = np.tile([0.0, 0.0, altitude_m], (len(P), 1))
+    k_lo, k_hi = 1.0 / span.range_max_m, 1.0 / span.range_min_m
+    prior = np.diag(
+        [
+            0.0,
+            12.0 / max(k_hi - k_lo, 1e-12) ** 2,
+            12.0 / max(span.height_max_m - span.height_min_m, 1e-3) ** 2,
+        ]
+    )
+    z0 = 0.5 * (span.height_min_m + span.height_max_m)
+    worst = 0.0
+    for R in np.geomspace(span.range_min_m, span.range_max_m, ranges):
+        var = []
+        for phi in np.linspace(0.0, 2 * math.pi, bearings, endpoint=False):
+            u = np.array([math.cos(phi), math.sin(phi)])
+            s = np.array([[*(R * u), z0]])
+            perp = np.array([[-u[1], u[0]]]) * R
+            _, j_phi = _model(e, c, s, perp)
+            # ∂d/∂κ = ∂d/∂R · (−R²), ∂d/∂z: the model's gradient along u and along Up
+            dc, de = s[0] - c, s[0] - e
+            g = dc / np.linalg.norm(dc, axis=1)[:, None] - de / np.linalg.norm(de, axis=1)[:, None]
+            J = np.column_stack([j_phi[0], -(R**2) * (g[:, :2] @ u), g[:, 2]])
+            info = J.T @ W @ J + prior
+            var.append(float(np.linalg.inv(info)[0, 0]))
+        worst = max(worst, float(np.mean(var)))
+    return math.sqrt(worst)

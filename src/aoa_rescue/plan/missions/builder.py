@@ -66,8 +66,13 @@ def hold_s(team: TeamConfig) -> float:
 
 def measuring_span_s(team: TeamConfig, stops: int) -> float:
     """Time from an ER's arrival at stop 0 to its departure from stop K − 1: K holds and K − 1 legs
-    (S-curve legs with settling, as the schedule flies them)."""
-    return stops * hold_s(team) + (stops - 1) * leg_time_s(team.step_m, 0.0, Kinematics.of(team))
+    (S-curve legs with settling, as the schedule flies them). Leg k is the chord from radius L_k to
+    L_(k+1) = L_k + d turned by 90°, which the opposed design flies and no design of this schedule
+    exceeds but a re-plan's turn beyond 90° (a radial step is shorter)."""
+    kin = Kinematics.of(team)
+    radii = team.radius_m + team.step_m * np.arange(stops)
+    legs = np.hypot(radii[:-1], radii[1:])
+    return stops * hold_s(team) + sum(leg_time_s(float(x), 0.0, kin) for x in legs)
 
 
 def cr_hold_bound_s(team: TeamConfig, stops: int) -> float:
