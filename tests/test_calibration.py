@@ -23,6 +23,7 @@ from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.plan.planning import TeamPlan, plan_scenario
 from aoa_rescue.plan.scenario import LatLon, Scenario, load_scenario
 from aoa_rescue.science.estimators import mle_design
+from aoa_rescue.science.formation import trf
 from aoa_rescue.simulation.synthetic import SyntheticStops, synthetic_reports
 
 from .linkutil import ROOT
@@ -201,6 +202,7 @@ def _without(data: list, explorer: str) -> list:  # type: ignore[type-arg]
                     er_enu_m=d.er_enu_m[keep],
                     cr_enu_m=d.cr_enu_m[keep],
                     scatter_dof=d.scatter_dof // len(d.explorers) * len(keep),
+                    scatter_m2=d.scatter_m2 * len(keep) / len(d.explorers),
                 )
             )
     return out
@@ -209,15 +211,22 @@ def _without(data: list, explorer: str) -> list:  # type: ignore[type-arg]
 N_AMBIGUITY = 2000
 
 
+def quadrature(tp: TeamPlan) -> TeamPlan:
+    """The team flying the paper's quadrature TRF with radial steps (each explorer on one line)."""
+    return replace(tp, stops_en_m=trf(tp.team.radius_m, tp.team.step_m, tp.stops).stops_m.copy())
+
+
 @pytest.mark.parametrize("silent", ["er1", "er2"])
 def test_a_team_that_lost_an_explorer_says_both_candidates(silent: str) -> None:
     """Issue 20 §2: a TRF whose explorer's reports never arrive printed a bearing mirrored about the other
     explorer's line with ``ambiguous: false`` (318.9° ± 0.44° for a true 41.8°). Now, over 2,000 seeded
-    operations each (GNSS error on): the whole team is never called ambiguous; with one explorer silent it
-    always is, it names the silent explorer, and the truth is inside the 95 % interval of one of its two
-    candidates at least as often as the binomial(2000, 0.95) band's floor (0.1 %): the union of the two
-    intervals is the claim, which covers at least 95 % (measured 99.3 % and 99.1 % with σ̂ from a silent team's 12–16 degrees of freedom, seed 20)."""
+    operations each of the paper's quadrature design (GNSS error on): the whole team is never called
+    ambiguous; with one explorer silent it always is, it names the silent explorer, and the truth is
+    inside the 95 % interval of one of its two candidates at least as often as the binomial(2000, 0.95)
+    band's floor (0.1 %): the union of the two intervals is the claim. The opposed design that the planner flies
+    keeps one bearing with either explorer silent: its lone explorer visits two lines."""
     tp, em, s, truth = far_field("single-trf", gnss_sigma_m=0.05)
+    tp = quadrature(tp)
     gen = SyntheticStops.of(tp.team, tp, em, s.simulation)
     rng = np.random.default_rng(20)
     whole_amb = lost_amb = covered = 0
@@ -233,6 +242,22 @@ def test_a_team_that_lost_an_explorer_says_both_candidates(silent: str) -> None:
     assert whole_amb == 0 and lost_amb == N_AMBIGUITY and named
     lo, _ = Band(N_AMBIGUITY).coverage
     assert lo <= covered / N_AMBIGUITY <= 0.998, covered / N_AMBIGUITY
+
+
+@pytest.mark.parametrize("silent", ["er1", "er2"])
+def test_the_opposed_design_keeps_one_bearing_without_an_explorer(silent: str) -> None:
+    """With the planner's design one explorer's stops lie on two perpendicular lines: no mirror, and the
+    one interval left covers (600 operations, band at 0.1 %)."""
+    tp, em, s, truth = far_field("single-trf")
+    gen = SyntheticStops.of(tp.team, tp, em, s.simulation)
+    rng = np.random.default_rng(21)
+    n, amb, covered = 600, 0, 0
+    for _ in range(n):
+        e = estimate_stops(tp.team, _without(gen.draw(rng), silent), tp.stops)
+        amb += e.ambiguous
+        covered += abs(math.remainder(e.bearing_deg - truth, 360.0)) <= Z95 * e.std_deg
+    lo, hi = Band(n).coverage
+    assert amb == 0 and lo <= covered / n <= hi, (amb, covered / n)
 
 
 def near(name: str, range_m: float, **team: object) -> tuple[TeamPlan, LatLon, Scenario, float]:
@@ -264,19 +289,23 @@ def coverage(
     return inside / n, width, pw_inside / n
 
 
-N_NEAR_QUICK = 400
+N_NEAR_QUICK = 300
 
 
 @pytest.mark.parametrize("range_m", [150.0, 600.0])
 def test_a_lone_team_near_the_emitter_prints_an_interval_that_covers(range_m: float) -> None:
-    """Issue 20 §1: ``single-trf`` (K = 4) with the transmitter 150 m and 600 m away. The plane wave's
-    interval covered 0 % here; the printed one (the spherical model, the range unknown in 50 m–2 km,
-    the ground's height ±10 m) covers at least the binomial(400, 0.95) floor at 0.1 %, and it says the
-    range is unknown. The full sweep of ranges, formations and noises is the slow tier's."""
+    """Issue 20 §1: ``single-trf`` (K = 4) with the transmitter 150 m and 600 m away, flying the paper's
+    quadrature design. Its plane-wave interval covered 0 % here; the printed one (the spherical model,
+    the range unknown in 50 m–2 km, the ground's height ±10 m) covers at least the binomial(n, 0.95)
+    floor at 0.1 %, and says the range is unknown. The planner's opposed design covers too, ≥ 3×
+    narrower. The sweep of ranges, formations and noises is the slow tier's."""
     tp, em, s, truth = near("single-trf", range_m, stops=4, target_std_deg=None)
+    cov_o, width_o, _ = coverage(tp, em, s, truth, N_NEAR_QUICK, seed=int(range_m))
+    tp = quadrature(tp)
     cov, width, pw = coverage(tp, em, s, truth, N_NEAR_QUICK, seed=int(range_m))
-    assert cov >= Band(N_NEAR_QUICK).coverage[0], (cov, width)
+    assert min(cov, cov_o) >= Band(N_NEAR_QUICK).coverage[0], (cov, width, cov_o, width_o)
     assert pw < 0.5  # the old interval, on the same data, is wrong
+    assert width_o < width / 3
     e = estimate_stops(
         tp.team, SyntheticStops.of(tp.team, tp, em, s.simulation).draw(np.random.default_rng(1)), 4
     )

@@ -274,7 +274,7 @@ needs_mosquitto = pytest.mark.skipif(
 def _scenario_with_long_hovers(tmp_path: Path, port: int) -> Path:
     text = (ROOT / "missions" / "single-trf.toml").read_text().replace("hover_s = 5", "hover_s = 60")
     text = text.replace(
-        "target_std_deg = 0.5", "stops = 3"
+        "target_std_deg = 0.4", "stops = 3"
     )  # a stream of ~550 reports, whatever the prediction
     bus = f'[bus]\nbroker = "mqtt://127.0.0.1:{port}"\nallow_unsigned = true\n\n'
     text = text.replace("[simulation]", bus + "[simulation]")
@@ -486,7 +486,7 @@ async def test_a_flood_of_50k_forged_reports_changes_nothing(tmp_path: Path) -> 
     broker.start()
     try:
         text = (ROOT / "missions" / "single-trf.toml").read_text().replace("hover_s = 5", "hover_s = 60")
-        text = text.replace("target_std_deg = 0.5", "stops = 3")  # as many reports, whatever the prediction
+        text = text.replace("target_std_deg = 0.4", "stops = 3")  # as many reports, whatever the prediction
         s = parse_scenario(tomllib.loads(text))
         tp = plan_scenario(s).teams[0]
         assert s.simulation.emitter is not None

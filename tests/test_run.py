@@ -115,7 +115,7 @@ def test_a_team_stops_measuring_once_its_target_is_met(
     pulses' scatter, the t interval); once it is met the explorers are sent to their RTL item, the CR with
     them, and the estimate rests on the stops flown, with no "missing stop" warning."""
     scenario = with_free_ports("single-trf", tmp_path)
-    text = scenario.read_text().replace("target_std_deg = 0.5", "stops = 5\nstop_at_std_deg = 0.5")
+    text = scenario.read_text().replace("target_std_deg = 0.4", "stops = 5\nstop_at_std_deg = 0.5")
     scenario.write_text(text)
     assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "o")]) == 0
     doc = json.loads(capsys.readouterr().out)
@@ -142,7 +142,7 @@ def test_a_team_re_plans_its_stops_in_flight(
     onboard agents notice the moved stops and measure there; the missions flown are kept."""
     scenario = with_free_ports("single-trf", tmp_path)
     text = scenario.read_text().replace(
-        "target_std_deg = 0.5", f'stops = 4\nreplan_after_stops = 1\nautopilot = "{autopilot}"'
+        "target_std_deg = 0.4", f'stops = 4\nreplan_after_stops = 1\nautopilot = "{autopilot}"'
     )
     # at 10× a leg and a hover (12.5 s simulated) outlast an upload on a loaded machine; at 50× re-plans
     # were dropped, and the static geometry's plane-wave bias (one team, no fix, no range) showed
@@ -186,7 +186,7 @@ def test_a_noise_larger_than_planned_extends_the_stops_and_replays(
     a record altered in the store is found out."""
     scenario = with_free_ports("single-trf", tmp_path)
     text = scenario.read_text().replace(
-        "target_std_deg = 0.5", "stops = 3\nreplan_after_stops = 1\nstop_at_std_deg = 0.25"
+        "target_std_deg = 0.4", "stops = 3\nreplan_after_stops = 1\nstop_at_std_deg = 0.25"
     )
     scenario.write_text(text.replace("speedup = 50", "speedup = 10\nnoise_factor = 2"))
     out = tmp_path / "o"
