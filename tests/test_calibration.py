@@ -91,7 +91,7 @@ def team_z(tp: TeamPlan, emitter: LatLon, s: Scenario, truth_deg: float, n: int,
     return z
 
 
-@pytest.mark.parametrize("name", ["single-drf", "single-trf"])
+@pytest.mark.parametrize("name", [pytest.param("single-drf", marks=pytest.mark.slow), "single-trf"])
 def test_far_field_bearings_are_calibrated(name: str) -> None:
     tp, em, s, truth = far_field(name)
     z = team_z(tp, em, s, truth, N_TEAM, seed=31)
@@ -216,6 +216,7 @@ def quadrature(tp: TeamPlan) -> TeamPlan:
     return replace(tp, stops_en_m=trf(tp.team.radius_m, tp.team.step_m, tp.stops).stops_m.copy())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("silent", ["er1", "er2"])
 def test_a_team_that_lost_an_explorer_says_both_candidates(silent: str) -> None:
     """Issue 20 §2: a TRF whose explorer's reports never arrive printed a bearing mirrored about the other
@@ -242,6 +243,16 @@ def test_a_team_that_lost_an_explorer_says_both_candidates(silent: str) -> None:
     assert whole_amb == 0 and lost_amb == N_AMBIGUITY and named
     lo, _ = Band(N_AMBIGUITY).coverage
     assert lo <= covered / N_AMBIGUITY <= 0.998, covered / N_AMBIGUITY
+
+
+def test_a_quadrature_team_without_an_explorer_is_said_ambiguous() -> None:
+    """The quick tier's case of the slow test above: 200 operations, er2 silent."""
+    tp, em, s, _ = far_field("single-trf")
+    tp = quadrature(tp)
+    gen, rng = SyntheticStops.of(tp.team, tp, em, s.simulation), np.random.default_rng(22)
+    for _ in range(200):
+        e = estimate_stops(tp.team, _without(gen.draw(rng), "er2"), tp.stops)
+        assert e.ambiguous and any("no reports from er2" in w for w in e.warnings)
 
 
 @pytest.mark.parametrize("silent", ["er1", "er2"])
