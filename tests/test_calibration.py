@@ -394,3 +394,77 @@ def test_nlos_coverage_and_rmse_against_the_plain_mean(fraction: float) -> None:
     cov, rmse, _, rmse_mean = nlos_case(fraction, n, seed=42)
     lo, hi = Band(n).coverage
     assert lo <= cov <= hi and rmse < 0.85 * rmse_mean, (cov, rmse, rmse_mean)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["single-drf", "single-trf"])
+@pytest.mark.parametrize("noise", [0.5, 0.75, 1.0, 1.25, 1.5, 2.0])
+def test_lone_team_coverage_at_a_noise_the_plan_did_not_expect(name: str, noise: float) -> None:
+    """Issue 20 §3: the true noise 0.5–2× the planned, a lone team 600 m from the emitter, 2,000 seeded
+    operations: the one rule (the noise the scatter shows, its degrees of freedom) covers at each."""
+    tp, em, s, truth = near(name, 600.0)
+    n = 2000
+    cov, width, _ = coverage(tp, em, s, truth, n, seed=int(noise * 100), noise=noise)
+    assert cov >= Band(n).coverage[0], (cov, width)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("noise", [0.5, 2.0])
+def test_demo_bearings_and_fix_at_a_noise_the_plan_did_not_expect(noise: float) -> None:
+    """Issue 20 §3: the three-team demo at half and twice the planned noise (1,000 operations): every
+    team's bearing and the fix's 95 % ellipse cover within their bands (at 2× they covered 67 % and
+    51 % when the planned noise was carried into the spherical step and the fix)."""
+    s = load_scenario(ROOT / "missions" / "demo.toml")
+    plan = plan_scenario(s)
+    em = s.simulation.emitter
+    assert em is not None
+    K = {tp.team.name: tp.stops for tp in plan.teams}
+    ref = s.teams[0].center
+    local = {
+        tp.team.name: replace(SyntheticStops.of(tp.team, tp, em, s.simulation), noise_factor=noise)
+        for tp in plan.teams
+    }
+    common = {
+        tp.team.name: replace(SyntheticStops.of(tp.team, tp, em, s.simulation, ref), noise_factor=noise)
+        for tp in plan.teams
+    }
+    truth = {t.name: truth_bearing(s, t.name) for t in s.teams}
+    ex, ny, _ = geodetic_to_enu(em.lat_deg, em.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
+    rng = np.random.default_rng(int(noise * 10))
+    n = 1000
+    inside = dict.fromkeys(truth, 0)
+    fix_inside = 0
+    for _ in range(n):
+        seeds = rng.integers(2**63, size=len(local))
+        loc = {k: g.draw(np.random.default_rng(sd)) for (k, g), sd in zip(local.items(), seeds, strict=True)}
+        com = {k: common[k].draw(np.random.default_rng(sd)) for k, sd in zip(local, seeds, strict=True)}
+        op = fuse_stops(s, loc, lambda t, com=com: com[t.name], K)  # type: ignore[misc]
+        for te in op.teams:
+            inside[te.team] += abs(math.remainder(te.bearing_deg - truth[te.team], 360.0)) <= Z95 * te.std_deg
+        assert op.fix is not None
+        fix_inside += op.fix.mahalanobis2(float(ex), float(ny)) <= level_2d(op.fix.dof)
+    lo, hi = Band(n).coverage
+    assert all(lo <= v / n <= hi for v in inside.values()) and lo <= fix_inside / n <= hi, (
+        inside,
+        fix_inside,
+    )
+
+
+def test_termination_judges_the_interval_it_publishes() -> None:
+    """Issue 20 §3: at half the planned noise a team stopped on "target met" while publishing a σ above
+    its target (530 of 600 operations). Now the verdict's half-width is the published one, always."""
+    from aoa_rescue.fusion.termination import check_target
+
+    tp, em, s, _ = near("single-trf", 600.0, stops=4, target_std_deg=None)
+    gen = replace(SyntheticStops.of(tp.team, tp, em, s.simulation), noise_factor=0.5)
+    rng = np.random.default_rng(23)
+    met = 0
+    for _ in range(40):
+        data = gen.draw(rng)
+        verdict = check_target(tp.team, data, 0.3)
+        published = estimate_stops(tp.team, data)
+        assert verdict.half_deg == pytest.approx(Z95 * published.std_deg)
+        if verdict.met:
+            met += 1
+            assert published.std_deg <= 0.3 * (1 + 1e-9)
+    assert met > 0  # the rule did fire: the check above was exercised
