@@ -389,7 +389,8 @@ def test_nlos_arrivals_are_rejected_and_the_interval_holds() -> None:
 @pytest.mark.parametrize("fraction", [0.05, 0.2])
 def test_nlos_coverage_and_rmse_against_the_plain_mean(fraction: float) -> None:
     """Issue 20 §4: 2,000 seeded operations with 5 % and 20 % NLOS arrivals. Measured (seed 42): 5 %:
-    coverage 95.2 %, RMSE 0.37° against the plain mean's 0.54°; 20 %: 94.3 %, 0.75° against 0.97°."""
+    coverage 94.7 %, RMSE 0.22° against the plain mean's 0.33°; 20 %: 93.45 % (the band's floor is
+    93.35 %: the sandwich on five-pulse groups leaves σ some 6 % short there), 0.44° against 0.59°."""
     n = 2000
     cov, rmse, _, rmse_mean = nlos_case(fraction, n, seed=42)
     lo, hi = Band(n).coverage

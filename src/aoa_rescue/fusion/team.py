@@ -88,7 +88,7 @@ class StopData:
     er_enu_m: np.ndarray  # (n, 3) each ER's mean position, East/North/Up at the reference point
     cr_enu_m: np.ndarray  # (n, 3) the CR's mean position over the same pulses
     scatter_m2: float = 0.0  # the one-pulse noise the data show (σ̂², ``science.robust``) × scatter_dof
-    scatter_dof: int = 0  # Σ over ERs of (pulses − 1)
+    scatter_dof: float = 0  # Σ over ERs of (pulses − 1), less for a heavy tail (``science.robust``)
     rejected: int = 0  # pulses the robust estimate rejected as outliers (beyond 5 σ of the pooled scale)
     impossible: int = 0  # pulses dropped because the DToA exceeded the two receivers' distance
 
@@ -198,7 +198,7 @@ def averaged(groups: list[PulseGroup]) -> list[StopData]:
         if not idx:
             continue
         pulses = tuple(frozenset(np.array(groups[i].pulses)[rob.kept[i]].tolist()) for i in idx)
-        dof = sum(max(len(p) - 1, 0) for p in pulses)
+        dof = sum(max(len(p) - 1, 0) for p in pulses) * rob.dof_factor
         er = np.array([groups[i].er_enu_m for i in idx])
         cr = np.array([groups[i].cr_enu_m for i in idx])
         out.append(

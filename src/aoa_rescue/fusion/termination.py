@@ -27,14 +27,14 @@ class Termination:
     met: bool
     half_deg: float  # the honest 95 % interval's half-width
     sigma_hat_m: float  # the one-pulse DToA noise the data say
-    dof: int
+    dof: float  # of σ̂ (fewer than the pulses' for a heavy tail)
     reason: str
 
     def line(self, team: str, target_deg: float, stops: int) -> str:
         """One line for the event log."""
         return (
             f"{team}: 95 % interval ±{self.half_deg:.2f}° after {stops} stop{'s' if stops != 1 else ''} (noise {self.sigma_hat_m * 100:.1f} cm "
-            f"from {self.dof} degrees of freedom), target ±{Z95 * target_deg:.2f}°: {self.reason}"
+            f"from {self.dof:.0f} degrees of freedom), target ±{Z95 * target_deg:.2f}°: {self.reason}"
         )
 
 

@@ -147,7 +147,7 @@ class Decision:
 
 def termination_outcome(t: Termination) -> dict[str, Any]:
     """What a termination verdict stores (rounded as replay compares it)."""
-    return {"met": t.met, "half_deg": _r(t.half_deg), "dof": t.dof}
+    return {"met": t.met, "half_deg": _r(t.half_deg), "dof": _r(t.dof)}
 
 
 def design_outcome(d: Design | None) -> dict[str, Any]:

@@ -10,8 +10,11 @@ k = ``HUBER_K`` and c = ``REJECT_C`` in units of one scale s pooled over the tea
 each pulse about its group's median, scaled to σ for a Gaussian, then the sample σ of the pulses within
 c of it). Pulses beyond c·s are *rejected*
 (counted). The variance of μ̂ is the sandwich s²·E[ψ²]/E[ψ′]² / n, with both expectations taken over the
-pooled residuals; ``RobustStops.sigma_m`` is that one-pulse equivalent σ, which the fusion uses where the
-Gaussian model uses the pulses' scatter, so the printed interval carries the tail the data show. On
+pooled residuals and Huber's small-sample factor K² (without it 20 % NLOS arrivals left var(μ̂) 8–18 %
+short); ``RobustStops.sigma_m`` is that one-pulse equivalent σ, which the fusion uses where the
+Gaussian model uses the pulses' scatter, so the printed interval carries the tail the data show; and
+since a heavy tail also makes σ̂ itself less certain, its degrees of freedom shrink by 2/(k₄ − 1) (k₄ the
+kurtosis of the ψ-values, 3 for a Gaussian). On
 Gaussian data ψ is almost always the identity: μ̂ is the mean and σ the sample σ (efficiency ≈ 99 %).
 """
 
@@ -41,6 +44,7 @@ class RobustStops:
     rejected: int
     sigma_m: float
     dof: int
+    dof_factor: float = 1.0  # heavy tails make σ̂ less certain: its dof are dof × this (≤ 1)
 
 
 def _psi(r: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -97,5 +101,14 @@ def robust_stops(groups: Sequence[NDArray[np.float64]], floor_m: float = 1e-6) -
     if dof < 1 or dp <= 0.0:
         return RobustStops(mu, kept, rejected, math.nan, 0)
     # sandwich, with a sample variance's small-sample factor (each group spends one pulse on μ)
-    var = s**2 * float(np.sum(_psi(allr) ** 2)) / dof * (n_kept / allr.size) / dp**2
-    return RobustStops(mu, kept, rejected, math.sqrt(var), dof)
+    psi = _psi(allr)
+    # Huber's small-sample correction of the sandwich (1981, §7.6): K = 1 + (p/n)·var ψ′ / (E ψ′)², one
+    # location (p = 1) per group of n pulses
+    k_huber = 1.0 + (len(xs) / allr.size) * (1.0 - dp) / dp
+    var = k_huber**2 * s**2 * float(np.sum(psi**2)) / dof * (n_kept / allr.size) / dp**2
+    # σ̂²'s own variance is (k₄ − 1)/n·σ⁴ for ψ-values of kurtosis k₄ (2/n for a Gaussian, k₄ = 3):
+    # a heavy tail leaves σ̂ less certain than a χ² with dof degrees of freedom says
+    m2 = float(np.mean(psi[psi != 0.0] ** 2)) if np.any(psi != 0.0) else 0.0
+    k4 = float(np.mean(psi[psi != 0.0] ** 4)) / m2**2 if m2 > 0 else 3.0
+    factor = float(np.clip(2.0 / max(k4 - 1.0, 1e-9), 0.25, 1.0))
+    return RobustStops(mu, kept, rejected, math.sqrt(var), dof, factor)
