@@ -18,12 +18,16 @@ ML for every formation. (The paper's TRF estimator, GLS/BLUE of eq. 10, reaches 
 isotropic; with the CR's error shared by both ERs it is not, and GLS was up to 11 % worse in variance
 than ML on the demo's two-stop TRF, while its σ was printed from the CRLB: too narrow.)
 
-The noise model is checked against the data: the pulses' scatter around each stop's mean estimates the
-one-pulse DToA noise whatever the bearing (σ̂² = scatter / ν, ν = Σ (pulses − 1)). When ν' σ̂²/σ² exceeds
-χ²₀.₉₉(ν') (ν' ≤ ν: the explorers' scatters share the CR's errors) the planned σ is too small for these
-data; the estimate is then recomputed with σ̂ in its place, its σ widened by t₀.₉₇₅(ν')/1.96 (σ̂ is
-itself an estimate), and a warning says so: a field
-noise the plan did not expect widens the interval instead of leaving it confidently narrow.
+One interval rule, whatever the noise: σ (the ToA part of the model above) is the one-pulse noise the
+data show, σ̂ from the pulses' scatter about each stop's robust DToA (``science.robust``: a skipped
+Huber M-estimate, so a late NLOS arrival neither moves a stop nor hides in its σ), with ν′ degrees of
+freedom (Satterthwaite: the explorers' scatters share the CR's errors, ν′ ≤ ν; the scenario's GNSS and
+clock terms count as known). The interval's level is that of a t with ν′ (one parameter) or an F
+(two). When σ̂ rejects the planned σ at 1 % a note says so. The bearing is the plane-wave ML where the
+plane wave's bias over the scenario's range span is below 0.3 σ, else the profile-likelihood interval of
+the spherical model with the range and the ground's height as nuisances (``science.nearfield``); the
+published bearing is the interval's centre and σ its half-width / 1.96. A pulse whose DToA no geometry
+allows is dropped here, whichever of its two reports came first, and counted.
 """
 
 from __future__ import annotations
