@@ -11,6 +11,7 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -19,7 +20,7 @@ from rich.console import Console
 from aoa_rescue.bus.broker import EmbeddedBroker
 from aoa_rescue.bus.collector import Collector, GroundConflictError, check_claim
 from aoa_rescue.bus.reporter import status_payload
-from aoa_rescue.onboard.receivers import DW1000_TICK_PS, Arrival, SerialReceiver, TickClock
+from aoa_rescue.onboard.receivers import DW1000_TICK_PS, T0_PS, Arrival, SerialReceiver, TickClock
 from aoa_rescue.onboard.track import Sample
 from aoa_rescue.plan.scenario import load_scenario
 from aoa_rescue.report import control_sig, ground_status_topic, resend_topic, sign_claim, status_topic
@@ -442,3 +443,59 @@ async def test_junk_on_every_topic_of_a_live_operation_stops_nothing() -> None:
             finally:
                 task.cancel()
                 await asyncio.gather(task, return_exceptions=True)
+
+
+def _pps_run(fit_edges: int, seed: int) -> np.ndarray:
+    """Arrival mapping errors (s) for a receiver whose crystal is 20 ppm fast and drifting 0.0002 ppm/s (0.012 ppm a minute, a TCXO warming),
+    its PPS edges jittering by 10 ns (σ) and quantised by the GNSS receiver's 48 MHz clock (qErr in
+    ±10.4 ns, reported on the SYNC line), arrivals uniformly between edges."""
+    rng = np.random.default_rng(seed)
+    clock = TickClock()
+    clock.FIT_EDGES = fit_edges  # type: ignore[misc]
+    rx = SerialReceiver(base_unix_s=1_800_000_000.0, clock=clock)
+    nominal = 1e12 / DW1000_TICK_PS
+
+    def ticks_at(t: float) -> int:  # the receiver's counter at GNSS time 1_800_000_000 + t
+        return round(nominal * (t + 20e-6 * t + 0.5 * 0.0002e-6 * t * t)) % WRAP
+
+    errors = []
+    for s in range(1, 120):
+        qerr = rng.uniform(-10.4e-9, 10.4e-9)
+        edge = s + qerr + rng.normal(0.0, 10e-9)  # the edge comes qErr late, plus the jitter
+        rx.feed(f"SYNC {ticks_at(edge)} {1_800_000_000 + s} {round(qerr * 1e12)}")
+        t = s + rng.uniform(0.0, 1.0)
+        a = rx.feed(f"RX {s} {ticks_at(t)}")
+        if s > 10 and a is not None:
+            errors.append((a.toa_ps - T0_PS) * 1e-12 - t)  # exact ps: a float Unix time has 0.24 µs steps
+    assert rx.bad_syncs == 0
+    return np.array(errors)
+
+
+def test_the_pps_filter_maps_arrivals_closer_than_two_edges_did() -> None:
+    """Issue 20 §5: mapping each arrival through the last two PPS edges put it 15.1 ns (RMS, 4.5 m of
+    range) from the truth with a 10 ns PPS jitter; the fit over eight edges with qErr corrected puts it
+    within 6.4 ns (1.9 m), measured against the simulated truth over 109 arrivals (seed 5)."""
+    two = _pps_run(2, seed=5)
+    eight = _pps_run(8, seed=5)
+    rms_two, rms_eight = float(np.sqrt(np.mean(two**2))), float(np.sqrt(np.mean(eight**2)))
+    print(f"PPS mapping RMS: two edges {rms_two * 1e9:.1f} ns, eight {rms_eight * 1e9:.1f} ns")
+    assert rms_eight < 0.6 * rms_two and rms_eight < 8e-9, (rms_two, rms_eight)
+
+
+def test_an_odd_pps_edge_is_gated_and_a_stopped_pps_stops_measuring() -> None:
+    """An edge 1 µs off the fit is refused and counted; three in a row mean the receiver's clock jumped
+    and the fit restarts; an arrival more than 3 s past the last edge is counted stale, not measured."""
+    rx = SerialReceiver(base_unix_s=1_800_000_000.0)
+    for s in range(4):
+        rx.feed(f"SYNC {1_000_000 + s * PPS_TICKS} {1_800_000_001 + s}")
+    rx.feed(f"SYNC {1_000_000 + 4 * PPS_TICKS + round(1e6 / DW1000_TICK_PS)} {1_800_000_005}")
+    assert rx.bad_syncs == 1
+    assert rx.feed(f"RX 1 {1_000_000 + 4 * PPS_TICKS}") is not None
+    assert rx.feed(f"RX 2 {1_000_000 + 7 * PPS_TICKS}") is None and rx.stale == 1
+    jump = 5 * PPS_TICKS
+    for s in range(5, 8):  # the clock jumped by 5 s of ticks: refused twice, then taken
+        rx.feed(f"SYNC {1_000_000 + (s + 5) * PPS_TICKS} {1_800_000_001 + s}")
+    assert rx.bad_syncs == 3
+    a = rx.feed(f"RX 3 {1_000_000 + jump + 7 * PPS_TICKS + PPS_TICKS // 2}")
+    assert a is not None and abs(a.unix_s - (1_800_000_008.5)) < 1e-6
+    assert rx.feed("SYNC 1 2 3000000") is None and rx.ignored >= 1  # a qErr of 3 µs is not one

@@ -483,8 +483,12 @@ class Agent:
                     *lines, buf = buf.split(b"\n")
                     buf = buf[-4096:]
                     for line in lines:
+                        stale = parser.stale
                         a = parser.feed(line.decode("ascii", "replace"))
+                        if parser.stale > stale:
+                            self._receiver_health("no PPS: not measuring")  # said once, counted
                         if a is not None:
+                            self._receiver_health("ok")
                             self.hear(a)
             finally:
                 loop.remove_reader(port.fileno())

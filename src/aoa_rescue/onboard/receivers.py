@@ -45,6 +45,7 @@ C_M_S = 299_792_458.0
 T0_PS = 10**12  # the base starts 1 s before the operation, so every ToA is positive
 DW1000_TICK_PS = 15.65  # 1 / (128 · 499.2 MHz)
 DW1000_BITS = 40
+MAX_QERR_PS = 1_000_000  # a qErr beyond 1 µs is not a quantisation error
 MAX_RATE_PPM = 100.0  # a SYNC pair whose rate is further off nominal is refused (a crystal is ±20 ppm)
 
 
@@ -187,20 +188,33 @@ class ReplayReceiver:
 
 
 class TickClock:
-    """A wrapping tick counter mapped to GNSS time.
+    """A wrapping tick counter mapped to GNSS time by a filter over the last PPS edges.
 
     ``unwrap`` extends the ``bits``-bit counter to an unbounded integer by the signed modular difference
     from the previous reading (each reading must come within half a wrap period, 8.6 s for DW1000, of the
     previous one; a reading a little earlier than the last stays a little earlier, across a wrap too).
-    ``sync(ticks, unix_s)`` records that the counter read ``ticks`` at GNSS second ``unix_s``; a pair is
-    refused (``SyncError``) unless both advance and their rate is within ``MAX_RATE_PPM`` of nominal. From
-    two syncs on, ``unix_of(ticks)`` uses their rate (exact integer arithmetic until the final division).
+    ``sync(ticks, unix_s, qerr_ps)`` records that the counter read ``ticks`` at the PPS edge of GNSS second
+    ``unix_s``, the edge being ``qerr_ps`` late (the quantisation error a timing GNSS receiver reports
+    with each pulse, u-blox TIM-TP). A pair is refused (``SyncError``) unless both advance and their rate
+    is within ``MAX_RATE_PPM`` of nominal; from three edges on, an edge further than ``GATE_S`` from the
+    fit of the others is an outlier, refused (``RESET_AFTER`` refused edges in a row that agree among
+    themselves are a new clock, a receiver reset: the filter starts again from them). ``unix_of(ticks)`` maps a tick count through the least-squares line
+    (offset and rate) of the last ``FIT_EDGES`` edges: with a PPS jittering by σ_j, two edges placed an
+    arrival half a second past the last one within ≈ 1.6 σ_j, eight within ≈ 0.5 σ_j. ``age_s`` says how
+    far past the last edge a tick count is: beyond ``STALE_S`` the mapping is not trusted.
     """
+
+    FIT_EDGES = 8
+    GATE_S = 250e-9
+    RESET_AFTER = 3
+    STALE_S = 3.0
 
     def __init__(self, tick_ps: float = DW1000_TICK_PS, bits: int = DW1000_BITS) -> None:
         self.tick_ps, self.modulus = tick_ps, 1 << bits
         self._last: int | None = None
         self._syncs: list[tuple[int, Fraction]] = []
+        self._refused: list[tuple[int, Fraction]] = []  # the last edges refused, while they agree
+        self._fit: tuple[int, Fraction, float, float] | None = None  # (t_ref, u_ref, offset s, s per tick)
 
     def unwrap(self, raw: int) -> int:
         """The raw counter reading as an unwrapped tick count."""
@@ -215,44 +229,81 @@ class TickClock:
         self._last += delta
         return self._last
 
-    def sync(self, ticks: int, unix_s: Fraction | int) -> None:
-        """An unwrapped tick count at a GNSS instant (keeps the last two); ``SyncError`` for a pair whose
-        ticks or seconds do not advance, or whose rate is off nominal by more than ``MAX_RATE_PPM``."""
-        when = Fraction(unix_s)
-        if self._syncs:
-            t0, u0 = self._syncs[-1]
-            if ticks <= t0 or when <= u0:
-                raise SyncError(f"SYNC {ticks} at {when}: does not advance from {t0} at {u0}")
-            nominal = (when - u0) * Fraction(10**12) / Fraction(str(self.tick_ps))
-            ppm = abs(float(Fraction(ticks - t0) / nominal) - 1.0) * 1e6
-            if ppm > MAX_RATE_PPM:
-                raise SyncError(
-                    f"SYNC {ticks} at {when}: rate {ppm:.0f} ppm off nominal (at most {MAX_RATE_PPM:g})"
-                )
-        self._syncs = [*self._syncs[-1:], (ticks, when)]
+    def sync(self, ticks: int, unix_s: Fraction | int, qerr_ps: int = 0) -> None:
+        """A PPS edge (class docstring); ``SyncError`` for an edge that cannot be this clock's. Whatever
+        the reason, ``RESET_AFTER`` such edges in a row mean the clock itself changed (a receiver reset,
+        a new counter): the filter starts again from the newest one."""
+        when = Fraction(unix_s) + Fraction(qerr_ps, 10**12)
+        why = self._inconsistent(self._syncs, ticks, when, gate=True)
+        if why is not None:
+            # refused edges that agree among themselves (advance at a crystal's rate) are a new clock
+            c = self._refused
+            c = [*c, (ticks, when)] if c and self._inconsistent(c, ticks, when) is None else [(ticks, when)]
+            self._refused = c
+            if len(c) < self.RESET_AFTER:
+                raise SyncError(f"SYNC {ticks} at {when}: {why}")
+            self._syncs = c[:-1]
+        self._refused = []
+        self._syncs = [*self._syncs[-(self.FIT_EDGES - 1) :], (ticks, when)]
+        self._fit = self._fitted() if len(self._syncs) >= 2 else None
+
+    def _inconsistent(
+        self, kept: list[tuple[int, Fraction]], ticks: int, when: Fraction, gate: bool = False
+    ) -> str | None:
+        """Why an edge cannot follow ``kept`` (None: it can); ``gate``: also against the fit."""
+        if not kept:
+            return None
+        t0, u0 = kept[-1]
+        if ticks <= t0 or when <= u0:
+            return f"does not advance from {t0} at {u0}"
+        nominal = (when - u0) * Fraction(10**12) / Fraction(str(self.tick_ps))
+        ppm = abs(float(Fraction(ticks - t0) / nominal) - 1.0) * 1e6
+        if ppm > MAX_RATE_PPM:
+            return f"rate {ppm:.0f} ppm off nominal (at most {MAX_RATE_PPM:g})"
+        if gate and len(kept) >= 3:
+            off = float(self.unix_of(ticks) - when)
+            if abs(off) > self.GATE_S:
+                return f"{off * 1e9:.0f} ns off the PPS fit"
+        return None
+
+    def _fitted(self) -> tuple[int, Fraction, float, float]:
+        """Least squares of GNSS time on ticks over the kept edges, relative to the newest one."""
+        t_ref, u_ref = self._syncs[-1]
+        x = np.array([float(t - t_ref) for t, _ in self._syncs])
+        y = np.array([float(u - u_ref) for _, u in self._syncs])
+        xm, ym = x.mean(), y.mean()
+        slope = float(np.sum((x - xm) * (y - ym)) / np.sum((x - xm) ** 2))
+        return t_ref, u_ref, float(ym - slope * xm), slope
 
     @property
     def ready(self) -> bool:
-        """Two syncs: the rate is known."""
-        return len(self._syncs) == 2
+        """Two edges at least: the rate is known."""
+        return self._fit is not None
 
     @property
     def ratio(self) -> float:
-        """Receiver ticks per nominal tick (1 + the clock's error), from the last two syncs."""
-        (t0, u0), (t1, u1) = self._syncs
-        nominal = (u1 - u0) * Fraction(10**12) / Fraction(str(self.tick_ps))
-        return float(Fraction(t1 - t0) / nominal)
+        """Receiver ticks per nominal tick (1 + the clock's error), from the fit."""
+        assert self._fit is not None
+        return self.tick_ps * 1e-12 / self._fit[3]
+
+    def age_s(self, ticks: int) -> float:
+        """How far (GNSS seconds, nominal) a tick count lies past the newest edge."""
+        if not self._syncs:
+            return math.inf
+        return (ticks - self._syncs[-1][0]) * self.tick_ps * 1e-12
 
     def unix_of(self, ticks: int) -> Fraction:
-        """GNSS time of an unwrapped tick count, exactly, from the last two syncs."""
-        (t0, u0), (t1, u1) = self._syncs
-        return u0 + (u1 - u0) * Fraction(ticks - t0, t1 - t0)
+        """GNSS time of an unwrapped tick count through the fitted line (picosecond resolution)."""
+        assert self._fit is not None
+        t_ref, u_ref, offset, slope = self._fit
+        return u_ref + Fraction(round((offset + slope * (ticks - t_ref)) * 1e12), 10**12)
 
 
 class SerialReceiver:
     """Parses the receiver's lines (``docs/onboard.md``):
 
-    - ``SYNC <ticks> <unix_seconds>``: the receiver's counter at a GNSS PPS edge (whole GNSS seconds);
+    - ``SYNC <ticks> <unix_seconds> [<qerr_ps>]``: the receiver's counter at a GNSS PPS edge (whole GNSS
+      seconds), with the edge's quantisation error when the timing receiver gives it;
     - ``RX <pulse> <ticks>``: a pulse frame received, its sequence number and receive timestamp;
     - anything else (the receiver's own messages) is counted and ignored.
 
@@ -265,15 +316,19 @@ class SerialReceiver:
         self.ignored = 0
         self.unsynced = 0
         self.bad_syncs = 0  # SYNC lines refused (``TickClock.sync``)
+        self.stale = 0  # RX lines more than ``TickClock.STALE_S`` past the last PPS edge: not measured
         self.invalid = 0  # RX lines that cannot be a measurement (a pulse < 0, before the base)
 
     def feed(self, line: str) -> Arrival | None:
         """One line from the receiver."""
         parts = line.split()
         try:
-            if len(parts) == 3 and parts[0] == "SYNC":
+            if len(parts) in (3, 4) and parts[0] == "SYNC":
+                qerr = int(parts[3]) if len(parts) == 4 else 0
+                if abs(qerr) > MAX_QERR_PS:
+                    raise ValueError(f"qErr {qerr} ps")
                 try:
-                    self.clock.sync(self.clock.unwrap(int(parts[1])), int(parts[2]))
+                    self.clock.sync(self.clock.unwrap(int(parts[1])), int(parts[2]), qerr)
                 except SyncError:
                     self.bad_syncs += 1
                 return None
@@ -281,6 +336,9 @@ class SerialReceiver:
                 pulse, ticks = int(parts[1]), self.clock.unwrap(int(parts[2]))
                 if not self.clock.ready:
                     self.unsynced += 1
+                    return None
+                if self.clock.age_s(ticks) > self.clock.STALE_S:
+                    self.stale += 1  # the PPS has stopped: an extrapolated clock is not a measurement
                     return None
                 when = self.clock.unix_of(ticks)
                 ps = T0_PS + round((when - Fraction(str(self.base_unix_s))) * 10**12)
