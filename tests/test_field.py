@@ -93,3 +93,58 @@ def test_a_drone_away_from_its_takeoff_point_is_not_armed(
     assert len(refusal) == 1 and "alpha/er1 (sysid 2)" in refusal[0]
     assert "30." in refusal[0] and "m from its planned take-off point" in refusal[0]
     assert any("alpha/cr (sysid 1): take-off point 46." in t for t in texts)
+
+
+def test_a_drone_whose_agent_cannot_measure_is_not_armed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 21 §1: er1's agent is up but its receiver is dead (it says so in its signed status): start
+    is refused, naming er1 and the reason, and nothing arms; with ``--fly-without alpha/er1`` the same
+    operation starts and says er1 flies without measuring."""
+    from aoa_rescue.ground import commands
+    from aoa_rescue.onboard.agent import Agent
+
+    monkeypatch.setattr(commands, "AGENT_READY_TIMEOUT_S", 5.0)
+    real = Agent.not_ready
+
+    def dead_receiver(self: Agent) -> str | None:
+        return "receiver: cannot open /dev/ttyUSB0" if self.cfg.vehicle.name == "er1" else real(self)
+
+    monkeypatch.setattr(Agent, "not_ready", dead_receiver)
+
+    async def run(without: frozenset[str], out: Path) -> tuple[bool, list[str], bool]:
+        out.mkdir()
+        sc = load_scenario(with_free_ports("single-drf", out))
+        async with Ground(
+            prepare_operation(sc, out / "o"),
+            out / "o",
+            fleet=SimulatedFleet(sc),
+            fresh=True,
+            fly_without=without,
+        ) as g:
+            assert all(o.ok for o in await g.upload())
+            started = await g.start()
+            armed = any(f.flight.armed for f in g.fleet.fakes.values())  # type: ignore[attr-defined]
+            if started:
+                await g.rtl()
+            return started, [e.text for e in g.events], armed
+
+    started, texts, armed = asyncio.run(run(frozenset(), tmp_path / "a"))
+    assert not started and not armed
+    refusal = [t for t in texts if "start refused" in t]
+    assert len(refusal) == 1 and refusal[0].startswith("alpha/er1 (sysid 2): start refused")
+    assert "receiver: cannot open /dev/ttyUSB0" in refusal[0] and "--fly-without alpha/er1" in refusal[0]
+    started, texts, armed = asyncio.run(run(frozenset({"alpha/er1"}), tmp_path / "b"))
+    assert started and armed
+    assert any("alpha/er1 (sysid 2): flies without measuring (receiver" in t for t in texts)
+
+
+def test_fly_without_names_a_vehicle_of_the_scenario(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A ``--fly-without`` that names no vehicle is one line and exit 2, before anything starts."""
+    scenario = with_free_ports("single-drf", tmp_path)
+    args = ["run", str(scenario), "--simulate", "--fly-without", "alpha/er9", "--out", str(tmp_path / "o")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "--fly-without 'alpha/er9': not a vehicle of the scenario" in err and "Traceback" not in err

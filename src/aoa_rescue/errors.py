@@ -28,6 +28,10 @@ class ScenarioError(AoaRescueError):
         return [f"{self.source}: {p}" for p in self.problems]
 
 
+class ArgumentError(AoaRescueError):
+    """A command-line argument that names something the scenario does not have."""
+
+
 class EndpointError(AoaRescueError):
     """A link address (scenario, command line) that is none of the forms ``endpoints`` parses."""
 

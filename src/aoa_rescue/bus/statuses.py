@@ -32,6 +32,7 @@ class StatusBook:
         self.keys, self.allow_unsigned, self.counts, self.on_event = keys, allow_unsigned, counts, on_event
         self.state: dict[Key, str] = {}
         self.health: dict[Key, str] = {}
+        self.fields: dict[Key, dict[str, str]] = {}  # the last signed health, field by field
         self.announced: dict[Key, int] = {}
 
     def take(self, topic: str, key: Key, payload: bytes, max_seq: int) -> None:
@@ -51,11 +52,22 @@ class StatusBook:
         self.state[key] = state
         health = body.get("health")
         if isinstance(health, dict):
+            self.fields[key] = {str(k)[:20]: str(v)[:60] for k, v in list(health.items())[:8]}
             text = ", ".join(f"{str(k)[:20]}: {str(v)[:60]}" for k, v in sorted(health.items(), key=str)[:5])
             if self.health.get(key) != text:
                 bad = any(str(v) != "ok" for v in health.values())
                 self.on_event("warning" if bad else "info", f"{key[0]}/{key[1]} {text}")
             self.health[key] = text
+
+    def measuring(self, key: Key) -> str:
+        """What the vehicle's agent says of its measuring: "ok", its reason, or why nothing is known."""
+        if self.state.get(key) != "online":
+            return (
+                "agent offline"
+                if key in self.state
+                else "no agent in this operation (not running, or on another team key?)"
+            )
+        return self.fields.get(key, {}).get("measuring", "agent gave no readiness")
 
     def _body(self, topic: str, key: Key, payload: bytes) -> dict[str, Any] | None:
         """The status parsed and checked, or None (and counted): a cleared retained message, malformed,

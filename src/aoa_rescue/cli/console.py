@@ -40,7 +40,15 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
     def ground() -> Ground:
         fleet = SimulatedFleet(scenario) if args.simulate else None
         missions = prepare_operation(scenario, out, write=not args.attach)
-        return Ground(missions, out, fleet=fleet, broker=args.broker, attach=args.attach, signing_key=key)
+        return Ground(
+            missions,
+            out,
+            fleet=fleet,
+            broker=args.broker,
+            attach=args.attach,
+            signing_key=key,
+            fly_without=frozenset(args.fly_without),
+        )
 
     ConsoleApp(ground, operator, web).run()  # a safety refusal or broker error is shown in the event log
     return 0
@@ -56,6 +64,13 @@ def add_parser(sub: Any) -> None:
         "--simulate", action="store_true", help="fake vehicles and, with no broker named, the embedded one"
     )
     c.add_argument("--broker", help="mqtt://HOST[:PORT] (overrides the scenario's)")
+    c.add_argument(
+        "--fly-without",
+        action="append",
+        default=[],
+        metavar="TEAM/VEHICLE",
+        help="let this vehicle fly though its onboard agent cannot measure (repeatable)",
+    )
     c.add_argument(
         "--attach",
         action="store_true",

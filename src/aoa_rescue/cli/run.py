@@ -96,6 +96,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
                 on_progress=on_progress,
                 signing_key=key,
                 broker=args.broker,
+                fly_without=frozenset(args.fly_without),
             )
         )
         return with_truth(result, scenario) if args.simulate else result  # the simulation knows the truth
@@ -228,4 +229,11 @@ def add_parser(sub: Any) -> None:
     r.add_argument("--json", action="store_true", help="print one JSON object at the end")
     r.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
     r.add_argument("--broker", help="mqtt://HOST[:PORT] (overrides the scenario's)")
+    r.add_argument(
+        "--fly-without",
+        action="append",
+        default=[],
+        metavar="TEAM/VEHICLE",
+        help="let this vehicle fly though its onboard agent cannot measure (repeatable; else start is refused)",
+    )
     r.set_defaults(func=cmd_run)

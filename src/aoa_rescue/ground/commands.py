@@ -21,6 +21,12 @@ from aoa_rescue.plan.missions.items import Mission
 __all__ = ["READY_TIMEOUT_S", "Commands"]
 
 READY_TIMEOUT_S = 90.0  # start: how long every vehicle may take to report a position estimate
+AGENT_READY_TIMEOUT_S = 30.0  # start: how long every agent may take to say it can measure
+
+
+def _short(label: str) -> str:
+    """``team/vehicle`` of a vehicle label ``team/vehicle (sysid N)``."""
+    return label.split(" ", 1)[0]
 
 
 class Commands:
@@ -86,9 +92,46 @@ class Commands:
                 "error", f"start refused: no verified upload of this plan on {', '.join(missing)} (press u)"
             )
             return False
-        if not await self.wait_ready() or not self._at_takeoff_points():
+        if not await self.wait_ready() or not self._at_takeoff_points() or not await self.agents_measuring():
             return False
         return await self._each("start", lambda c: c.start_mission(READY_TIMEOUT_S))
+
+    async def agents_measuring(self, timeout_s: float | None = None) -> bool:
+        """Before arming: every vehicle's onboard agent says, in its signed status in this operation,
+        that it can measure (joined, mission downloaded, GNSS time, a position, the receiver healthy).
+        Waits up to ``timeout_s``; then names each vehicle and its reason and refuses, except for the
+        vehicles the operator named with ``--fly-without`` (said as a warning: their data will be missing)."""
+        col = self.state.collector
+        if col is None or self.state.read_only:
+            return True  # attached: the driving ground station checked
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + (AGENT_READY_TIMEOUT_S if timeout_s is None else timeout_s)
+        said: dict[str, str] = {}
+        while True:
+            why = {
+                v.label: reason
+                for v in self.state.vehicles.values()
+                if (reason := col.statuses.measuring((v.mission.team, v.mission.vehicle))) != "ok"
+            }
+            excused = {lb: r for lb, r in why.items() if _short(lb) in self.state.fly_without}
+            blocking = {lb: r for lb, r in why.items() if lb not in excused}
+            if not blocking:
+                for lb, r in excused.items():
+                    self.state.events.log("warning", f"{lb}: flies without measuring ({r}): --fly-without")
+                return True
+            for lb, r in blocking.items():
+                if said.get(lb) != r:
+                    self.state.events.log("info", f"{lb}: waiting for its agent: {r}")
+                    said[lb] = r
+            if loop.time() > deadline:
+                for lb, r in blocking.items():
+                    self.state.events.log(
+                        "error",
+                        f"{lb}: start refused: its agent cannot measure ({r}); start the agent with this "
+                        f"team's key, or fly without it: --fly-without {_short(lb)}",
+                    )
+                return False
+            await asyncio.sleep(0.2)
 
     async def hold(self) -> bool:
         """Every vehicle stops and hovers where it is."""

@@ -200,6 +200,7 @@ async def run_operation(
     policy: TransferPolicy | None = None,
     signing_key: bytes | None = None,
     broker: str | None = None,
+    fly_without: frozenset[str] = frozenset(),
 ) -> OperationResult:
     """The whole operation (module docstring); ``fleet``: vehicles to start first (``simfleet``). Raises
     :class:`AoaRescueError` subclasses for user errors."""
@@ -212,6 +213,7 @@ async def run_operation(
         fresh=True,
         signing_key=signing_key,
         broker=broker,
+        fly_without=fly_without,
     ) as g:
         said = [0]  # events logged so far, of g.event_count
 

@@ -22,7 +22,7 @@ from typing import Any
 from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress, BusError, EmbeddedBroker
 from aoa_rescue.bus.collector import Collector, VehicleGaps
-from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.errors import AoaRescueError, ArgumentError
 from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.ground.commands import READY_TIMEOUT_S, Commands
 from aoa_rescue.ground.ending import all_landed, drain, landing_report, wait_landed
@@ -70,6 +70,17 @@ def prepare_operation(scenario: Scenario, out_dir: Path, *, write: bool = True) 
     return missions
 
 
+def _known_vehicles(scenario: Scenario, labels: frozenset[str]) -> frozenset[str]:
+    """``--fly-without`` labels, each a scenario vehicle (``team/vehicle``), or ``ArgumentError`` naming it."""
+    known = {f"{t.name}/{v.name}" for t, v in scenario.all_vehicles()}
+    for label in labels:
+        if label not in known:
+            raise ArgumentError(
+                f"--fly-without {label!r}: not a vehicle of the scenario ({', '.join(sorted(known))})"
+            )
+    return labels
+
+
 def _check_arguments(fleet: Fleet, given: bool, attach: bool, broker: str | None) -> None:
     """The combinations of a fleet (``given``: one of its own to start), ``--attach`` and a broker that
     cannot work, each said in one line."""
@@ -98,6 +109,7 @@ class Ground:
         attach: bool = False,
         fresh: bool = False,
         signing_key: bytes | None = None,
+        fly_without: frozenset[str] = frozenset(),
     ) -> None:
         scenario = missions.scenario
         named = broker or scenario.bus.broker
@@ -113,6 +125,7 @@ class Ground:
         self.broker_url = named
         self.log_ = EventLog()
         self.state = OperationState.of(missions, out_dir, self.log_, read_only=attach)
+        self.state.fly_without = _known_vehicles(scenario, fly_without)
         links = {(t.name, v.name): v.link for t, v in scenario.all_vehicles()}
         self.jobs = [(m, links[(m.team, m.vehicle)]) for _, m in missions.missions()]  # as first planned
         self.state.urls.update({m.sysid: u for m, u in self.jobs})

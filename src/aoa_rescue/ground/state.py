@@ -36,6 +36,7 @@ class OperationState:
     clients: dict[str, MissionClient] = field(default_factory=dict)  # link → its mission client
     store: Store | None = None  # None: read only
     collector: Collector | None = None
+    fly_without: frozenset[str] = frozenset()  # "team/vehicle" labels the operator lets fly unmeasured
 
     @classmethod
     def of(cls, missions: MissionSet, out_dir: Path, events: EventLog, read_only: bool) -> OperationState:

@@ -137,15 +137,22 @@ class Agent:
     def ready(self) -> bool:
         """Measuring can begin: the operation found, the mission downloaded (as the autopilot counts it),
         GNSS time paired and a position sample in (a simulated fleet's clock waits for this)."""
+        return self.not_ready() is None
+
+    def not_ready(self) -> str | None:
+        """Why measuring cannot begin (None: it can); the ground reads it in the signed status before it
+        arms the drone (``health.measuring``)."""
         st = self.state
-        return (
-            self.reporter is not None
-            and st.mission is not None
-            and st.mission_total == len(st.mission.items)
-            and not self._downloading
-            and self.time.valid
-            and self.track.newest_ms is not None
-        )
+        if self.reporter is None:
+            return "not in an operation"
+        if st.mission is None or st.mission_total != len(st.mission.items) or self._downloading:
+            return "no mission downloaded"
+        if not self.time.valid:
+            return "no GNSS time"
+        if self.track.newest_ms is None:
+            return "no position"
+        receiver = st.health.get("receiver", "ok")
+        return None if receiver == "ok" else f"receiver: {receiver}"
 
     @property
     def stop_of(self) -> Callable[[int], int | None]:
@@ -573,6 +580,12 @@ class Agent:
                 log.info("%s", self.counts_line())
             ok = self.time.valid and loop.time() - self._last_time_s < TIME_LOST_S
             state = "ok" if ok else ("no GNSS time" if self.time.valid else "waiting")
+            measuring = self.not_ready() or "ok"
+            if measuring != self.state.health.get("measuring"):
+                log.info("measuring: %s", "ready" if measuring == "ok" else measuring)
+                self.state.health["measuring"] = measuring
+                if self.reporter is not None:
+                    self.reporter.set_health(**self.state.health)
             if state != self.state.health.get("time"):
                 if state == "no GNSS time":
                     self.statustext("no GNSS time: not measuring")
