@@ -5,15 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.table import Table
 
 from aoa_rescue.cli.common import UserError
-from aoa_rescue.science import design
-from aoa_rescue.science.design import DesignResult
-from aoa_rescue.science.measurement import DtoaNoise
+
+if TYPE_CHECKING:
+    from aoa_rescue.science.design import DesignResult
 
 
 def _phi0(args: argparse.Namespace) -> float | None:
@@ -29,6 +29,9 @@ MAX_TRIALS = 10_000_000
 
 
 def _design(args: argparse.Namespace) -> DesignResult:
+    from aoa_rescue.science import design  # scipy: imported by the command, not by every CLI call
+    from aoa_rescue.science.measurement import DtoaNoise
+
     if args.stops is not None and not 1 <= args.stops <= MAX_STOPS:
         raise UserError(f"--stops must be 1–{MAX_STOPS}, got {args.stops}")
     if not 1 <= args.trials <= MAX_TRIALS:

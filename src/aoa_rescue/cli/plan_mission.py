@@ -6,20 +6,18 @@ import argparse
 import asyncio
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from aoa_rescue.errors import AoaRescueError
-from aoa_rescue.link.errors import LinkError
-from aoa_rescue.link.fleet import upload_all
 from aoa_rescue.link.policy import TransferPolicy
-from aoa_rescue.link.transport import load_signing_key
-from aoa_rescue.plan.missions.items import Mission
-from aoa_rescue.plan.missions.output import MissionSet, VehicleSummary, prepare, write_mission_set
-from aoa_rescue.plan.scenario import load_scenario
+
+if TYPE_CHECKING:  # the planner (scipy, matplotlib) is imported by the command, not by every CLI call
+    from aoa_rescue.plan.missions.items import Mission
+    from aoa_rescue.plan.missions.output import MissionSet, VehicleSummary
 
 __all__ = ["build_parser", "cmd_plan", "summary_json"]
 
@@ -63,6 +61,10 @@ def _upload(ms: MissionSet, args: argparse.Namespace, console: Console) -> int:
     """Upload every mission concurrently with a progress display; one line per vehicle; 1 if any failed."""
     links = {(t.name, v.name): v.link for t, v in ms.scenario.all_vehicles()}
     jobs = [(m, links[(m.team, m.vehicle)]) for _, m in ms.missions()]
+    from aoa_rescue.link.errors import LinkError
+    from aoa_rescue.link.fleet import upload_all
+    from aoa_rescue.link.transport import load_signing_key
+
     key = load_signing_key(args.signing_key)
     policy = TransferPolicy(retries=args.retries)
     progress = Progress(
@@ -95,6 +97,10 @@ def _upload(ms: MissionSet, args: argparse.Namespace, console: Console) -> int:
 
 def cmd_plan(args: argparse.Namespace, console: Console) -> int:
     """Plan every team of the scenario, write its missions and, with ``--upload``, upload them."""
+    from aoa_rescue.link.transport import load_signing_key
+    from aoa_rescue.plan.missions.output import prepare, write_mission_set
+    from aoa_rescue.plan.scenario import load_scenario
+
     scenario = load_scenario(args.scenario)
     if args.upload:
         load_signing_key(args.signing_key)  # a bad key file fails before anything is planned or written
