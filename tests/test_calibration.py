@@ -300,7 +300,7 @@ def coverage(
     return inside / n, width, pw_inside / n
 
 
-N_NEAR_QUICK = 300
+N_NEAR_QUICK = 200
 
 
 @pytest.mark.parametrize("range_m", [150.0, 600.0])

@@ -104,7 +104,7 @@ def test_a_drone_whose_agent_cannot_measure_is_not_armed(
     from aoa_rescue.ground import commands
     from aoa_rescue.onboard.agent import Agent
 
-    monkeypatch.setattr(commands, "AGENT_READY_TIMEOUT_S", 5.0)
+    monkeypatch.setattr(commands, "AGENT_READY_TIMEOUT_S", 2.0)
     real = Agent.not_ready
 
     def dead_receiver(self: Agent) -> str | None:
