@@ -148,3 +148,40 @@ def test_fly_without_names_a_vehicle_of_the_scenario(
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "--fly-without 'alpha/er9': not a vehicle of the scenario" in err and "Traceback" not in err
+
+
+def test_an_agent_with_another_mission_or_none_is_not_ready() -> None:
+    """What the pre-flight check reads from the signed statuses: no status (an agent not started, or on
+    another key), offline, not ready with its reason, ready with another mission than the one uploaded,
+    and ready with the uploaded one."""
+    import collections
+    import os
+
+    from aoa_rescue.bus.reporter import status_payload
+    from aoa_rescue.bus.statuses import StatusBook
+    from aoa_rescue.report import status_topic
+
+    key, op = os.urandom(32), "20261217-120000-abcdef"
+    book = StatusBook({"alpha": key}, False, collections.Counter(), lambda *_: None)
+    who = ("alpha", "er1")
+    topic = status_topic(op, *who)
+    assert book.measuring(who, "3 stops aaa").startswith("no agent in this operation")
+
+    def say(state: str, **health: str) -> None:
+        book.take(topic, who, status_payload(state, 0, health, key=key, topic=topic), 100)
+
+    say("online", measuring="no GNSS time", mission="3 stops aaa")
+    assert book.measuring(who, "3 stops aaa") == "no GNSS time"
+    say("online", measuring="ok", mission="3 stops bbb")
+    assert (
+        book.measuring(who, "3 stops aaa")
+        == "its mission (3 stops bbb) is not the one uploaded (3 stops aaa)"
+    )
+    say("online", measuring="ok", mission="3 stops aaa")
+    assert book.measuring(who, "3 stops aaa") == "ok"
+    book.take(
+        topic, who, status_payload("online", 0, {"measuring": "ok"}, key=os.urandom(32), topic=topic), 100
+    )
+    assert book.measuring(who, "3 stops aaa") == "ok"  # a status on another key changes nothing
+    say("offline")
+    assert book.measuring(who, "3 stops aaa") == "agent offline"

@@ -55,19 +55,24 @@ class StatusBook:
             self.fields[key] = {str(k)[:20]: str(v)[:60] for k, v in list(health.items())[:8]}
             text = ", ".join(f"{str(k)[:20]}: {str(v)[:60]}" for k, v in sorted(health.items(), key=str)[:5])
             if self.health.get(key) != text:
-                bad = any(str(v) != "ok" for v in health.values())
+                bad = any(str(v) != "ok" for k, v in health.items() if k != "mission")  # a name, not a state
                 self.on_event("warning" if bad else "info", f"{key[0]}/{key[1]} {text}")
             self.health[key] = text
 
-    def measuring(self, key: Key) -> str:
-        """What the vehicle's agent says of its measuring: "ok", its reason, or why nothing is known."""
+    def measuring(self, key: Key, mission: str | None = None) -> str:
+        """What the vehicle's agent says of its measuring: "ok", its reason, or why nothing is known;
+        with ``mission`` (the uploaded mission's fingerprint), "ok" only if the agent downloaded that one."""
         if self.state.get(key) != "online":
             return (
                 "agent offline"
                 if key in self.state
                 else "no agent in this operation (not running, or on another team key?)"
             )
-        return self.fields.get(key, {}).get("measuring", "agent gave no readiness")
+        fields = self.fields.get(key, {})
+        said = fields.get("measuring", "agent gave no readiness")
+        if said == "ok" and mission is not None and fields.get("mission") != mission:
+            return f"its mission ({fields.get('mission', 'none')}) is not the one uploaded ({mission})"
+        return said
 
     def _body(self, topic: str, key: Key, payload: bytes) -> dict[str, Any] | None:
         """The status parsed and checked, or None (and counted): a cleared retained message, malformed,

@@ -49,7 +49,7 @@ from aoa_rescue.onboard.receivers import (
 )
 from aoa_rescue.onboard.resend import RESEND_MAX_REPORTS, ResendPolicy, resend_body
 from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
-from aoa_rescue.plan.missions.items import MavCmd, MissionItem
+from aoa_rescue.plan.missions.items import MavCmd, MissionItem, stops_fingerprint
 from aoa_rescue.plan.scenario import Scenario, TeamConfig, VehicleConfig
 from aoa_rescue.report import Measurement, control_signed, resend_topic
 
@@ -317,6 +317,7 @@ class Agent:
                 continue  # home
             if it.command == MavCmd.NAV_WAYPOINT and it.param1 > 0:
                 stops[seq] = len(stops)
+        self.state.health["mission"] = stops_fingerprint([(items[q].lat_e7, items[q].lon_e7) for q in stops])
         if self.cfg.vehicle.role.value == "center":
             stops = dict.fromkeys(stops, 0)
         self.state.mission = _Mission(stops, items)

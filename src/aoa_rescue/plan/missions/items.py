@@ -7,7 +7,9 @@ conversion to a file and back is lossless. Altitudes are metres relative to take
 from __future__ import annotations
 
 import enum
+import hashlib
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 from aoa_rescue.plan.scenario import Autopilot
@@ -23,6 +25,7 @@ __all__ = [
     "WireItem",
     "e7",
     "from_e7",
+    "stops_fingerprint",
 ]
 
 
@@ -174,6 +177,11 @@ class Mission:
         items = ([self.home_item()] if self.autopilot is Autopilot.ARDUPILOT else []) + body
         return [WireItem(seq, seq == current_seq, it) for seq, it in enumerate(items)]
 
+    @property
+    def fingerprint(self) -> str:
+        """``stops_fingerprint`` of this mission's hover points."""
+        return stops_fingerprint([(self.items[i].lat_e7, self.items[i].lon_e7) for i in self.stop_items])
+
     def stop_seqs(self) -> tuple[int, ...]:
         """Wire sequence number of each stop's hover waypoint (k = 0 … K − 1)."""
         return tuple(i + self.seq_offset for i in self.stop_items)
@@ -181,3 +189,10 @@ class Mission:
 
 def _wire_frame(item: MissionItem) -> MissionItem:
     return replace(item, frame=INT_FRAME.get(int(item.frame), int(item.frame)))
+
+
+def stops_fingerprint(points_e7: Sequence[tuple[int, int]]) -> str:
+    """A short name for a mission's hover points, in order: what an onboard agent downloaded and what the
+    ground uploaded must agree on it before the drone is armed (``"<n> stops <hex>"``)."""
+    text = ";".join(f"{la},{lo}" for la, lo in points_e7)
+    return f"{len(points_e7)} stops {hashlib.sha256(text.encode()).hexdigest()[:12]}"
