@@ -167,7 +167,7 @@ def _fit_phi(
         info = np.maximum(np.einsum("gn,gn->g", JW, J), 1e-300)
         step = np.clip(np.einsum("gn,gn->g", JW, r) / info, -GN_MAX_STEP_RAD, GN_MAX_STEP_RAD)
         phi = phi + step
-        if float(np.max(np.abs(step))) < 1e-8:
+        if float(np.max(np.abs(step))) < 1e-6:
             break
     u = np.stack([np.cos(phi), np.sin(phi)], axis=1)
     s = np.column_stack([o + u * R[:, None], z])
