@@ -255,7 +255,7 @@ def test_a_quadrature_team_without_an_explorer_is_said_ambiguous() -> None:
         assert e.ambiguous and any("no reports from er2" in w for w in e.warnings)
 
 
-@pytest.mark.parametrize("silent", ["er1", "er2"])
+@pytest.mark.parametrize("silent", ["er1", pytest.param("er2", marks=pytest.mark.slow)])
 def test_the_opposed_design_keeps_one_bearing_without_an_explorer(silent: str) -> None:
     """With the planner's design one explorer's stops lie on two perpendicular lines: no mirror, and the
     one interval left covers (600 operations, band at 0.1 %)."""
@@ -303,7 +303,7 @@ def coverage(
 N_NEAR_QUICK = 200
 
 
-@pytest.mark.parametrize("range_m", [150.0, 600.0])
+@pytest.mark.parametrize("range_m", [pytest.param(150.0, marks=pytest.mark.slow), 600.0])
 def test_a_lone_team_near_the_emitter_prints_an_interval_that_covers(range_m: float) -> None:
     """Issue 20 §1: ``single-trf`` (K = 4) with the transmitter 150 m and 600 m away, flying the paper's
     quadrature design. Its plane-wave interval covered 0 % here; the printed one (the spherical model,
@@ -376,6 +376,7 @@ def nlos_case(fraction: float, n: int, seed: int) -> tuple[float, float, float, 
     return cover[0] / n, math.sqrt(sq[0]), cover[1] / n, math.sqrt(sq[1])
 
 
+@pytest.mark.slow
 def test_nlos_arrivals_are_rejected_and_the_interval_holds() -> None:
     """Issue 20 §4, quick: 20 % NLOS arrivals, 600 operations; the robust stops cover within the
     binomial band and beat the plain mean's RMSE. The 2,000-operation cases are the slow tier's."""
