@@ -110,9 +110,19 @@ class Field:
         except sqlite3.OperationalError:  # the agent has created the file, not yet its table
             return 0
 
-    def run(self, out: Path) -> subprocess.Popen[str]:
+    def run(self, out: Path, *extra: str) -> subprocess.Popen[str]:
         return subprocess.Popen(
-            [sys.executable, "-m", "aoa_rescue.cli", "run", str(self.scenario), "--json", "--out", str(out)],
+            [
+                sys.executable,
+                "-m",
+                "aoa_rescue.cli",
+                "run",
+                str(self.scenario),
+                "--json",
+                "--out",
+                str(out),
+                *extra,
+            ],
             env=self.env,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -261,14 +271,16 @@ def test_broker_gone_for_a_stop_and_back_without_its_store(tmp_path: Path) -> No
 
 @pytest.mark.slow
 def test_a_failed_receiver_is_said_through_the_autopilot_while_the_team_flies(tmp_path: Path) -> None:
-    """er1's UWB receiver cannot be opened: its agent says so in a STATUSTEXT to its autopilot, the fake
-    vehicle routes it to the ground station as ArduPilot routes between its ports, and ``run`` prints it
-    while the team flies, with the stops that brought no reports; the result is incomplete (exit 1)."""
+    """er1's UWB receiver cannot be opened; the operator flies it anyway (``--fly-without alpha/er1``, said
+    as a warning; without it the start is refused, tested in ``test_field.py``): its agent
+    says so in a STATUSTEXT to its autopilot, the fake vehicle routes it to the ground station as ArduPilot
+    routes between its ports, and ``run`` prints it while the team flies, with the stops that brought no
+    reports; the result is incomplete (exit 1)."""
     with field_of(tmp_path) as f:
         f.agents["er1"].kill()
         f.agents["er1"].wait(10)
         f.agent("er1", f.ports[1], receiver="serial:/dev/ttyAOA-no-such-uwb:115200")
-        run = f.run(tmp_path / "out")
+        run = f.run(tmp_path / "out", "--fly-without", "alpha/er1")
         out, err = run.communicate(timeout=150)
         assert run.returncode == 1, err[-3000:]
         doc = json.loads(out)
@@ -278,3 +290,4 @@ def test_a_failed_receiver_is_said_through_the_autopilot_while_the_team_flies(tm
         assert any("er1 (sysid 2): no reports for stop 1" in t for t in said), said
         assert "AOA er1: receiver: cannot open" in err and "no reports for stop 1" in err  # as it flew
         assert doc["complete"] is False and doc["silent"] == ["alpha/er1"]
+        assert any("alpha/er1 (sysid 2): flies without measuring (receiver" in t for t in said), said

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from aoa_rescue.fusion.team import StopData, estimate_stops, stacked
 from aoa_rescue.geodesy import enu_to_geodetic
@@ -50,10 +51,11 @@ def test_the_prediction_uses_the_fusions_covariance() -> None:
 )
 def test_the_prediction_is_what_simulated_operations_give(name: str, noise: dict[str, float]) -> None:
     """n = 2000 operations, each toward a bearing drawn uniformly, far field, 5 pulses per stop: the mean
-    squared error and the mean printed σ² both match the predicted σ² within the CLT band (0.1 %)."""
+    squared error and the mean printed σ² (its t level undone) both match the predicted σ² within the
+    CLT band (0.1 %)."""
     s = load_scenario(ROOT / "missions" / f"{name}.toml")
     tp = plan_scenario(s).teams[0]
-    team = replace(tp.team, **noise)
+    team = replace(tp.team, range_min_m=5e4, range_max_m=2e5, **noise)  # the far field the emitter is in
     tp = replace(tp, team=team)
     assert tp.pulses_per_stop == int(team.hover_s // s.simulation.pulse_period_s) == 5
     want = tp.predicted_std_deg**2
@@ -67,7 +69,8 @@ def test_the_prediction_is_what_simulated_operations_give(name: str, noise: dict
         gen = SyntheticStops.of(team, tp, LatLon(float(lat), float(lon)), s.simulation)
         e = estimate_stops(team, gen.draw(rng), tp.stops)
         err2[i] = math.remainder(e.bearing_deg - math.degrees(b), 360.0) ** 2
-        printed2[i] = e.std_deg**2
+        # the printed σ is the interval's half-width / 1.96 with σ̂ and a t level: undo the level
+        printed2[i] = (e.std_deg * 1.959963984540054 / float(stats.t.ppf(0.975, e.noise_dof))) ** 2
     for got in (err2, printed2):
         band = Z_CLT * got.std(ddof=1) / math.sqrt(n)
         assert abs(got.mean() - want) < band, (name, got.mean(), want, band)

@@ -120,12 +120,12 @@ def test_a_team_stops_measuring_once_its_target_is_met(
     assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "o")]) == 0
     doc = json.loads(capsys.readouterr().out)
     (team,) = doc["teams"]
-    # ν ≥ 12 needs 2 stops; σ ≤ 0.5° needs 3 (the plan says 0.32°); the estimate may also hold what an
+    # ν ≥ 12 and σ ≤ 0.5° need 2 stops of the opposed design; the estimate may also hold what an
     # explorer had begun of the next stop when the command to return reached it (a loaded machine)
     (ended,) = [
         int(m[1]) for d in doc["decisions"] if (m := re.search(r"measuring ended after stop (\d+) of 5", d))
     ]
-    assert 3 <= ended < 5 and ended <= team["stops_used"] <= ended + 1, (team, doc["decisions"])
+    assert 2 <= ended < 5 and ended <= team["stops_used"] <= ended + 1, (team, doc["decisions"])
     assert not any("no data yet" in w for w in team["warnings"]), team["warnings"]
     assert doc["complete"] is True and all(v["landed"] for v in doc["landed"].values())
     assert main(["replay", str(tmp_path / "o")]) == 0  # the verdicts recomputed from the store
@@ -142,8 +142,8 @@ def test_a_team_re_plans_its_stops_in_flight(
     onboard agents notice the moved stops and measure there; the missions flown are kept."""
     scenario = with_free_ports("single-trf", tmp_path)
     text = scenario.read_text().replace(
-        "target_std_deg = 0.4", f'stops = 4\nreplan_after_stops = 1\nautopilot = "{autopilot}"'
-    )
+        "target_std_deg = 0.4", f'stops = 5\nreplan_after_stops = 2\nautopilot = "{autopilot}"'
+    )  # one opposed stop is one line (a mirror): re-plans begin once two are in
     # at 10× a leg and a hover (12.5 s simulated) outlast an upload on a loaded machine; at 50× re-plans
     # were dropped, and the static geometry's plane-wave bias (one team, no fix, no range) showed
     scenario.write_text(text.replace("speedup = 50", "speedup = 10"))
@@ -151,13 +151,13 @@ def test_a_team_re_plans_its_stops_in_flight(
     assert main(["run", str(scenario), "--simulate", "--json", "--out", str(out)]) == 0
     doc = json.loads(capsys.readouterr().out)
     (team,) = doc["teams"]
-    assert team["stops_used"] == 4 and abs(team["error_sigma"]) < 4.0, team
+    assert team["stops_used"] == 5 and abs(team["error_sigma"]) < 4.0, team
     assert doc["complete"] is True and all(v["landed"] for v in doc["landed"].values())
     from aoa_rescue.store import Store
 
     with Store(out / "operation.db") as st:
-        flown = {k: json.loads(st.meta(f"replan/alpha/{k}") or "null") for k in (1, 2, 3)}
-    assert flown[3] is None  # never the last stop alone (it could land after the vehicle finished)
+        flown = {k: json.loads(st.meta(f"replan/alpha/{k}") or "null") for k in (1, 2, 3, 4)}
+    assert flown[1] is None and flown[4] is None  # from stop 2 on; never the last stop alone
     done = [k for k, v in flown.items() if v is not None]
     # at 50× on a loaded machine an upload may come too late for the next stop (then it is dropped, and
     # said): at least one of the two lands
@@ -166,7 +166,7 @@ def test_a_team_re_plans_its_stops_in_flight(
         f"alpha-{v}-replan-{k}.plan" for v in ("er1", "er2") for k in done
     )
     # the stop being flown stays as planned (an upload never moves it): stops from k + 2 on are designed
-    want = "stops 3–4" if done[0] == 1 else "stop 4"
+    want = "stops 4–5" if done[0] == 2 else "stop 5"
     assert any(d.startswith(f"alpha: re-planned {want} toward ") for d in doc["decisions"]), doc["decisions"]
     planned = json.loads((out / "alpha-er1.plan").read_text())["mission"]["items"]
     moved = json.loads((out / f"alpha-er1-replan-{done[0]}.plan").read_text())["mission"]["items"]
@@ -239,7 +239,12 @@ def test_a_simulation_repeats_exactly_at_any_speed_up(
         docs.append(json.loads(capsys.readouterr().out))
         measured.append(_measured(out))
     (ers5, cr5), (ers60, cr60) = measured
-    assert ers5 == ers60 and cr5 == cr60, (len(ers5 ^ ers60), len(cr5 ^ cr60))
+    assert ers5 == ers60, len(ers5 ^ ers60)
+    # the CR: the same pulses at the same positions; a ToA may differ by a few ps (seen: 4 ps, 1.2 mm, at
+    # the hover's last pulse) where its position sample falls on the other side of a grid step
+    cr_a, cr_b = ({r[2]: r for r in c} for c in (cr5, cr60))
+    assert cr_a.keys() == cr_b.keys()
+    assert all(abs(int(cr_a[p][3]) - int(cr_b[p][3])) <= 10 for p in cr_a), cr5 ^ cr60
     assert len(ers5) >= 2 * 3 * 4 and {r[1] for r in ers5} == {0, 1, 2}  # ≥ 4 of 5 pulses per hover
     a, b = (d["teams"][0] for d in docs)
     assert (a["bearing_deg"], a["std_deg"]) == (b["bearing_deg"], b["std_deg"])
