@@ -1,5 +1,5 @@
 """What the console shows of each team's progress, recomputed from the reports (so it survives a restart)
-and cached per report count (the console asks four times a second)."""
+and cached per stop by the reports it rests on (the console asks four times a second)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ class TeamProgress:
 
     def __init__(self, state: OperationState) -> None:
         self.state = state
-        self._sigma: dict[tuple[str, int], list[float | None]] = {}
+        self._sigma: dict[tuple[str, int, int, int], float | None] = {}  # (team, k, ER reports, CR paired)
         self._pulses: dict[str, tuple[int, list[int]]] = {}  # team → (reports then, pulses per stop)
 
     def sigma_by_stop(self, team: str) -> list[float | None]:
@@ -24,18 +24,22 @@ class TeamProgress:
         if col is None:
             return []
         reports = [r for r in col.reports if r.team == team]
-        key = (team, len(reports))
-        if key not in self._sigma:
-            cfg, K = self.state.team(team), self.state.planned[team]
-            out: list[float | None] = []
-            for k in range(1, K + 1):
-                subset = [r for r in reports if r.role == "center" or r.stop < k]
-                e = estimate_team(cfg, subset, K)
-                out.append(
-                    e.std_deg if e.status is EstimateStatus.ESTIMATE and k - 1 in e.stops_used else None
-                )
-            self._sigma[key] = out
-        return self._sigma[key]
+        cfg, K = self.state.team(team), self.state.planned[team]
+        crs = [r for r in reports if r.role == "center"]
+        out: list[float | None] = []
+        for k in range(1, K + 1):
+            ers = [r for r in reports if r.role != "center" and r.stop < k]
+            pulses = {r.pulse for r in ers}
+            paired = [r for r in crs if r.pulse in pulses]
+            # the first k stops' σ changes only with their own reports (and the CR's of their pulses): a
+            # new report elsewhere costs nothing (the honest estimate is milliseconds, the console asks 4/s)
+            key = (team, k, len(ers), len(paired))
+            if key not in self._sigma:
+                e = estimate_team(cfg, [*paired, *ers], K)
+                ok = e.status is EstimateStatus.ESTIMATE and k - 1 in e.stops_used
+                self._sigma[key] = e.std_deg if ok else None
+            out.append(self._sigma[key])
+        return out
 
     def pulses_heard(self, team: str) -> list[int]:
         """Pulses heard at each stop with data so far (both the CR and an ER, the fewest over its ERs):

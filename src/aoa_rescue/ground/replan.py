@@ -247,6 +247,11 @@ class Replanner:
     async def _restore(self, updated: list[VehicleState]) -> None:
         """Put the previous missions back on the explorers that took a re-plan the team could not share."""
         for v in updated:
+            if v.mission_state != MissionState.ACTIVE:  # it has finished the re-plan: nothing to put back
+                self.state.events.decide(
+                    "info", f"{v.label}: finished its re-planned stops: nothing restored"
+                )
+                continue
             try:
                 await self.state.client(v).upload_verified(v.mission, current_seq=v.current_seq)
                 self.state.events.decide("warning", f"{v.label}: previous plan restored")
