@@ -93,7 +93,7 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
 
             async def dialog(d: Any) -> None:
                 asked.append(d.message)
-                await (d.accept() if next(answers) else d.dismiss())
+                await (d.accept() if next(answers, False) else d.dismiss())  # any later one: declined
 
             page.on("dialog", dialog)
             await page.goto(srv.url, timeout=30_000)
