@@ -331,16 +331,17 @@ def _honest_noise(team: TeamConfig, data: list[StopData], warnings: list[str]) -
     return replace(team, dtoa_sigma_m=max(math.sqrt(ratio) * team.dtoa_sigma_m, 1e-6)), nu
 
 
-def _with_known_parts(team: TeamConfig, data: list[StopData], phi: float, std: float, nu: float) -> float:
+def _with_known_parts(
+    team: TeamConfig, data: list[StopData], C_all: np.ndarray, phi: float, std: float, nu: float
+) -> float:
     """The degrees of freedom of the bearing's whole variance when only its ToA part is estimated
     (GNSS and clock errors come from the scenario, not from the scatter): Satterthwaite,
-    ν·(V / V_ToA)², V_ToA the variance the ToA noise alone would give."""
+    ν·(V / V_ToA)², V_ToA the variance the ToA noise alone would give (``C_all``: the full covariance)."""
     if not math.isfinite(nu) or not (team.gnss_sigma_m or team.clock_offset_sigma_m):
         return nu
     P, _, C = _stacked(replace(team, gnss_sigma_m=0.0, clock_offset_sigma_m=0.0), data)
     u = np.array([-math.sin(phi), math.cos(phi)])
     # the ToA part of the bearing's variance: its sandwich with the ToA covariance alone
-    _, _, C_all = _stacked(team, data)
     g = np.linalg.solve(C_all, P @ u)
     v_toa = float(g @ C @ g) / float((P @ u) @ g) ** 2
     if not v_toa > 0:
@@ -401,7 +402,7 @@ def estimate_stops(team: TeamConfig, data: list[StopData], planned_stops: int | 
     P, y, C = _stacked(honest, data)
     est = mle_design(P, y, C)
     phi, std = float(est.phi_rad), float(est.std_rad)
-    nu = _with_known_parts(honest, data, phi, std, nu)
+    nu = _with_known_parts(honest, data, C, phi, std, nu)
     amb, mirror = _ambiguity(P, y, C, phi, bool(np.asarray(est.ambiguous)))
     if amb:
         warnings.append(_ambiguity_text(team, data, phi, mirror))

@@ -415,9 +415,9 @@ def trf_design(
     phi0_rad: float | None = None,
 ) -> DesignResult:
     """The paper's quadrature TRF with radial steps (ψ = π/2, which maximises Σ L² in eq. 10)."""
-    form = trf(radius_m, step_m, stops)
-    mc = evaluate(form, noise, trials=trials, rng=seed, phi0_rad=phi0_rad)
-    return _result(form, noise, phi0_rad, mc, DesignStatus.ANALYTIC, "quadrature formation, radial steps")
+    return _checked_analytic(
+        trf(radius_m, step_m, stops), noise, seed, trials, phi0_rad, "quadrature formation, radial steps"
+    )
 
 
 def opposed_design(
@@ -434,11 +434,22 @@ def opposed_design(
     whose bearing stays honest near the emitter (the range is orthogonal to it)."""
     if stops < 2:
         raise ValueError("the opposed design needs K ≥ 2: one stop is one line, which has a mirror bearing")
-    form = opposed(radius_m, step_m, stops)
-    mc = evaluate(form, noise, trials=trials, rng=seed, phi0_rad=phi0_rad)
-    return _result(
-        form, noise, phi0_rad, mc, DesignStatus.ANALYTIC, "opposed explorers, axis turning 90° a stop"
+    return _checked_analytic(
+        opposed(radius_m, step_m, stops),
+        noise,
+        seed,
+        trials,
+        phi0_rad,
+        "opposed explorers, axis turning 90° a stop",
     )
+
+
+def _checked_analytic(
+    form: Formation, noise: NoiseModel, seed: int, trials: int, phi0_rad: float | None, message: str
+) -> DesignResult:
+    """A closed-form design's result with its seeded Monte-Carlo check."""
+    mc = evaluate(form, noise, trials=trials, rng=seed, phi0_rad=phi0_rad)
+    return _result(form, noise, phi0_rad, mc, DesignStatus.ANALYTIC, message)
 
 
 def isotropic_design(
