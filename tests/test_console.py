@@ -319,6 +319,8 @@ async def test_a_simulation_never_resumes_an_unfinished_store(tmp_path: Path) ->
     out = tmp_path / "out"
     async with Ground(prepare_operation(s, out), out, fleet=SimulatedFleet(s)) as g:
         first = g.op
+        assert g.state.store is not None
+        g.state.store.add_rejection("t", "malformed", "something heard", b"x")  # not empty: kept aside
     async with Ground(prepare_operation(s, out), out, fleet=SimulatedFleet(s)) as g2:
         assert g2.op != first
         assert any(e.text.startswith("previous operation kept as operation-") for e in g2.events)

@@ -5,7 +5,9 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+import os
 from dataclasses import replace
 from fractions import Fraction
 from pathlib import Path
@@ -18,7 +20,7 @@ from hypothesis import strategies as st
 from rich.console import Console
 
 from aoa_rescue.bus.broker import EmbeddedBroker
-from aoa_rescue.bus.collector import Collector, GroundConflictError, check_claim
+from aoa_rescue.bus.collector import Collector, GroundConflictError, Outcome, check_claim
 from aoa_rescue.bus.reporter import status_payload
 from aoa_rescue.onboard.receivers import DW1000_TICK_PS, T0_PS, Arrival, SerialReceiver, TickClock
 from aoa_rescue.onboard.track import Sample
@@ -499,3 +501,173 @@ def test_an_odd_pps_edge_is_gated_and_a_stopped_pps_stops_measuring() -> None:
     a = rx.feed(f"RX 3 {1_000_000 + jump + 7 * PPS_TICKS + PPS_TICKS // 2}")
     assert a is not None and abs(a.unix_s - (1_800_000_008.5)) < 1e-6
     assert rx.feed("SYNC 1 2 3000000") is None and rx.ignored >= 1  # a qErr of 3 µs is not one
+
+
+# --- the operation's time: GNSS, not the laptop (§5) ----------------------------------------------
+
+
+def test_gnss_time_corrects_a_clock_over_a_second_off_and_says_it_once() -> None:
+    """The median of the vehicles' offsets corrects the ground's clock only beyond a second (the link's
+    latency stays below it); a receiver without a fix (time before 2020) is refused and counted."""
+    from aoa_rescue.ground.gnsstime import GnssTime
+
+    g = GnssTime()
+    assert g.offset_s() is None and g.correction_s() == 0.0
+    assert g.take(1, 1_000.0, 1_000.0) is None and g.refused == 1  # 1970: no fix yet
+    assert g.take(1, 1_800_000_000.4, 1_800_000_000.0) is None and g.correction_s() == 0.0
+    said = g.take(2, 1_800_000_300.0, 1_800_000_000.0)
+    assert g.correction_s() == pytest.approx(150.2)  # the median of two
+    assert said is not None and "150.2 s behind the vehicles' GNSS time" in said
+    assert g.take(3, 1_800_000_300.0, 1_800_000_000.0) is None  # said once
+    assert g.correction_s() == pytest.approx(300.0)
+
+
+async def test_a_laptop_clock_minutes_off_rejects_no_report(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """§5: the laptop is 5 min behind the vehicles' GNSS time (no NTP in the field). The operation's start
+    (the agents' ToA base) comes from the vehicles' SYSTEM_TIME, the offset is said once, and a report
+    stamped in GNSS time now is accepted (it was rejected as outside_operation_time)."""
+    import time
+
+    from aoa_rescue.ground.service import Ground, prepare_operation
+    from aoa_rescue.report import Measurement, ToaReport, toa_topic
+    from aoa_rescue.simulation.autopilot.fake import FakeVehicle, FakeVehicleConfig
+
+    from .test_run import with_free_ports
+
+    off_s = 300.0
+    monkeypatch.setenv("AOA_REPORT_KEY_ALPHA", KEY.hex())
+    sc = load_scenario(with_free_ports("single-drf", tmp_path))
+    missions = prepare_operation(sc, tmp_path / "o")
+    loop = asyncio.get_running_loop()
+    links = {(t.name, v.name): v.link for t, v in sc.all_vehicles()}
+    configs = [
+        FakeVehicleConfig(
+            sysid=m.sysid,
+            link=links[(m.team, m.vehicle)].replace("udpout", "udpin"),
+            home_lat_deg=m.home_lat_e7 / 1e7,
+            home_lon_deg=m.home_lon_e7 / 1e7,
+            utc_epoch_s=time.time() + off_s,
+            epoch_s=loop.time(),
+        )
+        for _, m in missions.missions()
+    ]
+    async with EmbeddedBroker() as broker, contextlib.AsyncExitStack() as fakes:
+        for cfg in configs:
+            await fakes.enter_async_context(FakeVehicle(cfg))
+        async with Ground(missions, tmp_path / "o", broker=broker.address.url) as g:
+            col = g.collector
+            assert col is not None
+            gnss_now = time.time() + off_s
+            assert abs(col.started_s - gnss_now) < 5.0, col.started_s - gnss_now
+            said = [e.text for e in g.events if "GNSS time" in e.text]
+            assert len(said) == 1 and "s behind the vehicles' GNSS time" in said[0], said
+            assert abs(g.clock() - gnss_now) < 2.0
+            stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(gnss_now + 10)) + ".000000Z"
+            m = Measurement("alpha", "cr", "center", 0, 3, 10**13, 46.519, 6.567, 20.0, stamp)
+            r = ToaReport.of(m, col.op, 1).signed(KEY)
+            assert col.handle(toa_topic(col.op, "alpha", "cr"), r.to_json()) is Outcome.ACCEPTED, col.counts
+
+
+# --- the disk ------------------------------------------------------------------------------------
+
+
+def test_an_empty_store_is_deleted_and_no_archive_is_overwritten(tmp_path: Path) -> None:
+    """§9: a run killed at its start left an empty ``operation-<time>.db`` beside the store; now a store
+    that holds nothing is deleted, and two stores archived within one second keep both."""
+    from aoa_rescue.ground.opening import archive_previous
+
+    sc = load_scenario(ROOT / "missions" / "single-trf.toml")
+    db = tmp_path / "operation.db"
+    with Store(db) as s:
+        s.set_meta("operation_id", OP)
+    assert archive_previous(db, sc, fresh=True) is None
+    assert list(tmp_path.iterdir()) == []
+    kept = []
+    for i in range(2):
+        with Store(db) as s:
+            s.add_rejection("t", "malformed", f"run {i}", b"x")
+        os.utime(db, (1_800_000_000, 1_800_000_000))  # both ended in the same second
+        said = archive_previous(db, sc, fresh=True)
+        assert said is not None and said.startswith("previous operation kept as operation-")
+        kept.append(said.rsplit(" ", 1)[1])
+    assert len(set(kept)) == 2 and not db.exists()
+    for name, i in zip(kept, range(2), strict=True):
+        with Store(tmp_path / name) as s:
+            assert s.rejection_counts() == {"malformed": 1}
+            assert s.db.execute("SELECT detail FROM rejections").fetchone()[0] == f"run {i}"
+
+
+@pytest.fixture
+def full_disk(tmp_path: Path) -> Any:
+    """A 200 KiB tmpfs: room for the mission files, not for the operation's store (root only)."""
+    import subprocess
+
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(mnt)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here ({done.stderr.decode().strip()[:80]})")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_a_full_disk_is_one_line_naming_the_file(full_disk: Path, tmp_path: Path) -> None:
+    """§9: a full disk at store creation was a traceback; now ``run`` says which file cannot be written
+    and exits 2 (the mission files fit, the store does not)."""
+    import subprocess
+    import sys
+
+    from .test_run import with_free_ports
+
+    scenario = with_free_ports("single-drf", tmp_path)
+    out = full_disk / "o"
+    done = subprocess.run(
+        [sys.executable, "-m", "aoa_rescue.cli", "run", str(scenario), "--simulate", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert "cannot be written (database or disk is full)" in last or "cannot write" in last, last
+    assert str(out) in last
+
+
+def test_an_agent_whose_disk_is_full_says_so_and_measures_again_when_it_can(full_disk: Path) -> None:
+    """The outbox on a full disk raised out of the link handler at every arrival (a traceback each); now
+    the arrival is counted as not kept, nothing unkept is sent, the agent's status says why it cannot
+    measure (the ground then refuses to arm it), and it measures again once there is room."""
+    from aoa_rescue.onboard.agent import _Mission
+    from aoa_rescue.plan.missions.items import Frame, MavCmd, MissionItem, e7
+
+    a: Any = _agent(full_disk, "replay:x")
+    lat0, lon0 = 46.5190, 6.5670
+    wp = MissionItem(
+        MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT, 5.0, lat_e7=e7(lat0), lon_e7=e7(lon0), alt_m=30.0
+    )
+    a.state.mission = _Mission({3: 0}, [wp, wp, wp, wp])
+    a.state.mission_total, a.state.current_seq = 4, 3
+    a.time.update(int(a.base_s * 1e6), 10_000)
+    for k in range(30):
+        a.track.add(Sample(10_000 + k * 200, lat0, lon0, 30.0))
+    filler = full_disk / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
+    with contextlib.suppress(OSError):
+        while True:
+            os.write(fd, b"\0" * 4096)
+    os.close(fd)
+    for p in range(1, 6):
+        a.hear(Arrival(p, a.base_s + p, 10**12 + p * 10**12))
+    assert a.state.unkept == 5 and a.state.measured == 0 and a.reporter.pending == 0
+    assert a.state.health["outbox"].startswith("cannot be written")
+    assert (a.not_ready() or "").startswith("outbox: cannot be written")
+    filler.unlink()
+    a.hear(Arrival(6, a.base_s + 5.5, 7 * 10**12))
+    assert a.state.measured == 1 and a.state.health["outbox"] == "ok" and a.not_ready() is None
+    assert [r.pulse for r in a.outbox.range(1, 10)] == [6]
+    a.outbox.close()

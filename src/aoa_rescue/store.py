@@ -80,6 +80,8 @@ class Store:
                 raise StoreError(f"{self.path}: not an aoa-rescue operation store")
             db.executescript(_SCHEMA)
             db.execute("INSERT OR IGNORE INTO meta VALUES ('store_version', ?)", (STORE_VERSION,))
+        except sqlite3.OperationalError as exc:  # a full disk, a read-only file: not the file's fault
+            raise StoreError(f"{self.path}: cannot be written ({exc})") from None
         except sqlite3.DatabaseError as exc:
             raise StoreError(f"{self.path}: not an aoa-rescue operation store ({exc})") from None
         self._db = db
@@ -106,21 +108,30 @@ class Store:
             raise RuntimeError(f"store {self.path} is not open")
         return self._db
 
+    def _write(self, sql: str, params: tuple[Any, ...] = ()) -> sqlite3.Cursor:
+        """Execute a statement that writes; a disk that is full (or gone read-only) is a
+        :class:`StoreError` naming the file, not a traceback."""
+        try:
+            return self.db.execute(sql, params)
+        except sqlite3.OperationalError as exc:
+            raise StoreError(f"{self.path}: cannot be written ({exc})") from None
+
     @contextlib.contextmanager
     def transaction(self) -> Iterator[None]:
         """One durable transaction: everything inside is on disk when the block ends (or nothing is)."""
-        self.db.execute("BEGIN IMMEDIATE")
+        self._write("BEGIN IMMEDIATE")
         try:
             yield
         except BaseException:
-            self.db.execute("ROLLBACK")
+            with contextlib.suppress(sqlite3.Error):  # a failed COMMIT or write may have ended it already
+                self.db.execute("ROLLBACK")
             raise
-        self.db.execute("COMMIT")
+        self._write("COMMIT")
 
     def add_report(self, r: ToaReport, received_s: float | None = None, payload: bytes | None = None) -> bool:
         """Insert a report (with the payload as received, if given); False if its (team, vehicle, stop, pulse)
         or its (team, vehicle, seq) is already stored."""
-        cur = self.db.execute(
+        cur = self._write(
             "INSERT OR IGNORE INTO reports VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
             (
                 r.team,
@@ -144,14 +155,14 @@ class Store:
     def add_rejection(self, topic: str, reason: str, detail: str, payload: bytes) -> None:
         """Record a refused message (topic and detail cut to ``MAX_DETAIL`` characters, payload to
         ``MAX_PAYLOAD`` bytes)."""
-        self.db.execute(
+        self._write(
             "INSERT INTO rejections (received_s, topic, reason, detail, payload) VALUES (?,?,?,?,?)",
             (time.time(), topic[:MAX_DETAIL], reason, detail[:MAX_DETAIL], payload[:MAX_PAYLOAD]),
         )
 
     def add_estimate(self, team: str, body: dict[str, Any]) -> None:
         """Record an estimate (the JSON published on the estimate topic)."""
-        self.db.execute(
+        self._write(
             "INSERT INTO estimates (team, received_s, body) VALUES (?,?,?)",
             (team, time.time(), json.dumps(body, sort_keys=True)),
         )
@@ -172,7 +183,7 @@ class Store:
 
     def set_meta(self, key: str, value: str) -> None:
         """Remember a value (the scenario text, the planned stops) for replay."""
-        self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+        self._write("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
 
     def meta(self, key: str) -> str | None:
         """A remembered value, or None."""

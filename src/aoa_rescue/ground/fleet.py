@@ -91,6 +91,7 @@ class Fleet(Protocol):
     links: dict[str, str]
     local: bool
     resumable: bool
+    gnss_start: bool  # the operation starts on the vehicles' GNSS time (``Ground._gnss_start``)
 
     def clock(self) -> OperationClock: ...
 
@@ -115,6 +116,7 @@ class FieldFleet:
     links: dict[str, str] = {}  # noqa: RUF012 (read only)
     local = False
     resumable = True
+    gnss_start = True
 
     def clock(self) -> OperationClock:
         """The wall clock."""

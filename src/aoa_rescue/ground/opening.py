@@ -40,21 +40,31 @@ def remember(store: Store, scenario: Scenario, planned: dict[str, int]) -> None:
 
 def archive_previous(db_path: Path, scenario: Scenario, fresh: bool) -> str | None:
     """A store from a finished operation, another scenario, or (``fresh``) any earlier run is moved aside
-    (``operation-<time>.db``): its pulses must not mix with this flight's. An unfinished store of the
-    same scenario is resumed, so a restarted console keeps its picture. Returns what was done, to log."""
+    (``operation-<time>.db``): its pulses must not mix with this flight's; one that holds nothing (a run
+    killed at its start) is deleted. An unfinished store of the same scenario is resumed, so a restarted
+    console keeps its picture. Returns what was done, to log."""
     if not db_path.is_file():
         return None
     with Store(db_path) as old:
         keep = not fresh and old.meta("finished") != "1" and old.meta("scenario_toml") == scenario.source_text
+        empty = old.is_empty()
     if keep:
         return f"resuming the operation in {db_path}"
+    sides = [db_path.with_name(db_path.name + suffix) for suffix in ("-wal", "-shm")]
+    if empty:  # a run stopped before anything was heard (killed at its start): nothing to keep
+        for p in (db_path, *sides):
+            p.unlink(missing_ok=True)
+        return None
     stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(db_path.stat().st_mtime))
     target = db_path.with_name(f"operation-{stamp}.db")
+    n = 1
+    while target.exists():  # two operations ended within a second: never overwrite one
+        n += 1
+        target = db_path.with_name(f"operation-{stamp}-{n}.db")
     db_path.rename(target)
-    for suffix in ("-wal", "-shm"):
-        side = db_path.with_name(db_path.name + suffix)
+    for side in sides:
         if side.exists():
-            side.rename(target.with_name(target.name + suffix))
+            side.rename(target.with_name(target.name + side.name[len(db_path.name) :]))
     return f"previous operation kept as {target.name}"
 
 
@@ -127,6 +137,7 @@ class Opened:
     clock: OperationClock
     links: dict[str, str]
     said: str | None = None
+    new: bool = False  # a new operation: its start is not yet in the store
 
 
 async def open_attached(
@@ -156,7 +167,8 @@ async def open_driven(
     await refuse_if_driven(db_path, address, scenario)
     store = stack.enter_context(Store(db_path))
     op = store.meta("operation_id") or new_operation_id()
-    started = float(store.meta("operation_started_s") or time.time())
+    kept_start = store.meta("operation_started_s")
+    started = float(kept_start or time.time())
     keys, keep = fleet.report_keys(scenario, store.meta("simulation_keys"))
     if keep:  # keys made for this run: an attached console needs them
         store.set_meta("simulation_keys", encode_keys(keys))
@@ -165,4 +177,4 @@ async def open_driven(
     clock = fleet.clock()  # a fresh clock: the fleet's vehicles start now
     store.set_meta("clock", clock.to_json())
     store.set_meta("links", json.dumps(fleet.links))
-    return Opened(store, op, started, keys, clock, fleet.links, said)
+    return Opened(store, op, started, keys, clock, fleet.links, said, new=kept_start is None)

@@ -55,6 +55,7 @@ __all__ = [
 ]
 
 CONNECT_S = 10.0  # how long the broker may take to accept the collector
+GNSS_WAIT_S = 10.0  # a new field operation waits this long for a vehicle's GNSS time to start on
 
 
 class OperationFailedError(AoaRescueError):
@@ -140,6 +141,7 @@ class Ground:
             listen_only=attach,
             on_reached=self.inflight.reached,
             on_mission=self.inflight.mission_changed,
+            ground_clock=lambda: self.op_clock.now(),
         )
         self._links: dict[str, MavEndpoint] = {}
         self.commands = Commands(self.state, self._links, self.policy, self.check)
@@ -217,9 +219,9 @@ class Ground:
         )
 
     def clock(self) -> float:
-        """The operation's time now (Unix seconds): the fleet's clock, kept in the store, so an attached
-        console shares it."""
-        return self.op_clock.now()
+        """The operation's time now (Unix seconds): the fleet's clock (kept in the store, so an attached
+        console shares it), corrected to the vehicles' GNSS time when it is more than a second off."""
+        return self.op_clock.now() + self.telemetry.gnss.correction_s()
 
     # --- lifetime ------------------------------------------------------------------------------------
 
@@ -258,6 +260,8 @@ class Ground:
             if opened.said:
                 self.log("info", opened.said)
         store, started = self._opened(opened)
+        if opened.new and self.fleet.gnss_start:
+            started = await self._gnss_start(store, started)
         loop = asyncio.get_running_loop()
         col = Collector(
             self.scenario,
@@ -316,6 +320,26 @@ class Ground:
             self.log(
                 "info", f"{m.label}: take-off point {m.home_lat_e7 / 1e7:.7f}, {m.home_lon_e7 / 1e7:.7f}"
             )
+
+    async def _gnss_start(self, store: Store, laptop_s: float) -> float:
+        """A new field operation's start in the vehicles' GNSS time: the links are opened and the first
+        SYSTEM_TIME with GNSS time awaited (``GNSS_WAIT_S``); without one, the laptop's time is kept and
+        said. The agents' ToA base and the collector's window follow from it."""
+        await open_links(self.state, self.telemetry, self._links, self._stack, self.policy, self.signing_key)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + GNSS_WAIT_S
+        while self.telemetry.gnss.offset_s() is None and loop.time() < deadline:
+            await asyncio.sleep(0.1)
+        if self.telemetry.gnss.offset_s() is None:
+            self.log(
+                "warning",
+                f"no vehicle sent GNSS time within {GNSS_WAIT_S:.0f} s: the operation starts on this "
+                "computer's clock (reports are rejected if it is more than 2 min off)",
+            )
+            return laptop_s
+        started = self.clock()
+        store.set_meta("operation_started_s", repr(started))
+        return started
 
     def _use_links(self, links: dict[str, str]) -> None:
         """Reach the vehicles on other links than the scenario's (a simulated fleet's free ports)."""

@@ -10,6 +10,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from aoa_rescue.ground.events import EventLog
+from aoa_rescue.ground.gnsstime import GnssTime
 from aoa_rescue.link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
 from aoa_rescue.link.health import TELEMETRY, Readiness
 from aoa_rescue.link.transport import MavEndpoint, Message
@@ -108,7 +109,8 @@ def mode_name(autopilot: Autopilot, custom: int) -> str:
 class Telemetry:
     """Keeps every :class:`VehicleState` from its vehicle's messages (``handle``, a link handler) and says
     what goes wrong (``check``, called twice a second). ``on_reached(state, seq)`` follows each new
-    MISSION_ITEM_REACHED, ``on_mission(state)`` each MISSION_CURRENT. A read-only (attached) ground only
+    MISSION_ITEM_REACHED, ``on_mission(state)`` each MISSION_CURRENT; ``gnss`` keeps the vehicles' GNSS
+    time against ``ground_clock`` (``gnsstime``). A read-only (attached) ground only
     listens: it never asks a vehicle for telemetry."""
 
     def __init__(
@@ -119,8 +121,10 @@ class Telemetry:
         listen_only: bool,
         on_reached: Callable[[VehicleState, int], None],
         on_mission: Callable[[VehicleState], None],
+        ground_clock: Callable[[], float] = time.time,
     ) -> None:
         self.vehicles = vehicles
+        self.gnss, self.ground_clock = GnssTime(), ground_clock
         self.by_sysid = {v.mission.sysid: v for v in vehicles.values()}  # unique per scenario
         self.events, self.listen_only = events, listen_only
         self.on_reached, self.on_mission = on_reached, on_mission
@@ -144,6 +148,10 @@ class Telemetry:
             st.alt_m = msg.relative_alt / 1000.0
             if msg.lat or msg.lon:  # 0,0 is "no position yet"
                 st.moved_to(msg.lat / 1e7, msg.lon / 1e7)
+        elif t == "SYSTEM_TIME" and autopilot and int(msg.time_unix_usec) > 0:
+            said = self.gnss.take(st.mission.sysid, int(msg.time_unix_usec) / 1e6, self.ground_clock())
+            if said is not None:
+                self.events.log("warning", said)
         elif t == "SYS_STATUS":
             st.battery_pct = int(msg.battery_remaining)
         elif t == "MISSION_CURRENT":

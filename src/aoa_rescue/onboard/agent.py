@@ -39,7 +39,7 @@ from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.transport import MavEndpoint, Message
 from aoa_rescue.onboard.claims import find_operation
-from aoa_rescue.onboard.outbox import Outbox
+from aoa_rescue.onboard.outbox import Outbox, OutboxError
 from aoa_rescue.onboard.receivers import (
     Arrival,
     ReceiverNoise,
@@ -104,6 +104,7 @@ class AgentState:
     refused_requests: int = 0  # resend requests malformed, unsigned or forged
     invalid_arrivals: int = 0  # arrivals that cannot be a measurement (a pulse < 0, a ToA before the base)
     no_time: int = 0  # pulses not measured while GNSS time was lost
+    unkept: int = 0  # arrivals the outbox could not keep (a full disk): not measured, not sent
     health: dict[str, str] = field(default_factory=lambda: {"receiver": "ok", "time": "waiting"})
 
 
@@ -151,8 +152,11 @@ class Agent:
             return "no GNSS time"
         if self.track.newest_ms is None:
             return "no position"
-        receiver = st.health.get("receiver", "ok")
-        return None if receiver == "ok" else f"receiver: {receiver}"
+        for part in ("receiver", "outbox"):
+            said = st.health.get(part, "ok")
+            if said != "ok":
+                return f"{part}: {said}"
+        return None
 
     @property
     def stop_of(self) -> Callable[[int], int | None]:
@@ -415,6 +419,16 @@ class Agent:
             self.state.no_time += len(self.simulated.pulses_between(start, now_s))
             self._heard_until = now_s
 
+    def _outbox_health(self, said: str) -> None:
+        if self.state.health.get("outbox", "ok") == said:
+            return
+        self.state.health["outbox"] = said
+        if said != "ok":
+            log.error("outbox %s: measurements are not kept until it can be", said)
+            self.statustext(f"outbox {said}"[:50])
+        if self.reporter is not None:
+            self.reporter.set_health(**self.state.health)
+
     def _invalid(self, a: Arrival, exc: BaseException) -> None:
         self.state.invalid_arrivals += 1
         n = self.state.invalid_arrivals
@@ -453,7 +467,13 @@ class Agent:
             when,
         )
         assert self.outbox is not None and self.reporter is not None
-        r = self.outbox.add(m)  # committed before it is published
+        try:
+            r = self.outbox.add(m)  # committed before it is published
+        except OutboxError as exc:  # a full disk: said in the status and the log, the arrival counted
+            self._outbox_health(str(exc)[:60])
+            self.state.unkept += 1
+            return
+        self._outbox_health("ok")
         self.reporter.send_numbered(r)
         if stop != self._said_stop:  # what the pilot reads over SSH, or in the journal
             self._said_stop = stop
@@ -565,7 +585,8 @@ class Agent:
         return (
             f"operation {self.op or '(none yet)'}: {s.measured} measured, {made} in the outbox, "
             f"{made - waiting} acknowledged by the broker, {waiting} waiting; not steady {s.not_steady}, no GNSS time "
-            f"{s.no_time}, invalid {s.invalid_arrivals}, resend requests refused {s.refused_requests}"
+            f"{s.no_time}, invalid {s.invalid_arrivals}, not kept (outbox) {s.unkept}, resend requests refused "
+            f"{s.refused_requests}"
         )
 
     async def _health(self) -> None:
@@ -598,6 +619,7 @@ class Agent:
                 last_said = loop.time()
                 if self.state.health.get("time") == "no GNSS time":
                     self.statustext("no GNSS time: not measuring")
-                receiver = self.state.health.get("receiver", "ok")
-                if receiver != "ok":
-                    self.statustext(f"receiver: {receiver}")
+                for part in ("receiver", "outbox"):
+                    said = self.state.health.get(part, "ok")
+                    if said != "ok":
+                        self.statustext(f"{part}: {said}")

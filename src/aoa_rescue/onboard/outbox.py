@@ -14,6 +14,7 @@ import sqlite3
 from pathlib import Path
 from types import TracebackType
 
+from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.report import Measurement, ToaReport
 
 __all__ = ["Outbox"]
@@ -27,6 +28,10 @@ CREATE TABLE IF NOT EXISTS reports (
 );
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
+
+
+class OutboxError(AoaRescueError):
+    """The outbox cannot be written (a full disk): a measurement that cannot be kept must not be sent."""
 
 
 class Outbox:
@@ -64,9 +69,13 @@ class Outbox:
         """Number and sign ``m`` as the next report, and commit it; only then may it be published."""
         r = ToaReport.of(m, self.op, self.last_seq + 1)
         r = r.signed(self.key) if self.key is not None else r
-        self._db.execute(
-            "INSERT INTO reports (seq, stop, body) VALUES (?, ?, ?)", (r.seq, r.stop, r.to_json().decode())
-        )
+        try:
+            self._db.execute(
+                "INSERT INTO reports (seq, stop, body) VALUES (?, ?, ?)",
+                (r.seq, r.stop, r.to_json().decode()),
+            )
+        except sqlite3.OperationalError as exc:
+            raise OutboxError(f"cannot be written ({exc})") from None
         self.last_seq = r.seq
         return r
 

@@ -6,6 +6,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.plan.missions.builder import TeamMissions, build_scenario_missions
 from aoa_rescue.plan.missions.formats import plan_json, write_plan, write_waypoints
@@ -69,7 +70,15 @@ def _emitter_en(ms: MissionSet, tm: TeamMissions) -> tuple[float, float] | None:
 
 
 def write_mission_set(ms: MissionSet, out_dir: Path) -> list[VehicleSummary]:
-    """Write every file of the set into ``out_dir`` (created); return the summary rows."""
+    """Write every file of the set into ``out_dir`` (created); return the summary rows. A directory that
+    cannot be written (a full disk, read-only) is one :class:`AoaRescueError` naming it."""
+    try:
+        return _write_files(ms, out_dir)
+    except OSError as exc:
+        raise AoaRescueError(f"{out_dir}: cannot write the mission files ({exc.strerror or exc})") from None
+
+
+def _write_files(ms: MissionSet, out_dir: Path) -> list[VehicleSummary]:
     out_dir.mkdir(parents=True, exist_ok=True)
     safety = ms.scenario.safety
     emitter = ms.scenario.simulation.emitter
