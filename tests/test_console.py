@@ -46,12 +46,6 @@ async def until(pilot: object, cond: object, timeout_s: float = 30.0) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="regression of this session, not yet found: after the opposed design and the pre-flight check "
-    "an explorer of the adaptive team ends disarmed at item 1 and the operation never completes in the "
-    "console (run --simulate completes): see the closing note",
-)
 async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
     # at the demo's 10×: vehicles started a moment apart on a loaded machine stay together, because the
     # ground ends each CR's hold only once its explorers are done

@@ -19,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from rich.console import Console
 
+from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import EmbeddedBroker
 from aoa_rescue.bus.collector import Collector, GroundConflictError, Outcome, check_claim
 from aoa_rescue.bus.reporter import status_payload
@@ -671,3 +672,96 @@ def test_an_agent_whose_disk_is_full_says_so_and_measures_again_when_it_can(full
     assert a.state.measured == 1 and a.state.health["outbox"] == "ok" and a.not_ready() is None
     assert [r.pulse for r in a.outbox.range(1, 10)] == [6]
     a.outbox.close()
+
+
+# --- every topic, through a broker, to a running ground and a running agent (§2) -----------------
+
+TREE = (
+    "alpha/cr/toa",
+    "alpha/er1/toa",
+    "alpha/er2/toa",
+    "alpha/cr/status",
+    "alpha/er1/status",
+    "alpha/er2/status",
+    "alpha/er1/resend",
+    "alpha/er2/resend",
+    "alpha/estimate",
+    "ground/status",
+)
+REPORT_TIME_S = 1_797_444_000.0  # 2026-12-16T18:00:00Z, the time of ``_m``'s measurements
+
+
+@settings(max_examples=4, deadline=None)
+@given(
+    messages=st.lists(
+        st.tuples(
+            st.sampled_from(TREE),
+            st.one_of(st.binary(max_size=200), JSON.map(lambda v: json.dumps(v).encode())),
+            st.sampled_from([0, 1]),
+            st.booleans(),
+        ),
+        min_size=5,
+        max_size=30,
+    )
+)
+def test_any_messages_on_the_operation_tree_stop_neither_the_ground_nor_an_agent(
+    messages: list[tuple[str, bytes, int, bool]],
+) -> None:
+    """Any bytes and any JSON, retained or not, at QoS 0 or 1, on every topic of an operation's tree,
+    through a real broker to a running collector and a running onboard agent (er1): both keep running,
+    nothing is stored or announced from the junk, and afterwards a genuine signed resend request is
+    still served end to end (the positive event: the report reaches the ground's store)."""
+    import tempfile
+
+    from aoa_rescue.onboard.agent import Agent, AgentConfig
+
+    async def scenario(data: Path) -> None:
+        async with EmbeddedBroker() as broker:
+            with Store(":memory:") as store:
+                col = Collector(
+                    SCENARIO, store, broker.address, {"alpha": 3}, op=OP, started_s=REPORT_TIME_S - 60,
+                    keys={"alpha": KEY}, clock=lambda: REPORT_TIME_S + 60,
+                )  # fmt: skip
+                team = SCENARIO.teams[0]
+                er1 = next(v for v in team.vehicles if v.name == "er1")
+                port = _free_udp_port()
+                agent = Agent(
+                    AgentConfig(
+                        SCENARIO, team, er1, f"udpout:127.0.0.1:{port}", broker.address, data, KEY, op=OP
+                    )
+                )
+                tasks = [asyncio.create_task(col.run()), asyncio.create_task(agent.run())]
+                try:
+                    await asyncio.wait_for(col.connected.wait(), 10)
+                    await _until(lambda: col.vehicle_status.get(("alpha", "er1")) == "online")
+                    assert agent.outbox is not None
+                    kept = agent.outbox.add(_m(1))  # in the outbox, never sent: only a resend brings it
+                    await asyncio.sleep(0.3)  # the agent's resend subscription is up (its own client)
+                    async with broker.address.client("attacker", clean_session=True) as c:
+                        for topic, payload, qos, retain in messages:
+                            await c.publish(f"aoa/v2/{OP}/{topic}", payload, qos=qos, retain=retain)
+                    resend = resend_topic(OP, "alpha", "er1")
+                    request: dict[str, object] = {"first": 1, "last": 1}
+                    request["sig"] = control_sig(KEY, resend, request)
+                    async with broker.address.client("ground-2", clean_session=True) as c:
+                        await c.publish(resend, json.dumps(request).encode(), qos=1)
+                    await _until(lambda: len(col.reports) == 1, 15.0)
+                    assert not any(t.done() for t in tasks), [t.exception() for t in tasks if t.done()]
+                    assert col.reports[0].seq == kept.seq and col.reports[0].pulse == 1
+                    assert set(col.announced_seq) <= {("alpha", "er1")}
+                    assert col.announced_seq.get(("alpha", "er1"), 0) <= 1
+                    junk_resends = sum(1 for t, *_ in messages if t == "alpha/er1/resend")
+                    assert agent.state.refused_requests <= junk_resends
+                finally:
+                    await cancel_and_wait(tasks)
+
+    with tempfile.TemporaryDirectory() as d:
+        asyncio.run(scenario(Path(d)))
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

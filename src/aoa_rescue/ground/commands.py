@@ -98,7 +98,8 @@ class Commands:
 
     async def agents_measuring(self, timeout_s: float | None = None) -> bool:
         """Before arming: every vehicle's onboard agent says, in its signed status in this operation,
-        that it can measure (joined, a mission downloaded, GNSS time, a position, the receiver healthy).
+        that it can measure (joined, the uploaded mission downloaded, GNSS time, a position, the receiver
+        healthy).
         Waits up to ``timeout_s``; then names each vehicle and its reason and refuses, except for the
         vehicles the operator named with ``--fly-without`` (said as a warning: their data will be missing)."""
         col = self.state.collector
@@ -111,9 +112,14 @@ class Commands:
             why = {
                 v.label: reason
                 for v in self.state.vehicles.values()
-                # the mission fingerprint is not required yet: an agent may hold the empty mission it read
-                # before the upload until the autopilot's count changes (seen on the map page's flow)
-                if (reason := col.statuses.measuring((v.mission.team, v.mission.vehicle))) != "ok"
+                # its agent must have downloaded the mission uploaded (an old or empty one would measure
+                # nothing, or the wrong stops)
+                if (
+                    reason := col.statuses.measuring(
+                        (v.mission.team, v.mission.vehicle), v.mission.fingerprint
+                    )
+                )
+                != "ok"
             }
             excused = {lb: r for lb, r in why.items() if _short(lb) in self.state.fly_without}
             blocking = {lb: r for lb, r in why.items() if lb not in excused}

@@ -111,7 +111,7 @@ class InFlight:
             return
         self._judged.add((team, k))
         reports = s.collector.reports
-        verdict = terminate(cfg, reports, k, target)
+        verdict = await asyncio.to_thread(terminate, cfg, reports, k, target)  # off the loop: the links
         s.record(Decision("termination", team, k, len(reports), target, outcome=termination_outcome(verdict)))
         s.events.decide("info", verdict.line(team, target, k + 1))
         if not verdict.met:

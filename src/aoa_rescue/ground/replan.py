@@ -88,7 +88,11 @@ class Replanner:
             "replan", team, k, len(reports), target, here.tolist(), planned.tolist(), self._max_stops(cfg),
             fixed_en_m=here[None].tolist(),
         )  # fmt: skip
-        d = design(cfg, reports, k, here, planned, target, dec.max_stops, fixed_en_m=here[None])
+        # in a worker thread: the honest estimates it makes take a few hundred ms, which on the event loop
+        # stalled every link (heartbeats unanswered, the upload late)
+        d = await asyncio.to_thread(
+            design, cfg, reports, k, here, planned, target, dec.max_stops, fixed_en_m=here[None]
+        )
         dec = replace(dec, outcome=design_outcome(d))
         s.record(dec)
 

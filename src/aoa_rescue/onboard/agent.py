@@ -105,6 +105,7 @@ class AgentState:
     invalid_arrivals: int = 0  # arrivals that cannot be a measurement (a pulse < 0, a ToA before the base)
     no_time: int = 0  # pulses not measured while GNSS time was lost
     unkept: int = 0  # arrivals the outbox could not keep (a full disk): not measured, not sent
+    stray_messages: int = 0  # messages the broker delivered from a topic not subscribed to
     health: dict[str, str] = field(default_factory=lambda: {"receiver": "ok", "time": "waiting"})
 
 
@@ -148,6 +149,8 @@ class Agent:
             return "not in an operation"
         if st.mission is None or st.mission_total != len(st.mission.items) or self._downloading:
             return "no mission downloaded"
+        if not st.mission.stops:
+            return "its mission has no stops (not uploaded yet?)"
         if not self.time.valid:
             return "no GNSS time"
         if self.track.newest_ms is None:
@@ -551,6 +554,9 @@ class Agent:
                     await c.subscribe(topic, qos=1)
                     backoff.reset()
                     async for m in c.messages:
+                        if str(m.topic) != topic:  # a broker that delivers another topic's (amqtt did)
+                            self.state.stray_messages += 1
+                            continue
                         self._resend(m.payload)
             except aiomqtt.MqttError:
                 await backoff.wait()
@@ -595,6 +601,7 @@ class Agent:
         ground stations the autopilot knows when it is sent)."""
         loop = asyncio.get_running_loop()
         last_said = counted = loop.time()
+        published: dict[str, str] = {}
         while True:
             await asyncio.sleep(1.0)
             if loop.time() - counted >= COUNTS_EVERY_S:
@@ -606,15 +613,15 @@ class Agent:
             if measuring != self.state.health.get("measuring"):
                 log.info("measuring: %s", "ready" if measuring == "ok" else measuring)
                 self.state.health["measuring"] = measuring
-                if self.reporter is not None:
-                    self.reporter.set_health(**self.state.health)
             if state != self.state.health.get("time"):
                 if state == "no GNSS time":
                     self.statustext("no GNSS time: not measuring")
                     last_said = loop.time()
                 self.state.health["time"] = state
-                if self.reporter is not None:
-                    self.reporter.set_health(**self.state.health)
+            if self.reporter is not None and self.state.health != published:
+                # any field: the mission's fingerprint changes alone when a new upload is downloaded
+                published = dict(self.state.health)
+                self.reporter.set_health(**published)
             if loop.time() - last_said >= STATUS_REPEAT_S:
                 last_said = loop.time()
                 if self.state.health.get("time") == "no GNSS time":
