@@ -336,7 +336,7 @@ def test_a_resend_request_is_served_only_when_signed_for_this_vehicle(tmp_path: 
     a.reporter.resend = lambda r: sent.append(r.seq)
     mine = resend_topic(a.op, a.cfg.team.name, a.cfg.vehicle.name)
     theirs = resend_topic(a.op, a.cfg.team.name, "cr")
-    good = {"first": 2, "last": 3}
+    good = {"first": 2, "last": 3, "id": "a1", "t": 1_800_000_000.0}
     for body in (
         good,  # unsigned
         good | {"sig": control_sig(b"x" * 32, mine, good)},  # forged

@@ -60,25 +60,41 @@ def test_a_resend_request_with_huge_numbers_is_refused_not_fatal(tmp_path: Path)
     ):
         a._resend(raw)
     assert a.state.refused_requests == 7
-    body = {"first": 1, "last": 3}
+    body = {"first": 1, "last": 3, "id": "r1", "t": 1_800_000_000.0}
     a._resend(json.dumps(body | {"sig": control_sig(KEY, mine, body)}).encode())
     assert a.reporter.pending == 3
 
 
 def test_replayed_resend_requests_queue_nothing_twice_and_are_rate_limited(tmp_path: Path) -> None:
     """M1: 2,000 replays of one captured request grew the agent by 46 MB and put 3,472 duplicates on the
-    bus in 10 s. A report still queued is not queued again, and requests beyond the rate are refused."""
+    bus in 10 s. A captured request is served once (its id), a stale one never (its time against the
+    vehicle's GNSS time), a report still queued is not queued again, and requests beyond the rate are
+    refused."""
+    from aoa_rescue.onboard.resend import RESEND_WINDOW_S
+
     a: Any = _agent(tmp_path)
     a.cfg = replace(a.cfg, key=KEY)
     for p in range(1, 101):
         a.outbox.add(_m(p))
     mine = resend_topic(a.op, a.cfg.team.name, a.cfg.vehicle.name)
-    body = {"first": 1, "last": 100}
-    captured = json.dumps(body | {"sig": control_sig(KEY, mine, body)}).encode()
+
+    def request(i: int, t: float = 1_800_000_000.0) -> bytes:
+        body = {"first": 1, "last": 100, "id": f"req{i}", "t": t}
+        return json.dumps(body | {"sig": control_sig(KEY, mine, body)}).encode()
+
+    captured = request(0)
     for _ in range(2000):
         a._resend(captured)
+    assert a.reporter.pending == 100 and a.state.refused_requests == 1999  # served once
+    for i in range(1, 2001):  # 2,000 genuine, distinct requests for what is already queued
+        a._resend(request(i))
     assert a.reporter.pending == 100  # each report once, however often it was asked for
-    assert a.reporter.skipped_resends > 0 and a.state.refused_requests >= 2000 - 41  # the burst, then refused
+    assert a.reporter.skipped_resends > 0 and a.state.refused_requests >= 1999 + 2000 - 41  # the rate
+    a.time.update(int(1_800_000_000.0 * 1e6), 10_000)  # the agent now knows GNSS time
+    a.track.add(Sample(10_000, 46.5, 6.5, 30.0))
+    before = a.state.refused_requests
+    a._resend(request(5000, t=1_800_000_000.0 - RESEND_WINDOW_S - 1))  # captured long ago
+    assert a.state.refused_requests == before + 1
 
 
 # --- the agent: arrivals, receiver lines, GNSS time -----------------------------------------------
@@ -741,7 +757,7 @@ def test_any_messages_on_the_operation_tree_stop_neither_the_ground_nor_an_agent
                         for topic, payload, qos, retain in messages:
                             await c.publish(f"aoa/v2/{OP}/{topic}", payload, qos=qos, retain=retain)
                     resend = resend_topic(OP, "alpha", "er1")
-                    request: dict[str, object] = {"first": 1, "last": 1}
+                    request: dict[str, object] = {"first": 1, "last": 1, "id": "x", "t": REPORT_TIME_S}
                     request["sig"] = control_sig(KEY, resend, request)
                     async with broker.address.client("ground-2", clean_session=True) as c:
                         await c.publish(resend, json.dumps(request).encode(), qos=1)

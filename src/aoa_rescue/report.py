@@ -108,7 +108,7 @@ def status_topic(op: str, team: str, vehicle: str) -> str:
 
 def resend_topic(op: str, team: str, vehicle: str) -> str:
     """``aoa/v2/<op>/<team>/<vehicle>/resend``: the ground asks the vehicle's agent for reports again,
-    ``{"first": SEQ, "last": SEQ}`` (QoS 1)."""
+    ``{"first": SEQ, "last": SEQ, "id": NONCE, "t": GNSS_S, "sig": HMAC}`` (QoS 1)."""
     return f"{PREFIX}/{op}/{team}/{vehicle}/resend"
 
 

@@ -461,7 +461,13 @@ class Collector:
                     continue  # asked a moment ago: its answer may be on its way
                 self._asked[(g.team, g.vehicle, first, last)] = now
                 topic = resend_topic(self.op, g.team, g.vehicle)
-                request: dict[str, object] = {"first": first, "last": last}
+                # an id and the operation's time: the agent serves each request once, and only fresh
+                request: dict[str, object] = {
+                    "first": first,
+                    "last": last,
+                    "id": secrets.token_hex(8),
+                    "t": round(self.clock(), 3),
+                }
                 key = self.keys.get(g.team)
                 if key is not None:  # the agent serves only requests its team's key signed
                     request["sig"] = control_sig(key, topic, request)

@@ -572,12 +572,19 @@ class Agent:
             self._refuse("malformed")
         elif cfg.key is not None and not control_signed(cfg.key, topic, body):
             self._refuse("not signed with the team's key")
+        elif (why := self._resend_policy.replayed(body, self._gnss_now())) is not None:
+            self._refuse(why)
         elif not self._resend_policy.allow():
             self._refuse("over the rate limit")
         else:
             first, last = int(body["first"]), int(body["last"])
             for r in self.outbox.range(max(first, 1), min(last, first + RESEND_MAX_REPORTS)):
                 self.reporter.resend(r)
+
+    def _gnss_now(self) -> float | None:
+        """GNSS time of the newest position sample (None before GNSS time and a position)."""
+        newest = self.track.newest_ms
+        return self.time.unix_s(newest) if self.time.valid and newest is not None else None
 
     def _refuse(self, why: str) -> None:
         self._resend_policy.refuse(why)

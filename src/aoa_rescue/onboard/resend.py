@@ -1,26 +1,37 @@
 """Serving the ground's requests for reports again: only those its team's key signed, for this vehicle,
-a whole range of report numbers, at a bounded rate; each refusal counted and a bounded sample logged.
-(The reporter never queues a report twice, so a replayed request costs nothing on the bus.)"""
+a whole range of report numbers, each request once (its ``id``) and only while fresh (its ``t``, the
+operation's GNSS time, within ``RESEND_WINDOW_S`` of the agent's), at a bounded rate; each refusal counted
+and a bounded sample logged. (The reporter never queues a report twice either.)"""
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
+import math
 import time
 from typing import Any
 
-__all__ = ["RESEND_BURST", "RESEND_MAX_REPORTS", "RESEND_RATE_PER_S", "ResendPolicy", "resend_body"]
+__all__ = [
+    "RESEND_BURST",
+    "RESEND_MAX_REPORTS",
+    "RESEND_RATE_PER_S",
+    "RESEND_WINDOW_S",
+    "ResendPolicy",
+    "resend_body",
+]
 
 log = logging.getLogger(__name__)
 
 RESEND_RATE_PER_S = 5.0  # resend requests served per second (the ground asks every 1–5 s per range) …
 RESEND_BURST = 40.0  # … with this many at once (one per missing range after an outage)
 RESEND_MAX_REPORTS = 10_000  # reports one request may ask for
+RESEND_WINDOW_S = 120.0  # a request older (or newer) than this, in GNSS time, is stale; ids kept as long
 
 
 def resend_body(payload: object) -> dict[str, Any] | None:
     """A resend request's body if it is one: a JSON object whose ``first`` ≤ ``last`` are whole numbers
-    of reports (1 … 2⁵³), else None."""
+    of reports (1 … 2⁵³), with an ``id`` (≤ 32 characters) and a finite time ``t``, else None."""
     raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
     try:
         body = json.loads(bytes(raw)[:400])
@@ -28,8 +39,10 @@ def resend_body(payload: object) -> dict[str, Any] | None:
         return None
     if not isinstance(body, dict):
         return None
-    first, last = body.get("first"), body.get("last")
+    first, last, rid, t = body.get("first"), body.get("last"), body.get("id"), body.get("t")
     ok = all(isinstance(x, int) and not isinstance(x, bool) and 1 <= x < 2**53 for x in (first, last))
+    ok = ok and isinstance(rid, str) and 0 < len(rid) <= 32
+    ok = ok and isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
     return body if ok and first <= last else None  # type: ignore[operator]
 
 
@@ -40,6 +53,23 @@ class ResendPolicy:
     def __init__(self) -> None:
         self.budget, self.at = RESEND_BURST, time.monotonic()
         self.refused = 0
+        self._seen: collections.OrderedDict[str, float] = collections.OrderedDict()  # id → its t
+
+    def replayed(self, body: dict[str, Any], now_s: float | None) -> str | None:
+        """Why a genuine request must not be served (None: serve it): outside the window of the agent's
+        GNSS time ``now_s`` (None: not known yet), or an id already served. Remembers the id."""
+        rid, t = str(body["id"]), float(body["t"])
+        if now_s is not None:
+            if abs(t - now_s) > RESEND_WINDOW_S:
+                return f"stale ({t - now_s:+.0f} s from this vehicle's GNSS time)"
+            while self._seen and next(iter(self._seen.values())) < now_s - RESEND_WINDOW_S:
+                self._seen.popitem(last=False)
+        if rid in self._seen:
+            return "replayed (its id was served already)"
+        self._seen[rid] = t
+        while len(self._seen) > 10 * RESEND_BURST * RESEND_WINDOW_S:  # bounded whatever the clock says
+            self._seen.popitem(last=False)
+        return None
 
     def allow(self) -> bool:
         """One more request may be served now."""
