@@ -781,3 +781,44 @@ def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+# --- supervised tasks (§4) ----------------------------------------------------------------------
+
+
+async def test_a_failing_one_shot_action_is_an_error_in_the_event_log() -> None:
+    """An in-flight action (a stop heard, a termination, a CR's release) that raised ended silently; now
+    it is an error in the event log, and the finished task is not kept."""
+    from types import SimpleNamespace
+
+    from aoa_rescue.ground.inflight import InFlight
+
+    said: list[tuple[str, str]] = []
+    f: Any = InFlight.__new__(InFlight)
+    f.state = SimpleNamespace(events=SimpleNamespace(log=lambda lv, tx: said.append((lv, tx))))
+    f._side = []
+
+    async def boom() -> None:
+        raise RuntimeError("a bug in an action")
+
+    f._later(boom(), "release alpha/cr")
+    await _until(lambda: bool(said))
+    assert said == [("error", "release alpha/cr failed: RuntimeError: a bug in an action")]
+    assert f._side == []
+
+
+async def test_the_tak_feed_failing_is_said_not_lost(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The TAK feed's task had no watcher: an unexpected exception ended it in silence and the coordinator's
+    map froze. Now the failure is an error in the event log."""
+    from aoa_rescue.ground.tak import TakFeed
+    from aoa_rescue.plan.scenario import TakConfig
+
+    async def broken(_self: Any) -> Any:
+        raise RuntimeError("pytak changed its API")
+
+    monkeypatch.setattr(TakFeed, "_connect", broken)
+    logs: list[tuple[str, str]] = []
+    cfg = TakConfig(url="tcp://127.0.0.1:9", stale_s=30, period_s=0.5)
+    async with TakFeed(cfg, SCENARIO.teams, OP, lambda: None, lambda lv, t: logs.append((lv, t))):
+        await _until(lambda: any(lv == "error" for lv, _ in logs))
+    assert ("error", "TAK feed failed: RuntimeError: pytak changed its API: no more CoT is sent") in logs

@@ -10,11 +10,13 @@ from __future__ import annotations
 import asyncio
 import logging
 import random
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from typing import TypeVar
 
-__all__ = ["Backoff", "cancel_and_wait"]
+__all__ = ["Backoff", "cancel_and_wait", "supervised"]
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 async def cancel_and_wait(tasks: Iterable[asyncio.Task[object]], timeout_s: float = 10.0) -> None:
@@ -32,6 +34,22 @@ async def cancel_and_wait(tasks: Iterable[asyncio.Task[object]], timeout_s: floa
     for t in tasks:
         if t.done() and not t.cancelled() and t.exception() is not None:
             log.debug("task %s ended with %r", t.get_name(), t.exception())
+
+
+def supervised(task: asyncio.Task[T], on_failure: Callable[[str], None] | None = None) -> asyncio.Task[T]:
+    """``task``, watched: if it ends with an exception (not a cancellation), that is logged at ERROR with
+    its traceback and said to ``on_failure`` (an event log), never lost with the task. Returns the task."""
+
+    def ended(t: asyncio.Task[T]) -> None:
+        if t.cancelled() or t.exception() is None:
+            return
+        exc = t.exception()
+        log.error("task %s failed", t.get_name(), exc_info=exc)
+        if on_failure is not None:
+            on_failure(f"{t.get_name()} failed: {type(exc).__name__}: {exc}")
+
+    task.add_done_callback(ended)
+    return task
 
 
 class Backoff:

@@ -11,7 +11,7 @@ import asyncio
 from collections.abc import Coroutine
 from typing import Any
 
-from aoa_rescue.aio import cancel_and_wait
+from aoa_rescue.aio import cancel_and_wait, supervised
 from aoa_rescue.ground.decisions import Decision, terminate, termination_outcome
 from aoa_rescue.ground.replan import Replanner
 from aoa_rescue.ground.state import OperationState
@@ -35,12 +35,15 @@ class InFlight:
         self._side: list[asyncio.Task[None]] = []  # one-shot actions: cancelled at exit
 
     def _later(self, coro: Coroutine[Any, Any, None], name: str) -> None:
-        self._side.append(asyncio.get_running_loop().create_task(coro, name=name))
+        """A one-shot action, kept until it ends; a failure is an error in the event log."""
+        task = asyncio.get_running_loop().create_task(coro, name=name)
+        supervised(task, lambda text: self.state.events.log("error", text))
+        task.add_done_callback(self._side.remove)
+        self._side.append(task)
 
     async def close(self) -> None:
         """Cancel the actions still running (the service is ending)."""
-        await cancel_and_wait(self._side)
-        self._side.clear()
+        await cancel_and_wait(list(self._side))
 
     # --- what the telemetry says ---------------------------------------------------------------------
 

@@ -30,7 +30,7 @@ from typing import Any
 
 import pytak
 
-from aoa_rescue.aio import cancel_and_wait
+from aoa_rescue.aio import cancel_and_wait, supervised
 from aoa_rescue.fusion.fix import Fix
 from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.fusion.team import EstimateStatus, TeamEstimate
@@ -175,7 +175,8 @@ class TakFeed:
         return parser["aoa-rescue"]
 
     async def __aenter__(self) -> TakFeed:
-        self._task = asyncio.get_running_loop().create_task(self._run(), name="tak feed")
+        task = asyncio.get_running_loop().create_task(self._run(), name="TAK feed")
+        self._task = supervised(task, lambda text: self.log("error", f"{text}: no more CoT is sent"))
         return self
 
     async def __aexit__(

@@ -35,6 +35,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from aoa_rescue.aio import supervised
 from aoa_rescue.endpoints import Endpoint, parse_endpoint
 from aoa_rescue.errors import EndpointError
 from aoa_rescue.link.errors import LinkError
@@ -228,6 +229,7 @@ class MavEndpoint:
         self._opened = True
         if self.heartbeat_s:
             self._beat = loop.create_task(self._heartbeats(self.heartbeat_s), name=f"{self.url} heartbeat")
+            supervised(self._beat)
         return self
 
     async def _open_udp(self) -> None:
@@ -257,6 +259,7 @@ class MavEndpoint:
             elif e.mode == "tcp":
                 proto = await self._connect_tcp()
                 self._keeper = loop.create_task(self._keep_connected(proto), name=f"{self.url} reconnect")
+                supervised(self._keeper)
             else:
                 self._open_serial()
         except OSError as exc:

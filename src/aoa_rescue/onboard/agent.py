@@ -30,7 +30,7 @@ from pathlib import Path
 
 import aiomqtt
 
-from aoa_rescue.aio import Backoff, cancel_and_wait
+from aoa_rescue.aio import Backoff, cancel_and_wait, supervised
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.reporter import Reporter
 from aoa_rescue.geodesy import geodetic_to_enu
@@ -210,6 +210,8 @@ class Agent:
                     self._tasks.append(loop.create_task(self._replay(Path(cfg.receiver[7:])), name="replay"))
                 elif cfg.receiver.startswith("serial:"):
                     self._tasks.append(loop.create_task(self._serial(cfg.receiver[7:]), name="receiver"))
+                for task in self._tasks:  # a part that fails is logged at ERROR, and ends the agent (loudly)
+                    supervised(task)
                 try:
                     await asyncio.gather(*self._tasks)
                 finally:
