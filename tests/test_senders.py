@@ -157,13 +157,19 @@ def test_sync_pairs_must_advance_at_a_plausible_rate() -> None:
     st.lists(
         st.one_of(
             st.tuples(st.just("SYNC"), st.integers(-5, 2**41), st.integers(-5, 2**40)),
+            st.tuples(  # with the PPS's qErr (ps), any size and sign, or not a number
+                st.just("SYNC"),
+                st.integers(-5, 2**41),
+                st.integers(-5, 2**40),
+                st.one_of(st.integers(-(2**63), 2**63), st.floats(), st.text(max_size=6)),
+            ),
             st.tuples(st.just("RX"), st.integers(-5, 2**33), st.integers(-5, 2**41)),
             st.tuples(st.text(max_size=12), st.text(max_size=12), st.text(max_size=12)),
         ),
         max_size=60,
     )
 )
-def test_any_receiver_lines_are_taken_or_counted_never_raised(lines: list[tuple[Any, Any, Any]]) -> None:
+def test_any_receiver_lines_are_taken_or_counted_never_raised(lines: list[tuple[Any, ...]]) -> None:
     """Jittered, backward, repeated, gapped and garbage lines: the driver never raises, and every arrival
     it makes could be a measurement."""
     rx = SerialReceiver(base_unix_s=1_800_000_000.0)
@@ -526,7 +532,7 @@ def test_an_odd_pps_edge_is_gated_and_a_stopped_pps_stops_measuring() -> None:
 def test_gnss_time_corrects_a_clock_over_a_second_off_and_says_it_once() -> None:
     """The median of the vehicles' offsets corrects the ground's clock only beyond a second (the link's
     latency stays below it); a receiver without a fix (time before 2020) is refused and counted."""
-    from aoa_rescue.ground.gnsstime import GnssTime
+    from aoa_rescue.gnsstime import GnssTime
 
     g = GnssTime()
     assert g.offset_s() is None and g.correction_s() == 0.0
@@ -822,3 +828,40 @@ async def test_the_tak_feed_failing_is_said_not_lost(monkeypatch: pytest.MonkeyP
     async with TakFeed(cfg, SCENARIO.teams, OP, lambda: None, lambda lv, t: logs.append((lv, t))):
         await _until(lambda: any(lv == "error" for lv, _ in logs))
     assert ("error", "TAK feed failed: RuntimeError: pytak changed its API: no more CoT is sent") in logs
+
+
+def test_collect_keeps_the_agents_gnss_time_from_their_live_statuses() -> None:
+    """§5 for ``collect`` (no MAVLink to learn GNSS time from): the laptop is 5 min behind; a live signed
+    status carries the agent's GNSS time, the collector's clock follows it, and a report stamped in GNSS
+    time is accepted. A retained status (it may be hours old) or an unsigned one moves nothing."""
+    import time
+
+    from aoa_rescue.report import Measurement, ToaReport, toa_topic
+
+    off_s = 300.0
+    gnss_now = time.time() + off_s
+    said: list[str] = []
+    with Store(":memory:") as store:
+        col = Collector(
+            SCENARIO, store, _Address(), {"alpha": 3}, op=OP, started_s=gnss_now - 60, keys={"alpha": KEY},
+            on_event=lambda _lv, tx: said.append(tx),
+        )  # fmt: skip
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(gnss_now + 10)) + ".000000Z"
+        m = Measurement("alpha", "cr", "center", 0, 3, 10**13, 46.519, 6.567, 20.0, stamp)
+        r = ToaReport.of(m, OP, 1).signed(KEY)
+        topic = status_topic(OP, "alpha", "cr")
+        with store.transaction():
+            assert col.handle(toa_topic(OP, "alpha", "cr"), r.to_json()) is Outcome.REJECTED  # 5 min ahead
+        unsigned = json.dumps({"state": "online", "t": gnss_now}).encode()
+        col.handle_batch([(topic, unsigned, 1)])
+        col.handle_batch(
+            [(topic, status_payload("online", 0, key=KEY, topic=topic, time_s=gnss_now), 1)], [True]
+        )
+        assert col.statuses.gnss.offset_s() is None and abs(col.now_s() - time.time()) < 1.0
+        col.handle_batch([(topic, status_payload("online", 0, key=KEY, topic=topic, time_s=gnss_now), 1)])
+        assert abs(col.now_s() - gnss_now) < 1.0
+        clock = [t for t in said if "GNSS time" in t]
+        assert len(clock) == 1 and "300.0 s behind the vehicles' GNSS time" in clock[0], said
+        r2 = ToaReport.of(replace(m, pulse=4), OP, 2).signed(KEY)
+        with store.transaction():
+            assert col.handle(toa_topic(OP, "alpha", "cr"), r2.to_json()) is Outcome.ACCEPTED, col.counts

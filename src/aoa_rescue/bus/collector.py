@@ -222,6 +222,12 @@ class Collector:
         self._estimate_version = -1
         self.counts["resumed"] = len(self._reports)
 
+    def now_s(self) -> float:
+        """The operation's time: ``clock``, corrected by the agents' GNSS time in their live statuses when
+        it is more than a second off (``collect`` has no MAVLink to learn it from; ``run``'s clock is
+        already GNSS time, and the correction is then 0)."""
+        return self.clock() + self.statuses.gnss.correction_s()
+
     def _pulse_cap(self, team: str, role: Role) -> int:
         """Most pulses a vehicle can hear at one stop: 4× the hover's for an explorer, all stops' for the CR."""
         t = self._teams[team]
@@ -314,7 +320,7 @@ class Collector:
             )
         r.check_signature(key)
         t = r.time_s
-        now = self.clock()
+        now = self.now_s()
         if t is None or not self.started_s - TIME_MARGIN_S <= t <= now + TIME_MARGIN_S:
             raise ReportError(
                 RejectReason.OUT_OF_TIME,
@@ -358,10 +364,14 @@ class Collector:
                 f"DToA {dtoa:.1f} m with pulse {r.pulse} exceeds the {baseline:.1f} m baseline",
             )
 
-    def handle_batch(self, messages: Sequence[tuple[str, bytes, int]]) -> list[Outcome | None]:
-        """Handle messages in one durable transaction (status messages give None)."""
+    def handle_batch(
+        self, messages: Sequence[tuple[str, bytes, int]], retained: Sequence[bool] | None = None
+    ) -> list[Outcome | None]:
+        """Handle messages in one durable transaction (status messages give None); ``retained``: which
+        were the broker's retained copies (default: none)."""
+        flags = retained if retained is not None else [False] * len(messages)
         with self.store.transaction():
-            out = [self._on_message(t, p, q) for t, p, q in messages]
+            out = [self._on_message(t, p, q, r) for (t, p, q), r in zip(messages, flags, strict=True)]
             self.store.set_meta("counts", json.dumps(self.counts, sort_keys=True))
         return out
 
@@ -466,7 +476,7 @@ class Collector:
                     "first": first,
                     "last": last,
                     "id": secrets.token_hex(8),
-                    "t": round(self.clock(), 3),
+                    "t": round(self.now_s(), 3),
                 }
                 key = self.keys.get(g.team)
                 if key is not None:  # the agent serves only requests its team's key signed
@@ -553,7 +563,7 @@ class Collector:
             batch.append(m)
             if len(c.messages) and len(batch) < BATCH:
                 continue
-            self.handle_batch([(str(m.topic), _payload(m), m.qos) for m in batch])
+            self.handle_batch([(str(m.topic), _payload(m), m.qos) for m in batch], [m.retain for m in batch])
             for m in batch:  # after the commit, in the order received (MQTT 3.1.1 §4.6)
                 if m.qos > 0:
                     c._client.ack(m.mid, m.qos)
@@ -563,19 +573,19 @@ class Collector:
         if self.on_event is not None:
             self.on_event(level, text)
 
-    def _on_message(self, topic: str, payload: bytes, qos: int) -> Outcome | None:
+    def _on_message(self, topic: str, payload: bytes, qos: int, retained: bool = False) -> Outcome | None:
         parts = topic.split("/")
         if len(parts) == 6 and parts[5] == "status":
-            self._on_status(topic, (parts[3], parts[4]), payload)
+            self._on_status(topic, (parts[3], parts[4]), payload, retained)
             return None
         return self.handle(topic, payload, qos)
 
-    def _on_status(self, topic: str, key: tuple[str, str], payload: bytes) -> None:
+    def _on_status(self, topic: str, key: tuple[str, str], payload: bytes, retained: bool) -> None:
         if key not in self._roles:
             self.counts["ignored:status_of_unknown_vehicle"] += 1
             return
         cap = self._cap[key] * max(1, self.stop_range.get(key[0], 1))  # more than it could ever have made
-        self.statuses.take(topic, key, payload, cap)
+        self.statuses.take(topic, key, payload, cap, None if retained else self.clock())
 
 
 def _payload(m: aiomqtt.Message) -> bytes:

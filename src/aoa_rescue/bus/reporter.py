@@ -37,6 +37,7 @@ def status_payload(
     *,
     key: bytes | None = None,
     topic: str = "",
+    time_s: float | None = None,
 ) -> bytes:
     """The JSON of a vehicle's status topic (``health``: the onboard agent's sensor and time source),
     signed with the team's ``key`` over ``topic`` and body: the ground trusts a status (the count of
@@ -46,6 +47,8 @@ def status_payload(
         body["last_seq"] = last_seq
     if health:
         body["health"] = dict(health)
+    if time_s is not None:  # the vehicle's GNSS time: a ground without MAVLink (``collect``) keeps it
+        body["t"] = round(time_s, 3)
     if key is not None:
         body["sig"] = control_sig(key, topic, body)
     return json.dumps(body, sort_keys=True).encode()
@@ -64,9 +67,11 @@ class Reporter:
         retry_s: float = 0.2,
         window: int = 16,
         on_acked: Callable[[ToaReport], None] | None = None,
+        gnss_time: Callable[[], float | None] | None = None,
     ) -> None:
         self.address, self.op, self.team, self.vehicle = address, op, team, vehicle
         self.key, self.retry_s, self.window, self.on_acked = key, retry_s, window, on_acked
+        self.gnss_time = gnss_time
         self._pending: collections.deque[ToaReport] = collections.deque()
         self._queued: collections.Counter[int] = collections.Counter()  # seq → times in ``_pending``
         self.skipped_resends = 0  # asked again while still queued: not queued twice
@@ -147,7 +152,8 @@ class Reporter:
     async def _announce(self, c: aiomqtt.Client) -> None:
         now = (self.last_seq, json.dumps(self.health, sort_keys=True))
         if self._announced != now:
-            body = status_payload("online", now[0], self.health, key=self.key, topic=self._status)
+            t = None if self.gnss_time is None else self.gnss_time()
+            body = status_payload("online", now[0], self.health, key=self.key, topic=self._status, time_s=t)
             await c.publish(self._status, body, qos=1, retain=True, timeout=5.0)
             self._announced = now
 

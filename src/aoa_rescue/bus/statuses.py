@@ -10,6 +10,7 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
+from aoa_rescue.gnsstime import GnssTime
 from aoa_rescue.report import MAX_PAYLOAD_BYTES, control_signed
 
 __all__ = ["StatusBook"]
@@ -17,6 +18,7 @@ __all__ = ["StatusBook"]
 log = logging.getLogger(__name__)
 
 Key = tuple[str, str]  # (team, vehicle)
+STATUS_OFF_AFTER_S = 10.0  # the statuses' GNSS time corrects the collector's clock beyond this
 
 
 class StatusBook:
@@ -34,12 +36,25 @@ class StatusBook:
         self.health: dict[Key, str] = {}
         self.fields: dict[Key, dict[str, str]] = {}  # the last signed health, field by field
         self.announced: dict[Key, int] = {}
+        # the agents' GNSS time in their live statuses: a broker's latency (times a simulation's speed-up)
+        # is in it, so only an offset the collector's window would notice corrects its clock
+        self.gnss = GnssTime(off_after_s=STATUS_OFF_AFTER_S)
 
-    def take(self, topic: str, key: Key, payload: bytes, max_seq: int) -> None:
-        """One message on a known vehicle's status topic; ``max_seq``: more reports than it could make."""
+    def take(
+        self, topic: str, key: Key, payload: bytes, max_seq: int, live_at_s: float | None = None
+    ) -> None:
+        """One message on a known vehicle's status topic; ``max_seq``: more reports than it could make;
+        ``live_at_s``: the ground's clock when a live (not retained) status arrived, whose GNSS time
+        ``t`` then says how far off that clock is."""
         body = self._body(topic, key, payload)
         if body is None:
             return
+        t = body.get("t")
+        if live_at_s is not None and isinstance(t, (int, float)) and not isinstance(t, bool):
+            said = self.gnss.take(key, float(t), live_at_s)
+            if said is not None:
+                log.warning("%s", said)
+                self.on_event("warning", said)
         state = str(body["state"])[:20]
         seq = body.get("last_seq")
         if isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= max_seq:

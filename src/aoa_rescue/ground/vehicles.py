@@ -9,8 +9,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from aoa_rescue.gnsstime import GnssTime
 from aoa_rescue.ground.events import EventLog
-from aoa_rescue.ground.gnsstime import GnssTime
 from aoa_rescue.link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
 from aoa_rescue.link.health import TELEMETRY, Readiness
 from aoa_rescue.link.transport import MavEndpoint, Message

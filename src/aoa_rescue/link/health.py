@@ -30,7 +30,7 @@ PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK
 TELEMETRY: dict[str, tuple[int, float]] = {
     "SYS_STATUS": (1, 1.0),
     "GPS_RAW_INT": (24, 1.0),
-    "SYSTEM_TIME": (2, 1.0),  # GNSS time: the operation's clock (``ground.gnsstime``)
+    "SYSTEM_TIME": (2, 1.0),  # GNSS time: the operation's clock (``gnsstime``)
     "GLOBAL_POSITION_INT": (33, 0.2),
     "MISSION_CURRENT": (42, 1.0),
     "EKF_STATUS_REPORT": (193, 1.0),

@@ -188,6 +188,7 @@ class Agent:
                 cfg.vehicle.name,
                 key=cfg.key,
                 on_acked=lambda r: outbox.acked(r.seq),
+                gnss_time=self._gnss_now,
             )
             self.reporter.last_seq = outbox.last_seq
             self._last_stop = outbox.last_stop()
