@@ -57,8 +57,13 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         await asyncio.wait_for(app.wait_ready(), 30)
         g = app.ground
         assert g is not None
+        table = app.query_one("#vehicles", DataTable)
+        # before the upload each agent holds an empty mission: the agent column says so (issue 21 §1)
+        assert str(table.get_cell("alpha/er1 (sysid 2)", "agent")) in ("nomis", "none", "join?")
         await pilot.press("u")
         await until(pilot, lambda: all(v.uploaded for v in g.vehicles.values()))
+        # once each agent has downloaded the uploaded mission, every row says ok
+        await until(pilot, lambda: all(str(table.get_cell(lb, "agent")) == "ok" for lb in g.vehicles), 30)
         await pilot.press("s")
         await pilot.press("y")  # "Arm and launch ALL vehicles?"
         await until(pilot, lambda: any(v.armed for v in g.vehicles.values()), 60)
@@ -94,7 +99,6 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
         assert "X fix" in shown and "compass" in shown and "A" in shown
         assert "+ CR, 1/2 ER stops, * bearing" in shown and "*" in shown.split("alpha:")[0]
         await pilot.press("m")
-        table = app.query_one("#vehicles", DataTable)
         assert table.row_count == 9
         per_stop = str(table.get_cell("bravo/er1 (sysid 5)", "rep"))
         assert re.fullmatch(r"[1-9]{4}", per_stop), per_stop  # one digit per stop, none missing

@@ -220,6 +220,30 @@ def test_field_processes_end_to_end(tmp_path: Path) -> None:
         assert "joined operation" in said and "mission of" in said and "measuring stop 1 " in said, said
 
 
+@pytest.mark.slow
+def test_two_sorties_in_a_row_with_the_same_agents(tmp_path: Path) -> None:
+    """Issue 21 §2: the agents (no ``--op``) stayed on the first operation when it ended, and a second
+    sortie flew its whole mission for 0 reports (now its start would be refused: "no agent in this
+    operation"). An agent follows operations: when the ground says its operation has finished, it
+    delivers what is left and joins the next genuine claim. Two runs in a row, the same agent and vehicle
+    processes: both complete, each store holds its own operation's reports."""
+    with field_of(tmp_path) as f:
+        ops = []
+        for k in (1, 2):
+            run = f.run(tmp_path / f"out{k}")
+            doc = _finish(f, run)
+            ops.append(doc["operation"])
+            assert _stored(tmp_path / f"out{k}", "er1"), k
+        assert ops[0] != ops[1]
+        assert all(p.poll() is None for p in f.agents.values())  # the same processes served both
+        said = f.log("er1").read_text()
+        assert said.count("joined operation") == 2, said
+        assert f"operation {ops[0]} finished by its ground station; everything delivered" in said, said
+        for k, op in zip((1, 2), ops, strict=True):
+            with Store(tmp_path / f"out{k}" / "operation.db") as st:
+                assert {r.op for r in st.reports()} == {op}
+
+
 def _until_measured(f: Field, run: subprocess.Popen[str], n: int) -> None:
     """Until er1's agent has committed ``n`` reports (bounded; the run must still be going)."""
     deadline = time.monotonic() + 120

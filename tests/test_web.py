@@ -106,6 +106,13 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             assert await page.evaluate(VISIBLE_JS, "path.aoa-grid") >= 4  # no basemap: the metric grid
             await page.click("#act-upload")
             await until(lambda: all(v.uploaded for v in g.vehicles.values()), 60)
+            # each agent's state, as the page's vehicle table shows it: ok once it holds the uploaded mission
+            agents_js = (
+                "() => [...document.querySelectorAll('#vehicles tbody tr')].map(r => r.cells[5].textContent)"
+            )
+            await until_page(
+                page, f"() => ({agents_js})().length === 9 && ({agents_js})().every(t => t === 'ok')"
+            )
             await page.click("#act-hold")  # the dialog is dismissed: nothing is sent
             await page.click("#act-start")  # accepted: every vehicle arms and flies
             await until(lambda: len(asked) == 2)

@@ -56,6 +56,30 @@ class Confirm(ModalScreen[bool]):
         self.dismiss(yes)
 
 
+COLUMNS = ("vehicle", "link", "mode", "arm", "alt", "bat", "stop", "rep", "agent")
+# the agent's reason, in at most five characters (the event log has it whole when start waits for it)
+_AGENT_SHORT = (
+    ("no agent", "none"),
+    ("agent offline", "off"),
+    ("its mission (", "plan≠"),
+    ("its mission has no stops", "nomis"),
+    ("no mission", "nomis"),
+    ("no GNSS", "nogps"),
+    ("no position", "nopos"),
+    ("receiver", "rx!"),
+    ("outbox", "disk!"),
+    ("not in an operation", "join?"),
+)
+
+
+def agent_cell(said: str) -> Text:
+    """The vehicle's onboard agent as the console's ``agent`` column shows it: ``ok`` or a short red word."""
+    if said == "ok":
+        return Text("ok", style="green")
+    short = next((word for start, word in _AGENT_SHORT if said.startswith(start)), said[:5])
+    return Text(short, style="bold red")
+
+
 class ConsoleApp(App[None]):
     """See the module docstring. ``make_ground`` builds the service once the app's event loop runs."""
 
@@ -106,7 +130,7 @@ class ConsoleApp(App[None]):
     async def on_mount(self) -> None:
         self.title = "aoa-rescue"
         table = self.query_one("#vehicles", DataTable)
-        for col in ("vehicle", "link", "mode", "arm", "alt", "bat", "stop", "rep"):
+        for col in COLUMNS:
             table.add_column(col, key=col)
         self.run_worker(self._serve(), exclusive=True, name="ground")
         self.set_interval(0.25, self.refresh_panels)
@@ -198,13 +222,12 @@ class ConsoleApp(App[None]):
                 "–" if v.battery_pct is None else f"{v.battery_pct}",
                 stop,
                 rep,
+                agent_cell(g.commands.agent_says(v)),
             ]
             if label not in table.rows:
                 table.add_row(*row, key=label)
             else:
-                for col, value in zip(
-                    ("vehicle", "link", "mode", "arm", "alt", "bat", "stop", "rep"), row, strict=True
-                ):
+                for col, value in zip(COLUMNS, row, strict=True):
                     table.update_cell(label, col, value)
 
     def _estimate(self, g: Ground) -> None:

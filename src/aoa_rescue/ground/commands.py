@@ -11,6 +11,7 @@ import numpy as np
 
 from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.ground.state import OperationState
+from aoa_rescue.ground.vehicles import VehicleState
 from aoa_rescue.link.commands import VehicleControl
 from aoa_rescue.link.errors import LinkError, NotReadyError
 from aoa_rescue.link.fleet import UploadOutcome, upload_with
@@ -96,6 +97,15 @@ class Commands:
             return False
         return await self._each("start", lambda c: c.start_mission(READY_TIMEOUT_S))
 
+    def agent_says(self, v: VehicleState) -> str:
+        """What the vehicle's onboard agent says of its measuring ("ok", or why not): online in this
+        operation, on the team's key, with the mission uploaded (an old or empty one would measure
+        nothing, or the wrong stops), GNSS time, a position and a healthy receiver."""
+        col = self.state.collector
+        if col is None:
+            return "no collector yet"
+        return col.statuses.measuring((v.mission.team, v.mission.vehicle), v.mission.fingerprint)
+
     async def agents_measuring(self, timeout_s: float | None = None) -> bool:
         """Before arming: every vehicle's onboard agent says, in its signed status in this operation,
         that it can measure (joined, the uploaded mission downloaded, GNSS time, a position, the receiver
@@ -112,14 +122,7 @@ class Commands:
             why = {
                 v.label: reason
                 for v in self.state.vehicles.values()
-                # its agent must have downloaded the mission uploaded (an old or empty one would measure
-                # nothing, or the wrong stops)
-                if (
-                    reason := col.statuses.measuring(
-                        (v.mission.team, v.mission.vehicle), v.mission.fingerprint
-                    )
-                )
-                != "ok"
+                if (reason := self.agent_says(v)) != "ok"
             }
             excused = {lb: r for lb, r in why.items() if _short(lb) in self.state.fly_without}
             blocking = {lb: r for lb, r in why.items() if lb not in excused}

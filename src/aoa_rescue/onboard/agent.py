@@ -16,11 +16,15 @@ What it does, in order of the data:
    flight); re-sends what the ground asks for again (``resend_topic``).
 6. Says how it is: the retained status (last will ``offline``) with its receiver's and time source's
    health, and a STATUSTEXT to the ground station (routed by the autopilot) when one fails.
+7. Without ``--op`` it follows operations: once its operation's ground station says ``finished`` (its
+   signed claim), it delivers what is left (bounded) and waits for the next genuine claim, so the same
+   process serves successive sorties.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import time
@@ -51,7 +55,13 @@ from aoa_rescue.onboard.resend import RESEND_MAX_REPORTS, ResendPolicy, resend_b
 from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
 from aoa_rescue.plan.missions.items import MavCmd, MissionItem, stops_fingerprint
 from aoa_rescue.plan.scenario import Scenario, TeamConfig, VehicleConfig
-from aoa_rescue.report import Measurement, control_signed, resend_topic
+from aoa_rescue.report import (
+    MAX_PAYLOAD_BYTES,
+    Measurement,
+    control_signed,
+    ground_status_topic,
+    resend_topic,
+)
 
 __all__ = ["Agent", "AgentConfig", "find_operation"]
 
@@ -63,6 +73,7 @@ STEADY_M_S = 0.3  # a hover is steady below this speed
 REFRESH_AFTER_S = 1.0  # a steady hover away from its stored item this long: the mission changed
 POSITION_HZ = 20.0
 TIME_LOST_S = 5.0  # no SYSTEM_TIME with GNSS time for this long: the time source has failed
+FINISH_DRAIN_S = 30.0  # an operation finished: its last reports get this long to reach the broker
 COUNTS_EVERY_S = 60.0  # the agent's counts go to its log this often
 STATUS_REPEAT_S = 10.0  # a failure that lasts is said again this often (a ground station may join late)
 MAV_SEVERITY_WARNING = 4
@@ -114,6 +125,11 @@ class Agent:
 
     def __init__(self, cfg: AgentConfig) -> None:
         self.cfg = cfg
+        self.operations = 0  # operations served (joined) by this process
+        self._fresh()
+
+    def _fresh(self) -> None:
+        """Everything that belongs to one operation, as at its start (the next operation starts clean)."""
         self.track = PositionTrack()
         self.time = TimeBase()
         self.state = AgentState()
@@ -168,9 +184,20 @@ class Agent:
         return (lambda _seq: None) if m is None else m.stops.get
 
     async def run(self) -> None:
-        """Find the operation, open the outbox, the link and the publisher; run until cancelled."""
+        """Serve operations until cancelled: with ``cfg.op`` that one; else the newest genuine claim, and
+        when its ground station says it has finished, the next one (the same process serves successive
+        sorties: an agent left on an ended operation would fly for nobody)."""
+        while True:
+            await self._operation()
+            self._fresh()
+
+    async def _operation(self) -> None:
+        """Find the operation, open the outbox, the link and the publisher; run until cancelled, or (when
+        following operations) until the operation's genuine claim says ``finished`` and the outbox is
+        delivered (bounded: ``FINISH_DRAIN_S``; what is left stays in its outbox file)."""
         cfg = self.cfg
         self.op, self.base_s = await find_operation(cfg.broker, cfg.op, team=cfg.team.name, key=cfg.key)
+        self.operations += 1
         log.info(
             "%s/%s: joined operation %s (claimed by its ground station; ToA base %.3f)",
             cfg.team.name,
@@ -207,6 +234,8 @@ class Agent:
                     loop.create_task(self._resends(), name="resend requests"),
                     loop.create_task(self._health(), name="health"),
                 ]
+                if cfg.op is None:  # following operations: this one ends with its ground's word
+                    self._tasks.append(loop.create_task(self._until_finished(), name="operation end"))
                 if cfg.receiver.startswith("replay:"):
                     self._tasks.append(loop.create_task(self._replay(Path(cfg.receiver[7:])), name="replay"))
                 elif cfg.receiver.startswith("serial:"):
@@ -214,10 +243,47 @@ class Agent:
                 for task in self._tasks:  # a part that fails is logged at ERROR, and ends the agent (loudly)
                     supervised(task)
                 try:
-                    await asyncio.gather(*self._tasks)
+                    done, _ = await asyncio.wait(self._tasks, return_when=asyncio.FIRST_COMPLETED)
+                    for t in done:
+                        t.result()  # a part that failed ends the agent (it was logged at ERROR)
+                    delivered = await self.reporter.flush(FINISH_DRAIN_S)
+                    log.info(
+                        "operation %s finished by its ground station; %s; now waiting for the next one",
+                        self.op,
+                        "everything delivered" if delivered else f"undelivered reports stay in {path}",
+                    )
                 finally:
                     await cancel_and_wait([*self._tasks, *self._side])
                     log.info("stopping: %s", self.counts_line())
+
+    async def _until_finished(self) -> None:
+        """Return once this operation's claim, signed with the team's key, says ``finished`` (an ``offline``
+        ground station may come back and resume: the agent stays)."""
+        cfg = self.cfg
+        topic = ground_status_topic(self.op)
+        client_id = f"aoa-agent-{self.op}-{cfg.team.name}-{cfg.vehicle.name}-end"
+        backoff = Backoff(0.5)
+        while True:
+            try:
+                async with cfg.broker.client(client_id, clean_session=True) as c:
+                    await c.subscribe(topic, qos=1)
+                    backoff.reset()
+                    async for m in c.messages:
+                        if str(m.topic) == topic and self._finished_claim(topic, m.payload):
+                            return
+            except aiomqtt.MqttError:
+                await backoff.wait()
+
+    def _finished_claim(self, topic: str, payload: object) -> bool:
+        raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
+        try:
+            body = json.loads(bytes(raw)[:MAX_PAYLOAD_BYTES])
+        except (ValueError, RecursionError):
+            return False
+        if not isinstance(body, dict) or body.get("state") != "finished":
+            return False
+        key = self.cfg.key
+        return key is None or control_signed(key, topic, body, self.cfg.team.name)
 
     def _make_receiver(self) -> None:
         cfg = self.cfg

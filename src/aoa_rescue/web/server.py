@@ -290,6 +290,7 @@ class MapServer:
                     "stops": len(m.stop_items) if explorer else 1,
                     "lat_deg": v.lat_deg,
                     "lon_deg": v.lon_deg,
+                    "agent": g.commands.agent_says(v),  # "ok" or why its agent cannot measure
                 }
             )
         est = g.estimate

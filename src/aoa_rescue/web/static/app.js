@@ -148,6 +148,7 @@ function panel(st) {
     v.mode + (v.armed ? " ⚡" : ""),
     v.alt_m === null ? "–" : v.alt_m.toFixed(0),
     v.role === "explorer" ? `${v.stop}/${v.stops}` : (v.stop ? "hov" : "–"),
+    v.agent === "ok" ? badge("ok", "ok") : badge(v.agent, "bad"),
   ])));
   const ev = document.getElementById("events");
   ev.replaceChildren(...st.events.map(e => { const li = document.createElement("li"); li.textContent = e.text; li.className = e.level; return li; }));
