@@ -244,6 +244,32 @@ def test_two_sorties_in_a_row_with_the_same_agents(tmp_path: Path) -> None:
                 assert {r.op for r in st.reports()} == {op}
 
 
+@pytest.mark.slow
+def test_no_drone_arms_while_an_agent_is_missing_or_on_another_key(tmp_path: Path) -> None:
+    """Issue 21 §1 with the field processes: er1's agent runs on another team key (two laptops each made
+    one), the CR's is not started. ``run`` uploads, waits its 30 s for the agents, then refuses the start
+    naming both vehicles with the reason and the way out; no vehicle arms (exit 2)."""
+    with field_of(tmp_path) as f:
+        for name in ("cr", "er1"):
+            f.agents[name].kill()
+            f.agents[name].wait(10)
+        f.env = f.env | {"AOA_REPORT_KEY_ALPHA": "ab" * 32}  # the other laptop's key
+        f.agent("er1", f.ports[1])
+        f.env = f.env | {"AOA_REPORT_KEY_ALPHA": KEY}
+        run = f.run(tmp_path / "out")
+        _out, err = run.communicate(timeout=150)
+        assert run.returncode == 2, err[-3000:]
+        refused = [line for line in err.splitlines() if "start refused" in line]
+        assert any(line.startswith("error: alpha/cr (sysid 1): start refused") for line in refused), err
+        assert any("alpha/er1 (sysid 2): start refused" in line for line in refused), err
+        assert "no agent in this operation (not running, or on another team key?)" in err
+        assert "--fly-without alpha/er1" in err
+        said = f.log("er1").read_text()
+        assert "not signed with team alpha's key" in said, said  # the agent on the drone says why too
+        with Store(tmp_path / "out" / "operation.db") as st:
+            assert st.count() == 0
+
+
 def _until_measured(f: Field, run: subprocess.Popen[str], n: int) -> None:
     """Until er1's agent has committed ``n`` reports (bounded; the run must still be going)."""
     deadline = time.monotonic() + 120
