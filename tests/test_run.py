@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -255,13 +257,12 @@ def test_an_expired_flight_bound_still_gives_the_estimate_marked_incomplete(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Issue 21 §4: when the flight bound expired, ``run`` exited 2 and printed no estimate though the
-    store held every stop flown. The bound here is a third of the simulated flight: the estimate of the
+    store held every stop flown. The bound here is a third of the simulated flight (in simulated seconds,
+    as every simulated flight's bound now is: a wall-clock one expired on a loaded machine): the estimate of the
     stops flown by then is printed and written, marked INCOMPLETE with the reason, and the exit is 1."""
     from aoa_rescue.simulation.fleet import SimulatedFleet
 
-    monkeypatch.setattr(
-        SimulatedFleet, "flight_bound_s", lambda self, planned_s: planned_s / self.speedup / 2
-    )
+    monkeypatch.setattr(SimulatedFleet, "flight_bound_s", lambda _self, planned_s: planned_s / 3)
     scenario = with_free_ports("single-trf", tmp_path)
     assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "out")]) == 1
     out = capsys.readouterr()
@@ -269,3 +270,24 @@ def test_an_expired_flight_bound_still_gives_the_estimate_marked_incomplete(
     assert doc["complete"] is False and "missions not complete after" in doc["ended_early"]
     assert doc["teams"][0]["bearing_deg"] is not None and doc["teams"][0]["stops_used"] >= 1
     assert "INCOMPLETE: the flight was not followed to its end" in out.err
+
+
+async def test_a_simulated_flight_bound_runs_on_the_simulated_clock() -> None:
+    """Issue 21 §4: the flight bound was wall time while the simulated clock slows down under load, so a
+    starved machine ended flights that were fine. Measured on the fleet's clock, a bound long passed on
+    the wall has not expired while that clock stands still; the wall bound still ends a stuck one."""
+    from types import SimpleNamespace
+
+    from aoa_rescue.ground.ending import wait_landed
+    from aoa_rescue.link.errors import LinkError
+
+    loop = asyncio.get_running_loop()
+    landed_at = loop.time() + 0.5
+    v: Any = SimpleNamespace(landed=lambda: loop.time() > landed_at, label="alpha/er1")
+    sim_s = 0.0  # the simulation starved: its clock does not move
+    await wait_landed({"er1": v}, lambda: None, 0.1, lambda: sim_s, wall_bound_s=5.0)  # no error
+    stuck: Any = SimpleNamespace(landed=lambda: False, label="alpha/er2")
+    t0 = loop.time()
+    with pytest.raises(LinkError, match="missions not complete after 0 s of the fleet's clock: alpha/er2"):
+        await wait_landed({"er2": stuck}, lambda: None, 0.1, lambda: sim_s, wall_bound_s=0.3)
+    assert 0.25 < loop.time() - t0 < 3.0

@@ -38,17 +38,24 @@ def landing_report(vehicles: Mapping[str, VehicleState]) -> list[tuple[str, bool
 
 
 async def wait_landed(
-    vehicles: Mapping[str, VehicleState], check: Callable[[], None], timeout_s: float
+    vehicles: Mapping[str, VehicleState],
+    check: Callable[[], None],
+    timeout_s: float,
+    clock: Callable[[], float] | None = None,
+    wall_bound_s: float | None = None,
 ) -> None:
     """Until every vehicle has landed (``check`` raising if the service failed; LinkError after
-    ``timeout_s``, naming the vehicles still out)."""
+    ``timeout_s`` of ``clock`` (default: the loop's), or ``wall_bound_s`` of the loop's clock whatever
+    ``clock`` does, naming the vehicles still out)."""
     loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
+    now = clock or loop.time
+    deadline, wall_deadline = now() + timeout_s, loop.time() + (wall_bound_s or timeout_s)
     while not all_landed(vehicles):
         check()
-        if loop.time() > deadline:
+        if now() > deadline or loop.time() > wall_deadline:
             late = [v.label for v in vehicles.values() if not v.landed()]
-            raise LinkError(f"missions not complete after {timeout_s:.0f} s: {', '.join(late)}")
+            waited = f"{timeout_s:.0f} s" + ("" if clock is None else " of the fleet's clock")
+            raise LinkError(f"missions not complete after {waited}: {', '.join(late)}")
         await asyncio.sleep(0.05)
 
 

@@ -86,7 +86,8 @@ class Fleet(Protocol):
 
     ``links`` maps a scenario link to the one the ground uses (empty: the scenario's); ``local``: the
     vehicles run on this machine and can reach an embedded broker; ``resumable``: an unfinished store may
-    be resumed (a simulation's vehicles start again at pulse 0, so it may not)."""
+    be resumed (a simulation's vehicles start again at pulse 0, so it may not); ``flight_bound_s`` is in
+    the seconds of ``flight_clock_s`` (a simulation's: simulated seconds, which slow down under load)."""
 
     links: dict[str, str]
     local: bool
@@ -98,6 +99,8 @@ class Fleet(Protocol):
     def report_keys(self, scenario: Scenario, kept: str | None) -> tuple[dict[str, bytes], bool]: ...
 
     def flight_bound_s(self, planned_s: float) -> float: ...
+
+    def flight_clock_s(self) -> float: ...
 
     async def start(self, ctx: FleetContext, missions: MissionSet) -> None: ...
 
@@ -131,6 +134,10 @@ class FieldFleet:
     def flight_bound_s(self, planned_s: float) -> float:
         """A generous bound on the flight: ``FLIGHT_BOUND_FACTOR`` × the planned schedule + a margin."""
         return FLIGHT_BOUND_FACTOR * planned_s + FLIGHT_BOUND_MARGIN_S
+
+    def flight_clock_s(self) -> float:
+        """The clock the flight bound is measured on: the wall's."""
+        return time.monotonic()
 
     async def start(self, ctx: FleetContext, missions: MissionSet) -> None:
         """Nothing to start: the drones are switched on by their crews."""

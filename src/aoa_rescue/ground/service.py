@@ -27,7 +27,7 @@ from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.ground.commands import READY_TIMEOUT_S, Commands
 from aoa_rescue.ground.ending import all_landed, drain, landing_report, wait_landed
 from aoa_rescue.ground.events import Event, EventLog
-from aoa_rescue.ground.fleet import FieldFleet, Fleet, FleetContext, OperationClock
+from aoa_rescue.ground.fleet import FLIGHT_BOUND_MARGIN_S, FieldFleet, Fleet, FleetContext, OperationClock
 from aoa_rescue.ground.inflight import InFlight
 from aoa_rescue.ground.links import open_links
 from aoa_rescue.ground.mapping import operation_geojson
@@ -55,6 +55,7 @@ __all__ = [
 ]
 
 CONNECT_S = 10.0  # how long the broker may take to accept the collector
+WALL_BOUND_FACTOR = 4.0  # the flight's wall-clock bound: this many times its bound on the fleet's clock
 GNSS_WAIT_S = 10.0  # a new field operation waits this long for a vehicle's GNSS time to start on
 
 
@@ -436,8 +437,16 @@ class Ground:
         return landing_report(self.vehicles)
 
     async def wait_complete(self, timeout_s: float) -> None:
-        """Until every mission is complete (LinkError after ``timeout_s``)."""
-        await wait_landed(self.vehicles, self.check, timeout_s)
+        """Until every mission is complete: LinkError after ``timeout_s`` of the fleet's flight clock (a
+        simulation's slows down under load), or ``WALL_BOUND_FACTOR`` times that (at the nominal
+        speed-up) on the wall's, whatever the fleet's clock does."""
+        await wait_landed(
+            self.vehicles,
+            self.check,
+            timeout_s,
+            self.fleet.flight_clock_s,
+            WALL_BOUND_FACTOR * timeout_s / self.op_clock.speedup + FLIGHT_BOUND_MARGIN_S,
+        )
 
     def flight_timeout_s(self) -> float:
         """How long the flight may take (the fleet's bound on the longest planned schedule)."""

@@ -119,8 +119,13 @@ class SimulatedFleet:
         return {t: secrets.token_bytes(32) for t in teams}, True
 
     def flight_bound_s(self, planned_s: float) -> float:
-        """The field's bound on the flight, at the simulation's speed-up."""
-        return FLIGHT_BOUND_FACTOR * planned_s / self.speedup + FLIGHT_BOUND_MARGIN_S
+        """The field's bound on the flight, in simulated seconds: a machine that slows the simulation down
+        slows its bound with it (a wall-clock bound expired under load on flights that were fine)."""
+        return FLIGHT_BOUND_FACTOR * planned_s + FLIGHT_BOUND_MARGIN_S
+
+    def flight_clock_s(self) -> float:
+        """Simulated seconds since the fleet's start (they stand still while it waits for its vehicles)."""
+        return 0.0 if self.sim_clock is None else self.sim_clock.t_s
 
     async def _tick(self) -> None:
         """Step the shared clock and every vehicle's physics, every ``PHYSICS_PERIOD_S`` of loop time."""
