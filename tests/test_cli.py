@@ -316,6 +316,7 @@ def _edited(tmp_path: Path, name: str, old: str, new: str) -> str:
         ("stops", "--stops must be 1–200"),
         ("trials", "--trials must be 1–10,000,000"),
         ("operator", "--operator out of range"),
+        ("operator-lon-lat", "km from the nearest team's centre (46.519000, 6.566800): LAT,LON swapped?"),
         ("port-0", "the port must be 1–65535"),
         ("op-id", "--op '../../x': an operation id is"),
     ],
@@ -344,6 +345,7 @@ def test_the_attack_rounds_bad_inputs_are_one_line_and_exit_2(
         "stops": ["design", "--formation", "drf", "--stops", "100000", *BASE],
         "trials": ["design", "--formation", "drf", "--stops", "3", "--trials", "0", *BASE],
         "operator": ["console", str(trf), "--operator", "nan,nan"],
+        "operator-lon-lat": ["console", str(trf), "--operator", "6.567,46.519"],  # GeoJSON's order
         "port-0": [
             "collect",
             str(trf),

@@ -95,6 +95,41 @@ def test_a_drone_away_from_its_takeoff_point_is_not_armed(
     assert any("alpha/cr (sysid 1): take-off point 46." in t for t in texts)
 
 
+def test_a_plan_for_another_place_is_not_uploaded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 21 §7: a scenario with latitude and longitude swapped planned without a word, and only the
+    take-off check at arming would have caught it. er1 reports a position 5 km from its planned take-off
+    point (beyond the geofence): nothing is uploaded, and the refusal gives both positions."""
+    made = simfleet.FakeVehicleConfig
+
+    def config(**kw: Any) -> Any:
+        if kw["sysid"] == 2:
+            kw["home_lat_deg"] += 5000.0 / 111_320.0
+        return made(**kw)
+
+    monkeypatch.setattr(simfleet, "FakeVehicleConfig", config)
+
+    async def run() -> list[Any]:
+        sc = load_scenario(with_free_ports("single-drf", tmp_path))
+        async with Ground(
+            prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True
+        ) as g:
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + 20
+            while any(d is None for d in g.commands.takeoff_offsets_m().values()):
+                assert loop.time() < deadline, "no position from every vehicle"
+                await asyncio.sleep(0.05)
+            return await g.upload()
+
+    outcomes = asyncio.run(run())
+    assert outcomes and not any(o.ok for o in outcomes)
+    er1 = next(o for o in outcomes if o.mission.vehicle == "er1")
+    line = er1.line()
+    assert line.startswith("alpha/er1 (sysid 2): FAILED: upload refused: it reports 46.5"), line
+    assert "5.0 km from its planned take-off point 46." in line and "swapped" in line, line
+    cr = next(o for o in outcomes if o.mission.vehicle == "cr")
+    assert "another vehicle is not where the plan is" in cr.line()
+
+
 def test_a_drone_whose_agent_cannot_measure_is_not_armed(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -3,12 +3,38 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 
-from aoa_rescue.cli.common import home_lat_lon
+from aoa_rescue.cli.common import UserError, home_lat_lon
+
+if TYPE_CHECKING:  # imported by the command itself: ``--help`` stays fast
+    from aoa_rescue.plan.scenario import LatLon, Scenario
+
+
+OPERATOR_REACH_M = 50_000.0  # an operator farther than this from every team is a typo (or lon,lat)
+
+
+def _near_the_scenario(operator: LatLon, scenario: Scenario, text: str) -> None:
+    """``--operator`` within ``OPERATOR_REACH_M`` of a team's centre (``6.56,46.52``, the GeoJSON order,
+    put the operator 5,056 km away and the console said so as a fact)."""
+    from aoa_rescue.geodesy import geodetic_to_enu
+
+    def dist_m(c: LatLon) -> float:
+        e, n, _ = geodetic_to_enu(operator.lat_deg, operator.lon_deg, 0.0, c.lat_deg, c.lon_deg)
+        return math.hypot(float(e), float(n))
+
+    nearest = min((t.center for t in scenario.teams), key=dist_m)
+    d = dist_m(nearest)
+    if d > OPERATOR_REACH_M:
+        raise UserError(
+            f"--operator {text} is {d / 1000:,.0f} km from the nearest team's centre "
+            f"({nearest.lat_deg:.6f}, {nearest.lon_deg:.6f}): LAT,LON swapped? (within "
+            f"{OPERATOR_REACH_M / 1000:.0f} km)"
+        )
 
 
 def cmd_console(args: argparse.Namespace, _console: Console) -> int:
@@ -26,6 +52,7 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
     if args.operator:
         lat, lon = home_lat_lon(args.operator, "--operator")
         operator = LatLon(lat, lon)
+        _near_the_scenario(operator, scenario, args.operator)
 
     web = None
     if args.web or args.listen or args.tiles or args.require_token:

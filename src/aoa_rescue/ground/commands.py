@@ -57,6 +57,11 @@ class Commands:
         """Upload and verify every mission; log one line per vehicle."""
         if self._refused("upload"):
             return []
+        far = self._beyond_reach()
+        if far:  # nothing goes up: the plan is for another place than where the vehicles are
+            return [UploadOutcome(m, False, 0.0, far[m.label]) if m.label in far else
+                    UploadOutcome(m, False, 0.0, "not uploaded: another vehicle is not where the plan is")
+                    for m, _ in self.jobs()]  # fmt: skip
         outcomes = await upload_with(self.state.clients, self.jobs())
         for o in outcomes:
             self.state.vehicles[o.mission.label].uploaded = o.ok
@@ -166,6 +171,27 @@ class Commands:
                 pos[0] / 1e7, pos[1] / 1e7, 0.0, m.home_lat_e7 / 1e7, m.home_lon_e7 / 1e7
             )
             out[v.label] = float(np.hypot(e, n))
+        return out
+
+    def _beyond_reach(self) -> dict[str, str]:
+        """Before upload: a vehicle reporting a position farther from its planned take-off point than the
+        geofence's radius cannot fly this plan (latitude and longitude swapped in the scenario, the wrong
+        site): per such vehicle, the refusal naming both positions. A vehicle without a position yet is
+        left to the start's own check."""
+        reach = self.state.scenario.safety.geofence_radius_m
+        offsets = self.takeoff_offsets_m()
+        out = {}
+        for v in self.state.vehicles.values():
+            pos, m = v.readiness.position, v.mission
+            d = offsets.get(v.label)
+            if pos is None or d is None or d <= reach:
+                continue
+            out[v.label] = (
+                f"upload refused: it reports {pos[0] / 1e7:.6f}, {pos[1] / 1e7:.6f}, "
+                f"{d / 1000:,.1f} km from its planned take-off point {m.home_lat_e7 / 1e7:.6f}, "
+                f"{m.home_lon_e7 / 1e7:.6f} (beyond the geofence's {reach:g} m: latitude and longitude "
+                "swapped in the scenario, or another site?)"
+            )
         return out
 
     def _at_takeoff_points(self) -> bool:
