@@ -157,7 +157,8 @@ async def check_claim(
 class Collector:
     """See the module docstring. ``planned_stops`` is K per team; ``keys`` the per-team HMAC keys (a team
     without one is accepted unsigned only with ``allow_unsigned``); ``clock`` the operation's time now, in
-    Unix seconds (a simulation runs faster than the wall)."""
+    Unix seconds (a simulation runs faster than the wall), corrected by the agents' GNSS time with
+    ``follow_gnss`` (a simulation's GNSS time is its own clock, which waits and slows down)."""
 
     def __init__(
         self,
@@ -176,6 +177,7 @@ class Collector:
         on_event: Callable[[str, str], None] | None = None,
         read_only: bool = False,
         stop_range: dict[str, int] | None = None,
+        follow_gnss: bool = True,
     ) -> None:
         self.scenario, self.store, self.address, self.planned = scenario, store, address, planned_stops
         # the stops a report may name: the missions' (a team that ended its measuring early still has the
@@ -183,6 +185,7 @@ class Collector:
         self.stop_range = stop_range if stop_range is not None else planned_stops
         self.op, self.started_s, self.keys, self.allow_unsigned = op, started_s, keys, allow_unsigned
         self.clock = clock
+        self.follow_gnss = follow_gnss  # the agents' GNSS time corrects ``clock`` (not in a simulation)
         self.fuse_interval_s = fuse_interval_s
         self.on_estimate = on_estimate
         self.on_event = on_event
@@ -585,7 +588,8 @@ class Collector:
             self.counts["ignored:status_of_unknown_vehicle"] += 1
             return
         cap = self._cap[key] * max(1, self.stop_range.get(key[0], 1))  # more than it could ever have made
-        self.statuses.take(topic, key, payload, cap, None if retained else self.clock())
+        live = not retained and self.follow_gnss
+        self.statuses.take(topic, key, payload, cap, self.clock() if live else None)
 
 
 def _payload(m: aiomqtt.Message) -> bytes:

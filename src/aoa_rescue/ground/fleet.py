@@ -92,7 +92,7 @@ class Fleet(Protocol):
     links: dict[str, str]
     local: bool
     resumable: bool
-    gnss_start: bool  # the operation starts on the vehicles' GNSS time (``Ground._gnss_start``)
+    gnss_clock: bool  # the operation keeps (and starts on) the vehicles' GNSS time (``gnsstime``)
 
     def clock(self) -> OperationClock: ...
 
@@ -119,7 +119,7 @@ class FieldFleet:
     links: dict[str, str] = {}  # noqa: RUF012 (read only)
     local = False
     resumable = True
-    gnss_start = True
+    gnss_clock = True
 
     def clock(self) -> OperationClock:
         """The wall clock."""

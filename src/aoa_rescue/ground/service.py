@@ -143,6 +143,7 @@ class Ground:
             on_reached=self.inflight.reached,
             on_mission=self.inflight.mission_changed,
             ground_clock=lambda: self.op_clock.now(),
+            follow_gnss=self.fleet.gnss_clock,
         )
         self._links: dict[str, MavEndpoint] = {}
         self.commands = Commands(self.state, self._links, self.policy, self.check)
@@ -222,7 +223,7 @@ class Ground:
     def clock(self) -> float:
         """The operation's time now (Unix seconds): the fleet's clock (kept in the store, so an attached
         console shares it), corrected to the vehicles' GNSS time when it is more than a second off."""
-        return self.op_clock.now() + self.telemetry.gnss.correction_s()
+        return self.op_clock.now() + (self.telemetry.gnss.correction_s() if self.fleet.gnss_clock else 0.0)
 
     # --- lifetime ------------------------------------------------------------------------------------
 
@@ -261,7 +262,7 @@ class Ground:
             if opened.said:
                 self.log("info", opened.said)
         store, started = self._opened(opened)
-        if opened.new and self.fleet.gnss_start:
+        if opened.new and self.fleet.gnss_clock:
             started = await self._gnss_start(store, started)
         loop = asyncio.get_running_loop()
         col = Collector(
@@ -277,6 +278,7 @@ class Ground:
             on_event=self.log,
             read_only=self.attached,
             stop_range=self.state.stop_range,
+            follow_gnss=self.fleet.gnss_clock,
         )
         col.on_estimate = lambda _est: self.log_.changed()
         self.state.collector = col

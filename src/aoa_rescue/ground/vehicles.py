@@ -122,9 +122,11 @@ class Telemetry:
         on_reached: Callable[[VehicleState, int], None],
         on_mission: Callable[[VehicleState], None],
         ground_clock: Callable[[], float] = time.time,
+        follow_gnss: bool = True,
     ) -> None:
         self.vehicles = vehicles
         self.gnss, self.ground_clock = GnssTime(), ground_clock
+        self.follow_gnss = follow_gnss  # a simulation's GNSS time is its own clock: nothing to say
         self.by_sysid = {v.mission.sysid: v for v in vehicles.values()}  # unique per scenario
         self.events, self.listen_only = events, listen_only
         self.on_reached, self.on_mission = on_reached, on_mission
@@ -148,7 +150,7 @@ class Telemetry:
             st.alt_m = msg.relative_alt / 1000.0
             if msg.lat or msg.lon:  # 0,0 is "no position yet"
                 st.moved_to(msg.lat / 1e7, msg.lon / 1e7)
-        elif t == "SYSTEM_TIME" and autopilot and int(msg.time_unix_usec) > 0:
+        elif t == "SYSTEM_TIME" and autopilot and self.follow_gnss and int(msg.time_unix_usec) > 0:
             said = self.gnss.take(st.mission.sysid, int(msg.time_unix_usec) / 1e6, self.ground_clock())
             if said is not None:
                 self.events.log("warning", said)

@@ -83,7 +83,7 @@ class SimulatedFleet:
     resumable = (
         False  # the fakes start again on the ground, the clock at pulse 0: stored pulses would collide
     )
-    gnss_start = False  # the fakes' GNSS time is the fleet's clock, the operation's start its epoch
+    gnss_clock = False  # the fakes' GNSS time is the fleet's own clock (it waits, and slows under load)
 
     def __init__(self, scenario: Scenario) -> None:
         if scenario.simulation.emitter is None:
