@@ -115,9 +115,16 @@ def test_fleet_reports_one_line_per_vehicle_and_names_the_failure() -> None:
 
     lines = vclock.run(main())
     assert lines[0].startswith("alpha/cr (sysid 1): uploaded and verified, 4 items")
-    assert lines[2] == (
+    assert lines[2] == (  # a vehicle that is not there: said as a link that brought nothing back
         "alpha/er2 (sysid 3): FAILED: mission upload to sysid 3: MISSION_COUNT timed out after 5 × 1.5 s"
+        + NOTHING
     )
+
+
+NOTHING = (
+    "; nothing at all came back on this link: a wrong address or port, or a vehicle that takes only "
+    "signed frames (--signing-key)"
+)
 
 
 def test_vehicle_that_never_answers_times_out_after_the_policy() -> None:
@@ -136,7 +143,7 @@ def test_vehicle_that_never_answers_times_out_after_the_policy() -> None:
             return info.value, loop.time() - t0
 
     err, elapsed = vclock.run(main())
-    assert str(err) == "mission upload to sysid 2: MISSION_COUNT timed out after 5 × 1.5 s"
+    assert str(err).startswith("mission upload to sysid 2: MISSION_COUNT timed out after 5 × 1.5 s")
     assert (err.sysid, err.stage, err.tries, err.timeout_s) == (2, "MISSION_COUNT", 5, 1.5)
     assert elapsed == pytest.approx(7.5, abs=0.01)
 
@@ -346,6 +353,8 @@ def test_signing_refuses_unsigned_and_accepts_signed() -> None:
             async with MavEndpoint(f"udpout:127.0.0.1:{port}") as plain:
                 with pytest.raises(LinkTimeoutError) as info:
                     await MissionClient(plain).upload(m.sysid, m.wire_items())
+            # issue 21 §5: a key mismatch is said as one, not as a dead link
+            assert "takes only signed frames (--signing-key)" in str(info.value)  # it answers nobody unsigned
             async with MavEndpoint(f"udpout:127.0.0.1:{port}", signing_key=bytes(32)) as wrong:
                 with pytest.raises(LinkTimeoutError):
                     await MissionClient(wrong).upload(m.sysid, m.wire_items())
@@ -355,6 +364,34 @@ def test_signing_refuses_unsigned_and_accepts_signed() -> None:
 
     text, bad = vclock.run(main())
     assert "MISSION_COUNT timed out" in text and bad >= 10
+
+
+def test_a_signing_key_mismatch_is_said_as_one_not_as_a_dead_link() -> None:
+    """Issue 21 §5: on real ArduCopter with another MAVLink key the error read ``MISSION_COUNT timed out
+    after 5 × 1.5 s``, a dead link. A vehicle whose radio sends its (signed) frames to the ground: with
+    another key they fail the check, with none they arrive signed; each timeout says which."""
+    port = free_udp_port()
+    m = er1()
+
+    async def main() -> tuple[str, str]:
+        async with (
+            MavEndpoint(f"udpin:127.0.0.1:{port}", signing_key=bytes(32)) as wrong,
+            FakeVehicle(fake_for(m, f"udpout:127.0.0.1:{port}", ready_after_s=0.0, signing_key=KEY)),
+        ):
+            with pytest.raises(LinkTimeoutError) as other:
+                await MissionClient(wrong).upload(m.sysid, m.wire_items())
+        port2 = free_udp_port()
+        async with (
+            MavEndpoint(f"udpin:127.0.0.1:{port2}") as plain,
+            FakeVehicle(fake_for(m, f"udpout:127.0.0.1:{port2}", ready_after_s=0.0, signing_key=KEY)),
+        ):
+            with pytest.raises(LinkTimeoutError) as none:
+                await MissionClient(plain).upload(m.sysid, m.wire_items())
+        return str(other.value), str(none.value)
+
+    other, none = vclock.run(main())
+    assert "failed the signature check: the vehicle signs with another MAVLink key" in other, other
+    assert "the vehicle signs its frames" in none and "--signing-key" in none, none
 
 
 def test_signing_key_sources(tmp_path: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -99,7 +99,8 @@ class VehicleControl:
             try:
                 return await asyncio.wait_for(q.get(), timeout_s)
             except TimeoutError:
-                raise LinkTimeoutError("wait", self.sysid, msg_type, 1, timeout_s) from None
+                bad = self.link.signing_hint()
+                raise LinkTimeoutError("wait", self.sysid, msg_type, 1, timeout_s, bad) from None
 
     async def command(self, name: str, *params: float) -> None:
         """COMMAND_LONG, resent with an incremented confirmation until a COMMAND_ACK; raise unless ACCEPTED."""
@@ -137,7 +138,12 @@ class VehicleControl:
                         raise CommandError(self.sysid, f"MAV_CMD_{name}", int(ack.result), "; ".join(reasons))
                     return
         raise LinkTimeoutError(
-            f"MAV_CMD_{name}", self.sysid, "COMMAND_ACK", self.policy.retries, self.policy.timeout_s
+            f"MAV_CMD_{name}",
+            self.sysid,
+            "COMMAND_ACK",
+            self.policy.retries,
+            self.policy.timeout_s,
+            self.link.signing_hint(),
         )
 
     async def set_mode(self, mode: str) -> None:

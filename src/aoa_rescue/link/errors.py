@@ -67,7 +67,9 @@ class LinkError(AoaRescueError):
 class LinkTimeoutError(LinkError):
     """No answer after every retry: names the operation, the vehicle, the stage and the retry policy."""
 
-    def __init__(self, operation: str, sysid: int, stage: str, tries: int, timeout_s: float) -> None:
+    def __init__(
+        self, operation: str, sysid: int, stage: str, tries: int, timeout_s: float, hint: str = ""
+    ) -> None:
         self.operation, self.sysid, self.stage, self.tries, self.timeout_s = (
             operation,
             sysid,
@@ -75,7 +77,11 @@ class LinkTimeoutError(LinkError):
             tries,
             timeout_s,
         )
-        super().__init__(f"{operation} to sysid {sysid}: {stage} timed out after {tries} × {timeout_s:g} s")
+        self.hint = hint  # what the link saw meanwhile (``MavEndpoint.signing_hint``): not a dead link
+        more = f"; {hint}" if hint else ""
+        super().__init__(
+            f"{operation} to sysid {sysid}: {stage} timed out after {tries} × {timeout_s:g} s{more}"
+        )
 
 
 class MissionAckError(LinkError):

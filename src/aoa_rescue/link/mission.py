@@ -120,7 +120,9 @@ class MissionClient:
                     break
                 if accept(msg):
                     return msg
-        raise LinkTimeoutError(operation, t.sysid, stage, self.policy.retries, timeout_s)
+        raise LinkTimeoutError(
+            operation, t.sysid, stage, self.policy.retries, timeout_s, self.link.signing_hint()
+        )
 
     # --- upload --------------------------------------------------------------------------------------
 
@@ -232,6 +234,7 @@ class MissionClient:
                     f"MISSION_REQUEST_INT {window[0]}",
                     self.policy.retries,
                     self.policy.item_timeout_s,
+                    self.link.signing_hint(),
                 )
         return out
 

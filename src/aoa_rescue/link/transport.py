@@ -88,6 +88,12 @@ class _Waiter:
     queue: asyncio.Queue[Message] = field(default_factory=asyncio.Queue)
 
 
+def _signed_frame(msg: Message) -> bool:
+    """A MAVLink 2 frame that carries a signature (pymavlink marks one signed only when it checked it)."""
+    buf = msg.get_msgbuf()
+    return len(buf) > 2 and buf[0] == 0xFD and bool(buf[2] & 0x01)
+
+
 @dataclass
 class LinkStats:
     """Counters an operator or a test can read."""
@@ -97,6 +103,7 @@ class LinkStats:
     dropped_in: int = 0
     dropped_out: int = 0
     bad_signature: int = 0
+    signed_unchecked: int = 0  # signed frames on a link without a key: the vehicle expects signed commands
     bad_data: int = 0
     handler_errors: int = 0  # a message handler raised: counted and logged, the other handlers still run
     rebinds_refused: int = 0  # a system id heard from another address while its own is alive (a spoofer)
@@ -370,6 +377,28 @@ class MavEndpoint:
         finally:
             self._waiters.remove(w)
 
+    def signing_hint(self) -> str:
+        """Why a vehicle that sends frames may not answer (for a timeout's message): they fail our key's
+        check (it has another), or they are signed and we sign nothing (it ignores unsigned commands)."""
+        st = self.stats
+        if st.bad_signature:
+            return (
+                f"{st.bad_signature} frames on this link failed the signature check: the vehicle signs with "
+                "another MAVLink key (install ours with SETUP_SIGNING, or use its key)"
+            )
+        if st.signed_unchecked:
+            return (
+                f"the vehicle signs its frames ({st.signed_unchecked} so far) and this link signs nothing: "
+                "give the ground station its MAVLink key (--signing-key or $AOA_MAVLINK_KEY)"
+            )
+        if st.received == 0:
+            return "nothing at all came back on this link: a wrong address or port" + (
+                ", or a vehicle that takes only signed frames (--signing-key)"
+                if self.mav.signing.secret_key is None
+                else ""
+            )
+        return ""
+
     def _received(self, data: bytes, addr: Address) -> None:
         if self.loss and self._rng.random() < self.loss:
             self.stats.dropped_in += 1
@@ -388,6 +417,8 @@ class MavEndpoint:
                     self.stats.bad_data += 1
                 continue
             self.stats.received += 1
+            if self.mav.signing.secret_key is None and _signed_frame(msg):
+                self.stats.signed_unchecked += 1
             self._learn(addr, msg.get_srcSystem())
             for w in list(self._waiters):
                 if w.match(msg):
