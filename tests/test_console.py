@@ -159,7 +159,10 @@ async def test_a_vehicle_going_offline_is_highlighted_within_two_heartbeats(tmp_
         assert "LOST" not in str(table.get_cell("alpha/er1 (sysid 2)", "link"))
         fake.answering = True
         await until(pilot, lambda: not highlighted(), 5)
-        assert any("link back" in e for e in events(app))
+        # the alarm is withdrawn in the same log, saying how long the link was gone
+        await until(pilot, lambda: any(
+            e.startswith("withdrawn: alpha/er2 (sysid 3): no heartbeat") and "heard again after" in e
+            for e in events(app)), 5)  # fmt: skip
 
 
 @pytest.mark.slow

@@ -48,9 +48,9 @@ def test_a_vehicle_that_delivers_nothing_is_said_in_flight_and_fails_the_run(
     said: list[str] = []
     log = EventLog.log
 
-    def keep(self: EventLog, level: str, text: str, *, decision: bool = False) -> None:
+    def keep(self: EventLog, level: str, text: str, **kw: Any) -> None:
         said.append(text)
-        log(self, level, text, decision=decision)
+        log(self, level, text, **kw)
 
     monkeypatch.setattr(EventLog, "log", keep)
     scenario = with_free_ports("single-drf", tmp_path)

@@ -865,3 +865,122 @@ def test_collect_keeps_the_agents_gnss_time_from_their_live_statuses() -> None:
         r2 = ToaReport.of(replace(m, pulse=4), OP, 2).signed(KEY)
         with store.transaction():
             assert col.handle(toa_topic(OP, "alpha", "cr"), r2.to_json()) is Outcome.ACCEPTED, col.counts
+
+
+# --- alarms that mean something (issue 21 §5) -----------------------------------------------------
+
+
+def test_an_alarm_that_turns_out_wrong_is_withdrawn_in_the_same_log() -> None:
+    """Withdrawing marks the alarm (the front ends grey it out, run's summary leaves it out) and says
+    why, once; an unknown key says nothing."""
+    from aoa_rescue.ground.events import EventLog
+
+    log = EventLog()
+    log.log("error", "alpha/er1: no reports for stop 2", key="reports:er1:1")
+    assert log.standing("reports:er1:1")
+    log.withdraw("reports:er1:1", "12 reports of it arrived late")
+    log.withdraw("reports:er1:1", "again")  # nothing standing: nothing said
+    log.withdraw("nothing", "x")
+    assert [(e.level, e.text, e.withdrawn) for e in log.events] == [
+        ("error", "alpha/er1: no reports for stop 2", True),
+        ("info", "withdrawn: alpha/er1: no reports for stop 2: 12 reports of it arrived late", False),
+    ]
+
+
+def test_a_link_is_lost_after_its_own_usual_gaps_and_not_right_after_the_ground_stalled(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Under load every demo printed nine ``no heartbeat for 1.6 s`` at a time: the ground's own loop had
+    stood still. Silence right after a stall of the ground's check is not a lost link; a jittery link
+    (gaps up to 2 s) is judged against its own gaps; a real loss is an error, withdrawn when it is back."""
+    from types import SimpleNamespace
+
+    from aoa_rescue.ground import vehicles as vmod
+    from aoa_rescue.ground.events import EventLog
+    from aoa_rescue.ground.vehicles import Telemetry, VehicleState
+    from aoa_rescue.plan.missions.builder import build_scenario_missions
+    from aoa_rescue.plan.planning import plan_scenario
+
+    now = [1000.0]
+    monkeypatch.setattr(vmod.time, "monotonic", lambda: now[0])
+    mission = build_scenario_missions(plan_scenario(SCENARIO))[0].missions[1]
+    v = VehicleState(mission)
+    log = EventLog()
+    t = Telemetry({v.label: v}, log, listen_only=True, on_reached=lambda *_: None, on_mission=lambda _v: None)
+    beat = SimpleNamespace(custom_mode=0, base_mode=0)
+
+    def tick(dt: float, heartbeat: bool) -> None:
+        now[0] += dt
+        if heartbeat:
+            t._heartbeat(v, beat)  # type: ignore[arg-type]
+        t.check()
+
+    for _ in range(10):  # a jittery link: heartbeats 2 s apart at worst
+        tick(0.5, False), tick(0.5, False), tick(0.5, False), tick(0.5, True)
+    assert v.lost_after_s() == pytest.approx(3.0) and not v.lost
+    tick(3.5, False)  # the ground's check comes 3.5 s late: it was starved, and heard nothing meanwhile
+    assert not v.lost  # 3.5 s of silence, past this link's 3.0 s, but the ground could not have heard
+    for _ in range(8):  # then a real silence: 4 s more
+        tick(0.5, False)
+    assert v.lost and [e.level for e in log.events] == ["error"]
+    assert "no heartbeat for" in log.events[0].text and "check its radio" in log.events[0].text
+    tick(0.5, True)
+    assert not v.lost and log.events[0].withdrawn
+    assert log.events[1].text.startswith("withdrawn: ") and "heard again after" in log.events[1].text
+
+
+async def test_a_stop_without_reports_is_an_error_only_on_evidence_and_withdrawn_if_they_come(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Under load every demo printed red ``no reports for stop 3`` for explorers whose reports came a few
+    seconds late. Now: reports that are merely late (the CR's are late too) raise nothing; a stop whose
+    CR has gone on a whole hover past the explorer's newest report is an error at once; if its reports
+    come after all, the error is withdrawn."""
+    from types import SimpleNamespace
+
+    from aoa_rescue.ground import inflight as fmod
+    from aoa_rescue.ground.events import EventLog
+    from aoa_rescue.ground.inflight import InFlight
+
+    monkeypatch.setattr(fmod, "STOP_REPORT_GRACE_S", 0.0)
+    team = SCENARIO.teams[0]
+    period = SCENARIO.simulation.pulse_period_s
+    hover = int(team.hover_s / period)
+    reports: list[Any] = []
+    log = EventLog()
+    connected = asyncio.Event()
+    connected.set()
+    col = SimpleNamespace(
+        reports=reports, connected=connected, statuses=SimpleNamespace(measuring=lambda _key: "ok")
+    )
+    state = SimpleNamespace(
+        collector=col, events=log, scenario=SCENARIO, team=lambda _t: team, cr_name=lambda _t: "cr"
+    )
+    f: Any = InFlight.__new__(InFlight)
+    f.state = state
+    er: Any = SimpleNamespace(
+        label="alpha/er1 (sysid 2)", mission=SimpleNamespace(team="alpha", vehicle="er1")
+    )
+
+    def add(vehicle: str, stop: int, pulses: range) -> None:
+        reports.extend(SimpleNamespace(team="alpha", vehicle=vehicle, stop=stop, pulse=p) for p in pulses)
+
+    # late, not missing: neither the CR's nor the explorer's reports are in yet; they come after 1 s
+    add("er1", 0, range(0, hover))
+    add("cr", 0, range(0, hover))
+    task = asyncio.create_task(f._heard_stop(er, 1))
+    await asyncio.sleep(1.0)
+    add("er1", 1, range(2 * hover, 3 * hover))
+    add("cr", 0, range(2 * hover, 3 * hover))
+    await asyncio.wait_for(task, 5)
+    assert list(log.events) == []
+    # missing: the CR has gone on well past the explorer's newest report
+    add("cr", 0, range(4 * hover, 6 * hover))
+    task = asyncio.create_task(f._heard_stop(er, 2))
+    await _until(lambda: any(e.level == "error" for e in log.events), 3)
+    (alarm,) = log.events
+    assert alarm.text.startswith("alpha/er1 (sysid 2): no reports for stop 3 (the whole hover;")
+    add("er1", 2, range(4 * hover, 5 * hover))  # … they were on their way after all
+    await asyncio.wait_for(task, 5)
+    assert log.events[0].withdrawn
+    assert log.events[1].text.endswith(f"{hover} reports of it arrived late")

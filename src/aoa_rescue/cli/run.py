@@ -64,12 +64,14 @@ def _progress_lines() -> Callable[[object], None]:
 
 
 def _say_events(p: object, console: Console) -> None:
-    """Print the ground's new warnings and errors as they happen (red for errors)."""
+    """Print the ground's new warnings and errors as they happen, and the notes that withdraw one: an
+    error is for the operator to act on now, a warning may change the answer, a note informs."""
     from aoa_rescue.ground.run import Progress as OpProgress
 
     assert isinstance(p, OpProgress)
+    styles = {"error": "bold red", "warning": "yellow", "note": "cyan"}  # act now · may change it · FYI
     for level, text in p.events:
-        console.print(f"{level}: {text}", style="red" if level == "error" else "yellow", highlight=False)
+        console.print(f"{level}: {text}", style=styles.get(level, ""), highlight=False)
 
 
 def cmd_run(args: argparse.Namespace, console: Console) -> int:

@@ -28,7 +28,7 @@ from aoa_rescue.console.canvas import compass, fix_map, rose_with_geometry
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.ground.actions import ACTIONS, airborne, export_map, perform, question_for
-from aoa_rescue.ground.service import LOST_AFTER_S, Ground
+from aoa_rescue.ground.service import Ground
 from aoa_rescue.plan.scenario import LatLon, Role
 from aoa_rescue.web.server import MapServer, WebConfig
 
@@ -191,7 +191,7 @@ class ConsoleApp(App[None]):
             silent = v.silent_s(now)
             if silent is None:
                 link = Text("none", style="bold red")
-            elif silent > LOST_AFTER_S:
+            elif silent > v.lost_after_s():
                 link = Text(f"LOST{silent:.0f}", style="bold white on red")
             else:
                 link = Text(f"{silent:.1f}s", style="green")
@@ -287,9 +287,13 @@ class ConsoleApp(App[None]):
     def _events(self, g: Ground) -> None:
         log = self.query_one("#events", RichLog)
         events = list(g.events)
-        for e in events[self._seen_events :]:
-            style = {"error": "bold red", "warning": "yellow"}.get(e.level, "")
-            log.write(Text(e.text, style=style))
+        for e in events[
+            self._seen_events :
+        ]:  # three words: act now · may change the answer · for information
+            word, style = {"error": ("error", "bold red"), "warning": ("warning", "yellow")}.get(
+                e.level, ("note", "cyan" if e.text.startswith("withdrawn: ") else "")
+            )
+            log.write(Text(f"{word}: {e.text}", style=style))
         self._seen_events = len(events)
 
     # --- actions -------------------------------------------------------------------------------------

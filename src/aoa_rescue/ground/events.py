@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,9 +18,11 @@ class Event:
     """One line of the event log."""
 
     t_s: float
-    level: str  # "info" | "warning" | "error"
+    level: str  # "info" (shown as a note) | "warning" | "error"
     text: str
     decision: bool = False  # a re-plan or a termination, or why one was not made
+    key: str | None = None  # an alarm that may turn out wrong: ``EventLog.withdraw`` names it by this
+    withdrawn: bool = False  # it turned out wrong, and a later line says why
 
 
 class EventLog:
@@ -30,11 +33,28 @@ class EventLog:
         self.count = 0  # lines logged so far
         self.on_change: Callable[[], None] | None = None
 
-    def log(self, level: str, text: str, *, decision: bool = False) -> None:
-        """Add a line (``decision``: a re-plan or termination, which ``run`` prints apart)."""
-        self.events.append(Event(time.time(), level, text, decision))
+    def log(self, level: str, text: str, *, decision: bool = False, key: str | None = None) -> None:
+        """Add a line (``decision``: a re-plan or termination, which ``run`` prints apart; ``key``: an
+        alarm that ``withdraw`` may take back)."""
+        self.events.append(Event(time.time(), level, text, decision, key))
         self.count += 1
         self.changed()
+
+    def standing(self, key: str) -> bool:
+        """An alarm with this key is in the log and not withdrawn."""
+        return any(e.key == key and not e.withdrawn for e in self.events)
+
+    def withdraw(self, key: str, why: str) -> None:
+        """The alarms logged with ``key`` turned out wrong (the reports came late, the vehicle is back):
+        mark them withdrawn (the front ends grey them out, ``run`` leaves them out of its summary) and
+        say so, with ``why``, as a note. Nothing standing: nothing to say."""
+        hit = [i for i, e in enumerate(self.events) if e.key == key and not e.withdrawn]
+        if not hit:
+            return
+        first = self.events[hit[0]].text
+        for i in hit:
+            self.events[i] = dataclasses.replace(self.events[i], withdrawn=True)
+        self.log("info", f"withdrawn: {first}: {why}")
 
     def decide(self, level: str, text: str) -> None:
         """Log an in-flight decision."""

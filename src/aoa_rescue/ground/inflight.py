@@ -21,6 +21,8 @@ from aoa_rescue.link.errors import LinkError
 __all__ = ["STOP_REPORT_GRACE_S", "InFlight"]
 
 STOP_REPORT_GRACE_S = 2.0  # after an explorer completes a stop, reports of it may still be on the way
+REPORTS_LATE_S = 20.0  # without evidence either way, a stop's reports are said missing this much later
+REPORTS_WATCH_S = 180.0  # … and watched this long for late arrivals (the alarm is then withdrawn)
 
 
 class InFlight:
@@ -61,27 +63,71 @@ class InFlight:
         self.release_if_done(v.mission.team)
 
     async def _heard_stop(self, er: VehicleState, k: int) -> None:
-        """An explorer has completed stop k: say so at once, while it flies, if the ground has no report of
-        that stop from it, or none from its team's CR of the same pulses (a sensor, agent or bus failure
-        must not wait for the end of the flight to show)."""
+        """An explorer has completed stop k: say while it flies, not at the end, if the ground has no report
+        of that stop from it (a sensor, agent or bus failure), or none from its CR of the same pulses.
+
+        Only on evidence: an error once its CR's reports have gone on a whole hover past the explorer's
+        newest (the bus delivers, this explorer does not), or its agent says it cannot measure; a
+        warning while the broker is unreachable (the reports wait in the outbox). Otherwise it waits
+        (``REPORTS_LATE_S``): on a loaded machine every report comes late, and the alarm would be false.
+        An alarm whose reports arrive after all is withdrawn (``REPORTS_WATCH_S``)."""
         await asyncio.sleep(STOP_REPORT_GRACE_S)
         col = self.state.collector
         if col is None:
             return
-        team = er.mission.team
-        cr = self.state.cr_name(team)
-        mine = {
-            r.pulse for r in col.reports if r.team == team and r.vehicle == er.mission.vehicle and r.stop == k
-        }
-        log = self.state.events.log
-        if not mine:
-            log("error", f"{er.label}: no reports for stop {k + 1} (the whole hover)")
-            return
-        # the CR must have heard the same pulses: a DToA needs both (counting reports between two checks
-        # raised false alarms when a fast simulation flew several stops within the grace)
-        cr_pulses = {r.pulse for r in col.reports if r.team == team and r.vehicle == cr}
-        if not mine & cr_pulses:
-            log("error", f"{team}/{cr}: no reports of the pulses {er.mission.vehicle} heard at stop {k + 1}")
+        s, team, vehicle = self.state, er.mission.team, er.mission.vehicle
+        cfg, cr = s.team(team), s.cr_name(team)
+        key = f"reports:{er.label}:{k}"
+        hover_pulses = cfg.hover_s / s.scenario.simulation.pulse_period_s
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        while True:
+            mine = {r.pulse for r in col.reports if r.team == team and r.vehicle == vehicle and r.stop == k}
+            if mine:
+                break
+            if not col.connected.is_set():
+                if not s.events.standing(key):
+                    s.events.log(
+                        "warning",
+                        f"{er.label}: no reports for stop {k + 1} yet: the broker is unreachable (they "
+                        "wait in its agent's outbox)",
+                        key=key,
+                    )
+            else:
+                theirs = max((r.pulse for r in col.reports if r.team == team and r.vehicle == cr), default=-1)
+                newest = max(
+                    (r.pulse for r in col.reports if r.team == team and r.vehicle == vehicle), default=-1
+                )
+                says = col.statuses.measuring((team, vehicle))
+                timed_out = loop.time() - start > REPORTS_LATE_S
+                if (theirs - newest > hover_pulses or says != "ok" or timed_out) and not s.events.standing(
+                    key
+                ):
+                    why = f"its agent says: {says}" if says != "ok" else "its agent says it measures"
+                    s.events.log(
+                        "error",
+                        f"{er.label}: no reports for stop {k + 1} (the whole hover; {why}): check its "
+                        "receiver and the agent's log on the drone",
+                        key=key,
+                    )
+            if loop.time() - start > REPORTS_WATCH_S:
+                return
+            await asyncio.sleep(0.5)
+        if s.events.standing(key):
+            s.events.withdraw(key, f"{len(mine)} reports of it arrived late")
+        # the CR must have heard the same pulses: a DToA needs both; missing once the CR's reports have
+        # gone on past them (or after REPORTS_LATE_S), not while they may still be on their way
+        while True:
+            cr_pulses = {r.pulse for r in col.reports if r.team == team and r.vehicle == cr}
+            if mine & cr_pulses:
+                return
+            past = max(cr_pulses, default=-1) > max(mine) + hover_pulses
+            if past or loop.time() - start > REPORTS_LATE_S:
+                s.events.log(
+                    "error", f"{team}/{cr}: no reports of the pulses {vehicle} heard at stop {k + 1}"
+                )
+                return
+            await asyncio.sleep(0.5)
 
     # --- termination ---------------------------------------------------------------------------------
 

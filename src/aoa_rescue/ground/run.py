@@ -220,10 +220,10 @@ async def run_operation(
         def tick() -> None:
             fresh = min(g.event_count - said[0], len(g.events))
             said[0] = g.event_count
-            progress.events = [
-                (e.level, e.text)
+            progress.events = [  # warnings and errors, and the note that withdraws one
+                ("note" if e.level == "info" else e.level, e.text)
                 for e in list(g.events)[len(g.events) - fresh :]
-                if e.level in ("warning", "error") and not e.decision
+                if (e.level in ("warning", "error") or e.text.startswith("withdrawn: ")) and not e.decision
             ]
             progress.reached = {
                 label: (max(v.reached) if v.reached else 0) for label, v in g.vehicles.items()
@@ -274,7 +274,9 @@ async def run_operation(
         )
         decisions = tuple(e.text for e in g.events if e.decision)
         alarms = tuple(
-            (e.level, e.text) for e in g.events if e.level in ("warning", "error") and not e.decision
+            (e.level, e.text)
+            for e in g.events
+            if e.level in ("warning", "error") and not e.decision and not e.withdrawn
         )
         await g.finish()
         progress.stage = "done"

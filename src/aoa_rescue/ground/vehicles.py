@@ -4,6 +4,7 @@ and passes on the events the in-flight decisions act on (a mission item reached,
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 from collections.abc import Callable
@@ -19,7 +20,9 @@ from aoa_rescue.plan.scenario import Autopilot
 
 __all__ = ["LANDED_ALT_M", "LOST_AFTER_S", "TELEMETRY_CHECK_S", "Telemetry", "VehicleState", "mode_name"]
 
-LOST_AFTER_S = 1.5  # heartbeats come every 1 s: highlighted within two periods of the last one
+LOST_AFTER_S = 1.5  # heartbeats come every 1 s: highlighted within two periods of the last one …
+LOST_CAP_S = 6.0  # … or later on a jittery link (``VehicleState.lost_after_s``), never later than this
+STALL_S = 1.0  # the telemetry check (every 0.5 s) came this late: the ground itself was starved
 TELEMETRY_CHECK_S = 5.0  # after asking a vehicle for its telemetry, say what has not arrived by then
 LANDED_ALT_M = 1.0  # below this (relative) altitude, disarmed, a vehicle counts as landed
 TRACK_STEP_M = 1.0  # a flown track keeps a point each time the vehicle has moved this far
@@ -50,6 +53,13 @@ class VehicleState:
     lon_deg: float | None = None
     track: list[tuple[float, float]] = field(default_factory=list)  # (lat, lon) every TRACK_STEP_M
     terminated_at: int | None = None  # stops flown when the ground ended its measuring on the target
+    gaps_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=30))
+
+    def lost_after_s(self) -> float:
+        """Silence that counts as a lost link: two heartbeat periods, or 1.5× the longest of its last 30
+        gaps when its link is that jittery (a radio's, or a loaded machine's), at most ``LOST_CAP_S``."""
+        worst = max(self.gaps_s, default=0.0)
+        return min(LOST_CAP_S, max(LOST_AFTER_S, 1.5 * worst))
 
     def moved_to(self, lat_deg: float, lon_deg: float) -> None:
         """Record a reported position; the track keeps a point every ``TRACK_STEP_M`` (thinned by half
@@ -132,6 +142,8 @@ class Telemetry:
         self.on_reached, self.on_mission = on_reached, on_mission
         self.links: dict[int, MavEndpoint] = {}  # sysid → the link it is reached on
         self._said: dict[tuple[int, int, str], float] = {}  # STATUSTEXT (sysid, compid, text) → logged at
+        self._checked_s = time.monotonic()  # when ``check`` last ran …
+        self._stalled_s = -math.inf  # … and when it last came late (the ground's loop was starved)
 
     def handle(self, msg: Message) -> None:
         """One message from any link."""
@@ -171,11 +183,15 @@ class Telemetry:
 
     def _heartbeat(self, st: VehicleState, msg: Message) -> None:
         first = st.last_heartbeat_s is None
+        now = time.monotonic()
+        if st.last_heartbeat_s is not None:
+            st.gaps_s.append(now - st.last_heartbeat_s)
         if st.lost:
-            self.events.log("info", f"{st.label}: link back")
+            silent = now - (st.last_heartbeat_s or now)
+            self.events.withdraw(f"lost:{st.label}", f"heard again after {silent:.1f} s")
             st.lost = False
             first = True
-        st.last_heartbeat_s = time.monotonic()
+        st.last_heartbeat_s = now
         if first:
             self.ask(st)
         st.mode = mode_name(st.mission.autopilot, int(msg.custom_mode))
@@ -197,14 +213,26 @@ class Telemetry:
         v.asked_s = time.monotonic()
 
     def check(self) -> None:
-        """Log a vehicle whose heartbeats stop for more than two periods (again when it is back, in
-        ``handle``); say which vehicle does not send the telemetry asked of it, and ask again."""
+        """Log a vehicle whose heartbeats stop for longer than its link's usual gaps allow (withdrawn when
+        it is back, in ``handle``), but not right after the ground itself was starved (its own loop stood
+        still, so it heard nothing); say which vehicle does not send the telemetry asked of it, and ask
+        again."""
         now = time.monotonic()
+        late = now - self._checked_s > STALL_S  # this process was starved: silence it could not hear
+        self._checked_s = now
+        if late:
+            self._stalled_s = now
         for v in self.vehicles.values():
             silent = v.silent_s(now)
-            if silent is not None and silent > LOST_AFTER_S and not v.lost:
+            heard_since_stall = now - self._stalled_s > v.lost_after_s()
+            if silent is not None and silent > v.lost_after_s() and not v.lost and heard_since_stall:
                 v.lost = True
-                self.events.log("error", f"{v.label}: no heartbeat for {silent:.1f} s")
+                self.events.log(
+                    "error",
+                    f"{v.label}: no heartbeat for {silent:.1f} s: the link is lost (check its radio and "
+                    "battery; it flies its mission, or its failsafe, on its own)",
+                    key=f"lost:{v.label}",
+                )
             self._check_telemetry(v, now)
 
     def _check_telemetry(self, v: VehicleState, now: float) -> None:

@@ -35,7 +35,7 @@ from aiohttp import web
 
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.ground.actions import ACTIONS, perform, question_for
-from aoa_rescue.ground.service import LOST_AFTER_S, Ground
+from aoa_rescue.ground.service import Ground
 from aoa_rescue.plan.scenario import LatLon, Role
 
 __all__ = ["MAX_STREAMS", "MBTiles", "MapServer", "WebConfig", "parse_listen"]
@@ -280,7 +280,7 @@ class MapServer:
                     "team": m.team,
                     "vehicle": m.vehicle,
                     "role": "explorer" if explorer else "center",
-                    "link": "none" if silent is None else "lost" if silent > LOST_AFTER_S else "ok",
+                    "link": "none" if silent is None else "lost" if silent > v.lost_after_s() else "ok",
                     "silent_s": _num(silent),
                     "mode": v.mode,
                     "armed": v.armed,
@@ -314,7 +314,10 @@ class MapServer:
             "vehicles": vehicles,
             "estimate": None if est is None else est.to_json(),
             "map": g.map_geojson(self.config.operator),
-            "events": [{"level": e.level, "text": e.text} for e in list(g.events)[-EVENTS_SHOWN:]],
+            "events": [
+                {"level": e.level, "text": e.text, "withdrawn": e.withdrawn}
+                for e in list(g.events)[-EVENTS_SHOWN:]
+            ],
         }
 
     def _snapshot_text(self) -> str:

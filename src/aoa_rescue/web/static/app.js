@@ -151,7 +151,7 @@ function panel(st) {
     v.agent === "ok" ? badge("ok", "ok") : badge(v.agent, "bad"),
   ])));
   const ev = document.getElementById("events");
-  ev.replaceChildren(...st.events.map(e => { const li = document.createElement("li"); li.textContent = e.text; li.className = e.level; return li; }));
+  ev.replaceChildren(...st.events.map(e => { const li = document.createElement("li"); li.textContent = `${e.level === "info" ? "note" : e.level}: ${e.text}`; li.className = e.level + (e.withdrawn ? " withdrawn" : ""); return li; }));
   ev.scrollTop = ev.scrollHeight;
   const acts = document.getElementById("actions");
   if (st.read_only) { acts.textContent = "read-only: attached to another ground station"; return; }
