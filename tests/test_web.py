@@ -150,6 +150,21 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             shot = tmp_path / "map.png"
             await page.screenshot(path=str(shot))
             assert shot.stat().st_size > 20_000
+            # zoom to the fix: the map's centre comes within a few metres of it (issue 21 §8)
+            await page.click("#zoom-fix")
+            near = "() => { const c = map.getCenter(); return [c.lat, c.lng, map.getZoom()]; }"
+            fix = g.estimate.fix if g.estimate else None  # the last, after the drain
+            assert fix is not None
+            lat, lon, zoom = await page.evaluate(near)
+            assert abs(lat - fix.lat_deg) < 1e-4 and abs(lon - fix.lon_deg) < 1e-4 and zoom >= 17, (
+                lat,
+                lon,
+                zoom,
+            )
+            states = (
+                "() => [...document.querySelectorAll('#vehicles tbody tr')].map(r => r.cells[6].textContent)"
+            )
+            assert set(await page.evaluate(states)) <= {"armed", "landed", "on ground"}
             # the same fix reached TAK: decoded by takproto, at the ground's position, its CE the ellipse's
             await until(lambda: bool(g.estimate and g.estimate.fix), 5)
             assert g.estimate is not None and g.estimate.fix is not None
@@ -348,3 +363,20 @@ def test_a_page_bound_to_every_interface_takes_any_host_but_needs_its_token() ->
     assert local.token is None
     assert not local._host_ok(make_mocked_request("GET", "/", headers={"Host": "evil.example:8080"}))
     assert MapServer(None, WebConfig(require_token=True)).token is not None  # type: ignore[arg-type]
+
+
+def test_a_map_page_port_in_use_refuses_to_start(capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 21 §8: with its web port in use the console ran on without its map page and exited 0; now
+    it refuses to start, one line naming the address, exit 2."""
+    import socket
+
+    from aoa_rescue.cli import main
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        scenario = str(ROOT / "missions" / "single-trf.toml")
+        assert main(["console", scenario, "--simulate", "--web", "--listen", f"127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--listen 127.0.0.1:{port}: cannot serve the map page there" in err[0], err

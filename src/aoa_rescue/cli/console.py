@@ -56,9 +56,10 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
 
     web = None
     if args.web or args.listen or args.tiles or args.require_token:
-        from aoa_rescue.web.server import MBTiles, WebConfig, parse_listen
+        from aoa_rescue.web.server import MBTiles, WebConfig, check_listen_free, parse_listen
 
         host, port = parse_listen(args.listen or "127.0.0.1:8080")
+        check_listen_free(host, port)
         tiles = Path(args.tiles) if args.tiles else None
         if tiles is not None:
             MBTiles(tiles).close()  # a bad archive is a one-line error before the console starts

@@ -22,6 +22,7 @@ import ipaddress
 import json
 import math
 import secrets
+import socket
 import sqlite3
 import time
 from collections.abc import Awaitable, Callable
@@ -38,7 +39,7 @@ from aoa_rescue.ground.actions import ACTIONS, perform, question_for
 from aoa_rescue.ground.service import Ground
 from aoa_rescue.plan.scenario import LatLon, Role
 
-__all__ = ["MAX_STREAMS", "MBTiles", "MapServer", "WebConfig", "parse_listen"]
+__all__ = ["MAX_STREAMS", "MBTiles", "MapServer", "WebConfig", "check_listen_free", "parse_listen"]
 
 MAX_STREAMS = 16  # live connections at once; more get 503 (a flood cannot pin the ground's loop)
 STREAM_PERIOD_S = 0.5  # how often the state is compared and, when changed, sent
@@ -65,6 +66,20 @@ def parse_listen(text: str) -> tuple[str, int]:
     except ValueError:
         raise AoaRescueError(f"--listen must be IP:PORT (e.g. 127.0.0.1:8080), got {text!r}") from None
     return host, p
+
+
+def check_listen_free(host: str, port: int) -> None:
+    """Refuse, before anything starts, a ``--listen`` address this machine cannot bind (in use, or not
+    one of its own): a console running without its map page would look fine to its pilot."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as aiohttp binds: TIME_WAIT is no obstacle
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise AoaRescueError(
+                f"--listen {host}:{port}: cannot serve the map page there ({exc.strerror})"
+            ) from None
 
 
 def _loopback(host: str) -> bool:
@@ -284,6 +299,7 @@ class MapServer:
                     "silent_s": _num(silent),
                     "mode": v.mode,
                     "armed": v.armed,
+                    "landed": v.landed(),
                     "alt_m": _num(v.alt_m),
                     "battery_pct": v.battery_pct,
                     "stop": v.stop(),

@@ -23,6 +23,7 @@ const vehicles = L.layerGroup().addTo(map);
 const gridLayer = L.layerGroup().addTo(map);
 let basemap = null;
 let fitted = false;
+let lastFix = null;  // the newest fix, for the "zoom to fix" button
 let updates = 0;
 
 const COLORS = {
@@ -130,6 +131,9 @@ function panel(st) {
   text("scenario", `${st.scenario} · op ${st.op}`);
   const fix = st.estimate && st.estimate.fix;
   const fd = document.getElementById("fix");
+  const zoom = document.getElementById("zoom-fix");
+  zoom.disabled = !fix;
+  lastFix = fix || null;
   if (fix) {
     const e = fix.ellipse;
     fd.textContent = `${fix.lat_deg.toFixed(6)}, ${fix.lon_deg.toFixed(6)}  ±${e.semi_major_m.toFixed(1)} × ${e.semi_minor_m.toFixed(1)} m (95 %)`;
@@ -149,6 +153,7 @@ function panel(st) {
     v.alt_m === null ? "–" : v.alt_m.toFixed(0),
     v.role === "explorer" ? `${v.stop}/${v.stops}` : (v.stop ? "hov" : "–"),
     v.agent === "ok" ? badge("ok", "ok") : badge(v.agent, "bad"),
+    v.armed ? badge("armed", "warning") : (v.landed ? "landed" : "on ground"),
   ])));
   const ev = document.getElementById("events");
   ev.replaceChildren(...st.events.map(e => { const li = document.createElement("li"); li.textContent = `${e.level === "info" ? "note" : e.level}: ${e.text}`; li.className = e.level + (e.withdrawn ? " withdrawn" : ""); return li; }));
@@ -189,7 +194,8 @@ function draw(st) {
     if (v.lat_deg === null) continue;
     const color = v.link === "ok" ? "#0a0" : v.link === "lost" ? "#d00" : "#888";
     L.circleMarker([v.lat_deg, v.lon_deg], { radius: 5, color, fillColor: color, fillOpacity: 1, className: "aoa-vehicle" })
-      .bindTooltip(`${v.team}/${v.vehicle} ${v.mode} ${v.role === "explorer" ? v.stop + "/" + v.stops : ""}`, { className: "vlabel" })
+      .bindTooltip(`${v.team}/${v.vehicle} ${v.mode} ${v.role === "explorer" ? v.stop + "/" + v.stops : ""}`,
+        { className: "vlabel", permanent: true, direction: "top" })
       .addTo(vehicles);
   }
   if (!fitted && gj.getLayers().length) {
@@ -199,6 +205,14 @@ function draw(st) {
   panel(st);
   document.body.dataset.updates = String(++updates);
 }
+
+document.getElementById("zoom-fix").onclick = () => {  // the fix and its 95 % ellipse, filling the map
+  if (!lastFix) return;
+  const r = Math.max(lastFix.ellipse.semi_major_m, 5) * 3;
+  const dlat = r / 111195, dlon = dlat / Math.cos(lastFix.lat_deg * Math.PI / 180);
+  map.fitBounds([[lastFix.lat_deg - dlat, lastFix.lon_deg - dlon], [lastFix.lat_deg + dlat, lastFix.lon_deg + dlon]]);
+  fitted = true;
+};
 
 new GridLabel({ position: "bottomright" }).addTo(map);
 map.on("moveend zoomend", drawGrid);
