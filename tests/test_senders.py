@@ -984,3 +984,20 @@ async def test_a_stop_without_reports_is_an_error_only_on_evidence_and_withdrawn
     await asyncio.wait_for(task, 5)
     assert log.events[0].withdrawn
     assert log.events[1].text.endswith(f"{hover} reports of it arrived late")
+
+
+def test_silence_the_ground_could_not_hear_is_not_a_lost_link() -> None:
+    """A saturated process (a fifth of a core for nine simulated vehicles, or a laptop under load) runs
+    every callback late: a heartbeat 6 s apart then says nothing of the link. The loop's own lateness,
+    summed by a probe, is taken off the silence; the same silence with no lateness is a lost link."""
+    from aoa_rescue.aio import LoopLag
+
+    lag = LoopLag(keep_s=10.0)
+    for i in range(1, 61):  # 6 s of probes, each woke 90 ms late: 5.4 s the process was not listening
+        lag.record(100.0 + 0.1 * i, 0.09)
+    assert lag.lag_since(100.0) == pytest.approx(5.4)
+    assert lag.lag_since(103.0) == pytest.approx(0.09 * 30, rel=0.05)
+    assert lag.lag_since(200.0) == 0.0
+    for i in range(61, 200):  # later probes on time; the oldest drop out of what is kept
+        lag.record(100.0 + 0.1 * i, 0.0)
+    assert lag.lag_since(50.0) == 0.0  # what is no longer kept (over 10 s old) excuses no silence

@@ -8,12 +8,15 @@ and a plain ``await task`` then waits for ever. ``cancel_and_wait`` cancels agai
 from __future__ import annotations
 
 import asyncio
+import bisect
+import collections
 import logging
 import random
+import time
 from collections.abc import Callable, Iterable
 from typing import TypeVar
 
-__all__ = ["Backoff", "cancel_and_wait", "supervised"]
+__all__ = ["Backoff", "LoopLag", "cancel_and_wait", "supervised"]
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -75,3 +78,39 @@ class Backoff:
     async def wait(self) -> None:
         """Sleep for the next delay."""
         await asyncio.sleep(self.next_s())
+
+
+class LoopLag:
+    """How late this process's event loop runs: a probe sleeps ``probe_s`` and adds up how much later it
+    woke. ``lag_since(t)`` is the lateness accumulated since monotonic time ``t``: silence the process
+    could not have heard (a starved laptop, or a simulation that asks more than its core gives), which
+    a link-loss alarm must not blame on the vehicle. ``run`` is the probe (a task of the service)."""
+
+    def __init__(self, probe_s: float = 0.1, keep_s: float = 120.0) -> None:
+        self.probe_s, self.keep_s = probe_s, keep_s
+        self.total_s = 0.0
+        self._base_s = 0.0  # the sum by the newest probe no longer kept
+        self._at: collections.deque[float] = collections.deque()  # monotonic time of each probe …
+        self._total: collections.deque[float] = collections.deque()  # … and the lateness summed by then
+
+    def record(self, now_s: float, late_s: float) -> None:
+        """One probe that woke ``late_s`` late at ``now_s``."""
+        self.total_s += max(late_s, 0.0)
+        self._at.append(now_s)
+        self._total.append(self.total_s)
+        while self._at and self._at[0] < now_s - self.keep_s:
+            self._at.popleft()
+            self._base_s = self._total.popleft()
+
+    def lag_since(self, t_s: float) -> float:
+        """Lateness accumulated by the probes that woke after ``t_s``."""
+        i = bisect.bisect_right(self._at, t_s)
+        return self.total_s - (self._total[i - 1] if i > 0 else self._base_s)
+
+    async def run(self) -> None:
+        """Probe until cancelled."""
+        while True:
+            t0 = time.monotonic()
+            await asyncio.sleep(self.probe_s)
+            now = time.monotonic()
+            self.record(now, now - t0 - self.probe_s)

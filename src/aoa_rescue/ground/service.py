@@ -310,6 +310,7 @@ class Ground:
                 "(--signing-key or $AOA_MAVLINK_KEY, docs/field.md)",
             )
         self._spawn(self._watch(), "link watch")
+        self._spawn(self.telemetry.lag.run(), "loop lag probe")
         connected = asyncio.create_task(col.connected.wait())
         await asyncio.wait([connected, *self._tasks], timeout=CONNECT_S, return_when=asyncio.FIRST_COMPLETED)
         connected.cancel()

@@ -10,6 +10,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from aoa_rescue.aio import LoopLag
 from aoa_rescue.gnsstime import GnssTime
 from aoa_rescue.ground.events import EventLog
 from aoa_rescue.link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
@@ -133,10 +134,12 @@ class Telemetry:
         on_mission: Callable[[VehicleState], None],
         ground_clock: Callable[[], float] = time.time,
         follow_gnss: bool = True,
+        lag: LoopLag | None = None,
     ) -> None:
         self.vehicles = vehicles
         self.gnss, self.ground_clock = GnssTime(), ground_clock
         self.follow_gnss = follow_gnss  # a simulation's GNSS time is its own clock: nothing to say
+        self.lag = lag or LoopLag()  # this process's own lateness: silence it could not have heard
         self.by_sysid = {v.mission.sysid: v for v in vehicles.values()}  # unique per scenario
         self.events, self.listen_only = events, listen_only
         self.on_reached, self.on_mission = on_reached, on_mission
@@ -224,12 +227,14 @@ class Telemetry:
             self._stalled_s = now
         for v in self.vehicles.values():
             silent = v.silent_s(now)
+            if silent is not None and v.last_heartbeat_s is not None:
+                silent -= self.lag.lag_since(v.last_heartbeat_s)  # the process's lateness is not the link's
             heard_since_stall = now - self._stalled_s > v.lost_after_s()
             if silent is not None and silent > v.lost_after_s() and not v.lost and heard_since_stall:
                 v.lost = True
                 self.events.log(
                     "error",
-                    f"{v.label}: no heartbeat for {silent:.1f} s: the link is lost (check its radio and "
+                    f"{v.label}: no heartbeat for {v.silent_s(now) or 0.0:.1f} s: the link is lost (check its radio and "
                     "battery; it flies its mission, or its failsafe, on its own)",
                     key=f"lost:{v.label}",
                 )
