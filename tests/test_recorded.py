@@ -6,13 +6,16 @@ from __future__ import annotations
 
 import asyncio
 import socket
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from pymavlink import mavutil
 
 from aoa_rescue.ground.events import EventLog
 from aoa_rescue.ground.vehicles import Telemetry, VehicleState
 from aoa_rescue.link.transport import MavEndpoint
+from aoa_rescue.plan.missions.items import MavCmd
 from aoa_rescue.plan.missions.output import prepare
 from aoa_rescue.plan.scenario import load_scenario
 
@@ -63,3 +66,39 @@ async def test_a_real_arducopter_flight_is_read_whole_and_binds_one_peer() -> No
     assert len(ground._peers) == 1 and ground.stats.bad_data == 0
     assert {"GUIDED", "AUTO"} & modes and state.last_heartbeat_s is not None
     assert state.lat_deg is not None and state.track and state.battery_pct is not None
+
+
+async def test_an_agent_over_a_real_arducopter_flight_downloads_once_and_is_ready(tmp_path: Path) -> None:
+    """Issue 22 §3: ArduPilot's MISSION_CURRENT counts the mission without its home item (6 items
+    uploaded, ``total: 5``); the agent compared it with its own count, so on a real ArduCopter every
+    MISSION_CURRENT (1 Hz) started another download and the pre-flight check never saw it ready. Fed
+    every frame of the recorded flight, with the mission the recorded ground uploaded as its download,
+    the agent starts no download and is ready once GNSS time and a position are in."""
+    from aoa_rescue.link.codec import item_of
+    from aoa_rescue.onboard.agent import _Mission
+
+    from .test_onboard_parts import _agent
+
+    log = mavutil.mavlink_connection(str(FLIGHT.with_name("flight.gcs.tlog")))
+    uploaded: dict[int, object] = {}
+    while (m := log.recv_match(type="MISSION_ITEM_INT")) is not None:
+        uploaded[int(m.seq)] = item_of(m)
+    items = [uploaded[s] for s in sorted(uploaded)]
+    assert len(items) == 6
+    a: Any = _agent(tmp_path)
+    a.cfg = replace(a.cfg, vehicle=next(v for v in a.cfg.team.vehicles if v.sysid == 1))  # the recording's
+    stops = {
+        q: 0 for q, it in enumerate(items) if q > 0 and it.command == MavCmd.NAV_WAYPOINT and it.param1 > 0
+    }
+    a.state.mission, a.state.mission_total = _Mission(stops, items), a._counted(items)
+    a.state.health["receiver"] = "ok"
+    downloads = []
+    a._download_later = lambda: downloads.append(1)
+    vehicle = mavutil.mavlink_connection(str(FLIGHT))
+    currents = 0
+    while (msg := vehicle.recv_match()) is not None:
+        currents += msg.get_type() == "MISSION_CURRENT"
+        a._on_message(msg)
+    assert currents > 50 and downloads == []
+    assert a.not_ready() is None, a.not_ready()
+    a.outbox.close()

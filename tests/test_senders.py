@@ -674,7 +674,7 @@ def test_an_agent_whose_disk_is_full_says_so_and_measures_again_when_it_can(full
         MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT, 5.0, lat_e7=e7(lat0), lon_e7=e7(lon0), alt_m=30.0
     )
     a.state.mission = _Mission({3: 0}, [wp, wp, wp, wp])
-    a.state.mission_total, a.state.current_seq = 4, 3
+    a.state.mission_total, a.state.current_seq = 3, 3  # as ArduPilot counts it: without home
     a.time.update(int(a.base_s * 1e6), 10_000)
     for k in range(30):
         a.track.add(Sample(10_000 + k * 200, lat0, lon0, 30.0))

@@ -108,7 +108,7 @@ class AgentState:
 
     mission: _Mission | None = None
     current_seq: int | None = None
-    mission_total: int | None = None
+    mission_total: int | None = None  # as MISSION_CURRENT counts it (ArduPilot: without its home item)
     measured: int = 0
     not_steady: int = 0
     uncovered: int = 0
@@ -163,7 +163,7 @@ class Agent:
         st = self.state
         if self.reporter is None:
             return "not in an operation"
-        if st.mission is None or st.mission_total != len(st.mission.items) or self._downloading:
+        if st.mission is None or st.mission_total != self._counted(st.mission.items) or self._downloading:
             return "no mission downloaded"
         if not st.mission.stops:
             return "its mission has no stops (not uploaded yet?)"
@@ -365,6 +365,12 @@ class Agent:
                 self._downloading = True
                 self._download_later()
 
+    def _counted(self, items: list[MissionItem]) -> int:
+        """The mission's length as the autopilot's MISSION_CURRENT counts it: ArduPilot leaves its home
+        item out (``GCS_MAVLINK::send_mission_current``; a recorded 6-item upload reads ``total: 5``),
+        PX4 has none. Compared with our own count, every MISSION_CURRENT would start a download."""
+        return max(len(items) - 1, 0) if self.cfg.vehicle.autopilot.value == "ardupilot" else len(items)
+
     def _download_later(self) -> None:
         """Download the mission in a task of its own, kept and watched: a failure is logged at ERROR."""
         task = asyncio.get_running_loop().create_task(self._download(), name="mission download")
@@ -397,7 +403,7 @@ class Agent:
         if self.cfg.vehicle.role.value == "center":
             stops = dict.fromkeys(stops, 0)
         self.state.mission = _Mission(stops, items)
-        self.state.mission_total = len(items)
+        self.state.mission_total = self._counted(items)
         log.info("mission of %d items, %d stops", len(items), len(set(stops.values())))
 
     # --- measuring -----------------------------------------------------------------------------------

@@ -344,7 +344,9 @@ class FakeVehicle:
 
     def _mission_current(self) -> None:
         f = self.flight
-        self._send(self.link.mav.mission_current_encode(f.current_seq, len(f.items), int(f.state), 0))
+        # ArduPilot's total leaves the home item out (recorded: 6 items uploaded, ``total: 5``)
+        total = max(len(f.items) - 1, 0) if self.ardupilot else len(f.items)
+        self._send(self.link.mav.mission_current_encode(f.current_seq, total, int(f.state), 0))
 
     def _sys_status(self) -> None:
         f = self.flight
