@@ -176,6 +176,46 @@ def test_set_current_in_auto_flies_that_item_at_once() -> None:
     assert t_landed - t_hold < 60.0 < hold  # home long before the hold bound would have ended
 
 
+@pytest.mark.parametrize("knows_the_command", [True, False])
+def test_the_current_item_is_set_with_do_set_mission_current_or_the_old_message(
+    knows_the_command: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 22 §3: both in-flight interventions rested on MISSION_SET_CURRENT, which ArduPilot marks
+    "slated to be removed". The ground sends MAV_CMD_DO_SET_MISSION_CURRENT (as recorded on ArduCopter:
+    COMMAND_ACK ACCEPTED, then MISSION_CURRENT); firmware that answers UNSUPPORTED gets the message."""
+    from aoa_rescue.link.errors import MavResult
+    from aoa_rescue.simulation.autopilot import fake as fake_module
+
+    seen: list[str] = []
+    real = fake_module.FakeVehicle._on_message
+
+    def spy(self: Any, msg: Any) -> None:
+        t = msg.get_type()
+        if t == "MISSION_SET_CURRENT" or (t == "COMMAND_LONG" and int(msg.command) == 224):
+            seen.append(t)
+            if t == "COMMAND_LONG" and not knows_the_command:
+                self._command_ack(msg, MavResult.UNSUPPORTED)
+                return
+        real(self, msg)
+
+    monkeypatch.setattr(fake_module.FakeVehicle, "_on_message", spy)
+    port = free_udp_port()
+    cr = example_missions()[0].missions[0]
+
+    async def main() -> int:
+        async with (
+            FakeVehicle(fake_for(cr, f"udpin:127.0.0.1:{port}", ready_after_s=0.0)) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}", heartbeat_s=1.0) as link,
+        ):
+            client = MissionClient(link)
+            await client.upload_verified(cr)
+            await client.set_current(cr.sysid, 2)
+            return v.flight.current_seq
+
+    assert vclock.run(main()) == 2
+    assert seen == (["COMMAND_LONG"] if knows_the_command else ["COMMAND_LONG", "MISSION_SET_CURRENT"])
+
+
 def _slow_explorers(monkeypatch: pytest.MonkeyPatch, jerk_m_s3: float) -> None:
     """The explorers fly their legs much slower than the plan assumes (a heavier or windier day)."""
     made = simfleet.FakeVehicleConfig

@@ -16,7 +16,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from aoa_rescue.link.codec import encode_item, item_of
-from aoa_rescue.link.errors import LinkError, LinkTimeoutError, MavMissionResult, MissionAckError, VerifyError
+from aoa_rescue.link.errors import (
+    CommandError,
+    LinkError,
+    LinkTimeoutError,
+    MavMissionResult,
+    MavResult,
+    MissionAckError,
+    VerifyError,
+)
 from aoa_rescue.link.policy import DEFAULT_POLICY, TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint, Message
 from aoa_rescue.plan.missions.items import FLOAT_FRAME, Mission, MissionItem, WireItem
@@ -67,6 +75,9 @@ def check_download(mission: Mission, got: list[MissionItem]) -> None:
         diff = items_equal(w.item, g, mission.autopilot)
         if diff is not None:
             raise VerifyError(mission.sysid, w.seq, diff)
+
+
+DO_SET_MISSION_CURRENT = 224  # MAV_CMD_DO_SET_MISSION_CURRENT
 
 
 def _any(_msg: Message) -> bool:
@@ -261,9 +272,18 @@ class MissionClient:
             raise MissionAckError(op, sysid, ack.type, mission_type)
 
     async def set_current(self, sysid: int, seq: int, *, compid: int = 1) -> None:
-        """MISSION_SET_CURRENT, confirmed by a MISSION_CURRENT with that seq."""
+        """Fly item ``seq`` now: ``MAV_CMD_DO_SET_MISSION_CURRENT`` (ArduPilot ≥ 4.1, PX4; recorded on
+        ArduCopter: COMMAND_ACK ACCEPTED, then MISSION_CURRENT with that seq), confirmed by its ACK;
+        firmware that does not know the command (UNSUPPORTED, or no answer to two tries) gets the
+        MISSION_SET_CURRENT message, which ArduPilot marks "slated to be removed", confirmed by a
+        MISSION_CURRENT with that seq. Any other refusal is a :class:`CommandError`."""
         t = _Target(sysid, compid, 0)
         mav = self.link.mav
+        ack = await self._set_current_command(t, seq)
+        if ack is not None and int(ack.result) == MavResult.ACCEPTED:
+            return
+        if ack is not None and int(ack.result) != MavResult.UNSUPPORTED:
+            raise CommandError(sysid, "MAV_CMD_DO_SET_MISSION_CURRENT", int(ack.result), "")
         with self.link.expect(self._from(t, ("MISSION_CURRENT",))) as q:
             await self._exchange(
                 q,
@@ -274,6 +294,32 @@ class MissionClient:
                 "MISSION_SET_CURRENT",
                 self.policy.timeout_s,
             )
+
+    async def _set_current_command(self, t: _Target, seq: int) -> Message | None:
+        """The COMMAND_ACK of DO_SET_MISSION_CURRENT (None: no answer to two tries)."""
+        loop = asyncio.get_running_loop()
+        mav = self.link.mav
+
+        def ack_of_it(m: Message) -> bool:
+            return self._from(t, ("COMMAND_ACK",))(m) and int(m.command) == DO_SET_MISSION_CURRENT
+
+        with self.link.expect(ack_of_it) as q:
+            for confirmation in range(2):
+                self.link.send(
+                    mav.command_long_encode(
+                        t.sysid, t.compid, DO_SET_MISSION_CURRENT, confirmation, float(seq), 0, 0, 0, 0, 0, 0
+                    ),
+                    t.sysid,
+                )
+                deadline = loop.time() + self.policy.timeout_s
+                while (left := deadline - loop.time()) > 0:
+                    try:
+                        ack = await asyncio.wait_for(q.get(), left)
+                    except TimeoutError:
+                        break
+                    if int(ack.result) != MavResult.IN_PROGRESS:
+                        return ack
+        return None
 
     # --- the whole job -------------------------------------------------------------------------------
 

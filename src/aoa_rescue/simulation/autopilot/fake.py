@@ -585,6 +585,14 @@ class FakeVehicle:
                 1: self._sys_status,
             }.get(wanted, lambda: None)()
             return
+        elif cmd == 224:  # MAV_CMD_DO_SET_MISSION_CURRENT: as recorded, the ACK, then MISSION_CURRENT
+            if not 0 <= int(p[0]) < len(f.items):
+                result = MavResult.DENIED
+            else:
+                self._command_ack(msg, MavResult.ACCEPTED)
+                f.set_current(int(p[0]))
+                self._mission_current()
+                return
         elif cmd == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
             result = self._set_interval(int(p[0]), float(p[1]))
         elif cmd in (519, 410):  # REQUEST_PROTOCOL_VERSION, GET_HOME_POSITION
