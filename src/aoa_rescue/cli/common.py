@@ -3,7 +3,14 @@
 from __future__ import annotations
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 
 __all__ = ["UserError", "home_lat_lon", "progress_bar"]
 
@@ -13,12 +20,14 @@ class UserError(Exception):
 
 
 def progress_bar(console: Console) -> Progress:
-    """A progress bar with counts and the elapsed time, kept on screen."""
+    """A progress bar with counts, the elapsed time and the time still to go, kept on screen."""
     return Progress(
         TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
         console=console,
         transient=False,
     )

@@ -15,6 +15,7 @@ from aoa_rescue.cli.common import UserError, progress_bar
 def cmd_figures(args: argparse.Namespace, console: Console) -> int:
     """Write the paper's Fig. 2, 3(a), 3(b) and the claims summary to ``--out``; end with the claims table."""
     import contextlib
+    import math
     import time
 
     from aoa_rescue.studies.figures import claims_table, write_figures
@@ -33,7 +34,9 @@ def cmd_figures(args: argparse.Namespace, console: Console) -> int:
             if bar is not None and task is not None:
                 bar.advance(task, n)
             else:  # not a terminal (a log, CI): one plain line per step
-                print(f"sweeps: {done}/{total} rows, {time.monotonic() - t0:.0f} s", flush=True)
+                spent = time.monotonic() - t0
+                eta = spent / done * (total - done) if done else math.nan
+                print(f"sweeps: {done}/{total} rows, {spent:.0f} s, ETA {eta:.0f} s", flush=True)
 
         summary = write_figures(
             Path(args.out),
