@@ -24,7 +24,6 @@ What it does, in order of the data:
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import math
 import time
@@ -42,7 +41,7 @@ from aoa_rescue.link.commands import VehicleControl
 from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.transport import MavEndpoint, Message
-from aoa_rescue.onboard.claims import find_operation
+from aoa_rescue.onboard.claims import find_operation, until_finished
 from aoa_rescue.onboard.outbox import Outbox, OutboxError
 from aoa_rescue.onboard.receivers import (
     Arrival,
@@ -55,13 +54,7 @@ from aoa_rescue.onboard.resend import RESEND_MAX_REPORTS, ResendPolicy, resend_b
 from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
 from aoa_rescue.plan.missions.items import MavCmd, MissionItem, stops_fingerprint
 from aoa_rescue.plan.scenario import Scenario, TeamConfig, VehicleConfig
-from aoa_rescue.report import (
-    MAX_PAYLOAD_BYTES,
-    Measurement,
-    control_signed,
-    ground_status_topic,
-    resend_topic,
-)
+from aoa_rescue.report import Measurement, control_signed, resend_topic
 
 __all__ = ["Agent", "AgentConfig", "find_operation"]
 
@@ -235,7 +228,8 @@ class Agent:
                     loop.create_task(self._health(), name="health"),
                 ]
                 if cfg.op is None:  # following operations: this one ends with its ground's word
-                    self._tasks.append(loop.create_task(self._until_finished(), name="operation end"))
+                    ended = until_finished(cfg.broker, self.op, cfg.team.name, cfg.vehicle.name, cfg.key)
+                    self._tasks.append(loop.create_task(ended, name="operation end"))
                 if cfg.receiver.startswith("replay:"):
                     self._tasks.append(loop.create_task(self._replay(Path(cfg.receiver[7:])), name="replay"))
                 elif cfg.receiver.startswith("serial:"):
@@ -255,35 +249,6 @@ class Agent:
                 finally:
                     await cancel_and_wait([*self._tasks, *self._side])
                     log.info("stopping: %s", self.counts_line())
-
-    async def _until_finished(self) -> None:
-        """Return once this operation's claim, signed with the team's key, says ``finished`` (an ``offline``
-        ground station may come back and resume: the agent stays)."""
-        cfg = self.cfg
-        topic = ground_status_topic(self.op)
-        client_id = f"aoa-agent-{self.op}-{cfg.team.name}-{cfg.vehicle.name}-end"
-        backoff = Backoff(0.5)
-        while True:
-            try:
-                async with cfg.broker.client(client_id, clean_session=True) as c:
-                    await c.subscribe(topic, qos=1)
-                    backoff.reset()
-                    async for m in c.messages:
-                        if str(m.topic) == topic and self._finished_claim(topic, m.payload):
-                            return
-            except aiomqtt.MqttError:
-                await backoff.wait()
-
-    def _finished_claim(self, topic: str, payload: object) -> bool:
-        raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
-        try:
-            body = json.loads(bytes(raw)[:MAX_PAYLOAD_BYTES])
-        except (ValueError, RecursionError):
-            return False
-        if not isinstance(body, dict) or body.get("state") != "finished":
-            return False
-        key = self.cfg.key
-        return key is None or control_signed(key, topic, body, self.cfg.team.name)
 
     def _make_receiver(self) -> None:
         cfg = self.cfg

@@ -1,5 +1,6 @@
 """How an agent finds its operation: the retained claims of the ground stations on the bus, the newest
-genuine one (signed with its team's key) winning; it waits for the broker and for a claim."""
+genuine one (signed with its team's key) winning; it waits for the broker and for a claim. And how it
+knows that operation has ended: its genuine claim says ``finished``."""
 
 from __future__ import annotations
 
@@ -12,10 +13,11 @@ import secrets
 
 import aiomqtt
 
+from aoa_rescue.aio import Backoff
 from aoa_rescue.bus.broker import BrokerAddress
-from aoa_rescue.report import MAX_PAYLOAD_BYTES, PREFIX, control_signed
+from aoa_rescue.report import MAX_PAYLOAD_BYTES, PREFIX, control_signed, ground_status_topic
 
-__all__ = ["find_operation"]
+__all__ = ["find_operation", "until_finished"]
 
 log = logging.getLogger(__name__)
 
@@ -82,3 +84,31 @@ async def _claimed(
         raise aiomqtt.MqttError("subscription ended")
     newest = max(found, key=lambda o: found[o])  # an old claim still retained never wins over a newer one
     return newest, found[newest]
+
+
+async def until_finished(broker: BrokerAddress, op: str, team: str, vehicle: str, key: bytes | None) -> None:
+    """Return once operation ``op``'s claim, signed with the team's ``key``, says ``finished`` (an
+    ``offline`` ground station may come back and resume it: that is no end). Reconnects with back-off."""
+    topic = ground_status_topic(op)
+    backoff = Backoff(0.5)
+    while True:
+        try:
+            async with broker.client(f"aoa-agent-{op}-{team}-{vehicle}-end", clean_session=True) as c:
+                await c.subscribe(topic, qos=1)
+                backoff.reset()
+                async for m in c.messages:
+                    if str(m.topic) == topic and _finished(topic, m.payload, team, key):
+                        return
+        except aiomqtt.MqttError:
+            await backoff.wait()
+
+
+def _finished(topic: str, payload: object, team: str, key: bytes | None) -> bool:
+    raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload).encode()
+    try:
+        body = json.loads(bytes(raw)[:MAX_PAYLOAD_BYTES])
+    except (ValueError, RecursionError):
+        return False
+    if not isinstance(body, dict) or body.get("state") != "finished":
+        return False
+    return key is None or control_signed(key, topic, body, team)
