@@ -10,6 +10,7 @@ Last line: ``bare_per_s=… collector_per_s=… ratio=… p99_latency_ms=…``. 
 from __future__ import annotations
 
 import asyncio
+import collections
 import shutil
 import subprocess
 import sys
@@ -128,10 +129,15 @@ async def latency(address: BrokerAddress, s: Scenario, reports: list[ToaReport],
     with Store(db) as store:
         col = make_collector(s, store, address, planned, 0.02)
         seen: dict[int, float] = {}
+        want: dict[int, int] = {}  # stop → its reports (ERs' and the CR's of their pulses)
 
         def on_est(est: object) -> None:
+            # the first estimate that uses stop k once every report of it is stored: a fusion of part of
+            # the stop (it can come before the last PUBACK) does not count, so no latency is negative
+            stored = collections.Counter(r.stop for r in col.reports if r.role == "explorer")
             for k in getattr(est, "teams")[0].stops_used:  # noqa: B009
-                seen.setdefault(k, time.perf_counter())
+                if k in want and stored[k] >= want[k]:
+                    seen.setdefault(k, time.perf_counter())
 
         col.on_estimate = on_est
         task = asyncio.create_task(col.run())
@@ -139,13 +145,16 @@ async def latency(address: BrokerAddress, s: Scenario, reports: list[ToaReport],
         async with address.client("bench-live", clean_session=True) as c:
             for k in sorted(by_stop):
                 batch = by_stop[k] + [cr[r.pulse] for r in by_stop[k] if r.vehicle == "er1"]
+                want[k] = len(by_stop[k])
+                t_sent = time.perf_counter()  # the stop's reports all leave now (published concurrently)
                 await asyncio.gather(
                     *(c.publish(toa_topic(r.op, r.team, r.vehicle), r.to_json(), qos=1) for r in batch)
                 )
-                t_last = time.perf_counter()
+                deadline = time.perf_counter() + 30
                 while k not in seen:
+                    assert time.perf_counter() < deadline, f"no estimate of stop {k} within 30 s"
                     await asyncio.sleep(0.001)
-                lat.append(seen[k] - t_last)
+                lat.append(seen[k] - t_sent)
         await cancel_and_wait([task])
     return lat
 

@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import socket
 import statistics
+import sys
+import tempfile
 import time
+from typing import TextIO
 
 from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.mavsdk_backend import MavsdkBackend
@@ -103,31 +107,49 @@ async def fleet(loss: float, seed: int, use_mavsdk: bool) -> float:
             await f.__aexit__(None, None, None)
 
 
-async def measure(loss: float, use_mavsdk: bool) -> tuple[float, int]:
+async def measure(loss: float, use_mavsdk: bool, out: TextIO) -> tuple[float, int]:
     times, failures = [], 0
     for seed in range(REPEATS):
         try:
             times.append(await fleet(loss, seed * 10, use_mavsdk))
         except LinkError as exc:
             failures += 1
-            print(f"  {'mavsdk' if use_mavsdk else 'ours'} loss {loss:.0%} seed {seed}: {exc}")
+            print(
+                f"  {'MAVSDK' if use_mavsdk else 'ours'} loss {loss:.0%} seed {seed}: FAILED: {exc}", file=out
+            )
     return (statistics.median(times) if times else math.nan), failures
 
 
-async def main() -> None:
+def _said(name: str, seconds: float, failed: int) -> str:
+    """``ours 1.23 s`` (and its failures), or ``MAVSDK failed every try (3 of 3)``: never ``nan s``."""
+    if not math.isfinite(seconds):
+        return f"{name} failed every try ({failed} of {REPEATS})"
+    return f"{name} {seconds:.2f} s" + (f" ({failed} of {REPEATS} failed)" if failed else "")
+
+
+async def main(out: TextIO) -> None:
     fields = []
     for loss in (0.0, 0.2):
-        ours, f_ours = await measure(loss, False)
-        theirs, f_theirs = await measure(loss, True)
-        ratio = theirs / ours
+        ours, f_ours = await measure(loss, False, out)
+        theirs, f_theirs = await measure(loss, True, out)
+        ratio = theirs / ours if math.isfinite(theirs) and math.isfinite(ours) else math.nan
+        versus = f"MAVSDK/ours = {ratio:.2f}" if math.isfinite(ratio) else "no ratio"
         print(
-            f"loss {loss:.0%}: ours {ours:.2f} s ({f_ours} failed of {REPEATS}), MAVSDK {theirs:.2f} s "
-            f"({f_theirs} failed); MAVSDK/ours = {ratio:.2f}  [3 vehicles × {N_ITEMS} items, upload + verify]"
+            f"loss {loss:.0%}: {_said('ours', ours, f_ours)}, {_said('MAVSDK', theirs, f_theirs)}; {versus}"
+            f"  [3 vehicles × {N_ITEMS} items, upload + verify]",
+            file=out,
         )
         tag = int(loss * 100)
         fields += [f"ours_{tag}_s={ours:.3f}", f"mavsdk_{tag}_s={theirs:.3f}", f"ratio_{tag}={ratio:.2f}"]
-    print(" ".join(fields))
+    print(" ".join(fields), file=out)
 
 
 if __name__ == "__main__":
-    asyncio.run(main())
+    # MAVSDK (in-process C++) logs to the process's stdout and stderr: into a file, not between our lines
+    results = os.fdopen(os.dup(1), "w", buffering=1)
+    with tempfile.NamedTemporaryFile("w", prefix="mavsdk-", suffix=".log", delete=False) as log:
+        sys.stdout.flush()
+        os.dup2(log.fileno(), 1)
+        os.dup2(log.fileno(), 2)
+        asyncio.run(main(results))
+    print(f"(MAVSDK's own log: {log.name})", file=results)
