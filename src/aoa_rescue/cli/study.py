@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from rich import box
 from rich.console import Console
 from rich.table import Table
 
@@ -43,18 +44,24 @@ def cmd_study(args: argparse.Namespace, console: Console) -> int:
                 print(f"study: {line}, {time.monotonic() - t0:.0f} s", flush=True)
 
         rows = run_adaptive_study(Path(args.out), args.operations, args.seed, tick)
-    t = Table(title=f"static plan against adaptive operation, {args.operations} operations each")
-    for col in (
-        "formation",
-        "target",
-        "noise planned",
-        "true",
-        "stops S→A",
-        "flight S→A (s)",
-        "met S→A",
-        "coverage S / A",
+    # fits 80 columns without breaking a word: short headers on two lines, no side borders, each value
+    # column as wide as its widest value
+    t = Table(
+        title=f"static plan against adaptive operation, {args.operations} operations each",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+    )
+    for col, width in (
+        ("form", 4),
+        ("target", 6),
+        ("noise\nplanned", 7),
+        ("true", 4),
+        ("stops\nS→A", 7),
+        ("flight s\nS→A", 7),
+        ("met\nS→A", 9),
+        ("coverage\nS / A", 13),
     ):
-        t.add_column(col, overflow="fold")
+        t.add_column(col, min_width=width)
     for s_row in (r for r in rows if r.method == "static"):
         a = next(
             r for r in rows
