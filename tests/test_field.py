@@ -220,3 +220,34 @@ def test_an_agent_with_another_mission_or_none_is_not_ready() -> None:
     assert book.measuring(who, "3 stops aaa") == "ok"  # a status on another key changes nothing
     say("offline")
     assert book.measuring(who, "3 stops aaa") == "agent offline"
+
+
+def test_an_agent_says_what_it_does(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Issue 21 §3: over SSH a pilot could not tell a working agent from a stuck one. Each agent logs the
+    operation it joined, its counts every minute (here every 0.5 s) and a summary when it stops."""
+    import logging
+
+    from aoa_rescue.onboard import agent as agent_module
+
+    monkeypatch.setattr(agent_module, "COUNTS_EVERY_S", 0.5)
+    caplog.set_level(logging.INFO, logger="aoa_rescue.onboard.agent")
+
+    async def run() -> str:
+        sc = load_scenario(with_free_ports("single-drf", tmp_path))
+        async with Ground(
+            prepare_operation(sc, tmp_path / "o"), tmp_path / "o", fleet=SimulatedFleet(sc), fresh=True
+        ) as g:
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + 20
+            while caplog.text.count("in the outbox") < 2:  # one counts line from each of the two agents
+                assert loop.time() < deadline, caplog.text
+                await asyncio.sleep(0.1)
+            return g.op
+
+    op = asyncio.run(run())
+    said = caplog.text
+    assert said.count(f"joined operation {op}") == 2, said
+    assert f"operation {op}: 0 measured, 0 in the outbox, 0 acknowledged by the broker, 0 waiting" in said
+    assert said.count("stopping: operation") == 2, said

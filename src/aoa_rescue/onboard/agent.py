@@ -246,9 +246,9 @@ class Agent:
                         self.op,
                         "everything delivered" if delivered else f"undelivered reports stay in {path}",
                     )
-                finally:
-                    await cancel_and_wait([*self._tasks, *self._side])
+                finally:  # the summary first: a second cancellation may cut the wait below short
                     log.info("stopping: %s", self.counts_line())
+                    await cancel_and_wait([*self._tasks, *self._side])
 
     def _make_receiver(self) -> None:
         cfg = self.cfg
