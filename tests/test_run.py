@@ -291,3 +291,40 @@ async def test_a_simulated_flight_bound_runs_on_the_simulated_clock() -> None:
     with pytest.raises(LinkError, match="missions not complete after 0 s of the fleet's clock: alpha/er2"):
         await wait_landed({"er2": stuck}, lambda: None, 0.1, lambda: sim_s, wall_bound_s=0.3)
     assert 0.25 < loop.time() - t0 < 3.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM"])
+def test_an_interrupted_run_still_prints_and_writes_the_estimate(tmp_path: Path, how: str) -> None:
+    """Issue 21 §4: Ctrl-C (or systemd's SIGTERM) while the vehicles fly ended ``run`` with nothing
+    printed. Now the first one ends the wait for the landings: the estimate of what is stored is printed
+    and written, marked INCOMPLETE with the reason, and the exit is 1."""
+    import signal
+    import sqlite3
+    import subprocess
+    import sys
+    import time
+
+    scenario = with_free_ports("single-drf", tmp_path)
+    out = tmp_path / "out"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "aoa_rescue.cli", "run", str(scenario), "--simulate", "--json", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while True:  # until reports of two stops are stored
+        assert time.monotonic() < deadline and p.poll() is None
+        try:
+            with sqlite3.connect(out / "operation.db") as db:
+                if db.execute("SELECT COUNT(DISTINCT stop) FROM reports").fetchone()[0] >= 2:
+                    break
+        except sqlite3.OperationalError:
+            pass
+        time.sleep(0.2)
+    p.send_signal(getattr(signal, how))
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 1, stderr[-2000:]
+    doc = json.loads(stdout)
+    assert doc["complete"] is False and "interrupted (Ctrl-C or SIGTERM)" in doc["ended_early"]
+    assert doc["teams"][0]["bearing_deg"] is not None
+    assert "INCOMPLETE" in stderr

@@ -77,6 +77,7 @@ def _say_events(p: object, console: Console) -> None:
 def cmd_run(args: argparse.Namespace, console: Console) -> int:
     """The whole operation; with ``--simulate`` fake vehicles and, if no broker is named, the embedded one."""
     import asyncio
+    import signal
 
     from rich.live import Live
 
@@ -89,18 +90,23 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     out = Path(args.out or f"out/{scenario.name}")
     key = load_signing_key(args.signing_key)
 
-    def operate(on_progress: Callable[[object], None]) -> OperationResult:
-        result = asyncio.run(
-            run_operation(
-                scenario,
-                out,
-                fleet=_fleet(args, scenario),
-                on_progress=on_progress,
-                signing_key=key,
-                broker=args.broker,
-                fly_without=frozenset(args.fly_without),
-            )
+    async def terminable(on_progress: Callable[[object], None]) -> OperationResult:
+        # SIGTERM (systemd, kill) as Ctrl-C: the operation is cancelled once, and says what it has
+        me = asyncio.current_task()
+        assert me is not None
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, me.cancel)
+        return await run_operation(
+            scenario,
+            out,
+            fleet=_fleet(args, scenario),
+            on_progress=on_progress,
+            signing_key=key,
+            broker=args.broker,
+            fly_without=frozenset(args.fly_without),
         )
+
+    def operate(on_progress: Callable[[object], None]) -> OperationResult:
+        result = asyncio.run(terminable(on_progress))
         return with_truth(result, scenario) if args.simulate else result  # the simulation knows the truth
 
     if args.json:  # stdout is the document; what the ground says while it flies goes to stderr, live

@@ -132,8 +132,13 @@ class Replanner:
         result("uploaded", stops=total)
         s.events.decide(
             "warning",
-            f"{team}: re-planned {f'stops {first + 1}–{total}' if total > first + 1 else f'stop {total}'} toward {d.bearing_deg:.1f}° ± {d.std_deg:.1f}° "
-            f"(designed in {design_s:.2f} s, uploaded and verified {time.monotonic() - t0:.1f} s after stop {k + 1})",
+            f"{team}: re-planned {f'stops {first + 1}–{total}' if total > first + 1 else f'stop {total}'} "
+            + (  # an ambiguous bearing is not a direction to fly toward: the stops are to tell the two apart
+                f"to tell {d.bearing_deg:.1f}° from its mirror (ambiguous after stop {k + 1}) "
+                if d.ambiguous
+                else f"toward {d.bearing_deg:.1f}° ± {d.std_deg:.1f}° "
+            )
+            + f"(designed in {design_s:.2f} s, uploaded and verified {time.monotonic() - t0:.1f} s after stop {k + 1})",
         )
 
     async def _upload(self, ers: list[VehicleState], k: int, new: dict[str, Mission]) -> str | None:

@@ -7,6 +7,7 @@ result carries the final estimate (a simulation adds the truth to it: ``simulati
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import tomllib
@@ -250,9 +251,15 @@ async def run_operation(
             await g.wait_complete(g.flight_timeout_s())
         except LinkError as exc:  # the reports stored so far are still an estimate: never thrown away
             ended_early = str(exc)
+        except asyncio.CancelledError:  # Ctrl-C or SIGTERM while they fly: say what is stored, then end
+            me = asyncio.current_task()
+            if me is None or me.uncancel() > 0:
+                raise  # cancelled from elsewhere too: not ours to take
+            ended_early = "interrupted (Ctrl-C or SIGTERM): the vehicles fly on with their missions"
+        if ended_early is not None:
             g.log(
                 "error",
-                f"the flight was not followed to its end ({exc}): the estimate rests on what is stored",
+                f"the flight was not followed to its end ({ended_early}): the estimate rests on what is stored",
             )
         landings = tuple(g.landing_report())
         for label, ok, text in landings:
