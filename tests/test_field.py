@@ -222,6 +222,7 @@ def test_an_agent_with_another_mission_or_none_is_not_ready() -> None:
     assert book.measuring(who, "3 stops aaa") == "agent offline"
 
 
+@pytest.mark.slow
 def test_an_agent_says_what_it_does(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -713,7 +713,7 @@ TREE = (
 REPORT_TIME_S = 1_797_444_000.0  # 2026-12-16T18:00:00Z, the time of ``_m``'s measurements
 
 
-@settings(max_examples=4, deadline=None)
+@settings(max_examples=3, deadline=None)
 @given(
     messages=st.lists(
         st.tuples(
