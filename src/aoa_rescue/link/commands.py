@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import enum
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass
 
 from aoa_rescue.link.errors import CommandError, LinkTimeoutError, MavResult, NotReadyError
@@ -17,7 +17,7 @@ from aoa_rescue.link.policy import DEFAULT_POLICY, TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint, Message
 from aoa_rescue.plan.scenario import Autopilot
 
-__all__ = ["MissionState", "Progress", "VehicleControl", "statustext"]
+__all__ = ["MissionState", "Progress", "VehicleControl", "command_ack", "statustext"]
 
 MAV_CMD = {
     "ARM_DISARM": 400,
@@ -70,6 +70,40 @@ def _texts(q: asyncio.Queue[Message]) -> list[str]:
     return out
 
 
+async def command_ack(
+    link: MavEndpoint,
+    sysid: int,
+    compid: int,
+    cmd: int,
+    params: Sequence[float],
+    policy: TransferPolicy,
+    tries: int | None = None,
+) -> Message | None:
+    """The one way a COMMAND_LONG is sent: resent with an incremented confirmation every
+    ``policy.timeout_s`` (an IN_PROGRESS ACK extends the wait) until a final COMMAND_ACK, which is
+    returned; None after ``tries`` (default ``policy.retries``) without one."""
+    loop = asyncio.get_running_loop()
+    p = [float(x) for x in params] + [0.0] * (7 - len(params))
+
+    def match(m: Message) -> bool:
+        return bool(m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == sysid and m.command == cmd)
+
+    with link.expect(match) as q:
+        for confirmation in range(policy.retries if tries is None else tries):
+            link.send(link.mav.command_long_encode(sysid, compid, cmd, confirmation, *p), sysid)
+            deadline = loop.time() + policy.timeout_s
+            while (left := deadline - loop.time()) > 0:
+                try:
+                    ack = await asyncio.wait_for(q.get(), left)
+                except TimeoutError:
+                    break
+                if ack.result == MavResult.IN_PROGRESS:
+                    deadline = loop.time() + policy.timeout_s
+                    continue
+                return ack
+    return None
+
+
 class VehicleControl:
     """Commands to one vehicle over a shared link."""
 
@@ -105,46 +139,26 @@ class VehicleControl:
     async def command(self, name: str, *params: float) -> None:
         """COMMAND_LONG, resent with an incremented confirmation until a COMMAND_ACK; raise unless ACCEPTED."""
         cmd = MAV_CMD[name]
-        p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        loop = asyncio.get_running_loop()
-
-        def match(m: Message) -> bool:
-            return bool(
-                m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == self.sysid and m.command == cmd
-            )
 
         def said(m: Message) -> bool:
             return bool(m.get_type() == "STATUSTEXT" and m.get_srcSystem() == self.sysid)
 
         # an autopilot gives a refusal's reason as STATUSTEXT (ArduPilot: "PreArm: …"), the ACK only a code
-        with self.link.expect(match) as q, self.link.expect(said) as texts:
-            for confirmation in range(self.policy.retries):
-                self.link.send(
-                    self.link.mav.command_long_encode(self.sysid, self.compid, cmd, confirmation, *p),
-                    self.sysid,
-                )
-                deadline = loop.time() + self.policy.timeout_s
-                while (left := deadline - loop.time()) > 0:
-                    try:
-                        ack = await asyncio.wait_for(q.get(), left)
-                    except TimeoutError:
-                        break
-                    if ack.result == MavResult.IN_PROGRESS:
-                        deadline = loop.time() + self.policy.timeout_s
-                        continue
-                    if ack.result != MavResult.ACCEPTED:
-                        await asyncio.sleep(0.05)  # a STATUSTEXT sent just before the ACK may trail it
-                        reasons = _texts(texts)
-                        raise CommandError(self.sysid, f"MAV_CMD_{name}", int(ack.result), "; ".join(reasons))
-                    return
-        raise LinkTimeoutError(
-            f"MAV_CMD_{name}",
-            self.sysid,
-            "COMMAND_ACK",
-            self.policy.retries,
-            self.policy.timeout_s,
-            self.link.signing_hint(),
-        )
+        with self.link.expect(said) as texts:
+            ack = await command_ack(self.link, self.sysid, self.compid, cmd, params, self.policy)
+            if ack is not None and ack.result != MavResult.ACCEPTED:
+                await asyncio.sleep(0.05)  # a STATUSTEXT sent just before the ACK may trail it
+                reasons = _texts(texts)
+                raise CommandError(self.sysid, f"MAV_CMD_{name}", int(ack.result), "; ".join(reasons))
+        if ack is None:
+            raise LinkTimeoutError(
+                f"MAV_CMD_{name}",
+                self.sysid,
+                "COMMAND_ACK",
+                self.policy.retries,
+                self.policy.timeout_s,
+                self.link.signing_hint(),
+            )
 
     async def set_mode(self, mode: str) -> None:
         """Switch to a named mode (``AUTO``, ``GUIDED``, ``LOITER``, ``RTL``, ``LAND``) in the vehicle's dialect."""

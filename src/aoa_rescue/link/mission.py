@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aoa_rescue.link.codec import encode_item, item_of
+from aoa_rescue.link.commands import command_ack
 from aoa_rescue.link.errors import (
     CommandError,
     LinkError,
@@ -297,29 +298,7 @@ class MissionClient:
 
     async def _set_current_command(self, t: _Target, seq: int) -> Message | None:
         """The COMMAND_ACK of DO_SET_MISSION_CURRENT (None: no answer to two tries)."""
-        loop = asyncio.get_running_loop()
-        mav = self.link.mav
-
-        def ack_of_it(m: Message) -> bool:
-            return self._from(t, ("COMMAND_ACK",))(m) and int(m.command) == DO_SET_MISSION_CURRENT
-
-        with self.link.expect(ack_of_it) as q:
-            for confirmation in range(2):
-                self.link.send(
-                    mav.command_long_encode(
-                        t.sysid, t.compid, DO_SET_MISSION_CURRENT, confirmation, float(seq), 0, 0, 0, 0, 0, 0
-                    ),
-                    t.sysid,
-                )
-                deadline = loop.time() + self.policy.timeout_s
-                while (left := deadline - loop.time()) > 0:
-                    try:
-                        ack = await asyncio.wait_for(q.get(), left)
-                    except TimeoutError:
-                        break
-                    if int(ack.result) != MavResult.IN_PROGRESS:
-                        return ack
-        return None
+        return await command_ack(self.link, t.sysid, t.compid, DO_SET_MISSION_CURRENT, [seq], self.policy, 2)
 
     # --- the whole job -------------------------------------------------------------------------------
 
