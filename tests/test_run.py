@@ -328,3 +328,31 @@ def test_an_interrupted_run_still_prints_and_writes_the_estimate(tmp_path: Path,
     assert doc["complete"] is False and "interrupted (Ctrl-C or SIGTERM)" in doc["ended_early"]
     assert doc["teams"][0]["bearing_deg"] is not None
     assert "INCOMPLETE" in stderr
+
+
+@pytest.mark.slow
+def test_a_ground_that_fails_in_flight_still_gives_the_estimate_of_what_it_stored(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 21 §4: a background part of the ground that failed while the vehicles flew ended ``run`` with
+    the error alone. Its reports are still an estimate: printed and written, INCOMPLETE with the reason,
+    exit 1 (the store stays unfinished, for ``collect`` or a console to resume)."""
+    from aoa_rescue.ground.vehicles import Telemetry
+
+    real = Telemetry.check
+
+    def failing(self: Telemetry) -> None:
+        if any(v.stop() >= 2 for v in self.vehicles.values()):  # an explorer has flown two stops
+            raise RuntimeError("a bug in the link watch")
+        real(self)
+
+    monkeypatch.setattr(Telemetry, "check", failing)
+    scenario = with_free_ports("single-trf", tmp_path)
+    assert main(["run", str(scenario), "--simulate", "--json", "--out", str(tmp_path / "out")]) == 1
+    out = capsys.readouterr()
+    doc = json.loads(out.out)
+    assert doc["complete"] is False
+    assert (
+        "the ground station failed" in doc["ended_early"] and "a bug in the link watch" in doc["ended_early"]
+    )
+    assert doc["teams"][0]["bearing_deg"] is not None and doc["teams"][0]["stops_used"] >= 1

@@ -242,11 +242,11 @@ async def run_operation(
             tick()
             result = await action()
             if result is False or (isinstance(result, list) and not all(o.ok for o in result)):
-                failed = [e.text for e in g.events if e.level == "error"]
-                raise LinkError("; ".join(failed) or f"{stage} failed")
+                errors = [e.text for e in g.events if e.level == "error"]
+                raise LinkError("; ".join(errors) or f"{stage} failed")
         progress.stage = "flying"
         tick()
-        ended_early = None
+        ended_early, failed = None, False
         try:
             await g.wait_complete(g.flight_timeout_s())
         except LinkError as exc:  # the reports stored so far are still an estimate: never thrown away
@@ -256,6 +256,9 @@ async def run_operation(
             if me is None or me.uncancel() > 0:
                 raise  # cancelled from elsewhere too: not ours to take
             ended_early = "interrupted (Ctrl-C or SIGTERM): the vehicles fly on with their missions"
+        except AoaRescueError as exc:  # a part of the ground failed: what it stored is still an estimate
+            ended_early = f"the ground station failed ({exc}): the vehicles fly on with their missions"
+            failed = True
         if ended_early is not None:
             g.log(
                 "error",
@@ -269,7 +272,10 @@ async def run_operation(
             )
         progress.stage = "collecting"
         tick()
-        estimate = await g.drain(EARLY_DRAIN_S if ended_early else 30.0)
+        if failed and g.collector is not None:  # its bus and tasks may be gone: the reports it holds
+            estimate = g.collector.fuse_now()
+        else:
+            estimate = await g.drain(EARLY_DRAIN_S if ended_early else 30.0)
         export_map(g)  # operation.geojson / .kml: plan, flown tracks, wedges, the fix and its ellipse
         bus_down = g.collector is None or not g.collector.connected.is_set()
         gaps = tuple(g.gaps())
@@ -285,7 +291,8 @@ async def run_operation(
             for e in g.events
             if e.level in ("warning", "error") and not e.decision and not e.withdrawn
         )
-        await g.finish()
+        if not failed:  # a failed ground leaves its store unfinished: `collect` or a console may resume it
+            await g.finish()
         progress.stage = "done"
         tick()
         counts = dict(g.collector.counts) if g.collector else {}
