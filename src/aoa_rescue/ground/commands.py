@@ -59,11 +59,12 @@ class Commands:
             return []
         far = self._beyond_reach()
         if far:  # nothing goes up: the plan is for another place than where the vehicles are
-            return [UploadOutcome(m, False, 0.0, far[m.label]) if m.label in far else
-                    UploadOutcome(m, False, 0.0, "not uploaded: another vehicle is not where the plan is")
-                    for m, _ in self.jobs()]  # fmt: skip
-        outcomes = await upload_with(self.state.clients, self.jobs())
-        for o in outcomes:
+            outcomes = [UploadOutcome(m, False, 0.0, far[m.label]) if m.label in far else
+                        UploadOutcome(m, False, 0.0, "not uploaded: another vehicle is not where the plan is")
+                        for m, _ in self.jobs()]  # fmt: skip
+        else:
+            outcomes = await upload_with(self.state.clients, self.jobs())
+        for o in outcomes:  # one line each, refused or not: `run` prints the errors as its reason
             self.state.vehicles[o.mission.label].uploaded = o.ok
             self.state.events.log("info" if o.ok else "error", o.line())
         return outcomes
@@ -182,9 +183,8 @@ class Commands:
         offsets = self.takeoff_offsets_m()
         out = {}
         for v in self.state.vehicles.values():
-            pos, m = v.readiness.position, v.mission
-            d = offsets.get(v.label)
-            if pos is None or d is None or d <= reach:
+            pos, m, d = v.readiness.position, v.mission, offsets.get(v.label)
+            if pos is None or d is None or d <= reach:  # no position yet: the start's own check
                 continue
             out[v.label] = (
                 f"upload refused: it reports {pos[0] / 1e7:.6f}, {pos[1] / 1e7:.6f}, "

@@ -82,7 +82,17 @@ class InFlight:
         loop = asyncio.get_running_loop()
         start = loop.time()
         while True:
-            mine = {r.pulse for r in col.reports if r.team == team and r.vehicle == vehicle and r.stop == k}
+            mine: set[int] = set()
+            newest = theirs = -1  # the explorer's newest pulse of any stop, and its CR's
+            for r in col.reports:  # one pass a tick
+                if r.team != team:
+                    continue
+                if r.vehicle == vehicle:
+                    newest = max(newest, r.pulse)
+                    if r.stop == k:
+                        mine.add(r.pulse)
+                elif r.vehicle == cr:
+                    theirs = max(theirs, r.pulse)
             if mine:
                 break
             if not col.connected.is_set():
@@ -94,10 +104,6 @@ class InFlight:
                         key=key,
                     )
             else:
-                theirs = max((r.pulse for r in col.reports if r.team == team and r.vehicle == cr), default=-1)
-                newest = max(
-                    (r.pulse for r in col.reports if r.team == team and r.vehicle == vehicle), default=-1
-                )
                 says = col.statuses.measuring((team, vehicle))
                 timed_out = loop.time() - start > REPORTS_LATE_S
                 if (theirs - newest > hover_pulses or says != "ok" or timed_out) and not s.events.standing(

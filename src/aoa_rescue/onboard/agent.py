@@ -66,6 +66,7 @@ STEADY_M_S = 0.3  # a hover is steady below this speed
 REFRESH_AFTER_S = 1.0  # a steady hover away from its stored item this long: the mission changed
 POSITION_HZ = 20.0
 TIME_LOST_S = 5.0  # no SYSTEM_TIME with GNSS time for this long: the time source has failed
+DEVICE_PARTS = ("receiver", "outbox")  # health fields that stop the measuring when not "ok"
 FINISH_DRAIN_S = 30.0  # an operation finished: its last reports get this long to reach the broker
 COUNTS_EVERY_S = 60.0  # the agent's counts go to its log this often
 STATUS_REPEAT_S = 10.0  # a failure that lasts is said again this often (a ground station may join late)
@@ -118,7 +119,6 @@ class Agent:
 
     def __init__(self, cfg: AgentConfig) -> None:
         self.cfg = cfg
-        self.operations = 0  # operations served (joined) by this process
         self._fresh()
 
     def _fresh(self) -> None:
@@ -164,7 +164,7 @@ class Agent:
             return "no GNSS time"
         if self.track.newest_ms is None:
             return "no position"
-        for part in ("receiver", "outbox"):
+        for part in DEVICE_PARTS:
             said = st.health.get(part, "ok")
             if said != "ok":
                 return f"{part}: {said}"
@@ -190,7 +190,6 @@ class Agent:
         delivered (bounded: ``FINISH_DRAIN_S``; what is left stays in its outbox file)."""
         cfg = self.cfg
         self.op, self.base_s = await find_operation(cfg.broker, cfg.op, team=cfg.team.name, key=cfg.key)
-        self.operations += 1
         log.info(
             "%s/%s: joined operation %s (claimed by its ground station; ToA base %.3f)",
             cfg.team.name,
@@ -465,12 +464,10 @@ class Agent:
     def _outbox_health(self, said: str) -> None:
         if self.state.health.get("outbox", "ok") == said:
             return
-        self.state.health["outbox"] = said
+        self.state.health["outbox"] = said  # published by ``_health`` with any other change
         if said != "ok":
             log.error("outbox %s: measurements are not kept until it can be", said)
             self.statustext(f"outbox {said}"[:50])
-        if self.reporter is not None:
-            self.reporter.set_health(**self.state.health)
 
     def _invalid(self, a: Arrival, exc: BaseException) -> None:
         self.state.invalid_arrivals += 1
@@ -673,7 +670,7 @@ class Agent:
                 last_said = loop.time()
                 if self.state.health.get("time") == "no GNSS time":
                     self.statustext("no GNSS time: not measuring")
-                for part in ("receiver", "outbox"):
+                for part in DEVICE_PARTS:
                     said = self.state.health.get(part, "ok")
                     if said != "ok":
                         self.statustext(f"{part}: {said}")
