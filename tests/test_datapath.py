@@ -646,10 +646,9 @@ async def test_a_broker_outage_longer_than_the_flight_is_an_incomplete_result(tm
 
 
 @pytest.mark.slow
-async def test_a_collector_that_cannot_store_takes_the_operation_down(
+async def test_a_collector_that_cannot_store_ends_the_operation_loudly(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from aoa_rescue.errors import AoaRescueError
     from aoa_rescue.ground.run import run_operation
 
     real = Store.add_report
@@ -663,5 +662,8 @@ async def test_a_collector_that_cannot_store_takes_the_operation_down(
 
     monkeypatch.setattr(Store, "add_report", failing)
     s = _operation_scenario(None)
-    with pytest.raises(AoaRescueError, match="disk is full"):
-        await run_operation(s, tmp_path / "o", fleet=SimulatedFleet(s))
+    result = await run_operation(s, tmp_path / "o", fleet=SimulatedFleet(s))
+    # the ground stops loudly (issue 21 §4: INCOMPLETE with the reason), keeping the ten reports it stored
+    assert result.ended_early is not None
+    assert "the ground station failed" in result.ended_early and "disk is full" in result.ended_early
+    assert calls["n"] > 10
