@@ -560,3 +560,139 @@ def test_an_arming_refusal_carries_the_autopilots_reason() -> None:
     assert (
         "MAV_CMD_ARM_DISARM on sysid 2: MAV_RESULT_FAILED (PreArm: Need Position Estimate)" in text and armed
     )
+
+
+async def _scripted_upload(script: object, n: int = 3) -> tuple[list[tuple[float, int]], Exception | None]:
+    """Upload ``n`` items of er1 to a scripted vehicle (a bare endpoint, sysid 2): ``script(vehicle, q, t0)``
+    plays the vehicle's side. Returns the items the vehicle received (time since the start, seq) and the
+    upload's exception, if any."""
+    port = free_udp_port()
+    items = er1().wire_items()[:n]
+    got: list[tuple[float, int]] = []
+    loop = asyncio.get_running_loop()
+    async with (
+        MavEndpoint(f"udpin:127.0.0.1:{port}", sysid=2, compid=1) as vehicle,
+        MavEndpoint(f"udpout:127.0.0.1:{port}") as ground,
+    ):
+        vehicle.add_handler(
+            lambda m: (
+                got.append((loop.time() - t0, int(m.seq))) if m.get_type() == "MISSION_ITEM_INT" else None
+            )
+        )
+        with vehicle.expect(lambda m: m.get_type() in ("MISSION_COUNT", "MISSION_ITEM_INT")) as q:
+            t0 = loop.time()
+            side = asyncio.ensure_future(script(vehicle, q))  # type: ignore[operator]
+            error: Exception | None = None
+            try:
+                await MissionClient(ground).upload(2, items)
+            except Exception as exc:  # the test inspects it
+                error = exc
+            side.cancel()
+    return got, error
+
+
+def _say(vehicle: MavEndpoint, kind: str, value: int) -> None:
+    mav = vehicle.mav
+    msg = (
+        mav.mission_request_encode(255, 0, value, 0)
+        if kind == "request"
+        else mav.mission_ack_encode(255, 0, value, 0)
+    )
+    vehicle.send(msg, 255)
+
+
+def test_the_vehicle_drives_the_upload_a_repeated_request_is_answered_at_once() -> None:
+    """Issue 22 §4: a re-request (our item was lost) is answered at once, not after our own timer; our
+    timer resends only after a quiet spell; ArduPilot's INVALID_SEQUENCE to a resend (it holds that item,
+    its next request was lost) sends the next item unasked."""
+
+    async def vehicle(v: MavEndpoint, q: asyncio.Queue[object]) -> None:
+        await q.get()  # MISSION_COUNT
+        _say(v, "request", 0)
+        await q.get()  # item 0: "lost"
+        await asyncio.sleep(0.01)
+        _say(v, "request", 0)  # the vehicle's re-request
+        await q.get()  # item 0 again: kept; the request for 1 is "lost"
+        await q.get()  # our fallback resends 0 after the quiet spell
+        _say(v, "ack", MavMissionResult.INVALID_SEQUENCE)
+        await q.get()  # item 1, unasked
+        _say(v, "request", 2)
+        await q.get()
+        _say(v, "ack", MavMissionResult.ACCEPTED)
+
+    got, error = vclock.run(_scripted_upload(vehicle))
+    assert error is None
+    assert [s for _, s in got] == [0, 0, 0, 1, 2]
+    assert got[1][0] - 0.01 == pytest.approx(got[0][0], abs=5e-3)  # the re-request answered at once
+    quiet = got[2][0] - got[1][0]
+    assert (
+        0.04 < quiet <= 0.26
+    )  # the fallback: four round trips (≥ 50 ms), 0.25 s at most before one is known
+    assert got[3][0] - got[2][0] < 5e-3  # the next item, at once on INVALID_SEQUENCE
+
+
+def test_a_lost_final_ack_answered_not_receiving_leaves_the_upload_to_the_verify() -> None:
+    """ArduPilot, once it holds every item, answers a repeat of the last one with MAV_MISSION_ERROR (not
+    receiving): its ACCEPTED was lost; the upload returns and the verify that follows decides. An ERROR
+    before the last item is a refusal."""
+
+    async def complete(v: MavEndpoint, q: asyncio.Queue[object]) -> None:
+        await q.get()
+        for seq in range(3):
+            _say(v, "request", seq)
+            await q.get()
+        await q.get()  # our resend of item 2: the ACCEPTED was "lost"
+        _say(v, "ack", MavMissionResult.ERROR)
+
+    async def refusing(v: MavEndpoint, q: asyncio.Queue[object]) -> None:
+        await q.get()
+        _say(v, "request", 0)
+        await q.get()
+        _say(v, "ack", MavMissionResult.ERROR)
+
+    got, error = vclock.run(_scripted_upload(complete))
+    assert error is None and [s for _, s in got] == [0, 1, 2, 2]
+    _, error = vclock.run(_scripted_upload(refusing))
+    assert isinstance(error, MissionAckError) and error.result == MavMissionResult.ERROR
+
+
+def test_the_fake_answers_out_of_turn_items_and_downloads_during_an_upload_as_arducopter() -> None:
+    """As ArduCopter does (MissionItemProtocol; the recorded replace-in-auto): an item out of turn gets
+    INVALID_SEQUENCE and the transfer goes on; a download during an upload is DENIED; the vehicle
+    re-requests the awaited item 1 s after its last request."""
+    m = er1()
+    port = free_udp_port()
+
+    async def main() -> tuple[list[tuple[str, int]], list[float]]:
+        loop = asyncio.get_running_loop()
+        heard: list[tuple[str, int]] = []
+        requests: list[float] = []
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", ready_after_s=0.0)) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}") as link,
+        ):
+            with link.expect(lambda x: x.get_type() in ("MISSION_REQUEST", "MISSION_ACK")) as q:
+                link.send(link.mav.mission_count_encode(v.sysid, 1, 3, 0), v.sysid)
+                for _ in range(3):  # the first request and two re-requests, 1 s apart
+                    await asyncio.wait_for(q.get(), 2)
+                    requests.append(loop.time())
+                it = m.wire_items()[1].item
+                link.send(link.mav.mission_item_int_encode(
+                    v.sysid, 1, 1, it.frame, it.command, 0, 1, it.param1, it.param2, it.param3,
+                    it.param4, it.lat_e7, it.lon_e7, it.alt_m, 0), v.sysid)  # fmt: skip
+                r = await asyncio.wait_for(q.get(), 2)
+                heard.append((r.get_type(), int(r.type)))
+                t0 = loop.time()
+                with pytest.raises(MissionAckError) as info:  # refused at once, not timed out
+                    await MissionClient(link).download(v.sysid)
+                heard.append(("download", int(info.value.result)))
+                assert loop.time() - t0 < 0.1
+            assert v.mission._upload is not None  # still receiving
+        return heard, requests
+
+    heard, requests = vclock.run(main())
+    assert heard == [
+        ("MISSION_ACK", MavMissionResult.INVALID_SEQUENCE),
+        ("download", MavMissionResult.DENIED),
+    ]
+    assert np.diff(requests) == pytest.approx([1.0, 1.0], abs=0.02)

@@ -2,8 +2,8 @@
 
 A transfer is keyed by ``(sysid, compid, mission_type)``; replies are matched on the sender, so several
 vehicles on one link transfer at the same time. The starting message is resent on timeout; during an
-upload the vehicle drives the item requests (we resend our last item only when it falls silent); an upload
-finishes only on MISSION_ACK. Numbers are in :class:`~aoa_rescue.link.policy.TransferPolicy`.
+upload the vehicle drives the transfer (each request answered at once, our own timer only a fallback:
+:class:`_ItemSender`); an upload finishes on MISSION_ACK. Numbers are in :class:`~aoa_rescue.link.policy.TransferPolicy`.
 """
 
 from __future__ import annotations
@@ -79,6 +79,15 @@ def check_download(mission: Mission, got: list[MissionItem]) -> None:
 
 
 DO_SET_MISSION_CURRENT = 224  # MAV_CMD_DO_SET_MISSION_CURRENT
+
+
+def _resend_after_s(policy: TransferPolicy, rtt_s: float | None) -> float:
+    """How long an item (or its request) may go unanswered before it goes again: four round trips as
+    measured on this transfer (a smoothed mean; at least 50 ms, at most ``timeout_s``), and
+    ``item_timeout_s`` before the first round trip is known."""
+    if rtt_s is None:
+        return policy.item_timeout_s
+    return min(policy.timeout_s, max(0.05, 4.0 * rtt_s))
 
 
 def _any(_msg: Message) -> bool:
@@ -160,38 +169,8 @@ class MissionClient:
             def count() -> None:
                 self.link.send(mav.mission_count_encode(t.sysid, t.compid, n, t.mission_type), t.sysid)
 
-            msg = await self._exchange(q, count, _any, op, t, "MISSION_COUNT", self.policy.timeout_s)
-            highest = -1
-            while True:
-                if msg.get_type() == "MISSION_ACK":
-                    if msg.type != MavMissionResult.ACCEPTED:
-                        raise MissionAckError(op, t.sysid, msg.type, t.mission_type)
-                    if highest == n - 1:
-                        return
-                    raise LinkError(f"{op} to sysid {t.sysid}: accepted after {highest + 1} of {n} items")
-                seq = int(msg.seq)
-                if not 0 <= seq < n:
-                    raise LinkError(f"{op} to sysid {t.sysid}: vehicle requested seq {seq} of {n}")
-                highest = max(highest, seq)
-
-                def item(seq: int = seq) -> None:
-                    w = items[seq]
-                    self.link.send(
-                        encode_item(mav, (t.sysid, t.compid), seq, w.current, w.item, t.mission_type), t.sysid
-                    )
-
-                def moved_on(m: Message, s: int = seq) -> bool:
-                    return bool(m.get_type() == "MISSION_ACK" or m.seq != s)
-
-                msg = await self._exchange(
-                    q,
-                    item,
-                    moved_on,
-                    op,
-                    t,
-                    f"MISSION_ITEM {seq}",
-                    self.policy.timeout_s,  # the vehicle drives: it re-requests every item timeout,
-                )
+            first = await self._exchange(q, count, _any, op, t, "MISSION_COUNT", self.policy.timeout_s)
+            await _ItemSender(self, t, items, q).run(first)
 
     # --- download ------------------------------------------------------------------------------------
 
@@ -200,18 +179,21 @@ class MissionClient:
         t = _Target(sysid, compid, mission_type)
         op, mav = "mission download", self.link.mav
         async with self._lock(t):
-            with self.link.expect(self._from(t, ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM"))) as q:
+            kinds = ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK")
+            with self.link.expect(self._from(t, kinds)) as q:
                 msg = await self._exchange(
                     q,
                     lambda: self.link.send(
                         mav.mission_request_list_encode(t.sysid, t.compid, t.mission_type), t.sysid
                     ),
-                    lambda m: m.get_type() == "MISSION_COUNT",
+                    lambda m: m.get_type() in ("MISSION_COUNT", "MISSION_ACK"),
                     op,
                     t,
                     "MISSION_REQUEST_LIST",
                     self.policy.timeout_s,
                 )
+                if msg.get_type() == "MISSION_ACK":  # ArduPilot receiving an upload: DENIED (recorded)
+                    raise MissionAckError(op, sysid, int(msg.type), mission_type)
                 out = await self._fetch_items(q, t, int(msg.count))
                 self.link.send(
                     mav.mission_ack_encode(t.sysid, t.compid, MavMissionResult.ACCEPTED, t.mission_type),
@@ -220,34 +202,50 @@ class MissionClient:
                 return [out[i] for i in range(len(out))]
 
     async def _fetch_items(self, q: asyncio.Queue[Message], t: _Target, count: int) -> dict[int, MissionItem]:
-        """Request items in a window of ``policy.window`` ahead; re-request the missing ones after each item
-        timeout; give up after ``retries`` rounds in a row that bring nothing."""
+        """Keep ``policy.window`` requests in flight (a sliding window: each item that comes in lets the
+        next request go); re-request one after :func:`_resend_after_s` without its item; give up when no
+        new item came for ``retries × item_timeout_s``."""
         loop = asyncio.get_running_loop()
-        mav, silent = self.link.mav, 0
+        mav, policy = self.link.mav, self.policy
         out: dict[int, MissionItem] = {}
+        asked: dict[int, float] = {}  # seq in flight → when it was last requested
+        following = iter(range(count))
+        got_at = loop.time()
+        rtt_s: float | None = None
+
+        def ask(seq: int) -> None:
+            self.link.send(mav.mission_request_int_encode(t.sysid, t.compid, seq, t.mission_type), t.sysid)
+            asked[seq] = loop.time()
+
         while len(out) < count:
-            window = [s for s in range(count) if s not in out][: self.policy.window]
-            for s in window:
-                self.link.send(mav.mission_request_int_encode(t.sysid, t.compid, s, t.mission_type), t.sysid)
-            deadline = loop.time() + self.policy.item_timeout_s
-            before = len(out)
-            while any(s not in out for s in window) and (left := deadline - loop.time()) > 0:
-                try:
-                    m = await asyncio.wait_for(q.get(), left)
-                except TimeoutError:
-                    break
-                if m.get_type() != "MISSION_COUNT" and 0 <= int(m.seq) < count:
-                    out.setdefault(int(m.seq), item_of(m))
-            silent = 0 if len(out) > before else silent + 1
-            if silent >= self.policy.retries:
+            while len(asked) < policy.window and (seq := next(following, None)) is not None:
+                ask(seq)
+            now, again_s = loop.time(), _resend_after_s(policy, rtt_s)
+            for seq, at in list(asked.items()):
+                if now - at >= again_s:
+                    ask(seq)
+            if now - got_at >= policy.retries * policy.item_timeout_s:
                 raise LinkTimeoutError(
                     "mission download",
                     t.sysid,
-                    f"MISSION_REQUEST_INT {window[0]}",
-                    self.policy.retries,
-                    self.policy.item_timeout_s,
+                    f"MISSION_REQUEST_INT {min(asked)}",
+                    policy.retries,
+                    policy.item_timeout_s,
                     self.link.signing_hint(),
                 )
+            wait = min(asked.values()) + again_s - loop.time()
+            try:
+                m = await asyncio.wait_for(q.get(), max(wait, 1e-3))
+            except TimeoutError:
+                continue
+            if m.get_type() == "MISSION_ACK":  # an upload from elsewhere began (DENIED), or a bad seq
+                raise MissionAckError("mission download", t.sysid, int(m.type), t.mission_type)
+            if m.get_type() != "MISSION_COUNT" and 0 <= int(m.seq) < count and int(m.seq) not in out:
+                out[int(m.seq)] = item_of(m)
+                got_at = loop.time()
+                if int(m.seq) in asked:
+                    rtt = got_at - asked.pop(int(m.seq))
+                    rtt_s = rtt if rtt_s is None else 0.8 * rtt_s + 0.2 * rtt
         return out
 
     # --- clear, set current --------------------------------------------------------------------------
@@ -313,3 +311,91 @@ class MissionClient:
         got = await self.download(mission.sysid)
         check_download(mission, got)
         return got
+
+
+class _ItemSender:
+    """One upload's items, sent as the vehicle asks for them (the vehicle drives the transfer).
+
+    Each request is answered at once, a repeated one too (our item was lost). After a quiet spell
+    (:meth:`_quiet_s`) the item last sent goes again. ArduPilot answers an item it already holds with MISSION_ACK INVALID_SEQUENCE and keeps the
+    transfer: the request for the next item was lost, so that item goes, unasked, once for each item so
+    answered (ArduPilot refuses any item but the one it waits for, so a wrong guess changes nothing; the
+    vehicle's own re-request sets us right). A vehicle silent for
+    ``retries × timeout_s`` fails the upload.
+    """
+
+    def __init__(self, client: MissionClient, t: _Target, items: list[WireItem], q: asyncio.Queue[Message]):
+        self.client, self.t, self.items, self.q = client, t, items, q
+        self.highest = -1  # the highest seq the vehicle asked for
+        self.sent: int | None = None  # the seq last sent
+        self.sent_at = 0.0
+        self.top = -1  # the highest seq sent
+        self.guessed_after: int | None = None  # the item whose INVALID_SEQUENCE made us send the next one
+        self.rtt_s: float | None = None
+
+    def _send(self, seq: int) -> None:
+        t, w = self.t, self.items[seq]
+        link = self.client.link
+        link.send(encode_item(link.mav, (t.sysid, t.compid), seq, w.current, w.item, t.mission_type), t.sysid)
+        self.sent, self.sent_at = seq, asyncio.get_running_loop().time()
+        self.top = max(self.top, seq)
+
+    def _quiet_s(self) -> float:
+        return _resend_after_s(self.client.policy, self.rtt_s)
+
+    async def run(self, msg: Message) -> None:
+        """Answer requests from ``msg`` (the answer to MISSION_COUNT) until the vehicle accepts the upload."""
+        loop = asyncio.get_running_loop()
+        policy = self.client.policy
+        heard = loop.time()
+        while True:
+            if self._take(msg):
+                return
+            while True:
+                left = heard + policy.retries * policy.timeout_s - loop.time()
+                try:
+                    msg = await asyncio.wait_for(self.q.get(), min(self._quiet_s(), max(left, 0.0)))
+                    heard = loop.time()
+                    break
+                except TimeoutError:
+                    if left <= self._quiet_s():
+                        raise LinkTimeoutError(
+                            "mission upload",
+                            self.t.sysid,
+                            f"MISSION_ITEM {self.sent}",
+                            policy.retries,
+                            policy.timeout_s,
+                            self.client.link.signing_hint(),
+                        ) from None
+                    if self.sent is not None:
+                        self._send(self.sent)
+
+    def _take(self, msg: Message) -> bool:
+        """Act on one message from the vehicle; True when the upload is finished."""
+        op, t, n = "mission upload", self.t, len(self.items)
+        if msg.get_type() != "MISSION_ACK":
+            seq = int(msg.seq)
+            if not 0 <= seq < n:
+                raise LinkError(f"{op} to sysid {t.sysid}: vehicle requested seq {seq} of {n}")
+            if self.sent is not None and seq == self.sent + 1:  # a round trip: item out, next request in
+                rtt = asyncio.get_running_loop().time() - self.sent_at
+                self.rtt_s = rtt if self.rtt_s is None else 0.8 * self.rtt_s + 0.2 * rtt
+            self.highest = max(self.highest, seq)
+            self.guessed_after = None
+            self._send(seq)
+            return False
+        result = int(msg.type)
+        if result == MavMissionResult.ACCEPTED:
+            if self.top == n - 1:
+                return True
+            raise LinkError(f"{op} to sysid {t.sysid}: accepted after {self.top + 1} of {n} items")
+        if result == MavMissionResult.INVALID_SEQUENCE and self.sent is not None:
+            if self.guessed_after != self.sent and self.sent + 1 < n:  # it holds what we resent: its
+                self.guessed_after = self.sent  # request for the next one was lost
+                self._send(self.sent + 1)
+            return False
+        if result == MavMissionResult.ERROR and self.top == n - 1:
+            # ArduPilot, no longer receiving, answers our repeat of the last item so: it had every item
+            # and its ACCEPTED was lost. The verify that follows every upload decides.
+            return True
+        raise MissionAckError(op, t.sysid, result, t.mission_type)

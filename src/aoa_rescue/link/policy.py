@@ -13,10 +13,12 @@ class TransferPolicy:
 
     Attributes:
         timeout_s: wait for the answer to a transfer-starting message (MISSION_COUNT, REQUEST_LIST,
-            CLEAR_ALL, SET_CURRENT) or a command, before resending it; during an upload, wait this long
-            for the vehicle's next request (the vehicle re-requests every item timeout on its own).
-        item_timeout_s: when we receive (download), wait this long for each item before re-requesting.
-        retries: resends per step before giving up (so a step is tried ``retries`` times in all).
+            CLEAR_ALL, SET_CURRENT) or a command, before resending it.
+        item_timeout_s: when we receive (download), wait this long for each item before re-requesting;
+            when we send (upload), resend our last item after this long without a request (or three
+            measured round trips, if longer): the vehicle's own re-request (ArduPilot 1 s) comes later.
+        retries: resends per step before giving up (so a step is tried ``retries`` times in all); an upload
+            fails when the vehicle has been silent for ``retries × timeout_s``.
         window: items requested ahead during a download (MAVProxy uses 5), so a lost item costs one
             item timeout for the whole window instead of one per item.
         not_ready_retries, not_ready_wait_s: an ArduPilot that has just booted refuses uploads with

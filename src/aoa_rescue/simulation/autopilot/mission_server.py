@@ -5,8 +5,13 @@ ready (~2.4 s after boot); requests items with the legacy MISSION_REQUEST; store
 answers a download with the actual home at seq 0; keeps of each item only what AP_Mission stores
 (``missions.storage``: a waypoint's hold in whole seconds and nothing else of params 2–4, frames as
 their non-INT variants, 0 for commands without a position), and flies what it kept. PX4: MISSION_REQUEST_INT, no home item, frames as uploaded.
-The vehicle drives an upload: it re-requests an item every ``rerequest_s`` until it arrives, and cancels
-the transfer after ``max_rerequests`` silent periods.
+The vehicle drives an upload: it re-requests the awaited item ``rerequest_s`` after its last request and
+cancels the transfer when no item came for ``upload_timeout_s``: ArduPilot 1 s and 8 s
+(``MissionItemProtocol``: ``wp_recv_timeout_ms``, ``upload_timeout_ms``), PX4 0.25 s and 5 s
+(``MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT``, ``…_PROTOCOL_TIMEOUT_DEFAULT``). An item out of turn: ArduPilot
+answers MISSION_ACK INVALID_SEQUENCE and keeps the transfer; PX4 ignores it. An item after the transfer:
+ArduPilot answers MAV_MISSION_ERROR (not receiving); PX4 repeats ACCEPTED for the last item, ERROR otherwise.
+ArduPilot refuses a download while it receives (MAV_MISSION_DENIED, as recorded).
 """
 
 from __future__ import annotations
@@ -44,8 +49,9 @@ class _Upload:
     count: int
     items: list[MissionItem]
     task: asyncio.Task[None] | None = None
-    progress: int = 0
     current: int | None = None  # the seq uploaded with current = 1 (PX4 continues from it)
+    requested_at: float = 0.0  # loop time of the last request sent
+    received_at: float = 0.0  # loop time of the last item accepted (or of the MISSION_COUNT)
 
 
 class MissionServer:
@@ -59,8 +65,6 @@ class MissionServer:
         home: Callable[[], MissionItem],
         on_loaded: Callable[[list[MissionItem], int | None], None],
         ready_at_s: float = 0.0,
-        rerequest_s: float = 0.25,
-        max_rerequests: int = 40,
     ) -> None:
         self.send = send
         self.mav: Any = mav
@@ -68,8 +72,9 @@ class MissionServer:
         self.home = home
         self.on_loaded = on_loaded
         self.ready_at_s = ready_at_s
-        self.rerequest_s = rerequest_s
-        self.max_rerequests = max_rerequests
+        ardupilot = autopilot is Autopilot.ARDUPILOT
+        self.rerequest_s = 1.0 if ardupilot else 0.25
+        self.upload_timeout_s = 8.0 if ardupilot else 5.0
         self.items: list[MissionItem] = []
         self._upload: _Upload | None = None
         self._last_done: tuple[tuple[int, int], int] | None = None
@@ -113,6 +118,8 @@ class MissionServer:
         legacy = self.ardupilot and partner not in self._int_partners
         enc = self.mav.mission_request_encode if legacy else self.mav.mission_request_int_encode
         self.send(enc(partner[0], partner[1], seq, 0), partner[0])
+        if self._upload is not None:
+            self._upload.requested_at = asyncio.get_running_loop().time()
 
     def close(self) -> None:
         """Stop serving: an upload in progress is abandoned (its re-request task ends)."""
@@ -149,23 +156,20 @@ class MissionServer:
             self._store([])
             self._ack(msg, MavMissionResult.ACCEPTED)
             return
-        up = _Upload(partner, count, [])
+        up = _Upload(partner, count, [], received_at=loop.time())
         self._upload = up
         up.task = loop.create_task(self._drive(up), name=f"mission upload from {partner}")
         self._request(partner, 0)
 
     async def _drive(self, up: _Upload) -> None:
-        """Re-request the awaited item while the sender is silent; cancel after too many silent periods."""
-        silent = 0
-        seen = up.progress
+        """Re-request the awaited item ``rerequest_s`` after the last request; cancel the transfer when no
+        item came for ``upload_timeout_s``."""
+        loop = asyncio.get_running_loop()
         while self._upload is up:
-            await asyncio.sleep(self.rerequest_s)
+            await asyncio.sleep(max(0.0, up.requested_at + self.rerequest_s - loop.time()))
             if self._upload is not up:
                 return
-            if up.progress != seen:
-                seen, silent = up.progress, 0
-            silent += 1
-            if silent > self.max_rerequests:
+            if loop.time() - up.received_at > self.upload_timeout_s:
                 self.send(
                     self.mav.mission_ack_encode(
                         up.partner[0], up.partner[1], MavMissionResult.OPERATION_CANCELLED, 0
@@ -174,22 +178,20 @@ class MissionServer:
                 )
                 self._upload = None
                 return
-            self._request(up.partner, len(up.items))
+            if loop.time() >= up.requested_at + self.rerequest_s:
+                self._request(up.partner, len(up.items))
 
     def _on_item(self, msg: Message) -> None:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
         seq = int(msg.seq)
         up = self._upload
-        if up is None or up.partner != partner:
-            if self._last_done == (partner, seq):
-                self._ack(msg, MavMissionResult.ACCEPTED)  # our final ACK was lost: say it again
+        if up is None or up.partner != partner:  # not receiving from this sender
+            repeat = not self.ardupilot and self._last_done == (partner, seq)  # PX4: its final ACK was lost
+            self._ack(msg, MavMissionResult.ACCEPTED if repeat else MavMissionResult.ERROR)
             return
-        expected = len(up.items)
-        if seq < expected:
-            return  # a duplicate
-        if seq > expected:
-            self._cancel_upload()
-            self._ack(msg, MavMissionResult.INVALID_SEQUENCE)
+        if seq != len(up.items):  # out of turn: ArduPilot says so and keeps the transfer, PX4 ignores it
+            if self.ardupilot:
+                self._ack(msg, MavMissionResult.INVALID_SEQUENCE)
             return
         frame, cmd = int(msg.frame), int(msg.command)
         if (cmd in _POSITION_CMDS and frame not in _POSITION_FRAMES) or frame not in _POSITION_FRAMES | {2}:
@@ -199,7 +201,7 @@ class MissionServer:
         up.items.append(stored_item(item_of(msg), self.autopilot))  # only what the autopilot keeps
         if int(msg.current) == 1 and not self.ardupilot:
             up.current = seq
-        up.progress += 1
+        up.received_at = asyncio.get_running_loop().time()
         if len(up.items) < up.count:
             self._request(partner, len(up.items))
             return
@@ -222,7 +224,16 @@ class MissionServer:
 
     # --- download ------------------------------------------------------------------------------------
 
+    def _receiving(self, msg: Message) -> bool:
+        """ArduPilot refuses a download while an upload is in progress (recorded: MAV_MISSION_DENIED)."""
+        if self.ardupilot and self._upload is not None:
+            self._ack(msg, MavMissionResult.DENIED)
+            return True
+        return False
+
     def _on_request_list(self, msg: Message) -> None:
+        if self._receiving(msg):
+            return
         self.send(
             self.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), len(self.items), 0),
             msg.get_srcSystem(),
@@ -238,6 +249,8 @@ class MissionServer:
         return replace(it, frame=frame)
 
     def _on_request(self, msg: Message) -> None:
+        if self._receiving(msg):
+            return
         seq = int(msg.seq)
         if not 0 <= seq < len(self.items):
             self._ack(msg, MavMissionResult.INVALID_SEQUENCE)
