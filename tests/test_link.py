@@ -23,14 +23,15 @@ from aoa_rescue.link.errors import (
     describe,
 )
 from aoa_rescue.link.fleet import upload_all
-from aoa_rescue.link.mission import MissionClient, items_equal
+from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.policy import TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint, load_signing_key, parse_endpoint
 from aoa_rescue.plan.missions.items import Frame, MavCmd, Mission, MissionItem
-from aoa_rescue.plan.missions.storage import stored_hold_s, stored_item
+from aoa_rescue.plan.missions.verify import download_difference, stored_hold_s, unchecked_firmware
 from aoa_rescue.plan.scenario import Autopilot
 from aoa_rescue.simulation.autopilot.fake import FakeVehicle
 from aoa_rescue.simulation.autopilot.flight import FlightMode, MissionState
+from aoa_rescue.simulation.autopilot.storage import kept_item
 
 from .linkutil import example_missions, fake_for, free_udp_port
 
@@ -62,7 +63,7 @@ def test_upload_and_verify_under_loss(loss: float, policy: TransferPolicy, seed:
             t0 = loop.time()
             got = await MissionClient(link, policy).upload_verified(m)
             assert len(got) == len(m.wire_items())
-            assert v.mission.items[1:] == [stored_item(w.item, m.autopilot) for w in m.wire_items()[1:]]
+            assert v.mission.items[1:] == [kept_item(w.item, m.autopilot) for w in m.wire_items()[1:]]
             return loop.time() - t0, v.link.stats.dropped_in + v.link.stats.dropped_out
 
     elapsed, dropped = vclock.run(main())
@@ -300,46 +301,56 @@ def test_ardupilot_download_returns_home_and_float_frames() -> None:
     assert got[0].frame == Frame.GLOBAL and got[0].lat_e7 == m.home_lat_e7
     assert got[1].frame == Frame.GLOBAL_RELATIVE_ALT and got[-1].frame == 0  # RTL comes back in frame 0
     assert all(
-        items_equal(w.item, g, m.autopilot) is None for w, g in zip(m.wire_items()[1:], got[1:], strict=True)
+        download_difference(w.item, g) is None for w, g in zip(m.wire_items()[1:], got[1:], strict=True)
     )
 
 
-def test_items_equal_tolerates_only_what_vehicles_change() -> None:
-    it = MissionItem(
-        MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT_INT, 5.0, 1.0, 0.0, float("nan"), 1, 2, 30.0
-    )
-    px4 = Autopilot.PX4
-    assert items_equal(it, replace(it, frame=Frame.GLOBAL_RELATIVE_ALT), px4) is None
-    assert items_equal(it, replace(it, param1=float(np.float32(5.0))), px4) is None
-    assert items_equal(it, replace(it, lat_e7=3), px4) is not None
-    assert items_equal(it, replace(it, param4=0.0), px4) == "param4 0.0 ≠ nan"
-    assert items_equal(it, replace(it, frame=Frame.GLOBAL_INT), px4) is not None
-
-
-def test_ardupilot_verify_compares_what_ap_mission_stores() -> None:
-    """As observed on ArduCopter: a 24.28 s hold comes back as 24.0 with params 2–4 zero; take-off's NaN
-    yaw as 0; RTL and DO_CHANGE_SPEED in frame 0. Anything else that differs still fails."""
-    ap = Autopilot.ARDUPILOT
+def test_the_verify_passes_an_exact_echo_and_known_storage_and_fails_a_different_flight() -> None:
+    """Issue 22 §2: per field, the value as sent or as a vehicle is known to store it; anything the vehicle
+    would fly differently fails (a moved waypoint, an altitude beyond a centimetre, a hold, a command)."""
     wp = MissionItem(
-        MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT_INT, 24.28, 1.0, 0.0, float("nan"), 1, 2, 30.0
+        MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT_INT, 24.28, 1.0, 0.0, float("nan"), 1, 2, 30.1
     )
-    back = replace(wp, frame=Frame.GLOBAL_RELATIVE_ALT, param1=24.0, param2=0.0, param4=0.0)
-    assert items_equal(wp, back, ap) is None
-    assert items_equal(wp, replace(back, param1=24.28), ap) is not None  # not what AP_Mission keeps
-    assert items_equal(wp, replace(back, param1=25.0), ap) == "param1 25.0 ≠ 24.0"
-    assert items_equal(wp, replace(back, alt_m=31.0), ap) is not None
-    assert items_equal(wp, replace(back, lon_e7=3), ap) is not None
+    diff = download_difference
+    assert diff(wp, wp) is None  # an exact echo (an independent vehicle that stores what it is sent)
+    ardupilot = replace(
+        wp, frame=Frame.GLOBAL_RELATIVE_ALT, param1=24.0, param2=0.0, param4=0.0, alt_m=30.099998
+    )
+    assert diff(wp, ardupilot) is None  # as ArduCopter gave it back (recorded)
+    assert diff(wp, replace(wp, param2=0.0)) is None  # a dropped acceptance radius
+    assert diff(wp, replace(wp, param4=0.0)) is None  # a dropped yaw
+    assert diff(wp, replace(wp, lat_e7=3)) == "position (3, 2) ≠ (1, 2)"  # a moved waypoint
+    assert diff(wp, replace(wp, alt_m=30.12)) == "alt_m 30.12 ≠ 30.1 (beyond a centimetre)"
+    assert diff(wp, replace(wp, alt_m=30.105)) is None  # within the centimetre ArduPilot keeps
+    assert diff(wp, replace(wp, param1=25.0)) == "param1 25.0 ≠ 24.28"  # another hold
+    assert diff(wp, replace(wp, param1=0.0)) is not None
+    assert diff(wp, replace(wp, param2=3.0)) is not None  # another radius
+    assert diff(wp, replace(wp, command=MavCmd.NAV_LAND)) is not None
+    assert diff(wp, replace(wp, frame=Frame.GLOBAL_INT)) is not None  # AMSL is not relative altitude
+    yawed = replace(wp, param4=-90.0)
+    assert diff(yawed, replace(yawed, param4=270.0)) is None  # PX4 wraps yaw to [0°, 360°)
+    assert diff(yawed, replace(yawed, param4=90.0)) is not None
     to = MissionItem(
         MavCmd.NAV_TAKEOFF, Frame.GLOBAL_RELATIVE_ALT_INT, 0.0, 0.0, 0.0, float("nan"), 1, 2, 30.0
     )
-    assert items_equal(to, replace(to, frame=Frame.GLOBAL_RELATIVE_ALT, param4=0.0), ap) is None
-    speed = MissionItem(MavCmd.DO_CHANGE_SPEED, Frame.MISSION, 1.0, 5.0, -1.0, 0.0)
-    assert items_equal(speed, replace(speed, frame=0), ap) is None
-    assert items_equal(speed, replace(speed, frame=0, param2=4.0), ap) is not None
+    assert diff(to, replace(to, frame=Frame.GLOBAL_RELATIVE_ALT, param4=0.0)) is None
+    speed = MissionItem(MavCmd.DO_CHANGE_SPEED, Frame.MISSION, 1.0, 5.0, 37.5, 0.0)
+    assert diff(speed, replace(speed, frame=0)) is None  # no position: the frame is not flown
+    assert diff(speed, replace(speed, param3=37.0)) is None  # older ArduPilot's int8_t throttle
+    assert diff(speed, replace(speed, param2=4.0)) == "param2 4.0 ≠ 5.0"
     rtl = MissionItem(MavCmd.NAV_RETURN_TO_LAUNCH, Frame.MISSION)
-    assert items_equal(rtl, replace(rtl, frame=0), ap) is None
-    assert stored_hold_s(24.28, ap) == 24.0
+    assert diff(rtl, replace(rtl, frame=0, param1=7.0)) is None  # RTL flies no parameter
+    assert stored_hold_s(24.28, Autopilot.ARDUPILOT) == 24.0
     assert stored_hold_s(24.28, Autopilot.PX4) == pytest.approx(24.28)
+
+
+def test_a_firmware_the_rules_were_not_checked_against_is_named() -> None:
+    assert unchecked_firmware(Autopilot.ARDUPILOT, 0x04070000) is None  # the recorded ArduCopter
+    text = unchecked_firmware(Autopilot.ARDUPILOT, 0x04030700)
+    assert text is not None and text.startswith(
+        "ardupilot 4.3: the verify's storage rules were checked against"
+    )
+    assert unchecked_firmware(Autopilot.PX4, 0x010F0000) is None
 
 
 def test_signing_refuses_unsigned_and_accepts_signed() -> None:

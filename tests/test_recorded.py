@@ -5,19 +5,26 @@ flight is sent, as it was, over a loopback UDP link to the ground's endpoint and
 from __future__ import annotations
 
 import asyncio
+import json
+import math
 import socket
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pymavlink import mavutil
 
 from aoa_rescue.ground.events import EventLog
 from aoa_rescue.ground.vehicles import Telemetry, VehicleState
+from aoa_rescue.link.mission import check_download
 from aoa_rescue.link.transport import MavEndpoint
-from aoa_rescue.plan.missions.items import MavCmd
+from aoa_rescue.plan.missions.items import MavCmd, Mission, MissionItem
 from aoa_rescue.plan.missions.output import prepare
-from aoa_rescue.plan.scenario import load_scenario
+from aoa_rescue.plan.missions.verify import download_difference
+from aoa_rescue.plan.scenario import Autopilot, load_scenario
+from aoa_rescue.simulation.autopilot.config import FakeVehicleConfig
+from aoa_rescue.simulation.autopilot.fake import FakeVehicle
 
 from .linkutil import ROOT, free_udp_port
 
@@ -102,3 +109,102 @@ async def test_an_agent_over_a_real_arducopter_flight_downloads_once_and_is_read
     assert currents > 50 and downloads == []
     assert a.not_ready() is None, a.not_ready()
     a.outbox.close()
+
+
+ROUNDTRIP = json.loads((FLIGHT.with_name("mission-roundtrip.json")).read_text())
+_FIELDS = (
+    "frame",
+    "command",
+    "current",
+    "autocontinue",
+    "param1",
+    "param2",
+    "param3",
+    "param4",
+    "x",
+    "y",
+    "z",
+)
+
+
+def _num(v: object) -> float:
+    return math.nan if v == "NaN" else float(v)  # type: ignore[arg-type]
+
+
+def _recorded_item(d: dict[str, Any]) -> MissionItem:
+    return MissionItem(
+        MavCmd(d["command"]), d["frame"], *(_num(d[f"param{i}"]) for i in range(1, 5)),
+        int(d["x"]), int(d["y"]), _num(d["z"]), bool(d["autocontinue"]),
+    )  # fmt: skip
+
+
+def test_every_recorded_arducopter_download_verifies_against_what_was_uploaded() -> None:
+    """Issue 22 §1–2: the verify judged by a real vehicle. Each MISSION_ITEM_INT download of the recorded
+    round trip (before and after home was set) passes item for item against the items as sent, though
+    ArduCopter changed frames, altitudes (30.1 → 30.099998), holds (24.28 → 24), radii and yaws; the
+    same download with one waypoint moved by 1e-7°, or an altitude off by 2 cm, fails."""
+    sent = [_recorded_item(d) for d in ROUNDTRIP["sent"]]
+    for key in ("downloaded_mission_request_int", "downloaded_mission_request_int_after_home_set"):
+        got = [_recorded_item(d) for d in ROUNDTRIP[key]]
+        assert len(got) == len(sent) == 9
+        for s, g in list(zip(sent, got, strict=True))[1:]:  # seq 0 is the vehicle's home
+            assert download_difference(s, g) is None, (key, s, g)
+        moved = replace(got[4], lat_e7=got[4].lat_e7 + 1)
+        assert download_difference(sent[4], moved) is not None
+        assert download_difference(sent[2], replace(got[2], alt_m=got[2].alt_m + 0.02)) is not None
+    mission = Mission("recorded", "copter", 1, Autopilot.ARDUPILOT, 465190000, 65668000, tuple(sent[1:]))
+    check_download(
+        mission, [_recorded_item(d) for d in ROUNDTRIP["downloaded_mission_request_int_after_home_set"]]
+    )
+
+
+def _same(a: object, b: object) -> bool:
+    if isinstance(a, float) or isinstance(b, float):
+        fa, fb = float(np.float32(_num(a))), float(np.float32(_num(b)))
+        return (math.isnan(fa) and math.isnan(fb)) or fa == fb
+    return a == b
+
+
+async def test_the_fake_stores_and_gives_back_what_arducopter_did() -> None:
+    """Issue 22 §1: the fake vehicle judged by the recording, not by our verify. The recorded upload sent to
+    the fake ArduPilot (home as the recording's: 375.1 m AMSL); it asks for every item with the legacy
+    MISSION_REQUEST, as ArduCopter did; its MISSION_REQUEST_INT and legacy MISSION_REQUEST downloads equal
+    ArduCopter's field by field (float32-exact), home included."""
+    port = free_udp_port()
+    cfg = FakeVehicleConfig(
+        1, f"udpin:127.0.0.1:{port}", 46.519, 6.5668, home_alt_amsl_m=375.1, ready_after_s=0.0
+    )
+    sent = ROUNDTRIP["sent"]
+    async with FakeVehicle(cfg) as v, MavEndpoint(f"udpout:127.0.0.1:{port}") as link:
+        mav = link.mav
+        with link.expect(lambda m: m.get_srcSystem() == 1 and m.get_type().startswith("MISSION_")) as q:
+            link.send(mav.mission_count_encode(1, 1, len(sent), 0), 1)
+            requests = []
+            while True:
+                m = await asyncio.wait_for(q.get(), 5)
+                if m.get_type() == "MISSION_ACK":
+                    assert m.type == 0
+                    break
+                requests.append((m.get_type(), int(m.seq)))
+                d = sent[int(m.seq)]
+                link.send(mav.mission_item_int_encode(
+                    1, 1, d["seq"], d["frame"], d["command"], d["current"], d["autocontinue"],
+                    *(_num(d[f"param{i}"]) for i in range(1, 5)), d["x"], d["y"], _num(d["z"]), 0), 1)  # fmt: skip
+            assert requests == [("MISSION_REQUEST", s) for s in range(len(sent))]
+            for encode, key, kind in (
+                (
+                    mav.mission_request_int_encode,
+                    "downloaded_mission_request_int_after_home_set",
+                    "MISSION_ITEM_INT",
+                ),
+                (mav.mission_request_encode, "downloaded_mission_request_legacy", "MISSION_ITEM"),
+            ):
+                for want in ROUNDTRIP[key]:
+                    link.send(encode(1, 1, want["seq"], 0), 1)
+                    got = (await asyncio.wait_for(q.get(), 5)).to_dict()
+                    assert got["mavpackettype"] == kind
+                    if kind == "MISSION_ITEM" and want["seq"] == 0:
+                        continue  # recorded before the EKF had a home: zeros
+                    differ = [f for f in _FIELDS if not _same(got[f], want[f])]
+                    assert differ == [], (key, want["seq"], {f: (got[f], want[f]) for f in differ})
+        assert v.mission.items

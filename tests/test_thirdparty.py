@@ -18,9 +18,10 @@ from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
 
 from aoa_rescue.cli import plan_mission_main
 from aoa_rescue.link.mavsdk_backend import MavsdkBackend
-from aoa_rescue.link.mission import MissionClient, items_equal
+from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.transport import MavEndpoint
 from aoa_rescue.plan.missions.formats import plan_json, read_waypoints, write_plan, write_waypoints
+from aoa_rescue.plan.missions.verify import download_difference
 from aoa_rescue.plan.scenario import Autopilot
 from aoa_rescue.simulation.autopilot.fake import FakeVehicle, FakeVehicleConfig
 
@@ -150,7 +151,7 @@ def test_mavproxy_loads_our_waypoints_file_onto_the_fake(tmp_path: Path) -> None
     loaded = read_waypoints(wp)
     assert len(stored) == len(loaded.items) + 1
     for sent, got in zip(loaded.items, stored[1:], strict=True):
-        assert items_equal(sent, got, m.autopilot) is None
+        assert download_difference(sent, got) is None
 
 
 def _scenario_with_ports(tmp_path: Path, ports: list[int]) -> Path:

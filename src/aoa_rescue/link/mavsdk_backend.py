@@ -118,26 +118,36 @@ class MavsdkBackend:
             await asyncio.sleep(0.1)
         raise LinkError(f"MAVSDK: no autopilot with sysid {sysid} within {timeout_s:g} s")
 
-    async def upload_verified(self, mission: Mission, timeout_s: float = 10.0) -> list[MissionItem]:
-        """Upload with MissionRaw, download it back and compare as our own client does."""
-        system = await self._system(mission.sysid, timeout_s)
-        plugin = MissionRawAsync(system)
-        wire = mission.wire_items(int_frames=True)
-        raw = [_raw(w.seq, w.current, w.item) for w in wire]
+    async def upload(self, mission: Mission, timeout_s: float = 10.0) -> None:
+        """Upload with MissionRaw (retried while a just-booted ArduPilot says NO_SPACE)."""
+        plugin = MissionRawAsync(await self._system(mission.sysid, timeout_s))
+        raw = [_raw(w.seq, w.current, w.item) for w in mission.wire_items(int_frames=True)]
         try:
             for attempt in range(8):  # ArduPilot refuses uploads for ~2.4 s after boot
                 try:
                     await plugin.upload_mission(raw)
-                    break
+                    return
                 except MissionRawError as exc:
                     if attempt == 7 or exc.result != MissionRawResult.TOO_MANY_MISSION_ITEMS:  # NO_SPACE
                         raise
                     await asyncio.sleep(0.5)
+        except MissionRawError as exc:
+            raise self._error(mission, exc) from None
+
+    @staticmethod
+    def _error(mission: Mission, exc: MissionRawError) -> LinkError:
+        return LinkError(
+            f"MAVSDK mission transfer with sysid {mission.sysid}: {exc.result.name} in {exc.origin}"
+        )
+
+    async def upload_verified(self, mission: Mission, timeout_s: float = 10.0) -> list[MissionItem]:
+        """Upload with MissionRaw, download it back and compare as our own client does."""
+        await self.upload(mission, timeout_s)
+        plugin = MissionRawAsync(await self._system(mission.sysid, timeout_s))
+        try:
             got = [_ours(r) for r in await plugin.download_mission()]
         except MissionRawError as exc:
-            raise LinkError(
-                f"MAVSDK mission transfer with sysid {mission.sysid}: {exc.result.name} in {exc.origin}"
-            ) from None
+            raise self._error(mission, exc) from None
         check_download(mission, got)
         return got
 

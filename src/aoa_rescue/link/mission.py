@@ -9,11 +9,8 @@ upload the vehicle drives the transfer (each request answered at once, our own t
 from __future__ import annotations
 
 import asyncio
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
-
-import numpy as np
 
 from aoa_rescue.link.codec import encode_item, item_of
 from aoa_rescue.link.commands import command_ack
@@ -28,11 +25,11 @@ from aoa_rescue.link.errors import (
 )
 from aoa_rescue.link.policy import DEFAULT_POLICY, TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint, Message
-from aoa_rescue.plan.missions.items import FLOAT_FRAME, Mission, MissionItem, WireItem
-from aoa_rescue.plan.missions.storage import stored_item
+from aoa_rescue.plan.missions.items import Mission, MissionItem, WireItem
+from aoa_rescue.plan.missions.verify import download_difference
 from aoa_rescue.plan.scenario import Autopilot
 
-__all__ = ["MissionClient", "check_download", "items_equal"]
+__all__ = ["MissionClient", "check_download"]
 
 _REQUESTS = ("MISSION_REQUEST_INT", "MISSION_REQUEST")  # ArduPilot still sends the legacy MISSION_REQUEST
 
@@ -44,36 +41,15 @@ class _Target:
     mission_type: int
 
 
-def _f32(x: float) -> float | None:
-    return None if math.isnan(x) else float(np.float32(x))
-
-
-def items_equal(sent: MissionItem, got: MissionItem, autopilot: Autopilot) -> str | None:
-    """None if ``got`` is ``sent`` as ``autopilot`` stores it (``missions.storage``: its fields, float32
-    params, INT and float frames alike, frame ignored for commands without a position); else what differs."""
-    sent = stored_item(sent, autopilot)
-    if int(sent.command) != int(got.command):
-        return f"command {got.command} ≠ {sent.command}"
-    if sent.has_position and FLOAT_FRAME.get(sent.frame, sent.frame) != FLOAT_FRAME.get(got.frame, got.frame):
-        return f"frame {got.frame} ≠ {sent.frame}"
-    for name in ("param1", "param2", "param3", "param4", "alt_m"):
-        a, b = _f32(getattr(sent, name)), _f32(getattr(got, name))
-        if a != b:
-            return f"{name} {getattr(got, name)!r} ≠ {getattr(sent, name)!r}"
-    if (sent.lat_e7, sent.lon_e7) != (got.lat_e7, got.lon_e7):
-        return f"position {got.lat_e7, got.lon_e7} ≠ {sent.lat_e7, sent.lon_e7}"
-    return None
-
-
 def check_download(mission: Mission, got: list[MissionItem]) -> None:
-    """Raise :class:`VerifyError` unless ``got`` is ``mission`` as its vehicle stores it (its autopilot's
-    storage rules; ArduPilot's seq 0, the actual home, is not compared)."""
+    """Raise :class:`VerifyError` unless ``got`` flies as ``mission`` (``plan.missions.verify``: as sent or
+    as a vehicle is known to store it; ArduPilot's seq 0, the actual home, is not compared)."""
     wire = mission.wire_items()
     if len(got) != len(wire):
         raise VerifyError(mission.sysid, None, f"{len(got)} items, expected {len(wire)}")
     skip = 1 if mission.autopilot is Autopilot.ARDUPILOT else 0
     for w, g in list(zip(wire, got, strict=True))[skip:]:
-        diff = items_equal(w.item, g, mission.autopilot)
+        diff = download_difference(w.item, g)
         if diff is not None:
             raise VerifyError(mission.sysid, w.seq, diff)
 

@@ -40,6 +40,7 @@ class FakeVehicleConfig:
     home_lat_deg: float
     home_lon_deg: float
     autopilot: Autopilot = Autopilot.ARDUPILOT
+    home_alt_amsl_m: float = 0.0  # the home altitude HOME_POSITION and ArduPilot's seq 0 give
     speedup: float = 1.0
     loss: float = 0.0
     seed: int = 0

@@ -34,6 +34,7 @@ from aoa_rescue.plan.scenario import Autopilot
 from aoa_rescue.simulation.autopilot.config import FakeVehicleConfig, Position, SimClock
 from aoa_rescue.simulation.autopilot.flight import Flight, FlightMode, MissionState
 from aoa_rescue.simulation.autopilot.mission_server import MissionServer
+from aoa_rescue.simulation.autopilot.storage import kept_item
 
 __all__ = ["FakeVehicle", "FakeVehicleConfig", "Position", "SimClock"]
 
@@ -360,17 +361,23 @@ class FakeVehicle:
         )
 
     def _home_item(self) -> MissionItem:
-        return MissionItem(
+        """ArduPilot's seq 0: the home it holds, its altitude AMSL through AP_Mission's centimetres."""
+        home = MissionItem(
             MavCmd.NAV_WAYPOINT,
             Frame.GLOBAL,
             lat_e7=e7(self.config.home_lat_deg),
             lon_e7=e7(self.config.home_lon_deg),
+            alt_m=self.config.home_alt_amsl_m,
         )
+        return kept_item(home, Autopilot.ARDUPILOT)
 
     def _home_position(self) -> None:
         la, lo = e7(self.config.home_lat_deg), e7(self.config.home_lon_deg)
+        alt_mm = round(self.config.home_alt_amsl_m * 1000.0)
         self._send(
-            self.link.mav.home_position_encode(la, lo, 0, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+            self.link.mav.home_position_encode(
+                la, lo, alt_mm, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0
+            )
         )
 
     def _autopilot_version(self) -> None:

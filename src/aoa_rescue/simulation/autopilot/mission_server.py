@@ -3,7 +3,7 @@
 ArduPilot (as observed on ArduCopter SITL): refuses uploads with NO_SPACE until it is
 ready (~2.4 s after boot); requests items with the legacy MISSION_REQUEST; stores seq 0 as home and
 answers a download with the actual home at seq 0; keeps of each item only what AP_Mission stores
-(``missions.storage``: a waypoint's hold in whole seconds and nothing else of params 2–4, frames as
+(``autopilot.storage``: a waypoint's hold in whole seconds and nothing else of params 2–4, frames as
 their non-INT variants, 0 for commands without a position), and flies what it kept. PX4: MISSION_REQUEST_INT, no home item, frames as uploaded.
 The vehicle drives an upload: it re-requests the awaited item ``rerequest_s`` after its last request and
 cancels the transfer when no item came for ``upload_timeout_s``: ArduPilot 1 s and 8 s
@@ -22,12 +22,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
-from aoa_rescue.link.codec import encode_item, item_of
+from aoa_rescue.link.codec import encode_item, encode_legacy_item, item_of
 from aoa_rescue.link.errors import MavMissionResult
 from aoa_rescue.link.transport import Message
 from aoa_rescue.plan.missions.items import FLOAT_FRAME, Frame, MavCmd, MissionItem
-from aoa_rescue.plan.missions.storage import stored_item
 from aoa_rescue.plan.scenario import Autopilot
+from aoa_rescue.simulation.autopilot.storage import kept_item
 
 __all__ = ["MissionServer"]
 
@@ -79,6 +79,7 @@ class MissionServer:
         self._upload: _Upload | None = None
         self._last_done: tuple[tuple[int, int], int] | None = None
         self._int_partners: set[tuple[int, int]] = set()
+        self._nagged = False
 
     @property
     def ardupilot(self) -> bool:
@@ -198,7 +199,7 @@ class MissionServer:
             self._cancel_upload()
             self._ack(msg, MavMissionResult.UNSUPPORTED_FRAME)
             return
-        up.items.append(stored_item(item_of(msg), self.autopilot))  # only what the autopilot keeps
+        up.items.append(kept_item(item_of(msg), self.autopilot))  # only what the autopilot keeps
         if int(msg.current) == 1 and not self.ardupilot:
             up.current = seq
         up.received_at = asyncio.get_running_loop().time()
@@ -257,4 +258,18 @@ class MissionServer:
             return
         it = self._stored(seq)
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
-        self.send(encode_item(self.mav, partner, seq, seq == 0, it), msg.get_srcSystem())
+        current = not self.ardupilot and seq == 0  # ArduCopter gives every item back with current 0
+        if self.ardupilot and msg.get_type() == "MISSION_REQUEST":  # legacy: float degrees, and a nag
+            self.send(encode_legacy_item(self.mav, partner, seq, current, it), msg.get_srcSystem())
+            self._nag(msg)
+            return
+        self.send(encode_item(self.mav, partner, seq, current, it), msg.get_srcSystem())
+
+    def _nag(self, msg: Message) -> None:
+        """ArduPilot's STATUSTEXT on the first legacy MISSION_REQUEST (recorded: once for nine)."""
+        if not self._nagged:
+            self._nagged = True
+            self.send(
+                self.mav.statustext_encode(4, b"got MISSION_REQUEST; use MISSION_REQUEST_INT!"),
+                msg.get_srcSystem(),
+            )

@@ -1,21 +1,24 @@
-"""What each autopilot keeps of an uploaded mission item: the form a verify-by-download must compare.
+"""What the fake vehicle keeps of an uploaded mission item: each autopilot's own conversion, modelled.
 
 A vehicle does not store MAVLink items; it converts each one into its own command record and converts it
 back when a ground station downloads the mission. Fields it has no room for come back as 0, numbers come
-back in the record's type. The rules below are the autopilots' own conversion code:
+back in the record's type. The fake stores by these rules; they are judged by the recorded ArduCopter
+downloads (``tests/test_recorded.py``), not by the ground's verify, which has rules of its own
+(``plan.missions.verify``).
 
-ArduPilot (``libraries/AP_Mission/AP_Mission.cpp``: ``mavlink_int_to_mission_cmd`` stores,
-``mission_cmd_to_mavlink_int`` sets params 1–4 to 0 and then fills what was stored), for Copter:
+ArduPilot (``libraries/AP_Mission/AP_Mission.cpp``, master of 2025-07: ``mavlink_int_to_mission_cmd``
+stores, ``mission_cmd_to_mavlink_int`` sets params 1–4 to 0 and then fills what was stored), for Copter:
 
 - ``NAV_WAYPOINT``: ``cmd.p1 = param1`` (a ``uint16_t``: the hold in whole seconds, truncated); params
   2–4 are not stored (the acceptance radius is ``WPNAV_RADIUS``, yaw follows ``WP_YAW_BEHAVIOR``).
 - ``NAV_TAKEOFF``: ``cmd.p1 = param1`` (``uint16_t``); params 2–4 not stored.
-- ``DO_CHANGE_SPEED``: ``speed_type = param1`` (``uint8_t``), ``target_ms = param2`` (float),
-  ``throttle_pct = param3`` (``int8_t``); param4 not stored.
+- ``DO_CHANGE_SPEED``: ``speed_type = param1`` (``uint8_t``), ``target_ms = param2`` and
+  ``throttle_pct = param3`` (floats); param4 not stored.
 - ``NAV_RETURN_TO_LAUNCH``: nothing.
 - Positions: latitude and longitude as the ``int32`` 1e-7° sent; altitude as ``int32`` centimetres
-  (``packet.z * 100``, truncated). Frames come back as the float variants; commands without a position
-  come back with frame 0. Seq 0 is the home position the vehicle holds, not what was sent.
+  (``z * 100.0f`` in float32, truncated), given back as ``float32(alt_cm) * 0.01f`` (30.1 m → 30.099998,
+  as recorded). Frames come back as the float variants; commands without a position come back with
+  frame 0. Seq 0 is the home position the vehicle holds, not what was sent.
 
 PX4 (``src/modules/mavlink/mavlink_mission.cpp``: ``parse_mavlink_mission_item`` /
 ``format_mavlink_mission_item``):
@@ -26,9 +29,6 @@ PX4 (``src/modules/mavlink/mavlink_mission.cpp``: ``parse_mavlink_mission_item``
 - ``DO_*`` commands: params 1–4 kept as sent. ``NAV_RETURN_TO_LAUNCH``: nothing.
 - Positions as sent (double latitude/longitude, float altitude), frames as sent (``_INT`` on an
   integer upload). No home item.
-
-All params travel as float32, so every number is compared after a float32 round trip. A command without a
-rule here is compared field by field, and any difference outside these rules fails the verify.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ import numpy as np
 from aoa_rescue.plan.missions.items import FLOAT_FRAME, MavCmd, MissionItem
 from aoa_rescue.plan.scenario import Autopilot
 
-__all__ = ["stored_hold_s", "stored_item"]
+__all__ = ["kept_item"]
 
 _NAN = math.nan
 
@@ -57,18 +57,13 @@ def _trunc(x: float, lo: int, hi: int) -> float:
     return float(min(max(math.trunc(_f32(x)), lo), hi))
 
 
-def stored_hold_s(hold_s: float, autopilot: Autopilot) -> float:
-    """The hold the vehicle will fly for a waypoint's param1 (ArduPilot: whole seconds, truncated)."""
-    return _trunc(hold_s, 0, 65535) if autopilot is Autopilot.ARDUPILOT else _f32(hold_s)
-
-
 def _ardupilot(it: MissionItem) -> MissionItem:
     cmd = int(it.command)
     p = [0.0, 0.0, 0.0, 0.0]
     if cmd in (MavCmd.NAV_WAYPOINT, MavCmd.NAV_TAKEOFF):
         p[0] = _trunc(it.param1, 0, 65535)
     elif cmd == MavCmd.DO_CHANGE_SPEED:
-        p[:3] = [_trunc(it.param1, 0, 255), _f32(it.param2), _trunc(it.param3, -128, 127)]
+        p[:3] = [_trunc(it.param1, 0, 255), _f32(it.param2), _f32(it.param3)]
     elif cmd != MavCmd.NAV_RETURN_TO_LAUNCH:
         return it  # no rule: compared as sent
     if not it.has_position:
@@ -83,7 +78,7 @@ def _ardupilot(it: MissionItem) -> MissionItem:
         param2=p[1],
         param3=p[2],
         param4=p[3],
-        alt_m=_f32(alt_cm / 100.0),
+        alt_m=float(np.float32(alt_cm) * np.float32(0.01)),
     )
 
 
@@ -106,7 +101,6 @@ def _px4(it: MissionItem) -> MissionItem:
     return it
 
 
-def stored_item(item: MissionItem, autopilot: Autopilot) -> MissionItem:
-    """``item`` as ``autopilot`` gives it back on download (module docstring): the rule the fake vehicle
-    stores by and the verify compares with."""
+def kept_item(item: MissionItem, autopilot: Autopilot) -> MissionItem:
+    """``item`` as ``autopilot`` gives it back on download (module docstring): what the fake stores."""
     return _ardupilot(item) if autopilot is Autopilot.ARDUPILOT else _px4(item)
