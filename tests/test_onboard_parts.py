@@ -67,8 +67,42 @@ def test_time_base_pairs_boot_and_gnss_time() -> None:
     tb.update(1_700_000_000_000_000, 5000)
     assert tb.unix_s(6000) == pytest.approx(1_700_000_001.0)
     assert tb.boot_ms(1_700_000_002.0) == pytest.approx(7000.0)
-    tb.update(1_700_000_100_000_000, 1000)  # the autopilot rebooted: a new pairing
-    assert tb.resets == 1 and tb.unix_s(1000) == pytest.approx(1_700_000_100.0)
+    tb.update(1_700_000_100_000_000, 1000)  # the autopilot rebooted: a candidate, not yet a pairing
+    assert not tb.valid and tb.resets == 0
+    tb.update(1_700_000_101_000_000, 2000)
+    tb.update(1_700_000_102_000_000, 3000)  # three that agree: a new pairing
+    assert tb.valid and tb.resets == 1 and tb.unix_s(1000) == pytest.approx(1_700_000_100.0)
+    assert tb.last_jump_s == pytest.approx(104.0)  # (1_700_000_100 − 1) − (1_700_000_000 − 5)
+
+
+def test_time_base_over_recorded_arducopter_system_time_filters_jitter_and_says_a_jump() -> None:
+    """Issue 22 §5: over the recorded ArduCopter SYSTEM_TIME (171 with GNSS time, offsets spread over
+    1.0 ms) the filtered pairing stays within 0.5 ms of their mean; a lone outlier is dropped and counted;
+    a GNSS time that jumps by 18 s (reacquired) is taken after three messages that agree, with nothing
+    stamped meanwhile."""
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(Path(__file__).parent / "recordings" / "system-time.vehicle.tlog"))
+    pairs = []
+    while (m := log.recv_match(type="SYSTEM_TIME")) is not None:
+        if m.time_unix_usec > 0:
+            pairs.append((int(m.time_unix_usec), int(m.time_boot_ms)))
+    assert len(pairs) == 171
+    mean = float(np.mean([u / 1e6 - b / 1e3 for u, b in pairs]))
+    tb, worst = TimeBase(), 0.0
+    for k, (u, b) in enumerate(pairs):
+        if k == 100:
+            tb.update(u + 3_000_000, b)  # one wild message
+            assert not tb.valid
+        tb.update(u, b)
+        if k >= 10:
+            worst = max(worst, abs(tb.unix_s(b) - b / 1e3 - mean))
+    assert worst < 0.5e-3 and tb.outliers == 1 and tb.resets == 0
+    u, b = pairs[-1]
+    for k in range(1, 4):  # GPS time reacquired 18 s later than the autopilot had extrapolated
+        tb.update(u + k * 1_000_000 + 18_000_000, b + k * 1000)
+        assert tb.valid == (k == 3)
+    assert tb.resets == 1 and tb.last_jump_s == pytest.approx(18.0, abs=2e-3)
 
 
 def _m(pulse: int) -> Measurement:

@@ -305,7 +305,14 @@ class Agent:
         if t == "SYSTEM_TIME":
             if int(msg.time_unix_usec) > 0:
                 self._last_time_s = asyncio.get_running_loop().time()
+            resets = self.time.resets
             self.time.update(int(msg.time_unix_usec), int(msg.time_boot_ms))
+            if self.time.resets != resets:
+                log.warning(
+                    "GNSS time jumped by %+.3f s (GPS time reacquired, or the autopilot rebooted): a new time "
+                    "pairing; arrivals while it was unconfirmed were not stamped",
+                    self.time.last_jump_s,
+                )
         elif t == "GLOBAL_POSITION_INT":
             if (int(msg.lat), int(msg.lon)) == (0, 0):
                 return  # no position estimate yet

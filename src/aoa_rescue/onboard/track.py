@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import bisect
 import collections
+import statistics
 from dataclasses import dataclass
 
 __all__ = ["PositionTrack", "Sample", "TimeBase"]
@@ -35,28 +36,55 @@ class Sample:
 
 
 class TimeBase:
-    """Autopilot boot time ↔ GNSS (Unix) time, from SYSTEM_TIME. A jump of the pairing by more than
-    ``jump_s`` (an autopilot reboot resets its boot clock) starts a new pairing; ``valid`` is False until a
-    SYSTEM_TIME with GNSS time has arrived."""
+    """Autopilot boot time ↔ GNSS (Unix) time, from SYSTEM_TIME, filtered.
 
-    def __init__(self, jump_s: float = 1.0) -> None:
-        self.jump_s = jump_s
-        self._offset_s: float | None = None  # unix − boot
+    Each SYSTEM_TIME gives one offset, GNSS − boot time. ArduPilot extrapolates GNSS time and rounds the
+    boot clock to the millisecond: on the recorded ArduCopter the offsets of 171 messages spread over
+    1.0 ms (consecutive ones by up to 0.6 ms), so each one alone carries that jitter. The pairing is the
+    median of the last ``window`` offsets. An offset more than ``jump_s`` from it (GPS time reacquired,
+    an autopilot reboot resetting its boot clock) is held as a candidate: ``confirm`` candidates in a row
+    that agree within ``jump_s`` start a new pairing (``resets``, ``last_jump_s``); meanwhile ``valid`` is
+    False, so nothing is stamped with a pairing that may be wrong. A lone outlier is counted
+    (``outliers``) and dropped.
+    """
+
+    def __init__(self, jump_s: float = 1.0, window: int = 30, confirm: int = 3) -> None:
+        self.jump_s, self.confirm = jump_s, confirm
+        self._offsets: collections.deque[float] = collections.deque(maxlen=window)
+        self._candidates: list[float] = []
+        self._offset_s: float | None = None  # unix − boot: the median of ``_offsets``
         self.resets = 0
+        self.outliers = 0
+        self.last_jump_s = 0.0
 
     @property
     def valid(self) -> bool:
-        """A GNSS time pairing is known."""
-        return self._offset_s is not None
+        """A GNSS time pairing is known and no jump is pending."""
+        return self._offset_s is not None and not self._candidates
 
     def update(self, time_unix_usec: int, time_boot_ms: int) -> None:
         """Take one SYSTEM_TIME (ignored while the autopilot has no GNSS time: ``time_unix_usec`` 0)."""
         if time_unix_usec <= 0:
             return
         offset = time_unix_usec / 1e6 - time_boot_ms / 1e3
-        if self._offset_s is not None and abs(offset - self._offset_s) > self.jump_s:
+        if self._offset_s is None or abs(offset - self._offset_s) <= self.jump_s:
+            if self._candidates:
+                self.outliers += len(self._candidates)
+                self._candidates = []
+            self._offsets.append(offset)
+            self._offset_s = statistics.median(self._offsets)
+            return
+        if self._candidates and abs(offset - self._candidates[-1]) > self.jump_s:
+            self.outliers += len(self._candidates)
+            self._candidates = []
+        self._candidates.append(offset)
+        if len(self._candidates) >= self.confirm:
             self.resets += 1
-        self._offset_s = offset
+            self.last_jump_s = statistics.median(self._candidates) - self._offset_s
+            self._offsets.clear()
+            self._offsets.extend(self._candidates)
+            self._candidates = []
+            self._offset_s = statistics.median(self._offsets)
 
     def unix_s(self, boot_ms: float) -> float:
         """GNSS time of a boot-clock instant."""
