@@ -295,6 +295,43 @@ def test_replayed_arrivals_become_reports_only_on_a_steady_hover(tmp_path: Path)
         list(ReplayReceiver(bad).arrivals())
 
 
+def test_no_measurement_outside_auto_or_away_from_the_stops_hover_item(tmp_path: Path) -> None:
+    """Issue 22 §6: steady at a stop's position is not enough. In RTL (or any mode but AUTO) nothing is
+    measured; in AUTO only while the autopilot flies that stop's hover item, or the item after it once
+    this stop is being measured (MISSION_CURRENT moves on as the hold ends): an explorer sent home that
+    brakes near its next stop (current item: the RTL) measures nothing, as it did on ArduCopter."""
+    from aoa_rescue.onboard.agent import _Mission
+    from aoa_rescue.onboard.receivers import Arrival
+    from aoa_rescue.plan.missions.items import Frame, MavCmd, MissionItem, e7
+
+    a: Any = _agent(tmp_path, "replay:x")
+    lat0, lon0 = 46.5190, 6.5670
+    wp = MissionItem(
+        MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT, 5.0, lat_e7=e7(lat0), lon_e7=e7(lon0), alt_m=30.0
+    )
+    rtl = MissionItem(MavCmd.NAV_RETURN_TO_LAUNCH, Frame.MISSION)
+    a.state.mission = _Mission({2: 0, 3: 1}, [wp, wp, replace(wp, lat_e7=e7(lat0 - 1e-4)), wp, rtl])
+    boot0 = 10_000
+    a.time.update(int(a.base_s * 1e6), boot0)
+    for k in range(100):  # 20 s hovering at stop 1's position
+        a.track.add(Sample(boot0 + k * 200, lat0, lon0, 30.0))
+    measured = []
+
+    def pulse(p: int, mode: str, seq: int) -> None:
+        a.state.mode, a.state.current_seq = mode, seq
+        before = a.state.measured
+        a.hear(Arrival(p, a.base_s + 0.5 + p, 10**12 + p * 10**12))
+        if a.state.measured > before:
+            measured.append(p)
+
+    pulse(0, "RTL", 3)  # braking in RTL at the stop's position
+    pulse(1, "AUTO", 4)  # AUTO, but the current item is the RTL: on its way home
+    pulse(2, "AUTO", 3)  # the stop's hover item: measured
+    pulse(3, "AUTO", 4)  # its hold has just ended, still there: measured
+    pulse(4, "GUIDED", 3)
+    assert measured == [2, 3] and a.state.not_steady == 3
+
+
 def test_a_lost_time_source_is_said(tmp_path: Path) -> None:
     """GNSS time stops arriving: within TIME_LOST_S the status says so (the STATUSTEXT goes the same way)."""
     from aoa_rescue import vclock

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from aoa_rescue.aio import LoopLag
 from aoa_rescue.gnsstime import GnssTime
 from aoa_rescue.ground.events import EventLog
-from aoa_rescue.link.commands import AP_MODES, PX4_MODES, MissionState, VehicleControl, statustext
+from aoa_rescue.link.commands import MissionState, VehicleControl, mode_name, statustext
 from aoa_rescue.link.health import TELEMETRY, Readiness
 from aoa_rescue.link.transport import MavEndpoint, Message
 from aoa_rescue.plan.missions.items import Mission
@@ -107,14 +107,6 @@ class VehicleState:
             or self.mission_state == MissionState.COMPLETE
             or (self.mission_state == MissionState.ACTIVE and self.current_seq > last)
         )
-
-
-def mode_name(autopilot: Autopilot, custom: int) -> str:
-    """The flight mode's name from a HEARTBEAT's ``custom_mode``, in the autopilot's dialect."""
-    if autopilot is Autopilot.ARDUPILOT:
-        return next((k for k, v in AP_MODES.items() if v == custom), str(custom))
-    main, sub = (custom >> 16) & 0xFF, (custom >> 24) & 0xFF
-    return next((k for k, v in PX4_MODES.items() if v == (main, sub)), f"{main}.{sub}")
 
 
 class Telemetry:

@@ -17,7 +17,7 @@ from aoa_rescue.link.policy import DEFAULT_POLICY, TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint, Message
 from aoa_rescue.plan.scenario import Autopilot
 
-__all__ = ["MissionState", "Progress", "VehicleControl", "command_ack", "statustext"]
+__all__ = ["MissionState", "Progress", "VehicleControl", "command_ack", "mode_name", "statustext"]
 
 MAV_CMD = {
     "ARM_DISARM": 400,
@@ -31,6 +31,14 @@ MAV_CMD = {
 }
 AP_MODES = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 PX4_MODES = {"AUTO": (4, 4), "LOITER": (4, 3), "RTL": (4, 5), "LAND": (4, 6), "TAKEOFF": (4, 2)}
+
+
+def mode_name(autopilot: Autopilot, custom: int) -> str:
+    """The flight mode's name from a HEARTBEAT's ``custom_mode``, in the autopilot's dialect."""
+    if autopilot is Autopilot.ARDUPILOT:
+        return next((k for k, v in AP_MODES.items() if v == custom), str(custom))
+    main, sub = (custom >> 16) & 0xFF, (custom >> 24) & 0xFF
+    return next((k for k, v in PX4_MODES.items() if v == (main, sub)), f"{main}.{sub}")
 
 
 class MissionState(enum.IntEnum):

@@ -37,7 +37,7 @@ from aoa_rescue.aio import Backoff, cancel_and_wait, supervised
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.reporter import Reporter
 from aoa_rescue.geodesy import geodetic_to_enu
-from aoa_rescue.link.commands import VehicleControl
+from aoa_rescue.link.commands import VehicleControl, mode_name
 from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.mission import MissionClient
 from aoa_rescue.link.transport import MavEndpoint, Message
@@ -103,8 +103,9 @@ class AgentState:
     mission: _Mission | None = None
     current_seq: int | None = None
     mission_total: int | None = None  # as MISSION_CURRENT counts it (ArduPilot: without its home item)
+    mode: str | None = None  # the autopilot's flight mode (HEARTBEAT), None until heard
     measured: int = 0
-    not_steady: int = 0
+    not_steady: int = 0  # pulses heard away from a stop, moving, or outside its hover item in AUTO
     uncovered: int = 0
     refused_requests: int = 0  # resend requests malformed, unsigned or forged
     invalid_arrivals: int = 0  # arrivals that cannot be a measurement (a pulse < 0, a ToA before the base)
@@ -328,6 +329,8 @@ class Agent:
                 )
             )
             self._process()
+        elif t == "HEARTBEAT":
+            self.state.mode = mode_name(self.cfg.vehicle.autopilot, int(msg.custom_mode))
         elif t == "MISSION_CURRENT":
             self.state.current_seq = int(msg.seq)
             total = int(msg.total)
@@ -383,9 +386,14 @@ class Agent:
         """The stop this sample hovers steadily at, or None. Found by position among the mission's stops,
         not from the MISSION_CURRENT that came last (it lags or leads the hover by a message, which would
         make the pulses at a hover's edges depend on when messages happened to arrive); in order, so a stop
-        passed over again later (the return to a take-off point that is the first stop) is not measured."""
+        passed over again later (the return to a take-off point that is the first stop) is not measured.
+        Only in AUTO, and only while the autopilot flies that stop's hover item (or the item after it, the
+        hover it has just ended): a vehicle braking near a stop in RTL, or on its way elsewhere, measures
+        nothing (as recorded on ArduCopter, an explorer sent home braked 0.08 m from its next stop)."""
         m, seq = self.state.mission, self.state.current_seq
         if m is None or where.speed_m_s > STEADY_M_S:
+            return None
+        if self.state.mode is not None and self.state.mode != "AUTO":
             return None
         radius = max(self.cfg.team.acceptance_radius_m, 0.5)
         for item, stop in m.stops.items():
@@ -395,11 +403,23 @@ class Agent:
                 self._elsewhere_since_ms = None
                 if stop < self._last_stop:  # flown before: an explorer's return passes over its first stop
                     return None
+                if not self._flying_item_of(stop, seq):
+                    return None
                 self._last_stop = stop
                 return stop
         if seq is not None and seq in m.stops:
             self._hovering_elsewhere(where, seq)
         return None
+
+    def _flying_item_of(self, stop: int, seq: int | None) -> bool:
+        """The autopilot's current item is one of ``stop``'s hover items, or the one after it while this
+        stop is the one being measured (MISSION_CURRENT moves on as the hold ends, a message before the
+        vehicle does). Unknown (no MISSION_CURRENT yet): True."""
+        m = self.state.mission
+        if seq is None or m is None:
+            return True
+        items = {i for i, s in m.stops.items() if s == stop}
+        return seq in items or (seq - 1 in items and self._last_stop == stop)
 
     def _hovering_elsewhere(self, where: Sample, seq: int) -> None:
         """Hovering steadily at a stop item, but not where our copy of the mission has it: the ground has
