@@ -38,7 +38,7 @@ REPEATS = 3
 LOSSES = (0.0, 0.1, 0.2, 0.3)
 POLICY = TransferPolicy(retries=15)  # every loss level; at 0 % loss nothing is ever resent
 MAVPROXY = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
-MAVPROXY_BOUND_S = 240.0  # a MAVProxy upload that has not finished by then is counted as failed
+MAVPROXY_BOUND_S = 90.0  # a MAVProxy upload that has not finished by then is counted as failed
 
 
 def free_port() -> int:

@@ -487,7 +487,9 @@ def test_commands_are_acknowledged_or_refused_with_the_result() -> None:
             assert v.flight.pos_m[2] == pytest.approx(10.0)
             await ctl.hold()
             await ctl.rtl()
-            await asyncio.sleep(10.0)
+            await asyncio.sleep(10.0)  # home already: RTL_LOIT_TIME (5 s), then the slow final descent
+            assert v.flight.armed and 0.0 < v.flight.pos_m[2] < 10.0
+            await asyncio.sleep(25.0)  # 10 m at LAND_SPEED (0.5 m/s), then disarmed 2 s after touch-down
             assert not v.flight.armed and v.flight.landed
             return info.value
 

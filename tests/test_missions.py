@@ -34,7 +34,7 @@ from aoa_rescue.plan.missions.formats import (
     write_waypoints,
 )
 from aoa_rescue.plan.missions.items import Frame, MavCmd, Mission, e7
-from aoa_rescue.plan.missions.kinematics import LegProfile, leg_time_s
+from aoa_rescue.plan.missions.kinematics import LegProfile, descent_legs, leg_time_s
 from aoa_rescue.plan.missions.maps import team_geojson, team_kml
 from aoa_rescue.plan.missions.output import prepare, write_mission_set
 from aoa_rescue.plan.missions.safety import check
@@ -112,9 +112,13 @@ def test_schedule_is_synchronous(trf_set: tuple[Scenario, tuple[TeamMissions, ..
     assert cr.at(np.array([cr_hover[0]]))[0] == pytest.approx([0.0, 0.0, team.altitude_m], abs=0.01)
     climb = leg_time_s(0.0, team.altitude_m, kin)
     home_m = float(np.hypot(*tm.plan.stops_en_m[-1, 0] - tm.plan.stops_en_m[0, 0]))
-    assert er1.duration_s == pytest.approx(
-        2 * climb + measuring_span_s(team, 4) + leg_time_s(home_m, 0.0, kin), rel=1e-3
-    )
+    ld, alt, landing = kin.landing, team.altitude_m, 0.0
+    for target, limits in descent_legs(team.altitude_m, kin):  # fast to LAND_ALT_LOW, then LAND_SPEED
+        landing, alt = landing + leg_time_s(0.0, target - alt, limits), target
+    expected = ld.takeoff_delay_s + climb + measuring_span_s(team, 4) + leg_time_s(home_m, 0.0, kin)
+    expected += ld.rtl_loiter_s + landing + ld.disarm_after_s
+    assert er1.duration_s == pytest.approx(expected, rel=1e-3)
+    assert landing > 2 * climb  # the slow final descent: the old straight descent at the climb rate was short
 
 
 def test_leg_times_match_arducopter() -> None:

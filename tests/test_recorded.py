@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from pymavlink import mavutil
 
 from aoa_rescue.ground.events import EventLog
@@ -208,3 +209,52 @@ async def test_the_fake_stores_and_gives_back_what_arducopter_did() -> None:
                     differ = [f for f in _FIELDS if not _same(got[f], want[f])]
                     assert differ == [], (key, want["seq"], {f: (got[f], want[f]) for f in differ})
         assert v.mission.items
+
+
+def _recorded_flight() -> tuple[list[MissionItem], dict[int, float]]:
+    """The recorded flight's uploaded items (home first) and, for each seq, when ArduCopter reported it
+    reached, in seconds after MAV_CMD_MISSION_START was accepted."""
+    from aoa_rescue.link.codec import item_of
+
+    log = mavutil.mavlink_connection(str(FLIGHT.with_name("flight.gcs.tlog")))
+    up: dict[int, MissionItem] = {}
+    while (m := log.recv_match(type="MISSION_ITEM_INT")) is not None:
+        up[int(m.seq)] = item_of(m)
+    vehicle = mavutil.mavlink_connection(str(FLIGHT))
+    start, reached = None, {}
+    while (m := vehicle.recv_match(type=["COMMAND_ACK", "MISSION_ITEM_REACHED"])) is not None:
+        if m.get_type() == "COMMAND_ACK" and m.command == 300 and m.result == 0:
+            start = m._timestamp
+        elif m.get_type() == "MISSION_ITEM_REACHED" and start is not None:
+            reached[int(m.seq)] = m._timestamp - start
+    return [up[s] for s in sorted(up)], reached
+
+
+def test_the_schedule_and_the_fake_fly_the_recorded_flight_within_seconds() -> None:
+    """Issue 22 §6: take-off (spool-up, then the climb), the legs and holds, and the RTL (home at altitude,
+    RTL_LOIT_TIME, the descent to LAND_ALT_LOW and at LAND_SPEED, disarm after touch-down) as the recorded
+    ArduCopter flew them: each item's MISSION_ITEM_REACHED within 2 s, in the planner's schedule and in the
+    fake vehicle alike. The straight return and descent of before ended 27 s early."""
+    from aoa_rescue.plan.missions.kinematics import Kinematics
+    from aoa_rescue.plan.missions.schedule import fly
+    from aoa_rescue.simulation.autopilot.flight import Flight
+
+    items, recorded = _recorded_flight()
+    assert sorted(recorded) == [1, 2, 3, 4, 5] and recorded[5] == pytest.approx(109.8, abs=0.2)
+    home = items[0]
+    mission = Mission(
+        "recorded", "copter", 1, Autopilot.ARDUPILOT, home.lat_e7, home.lon_e7, tuple(items[1:])
+    )
+    track = fly(mission, Kinematics(5.0, 2.5), home.lat_deg, home.lon_deg)
+    planned = {i + 1: depart for i, (_, depart) in track.reached_s.items()}  # wire seq: home is 0
+    t, flown = [0.0], {}
+    flight = Flight(home.lat_deg, home.lon_deg, on_reached=lambda s: flown.setdefault(s, t[0]))
+    flight.load(items)
+    flight.armed = True
+    flight.start_mission()
+    while flight.armed and t[0] < 300.0:
+        flight.step(0.05)
+        t[0] += 0.05
+    for seq, when in recorded.items():
+        assert planned[seq] == pytest.approx(when, abs=2.0), (seq, planned[seq], when)
+        assert flown[seq] == pytest.approx(when, abs=2.0), (seq, flown[seq], when)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import configparser
 import contextlib
+import datetime
 import math
 import time
 import xml.etree.ElementTree as ET
@@ -54,6 +55,15 @@ def _point(lat_deg: float, lon_deg: float, ce_m: float = UNKNOWN) -> ET.Element:
     return point
 
 
+def _stamped(event: ET.Element, stale_s: float) -> ET.Element:
+    """``time``, ``start`` and ``stale`` from one reading of the clock: pytak reads it once for each, so
+    ``stale − time`` could come out a millisecond longer than ``stale_s``."""
+    now = datetime.datetime.now(datetime.UTC)
+    for name, at in (("time", now), ("start", now), ("stale", now + datetime.timedelta(seconds=stale_s))):
+        event.set(name, at.strftime(pytak.W3C_XML_DATETIME))
+    return event
+
+
 def fix_event(fix: Fix, op: str, stale_s: float) -> ET.Element:
     """The fix as a CoT point whose ``ce`` covers the 95 % ellipse (module docstring)."""
     el = fix.ellipse
@@ -74,7 +84,7 @@ def fix_event(fix: Fix, op: str, stale_s: float) -> ET.Element:
         point=_point(fix.lat_deg, fix.lon_deg, el.semi_major_m),
         detail=detail,
     )
-    return event
+    return _stamped(event, max(int(stale_s), 1))
 
 
 def bearing_event(
@@ -108,7 +118,7 @@ def bearing_event(
         point=_point(c.lat_deg, c.lon_deg),
         detail=detail,
     )
-    return event
+    return _stamped(event, max(int(stale_s), 1))
 
 
 def _range_m(a: LatLon, fix: Fix | None) -> float:

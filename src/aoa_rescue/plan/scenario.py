@@ -27,6 +27,7 @@ __all__ = [
     "Autopilot",
     "BusConfig",
     "FormationKind",
+    "Landing",
     "LatLon",
     "Role",
     "SafetyConfig",
@@ -83,6 +84,32 @@ class VehicleConfig:
 
 
 @dataclass(frozen=True)
+class Landing:
+    """How the autopilot takes off, comes home and lands (ArduCopter's parameters and defaults), so the
+    schedule, the endurance check and the fake fly what a real copter flies: the recorded ArduCopter took
+    18.3 s to 30 m (the climb alone: 16.0 s) and 53.6 s from its last waypoint to disarmed (a straight
+    return and descent: 25 s).
+
+    Attributes:
+        takeoff_delay_s: on the ground after the take-off starts: ``MOT_SPOOL_TIME`` (0.5 s) and the throttle
+            slewing to hover (``TKOFF_SLEW_TIME``), measured 2.3 s on the recording.
+        rtl_loiter_s: the hover over home before descending (``RTL_LOIT_TIME``, 5000 ms).
+        descent_m_s: descent speed above ``land_alt_low_m`` (``LAND_SPEED_HIGH``, 0: ``WPNAV_SPEED_DN``,
+            150 cm/s).
+        land_alt_low_m: below it the final descent (``LAND_ALT_LOW``, 1000 cm).
+        land_speed_m_s: the final descent's speed (``LAND_SPEED``, 50 cm/s).
+        disarm_after_s: touch-down to disarmed (landing detection; recorded 2.1 s).
+    """
+
+    takeoff_delay_s: float = 2.3
+    rtl_loiter_s: float = 5.0
+    descent_m_s: float = 1.5
+    land_alt_low_m: float = 10.0
+    land_speed_m_s: float = 0.5
+    disarm_after_s: float = 2.0
+
+
+@dataclass(frozen=True)
 class TeamConfig:
     """One team: its formation, the design inputs, the flight parameters and its vehicles."""
 
@@ -111,6 +138,7 @@ class TeamConfig:
     range_min_m: float = 50.0  # the nearest the emitter can plausibly be (horizontal, from the CR)
     range_max_m: float = 2000.0  # the farthest: the receivers' reach
     ground_height_tolerance_m: float = 10.0  # the emitter's ground height, ± this about the take-off point
+    landing: Landing = Landing()  # take-off, RTL and landing as the autopilot flies them
 
     @property
     def range_span(self) -> RangeSpan:
@@ -365,6 +393,11 @@ def _vehicle(r: _Reader, counts: dict[Role, int], team_autopilot: Autopilot) -> 
     return VehicleConfig(name, role, sysid, link, autopilot)
 
 
+def _or(value: float | None, default: float) -> float:
+    """A key's value, or its default where it was invalid (the reader has recorded why)."""
+    return default if value is None else value
+
+
 def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
     name = r.string("name", required=True)
     if name is not None and not _NAME.match(name):
@@ -394,6 +427,15 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
     accel = r.number("accel_m_s2", 2.5, positive=True, maximum=20.0) or 2.5
     accel_z = r.number("accel_z_m_s2", 1.0, positive=True, maximum=20.0) or 1.0
     jerk = r.number("jerk_m_s3", 1.0, positive=True, maximum=50.0) or 1.0
+    d = Landing()
+    landing = Landing(
+        _or(r.number("takeoff_delay_s", d.takeoff_delay_s, minimum=0.0, maximum=60.0), d.takeoff_delay_s),
+        _or(r.number("rtl_loiter_s", d.rtl_loiter_s, minimum=0.0, maximum=600.0), d.rtl_loiter_s),
+        _or(r.number("descent_m_s", d.descent_m_s, positive=True, maximum=10.0), d.descent_m_s),
+        _or(r.number("land_alt_low_m", d.land_alt_low_m, minimum=0.0, maximum=100.0), d.land_alt_low_m),
+        _or(r.number("land_speed_m_s", d.land_speed_m_s, positive=True, maximum=5.0), d.land_speed_m_s),
+        _or(r.number("disarm_after_s", d.disarm_after_s, minimum=0.0, maximum=60.0), d.disarm_after_s),
+    )
     bearing = r.number("start_bearing_deg", 90.0, minimum=0.0, maximum=360.0)
     autopilot = r.choice("autopilot", Autopilot, Autopilot.ARDUPILOT)
     center = _latlon(r.sub("center", required=True))
@@ -477,6 +519,7 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         range_min_m=range_min,
         range_max_m=range_max,
         ground_height_tolerance_m=10.0 if height_tol is None else height_tol,
+        landing=landing,
     )
 
 

@@ -177,6 +177,7 @@ class SimulatedFleet:
                         accel_m_s2=tm.team.accel_m_s2,
                         accel_z_m_s2=tm.team.accel_z_m_s2,
                         jerk_m_s3=tm.team.jerk_m_s3,
+                        landing=tm.team.landing,
                         ready_after_s=0.0,
                         endurance_s=sc.safety.endurance_s,
                         clock=self.sim_clock,

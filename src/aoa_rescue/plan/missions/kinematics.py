@@ -16,14 +16,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from aoa_rescue.plan.scenario import TeamConfig
+from aoa_rescue.plan.scenario import Landing, TeamConfig
 
-__all__ = ["SETTLE_S", "Kinematics", "Leg", "LegProfile", "leg_time_s", "leg_time_table"]
+__all__ = ["SETTLE_S", "Kinematics", "Leg", "LegProfile", "descent_legs", "leg_time_s", "leg_time_table"]
 
 SETTLE_S = 0.5  # after the motion, before a waypoint counts as reached (ArduCopter SITL: 7.5 s vs 7.0 s)
 
@@ -39,11 +39,19 @@ class Kinematics:
     accel_z_m_s2: float = 1.0
     jerk_m_s3: float = 1.0
     settle_s: float = SETTLE_S
+    landing: Landing = field(default_factory=Landing)
 
     @classmethod
     def of(cls, team: TeamConfig) -> Kinematics:
         """A team's flight parameters."""
-        return cls(team.speed_m_s, team.climb_rate_m_s, team.accel_m_s2, team.accel_z_m_s2, team.jerk_m_s3)
+        return cls(
+            team.speed_m_s,
+            team.climb_rate_m_s,
+            team.accel_m_s2,
+            team.accel_z_m_s2,
+            team.jerk_m_s3,
+            landing=team.landing,
+        )
 
 
 def _accel_time_s(v: float, a: float, j: float) -> float:
@@ -128,6 +136,20 @@ class Leg:
         if self.pace.distance_m <= 0.0:
             return 1.0
         return self.pace.distance_at(t_s) / self.pace.distance_m
+
+
+def descent_legs(alt_m: float, kin: Kinematics) -> list[tuple[float, Kinematics]]:
+    """The landing's vertical legs from ``alt_m`` above home, as ArduCopter's land controller flies them:
+    to ``land_alt_low_m`` at ``descent_m_s``, then to the ground at ``land_speed_m_s`` (each an S-curve
+    with the vertical acceleration and jerk limits, no settle). Pairs of (target altitude, the leg's
+    limits); the caller flies them, then waits ``disarm_after_s``."""
+    ld = kin.landing
+    legs = []
+    if alt_m > ld.land_alt_low_m + 1e-9:
+        legs.append((ld.land_alt_low_m, replace(kin, climb_rate_m_s=ld.descent_m_s, settle_s=0.0)))
+    if min(alt_m, ld.land_alt_low_m) > 1e-9:
+        legs.append((0.0, replace(kin, climb_rate_m_s=ld.land_speed_m_s, settle_s=0.0)))
+    return legs
 
 
 def leg_time_s(

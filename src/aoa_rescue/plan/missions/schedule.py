@@ -3,8 +3,11 @@
 The kinematic model is the one the fake vehicle flies (``missions.kinematics``): every leg is a straight
 line flown as a jerk-limited S-curve from rest to rest, the slower of its horizontal and vertical
 profiles setting the pace, then a settle; take-off goes straight up; a hold of param1 seconds (as the
-vehicle stores it) at each waypoint; ``DO_CHANGE_SPEED`` sets the horizontal speed; RTL flies home at
-the current altitude and then descends; land descends where it is. All vehicles start at t = 0.
+vehicle stores it) at each waypoint; ``DO_CHANGE_SPEED`` sets the horizontal speed. Take-off waits
+``takeoff_delay_s`` on the ground (spool-up) and climbs; RTL flies home at the current altitude, hovers
+``rtl_loiter_s`` and lands; land descends where it is: fast to ``land_alt_low_m``, then at
+``land_speed_m_s``, then ``disarm_after_s`` on the ground (``scenario.Landing``: ArduCopter's
+parameters). All vehicles start at t = 0.
 
 Each leg is sampled at ``SAMPLES_PER_LEG`` instants of its profile and the track is linear between
 those breakpoints; the closest approach of two such tracks is exact for the sampled tracks (on every
@@ -22,7 +25,7 @@ from numpy.typing import NDArray
 
 from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.plan.missions.items import MavCmd, Mission
-from aoa_rescue.plan.missions.kinematics import Kinematics, Leg
+from aoa_rescue.plan.missions.kinematics import Kinematics, Leg, descent_legs
 
 __all__ = ["SAMPLES_PER_LEG", "Approach", "Kinematics", "Track", "closest_approach", "fly"]
 
@@ -77,17 +80,19 @@ def fly(mission: Mission, kin: Kinematics, ref_lat_deg: float, ref_lon_deg: floa
     home = np.array([e[0], n[0], 0.0])
     pos = home.copy()
     speed = kin.speed_m_s
-    times, points, items = [0.0], [pos.copy()], []
+    times, points = [0.0], [pos.copy()]
+    items: list[int] = []
     reached: dict[int, tuple[float, float]] = {}
 
-    def go(target: Array, index: int, horizontal_first: bool = False) -> None:
+    def land(index: int) -> None:
+        for alt, limits in descent_legs(float(pos[2]), kin):
+            go(np.array([pos[0], pos[1], alt]), index, limits)
+        _hold(times, points, items, pos, kin.landing.disarm_after_s, index)
+
+    def go(target: Array, index: int, limits: Kinematics = kin) -> None:
         nonlocal pos
-        if horizontal_first:
-            go(np.array([target[0], target[1], pos[2]]), index)
-            go(target, index)
-            return
         start = pos.copy()
-        leg = Leg.of(math.hypot(target[0] - pos[0], target[1] - pos[1]), target[2] - pos[2], kin, speed)
+        leg = Leg.of(math.hypot(target[0] - pos[0], target[1] - pos[1]), target[2] - pos[2], limits, speed)
         if leg.duration_s <= 0.0:
             return
         t0, motion = times[-1], leg.pace.duration_s
@@ -103,6 +108,8 @@ def fly(mission: Mission, kin: Kinematics, ref_lat_deg: float, ref_lon_deg: floa
     for i, it in enumerate(mission.items):
         cmd = it.command
         if cmd == MavCmd.NAV_TAKEOFF:
+            if pos[2] <= 1e-9 and kin.landing.takeoff_delay_s > 0:
+                _hold(times, points, items, pos, kin.landing.takeoff_delay_s, i)
             go(np.array([pos[0], pos[1], it.alt_m]), i)
             reached[i] = (times[-1], times[-1])
         elif cmd == MavCmd.NAV_WAYPOINT:
@@ -115,10 +122,13 @@ def fly(mission: Mission, kin: Kinematics, ref_lat_deg: float, ref_lon_deg: floa
             if it.param2 > 0:
                 speed = it.param2
         elif cmd == MavCmd.NAV_RETURN_TO_LAUNCH:
-            go(np.array([home[0], home[1], 0.0]), i, horizontal_first=True)
+            go(np.array([home[0], home[1], pos[2]]), i)
+            if kin.landing.rtl_loiter_s > 0:
+                _hold(times, points, items, pos, kin.landing.rtl_loiter_s, i)
+            land(i)
             reached[i] = (times[-1], times[-1])
         elif cmd == MavCmd.NAV_LAND:
-            go(np.array([pos[0], pos[1], 0.0]), i)
+            land(i)
             reached[i] = (times[-1], times[-1])
     items.append(items[-1] if items else 0)
     return Track(mission.label, np.array(times), np.array(points), np.array(items, dtype=np.int64), reached)

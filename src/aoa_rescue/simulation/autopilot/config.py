@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from aoa_rescue.plan.scenario import Autopilot
+from aoa_rescue.plan.scenario import Autopilot, Landing
 
 __all__ = ["FakeVehicleConfig", "Position", "SimClock"]
 
@@ -52,6 +52,7 @@ class FakeVehicleConfig:
     accel_z_m_s2: float = 1.0
     jerk_m_s3: float = 1.0
     endurance_s: float = 1200.0
+    landing: Landing = field(default_factory=Landing)  # take-off, RTL and landing (ArduCopter's defaults)
     epoch_s: float | None = None  # loop time of simulated t = 0, shared by a fleet's vehicles
     utc_epoch_s: float | None = None  # GNSS (Unix) time at epoch_s: a fleet shares one simulated GNSS clock
     clock: SimClock | None = (

@@ -103,6 +103,7 @@ class FakeVehicle:
             accel_z_m_s2=config.accel_z_m_s2,
             jerk_m_s3=config.jerk_m_s3,
             rtl_in_auto=config.autopilot is Autopilot.ARDUPILOT,
+            landing=config.landing,
         )
         self.mission = MissionServer(
             self._send, self.link.mav, config.autopilot, self._home_item, self._mission_loaded

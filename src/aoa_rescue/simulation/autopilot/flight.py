@@ -2,7 +2,9 @@
 
 The model is the one the planner's schedule assumes (``missions.schedule``): straight legs flown as
 jerk-limited S-curves from rest to rest with a settle at the end (``missions.kinematics``); holds of
-param1 seconds, begun after the settle; RTL flies home at the current altitude and descends.
+param1 seconds, begun after the settle; take-off waits its spool-up on the ground; RTL flies home at the
+current altitude, hovers, descends fast, then slowly, and disarms a moment after touch-down; land does
+the same where it is (``scenario.Landing``, ``kinematics.descent_legs``).
 MISSION_ITEM_REACHED is sent when an item *completes*, as ArduCopter does: a hover waypoint after its
 hold, ``DO_CHANGE_SPEED`` at once, take-off at its altitude. With ``rtl_in_auto`` (ArduPilot) a mission's
 RTL is flown inside AUTO and reported reached after landing and disarming, and the vehicle stays in
@@ -24,7 +26,8 @@ from numpy.typing import NDArray
 from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.link.commands import MissionState
 from aoa_rescue.plan.missions.items import MavCmd, MissionItem
-from aoa_rescue.plan.missions.kinematics import Kinematics, Leg
+from aoa_rescue.plan.missions.kinematics import Kinematics, Leg, descent_legs
+from aoa_rescue.plan.scenario import Landing
 
 __all__ = ["Flight", "FlightMode", "MissionState"]
 
@@ -62,6 +65,7 @@ class Flight:
     accel_z_m_s2: float = 1.0
     jerk_m_s3: float = 1.0
     rtl_in_auto: bool = True
+    landing: Landing = field(default_factory=Landing)
     pos_m: Array = field(default_factory=lambda: np.zeros(3))
     armed: bool = False
     mode: FlightMode = FlightMode.STABILIZE
@@ -73,6 +77,9 @@ class Flight:
     _targets: dict[int, Array] = field(default_factory=dict)
     _leg: tuple[Array, Array, Leg, float] | None = None  # start, target, profile, time flown on it
     _legs_done: int = 0
+    # the landing in progress: (wait s, target or None, the leg's limits or None), and what it is for
+    _phases: list[tuple[float, Array | None, Kinematics | None]] | None = None
+    _phases_for: tuple[FlightMode, int] | None = None
 
     def load(self, items: list[MissionItem], current: int | None = None) -> bool:
         """A new mission. On the ground, or with no mission running, it starts from its first item.
@@ -149,16 +156,22 @@ class Flight:
 
     def _kinematics(self) -> Kinematics:
         return Kinematics(
-            self.speed_m_s, self.climb_rate_m_s, self.accel_m_s2, self.accel_z_m_s2, self.jerk_m_s3
+            self.speed_m_s,
+            self.climb_rate_m_s,
+            self.accel_m_s2,
+            self.accel_z_m_s2,
+            self.jerk_m_s3,
+            landing=self.landing,
         )
 
-    def _move(self, target: Array, dt: float) -> float | None:
+    def _move(self, target: Array, dt: float, limits: Kinematics | None = None) -> float | None:
         """Fly the leg to ``target`` (an S-curve from rest, started when the target changes) for up to dt;
         return the time left over once the leg (settle included) is done, None while still on it."""
         leg = self._leg
         if leg is None or not np.array_equal(leg[1], target):
             d = target - self.pos_m
-            profile = Leg.of(math.hypot(d[0], d[1]), float(d[2]), self._kinematics(), self.speed_m_s)
+            kin = limits or self._kinematics()
+            profile = Leg.of(math.hypot(d[0], d[1]), float(d[2]), kin, self.speed_m_s)
             leg = (self.pos_m.copy(), target.copy(), profile, 0.0)
         start, end, profile, flown = leg
         flown += dt
@@ -191,6 +204,14 @@ class Flight:
         it = self.items[seq]
         cmd = it.command
         if cmd == MavCmd.NAV_TAKEOFF:
+            if self._hold_left_s is None and self.landed:  # spool-up on the ground first
+                self._hold_left_s = self.landing.takeoff_delay_s
+            if self._hold_left_s is not None and self._hold_left_s > 0:
+                used = min(dt, self._hold_left_s)
+                self._hold_left_s -= used
+                dt -= used
+                if self._hold_left_s > 0:
+                    return 0.0
             left = self._move(np.array([self.pos_m[0], self.pos_m[1], it.alt_m]), dt)
             if left is None:
                 return 0.0
@@ -231,18 +252,48 @@ class Flight:
         return dt
 
     def _rtl_in_auto(self, seq: int, dt: float) -> float:
-        """ArduCopter's mission RTL: home at the current altitude, descend, land and disarm, then the item
+        """ArduCopter's mission RTL: home at the current altitude, hover, land and disarm, then the item
         is reached and the mission complete; the mode stays AUTO."""
-        if math.hypot(self.pos_m[0], self.pos_m[1]) > _EPS_M:
-            left = self._move(np.array([0.0, 0.0, self.pos_m[2]]), dt)
-            return 0.0 if left is None else left
-        left = self._move(np.array([0.0, 0.0, 0.0]), dt)
-        if left is None:
+        if self._land_run(dt, home=True) is None:
             return 0.0
-        self.armed = False
         self._reached(seq)
         self.state = MissionState.COMPLETE
         return 0.0
+
+    def _landing_phases(self, home: bool) -> list[tuple[float, Array | None, Kinematics | None]]:
+        ld = self.landing
+        x, y = (0.0, 0.0) if home else (float(self.pos_m[0]), float(self.pos_m[1]))
+        phases: list[tuple[float, Array | None, Kinematics | None]] = []
+        if home:
+            phases.append((0.0, np.array([x, y, self.pos_m[2]]), None))
+            phases.append((ld.rtl_loiter_s, None, None))
+        for alt, limits in descent_legs(float(self.pos_m[2]), self._kinematics()):
+            phases.append((0.0, np.array([x, y, alt]), limits))
+        phases.append((ld.disarm_after_s, None, None))
+        return phases
+
+    def _land_run(self, dt: float, home: bool) -> float | None:
+        """Fly the landing (home first, if ``home``) for up to dt: the time left once disarmed, None while
+        still landing. A change of mode or item starts it anew from where the vehicle is."""
+        key = (self.mode, self.current_seq)
+        if self._phases is None or self._phases_for != key:
+            self._phases, self._phases_for = self._landing_phases(home), key
+        while self._phases:
+            wait_s, target, limits = self._phases[0]
+            if target is not None:
+                left = self._move(target, dt, limits)
+                if left is None:
+                    return None
+                dt = left
+            elif dt < wait_s:
+                self._phases[0] = (wait_s - dt, None, None)
+                return None
+            else:
+                dt -= wait_s
+            self._phases.pop(0)
+        self._phases = self._phases_for = None
+        self.armed = False
+        return dt
 
     def step(self, dt_s: float) -> None:
         """Advance the simulation by ``dt_s`` simulated seconds."""
@@ -260,18 +311,10 @@ class Flight:
             elif self.mode is FlightMode.GUIDED and self._guided_target is not None:
                 self._move(self._guided_target, left)
                 break
-            elif self.mode is FlightMode.RTL:
-                if math.hypot(self.pos_m[0], self.pos_m[1]) > _EPS_M:
-                    moved = self._move(np.array([0.0, 0.0, self.pos_m[2]]), left)
-                    left = 0.0 if moved is None else moved
-                else:
-                    self.mode = FlightMode.LAND
-            elif self.mode is FlightMode.LAND:
-                moved = self._move(np.array([self.pos_m[0], self.pos_m[1], 0.0]), left)
-                if moved is not None and self.landed:
-                    self.armed = False
-                    if self.state is MissionState.ACTIVE:
-                        self.state = MissionState.COMPLETE
+            elif self.mode in (FlightMode.RTL, FlightMode.LAND):
+                landed = self._land_run(left, home=self.mode is FlightMode.RTL) is not None
+                if landed and self.state is MissionState.ACTIVE:
+                    self.state = MissionState.COMPLETE
                 break
             else:
                 break
