@@ -971,7 +971,7 @@ async def test_a_stop_without_reports_is_an_error_only_on_evidence_and_withdrawn
     task = asyncio.create_task(f._heard_stop(er, 1))
     await asyncio.sleep(1.0)
     add("er1", 1, range(2 * hover, 3 * hover))
-    add("cr", 0, range(2 * hover, 3 * hover))
+    add("cr", 0, range(2 * hover, 4 * hover + 1))
     await asyncio.wait_for(task, 5)
     assert list(log.events) == []
     # missing: the CR has gone on well past the explorer's newest report
@@ -981,9 +981,23 @@ async def test_a_stop_without_reports_is_an_error_only_on_evidence_and_withdrawn
     (alarm,) = log.events
     assert alarm.text.startswith("alpha/er1 (sysid 2): no reports for stop 3 (the whole hover;")
     add("er1", 2, range(4 * hover, 5 * hover))  # … they were on their way after all
+    add("cr", 0, range(6 * hover, 7 * hover))
     await asyncio.wait_for(task, 5)
     assert log.events[0].withdrawn
     assert log.events[1].text.endswith(f"{hover} reports of it arrived late")
+    # short: an agent restart cut the hover; few of its pulses came, the CR has gone on a hover past it
+    few = int(fmod.SHORT_STOP_FRACTION * hover)
+    assert hover >= 4 and few >= 1
+    add("er1", 3, range(7 * hover, 7 * hover + few))
+    add("cr", 0, range(7 * hover, 9 * hover + 1))
+    task = asyncio.create_task(f._heard_stop(er, 3))
+    await _until(lambda: len(log.events) == 3, 3)
+    assert log.events[2].level == "warning" and log.events[2].text.startswith(
+        f"alpha/er1 (sysid 2): stop 4 is short: {few} reports of the {hover} pulses its hover should hear"
+    )
+    add("er1", 3, range(7 * hover + few, 8 * hover))  # the rest, late after all: withdrawn
+    await asyncio.wait_for(task, 5)
+    assert log.events[2].withdrawn and log.events[3].text.startswith("withdrawn: ")
 
 
 def test_silence_the_ground_could_not_hear_is_not_a_lost_link() -> None:

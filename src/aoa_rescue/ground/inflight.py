@@ -23,6 +23,7 @@ __all__ = ["STOP_REPORT_GRACE_S", "InFlight"]
 STOP_REPORT_GRACE_S = 2.0  # after an explorer completes a stop, reports of it may still be on the way
 REPORTS_LATE_S = 20.0  # without evidence either way, a stop's reports are said missing this much later
 REPORTS_WATCH_S = 180.0  # … and watched this long for late arrivals (the alarm is then withdrawn)
+SHORT_STOP_FRACTION = 0.7  # a stop with at most this share of its hover's pulses reported is said short
 
 
 class InFlight:
@@ -126,7 +127,7 @@ class InFlight:
         while True:
             cr_pulses = {r.pulse for r in col.reports if r.team == team and r.vehicle == cr}
             if mine & cr_pulses:
-                return
+                break
             past = max(cr_pulses, default=-1) > max(mine) + hover_pulses
             if past or loop.time() - start > REPORTS_LATE_S:
                 s.events.log(
@@ -134,6 +135,48 @@ class InFlight:
                 )
                 return
             await asyncio.sleep(0.5)
+        await self._short_stop(er, k, hover_pulses, start)
+
+    async def _short_stop(self, er: VehicleState, k: int, hover_pulses: float, start: float) -> None:
+        """Say a stop whose reports cover at most ``SHORT_STOP_FRACTION`` of its hover's pulses (an agent
+        restarted mid-hover, a receiver gap: recorded on ArduCopter, 4 of 7): the bearing uses what came,
+        with fewer pulses than planned. Judged once its CR's reports have gone a hover past the stop's
+        (or ``REPORTS_LATE_S`` after it), and withdrawn if the missing reports arrive late after all."""
+        s, col = self.state, self.state.collector
+        assert col is not None
+        team, vehicle, cr = er.mission.team, er.mission.vehicle, s.cr_name(er.mission.team)
+        loop, key = asyncio.get_running_loop(), f"short:{er.label}:{k}"
+
+        def counts() -> tuple[set[int], int]:
+            mine, theirs = set(), -1
+            for r in col.reports:
+                if r.team == team and r.vehicle == vehicle and r.stop == k:
+                    mine.add(r.pulse)
+                elif r.team == team and r.vehicle == cr:
+                    theirs = max(theirs, r.pulse)
+            return mine, theirs
+
+        while True:
+            mine, theirs = counts()
+            if theirs > max(mine) + hover_pulses or loop.time() - start > REPORTS_LATE_S:
+                break
+            await asyncio.sleep(0.5)
+        enough = SHORT_STOP_FRACTION * hover_pulses
+        if len(mine) > enough or hover_pulses < 3:
+            return
+        s.events.log(
+            "warning",
+            f"{er.label}: stop {k + 1} is short: {len(mine)} reports of the {hover_pulses:.0f} pulses its hover "
+            "should hear (an agent restart or a receiver gap; the agent's log on the drone says which): the "
+            "bearing uses what came",
+            key=key,
+        )
+        while loop.time() - start < REPORTS_WATCH_S:
+            await asyncio.sleep(0.5)
+            mine, _ = counts()
+            if len(mine) > enough:
+                s.events.withdraw(key, f"{len(mine)} reports of it arrived late")
+                return
 
     # --- termination ---------------------------------------------------------------------------------
 
