@@ -258,3 +258,24 @@ def test_the_schedule_and_the_fake_fly_the_recorded_flight_within_seconds() -> N
     for seq, when in recorded.items():
         assert planned[seq] == pytest.approx(when, abs=2.0), (seq, planned[seq], when)
         assert flown[seq] == pytest.approx(when, abs=2.0), (seq, flown[seq], when)
+
+
+def test_readiness_over_the_recorded_boot_names_arducopters_own_reasons() -> None:
+    """Issue 22 §6: a readiness time-out said ``pre-arm checks failing`` and not the autopilot's reason,
+    which came only as STATUSTEXT. Over the recorded boot (13 arm attempts refused) the missing list
+    carries the reasons of the newest refusal, all of them (ArduCopter sends several at once), and is
+    empty once the EKF uses GPS (40.8 s), when the recorded arming was accepted."""
+    from aoa_rescue.link.health import Readiness
+
+    log = mavutil.mavlink_connection(str(FLIGHT.with_name("boot.vehicle.tlog")))
+    r, t0, seen = Readiness(), None, []
+    while (m := log.recv_match()) is not None:
+        t0 = m._timestamp if t0 is None else t0
+        r.update(m)
+        seen.append((m._timestamp - t0, r.missing()))
+    at_6s = next(missing for t, missing in seen if t > 6.0)
+    assert "pre-arm checks failing (Arm: Accels inconsistent; Arm: AHRS: waiting for home)" in at_6s
+    at_25s = next(missing for t, missing in seen if t > 25.0)
+    assert "pre-arm checks failing (Arm: Need Position Estimate)" in at_25s
+    ready_at = next(t for t, missing in seen if t > 1.0 and not missing)
+    assert ready_at == pytest.approx(40.8, abs=0.3)

@@ -221,7 +221,9 @@ class Commands:
                 return True
             for label, missing in waiting.items():
                 if said.get(label) != missing:
-                    self.state.events.log("info", f"{label}: waiting to be ready: {'; '.join(missing)}")
+                    self.state.events.log(
+                        "info", f"{label}: waiting to be ready: {'; '.join(missing)}", key=f"ready:{label}"
+                    )
                     said[label] = missing
             if loop.time() > deadline:
                 for label, missing in waiting.items():

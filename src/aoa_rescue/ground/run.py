@@ -23,6 +23,7 @@ from aoa_rescue.ground.decisions import META_PREFIX as DECISION_PREFIX
 from aoa_rescue.ground.decisions import Decision
 from aoa_rescue.ground.decisions import replay as replay_decision
 from aoa_rescue.ground.decisions import same as same_outcome
+from aoa_rescue.ground.events import Event
 from aoa_rescue.ground.fleet import Fleet
 from aoa_rescue.ground.service import Ground, prepare_operation
 from aoa_rescue.link.errors import LinkError
@@ -154,6 +155,12 @@ class DecisionReplay:
         return same_outcome(self.decision.outcome, self.replayed)
 
 
+def _waiting(e: Event) -> bool:
+    """A readiness line (what a vehicle still lacks before it can arm): ``run`` says it as a note, so an
+    operator waiting for an EKF or a pre-arm check knows what for."""
+    return e.level == "info" and (e.key or "").startswith("ready:")
+
+
 def replay(
     db_path: Path,
 ) -> tuple[OperationEstimate, list[dict[str, object]], list[DecisionReplay]]:
@@ -221,10 +228,11 @@ async def run_operation(
         def tick() -> None:
             fresh = min(g.event_count - said[0], len(g.events))
             said[0] = g.event_count
-            progress.events = [  # warnings and errors, and the note that withdraws one
+            progress.events = [  # warnings and errors, the note that withdraws one, what readiness waits for
                 ("note" if e.level == "info" else e.level, e.text)
                 for e in list(g.events)[len(g.events) - fresh :]
-                if (e.level in ("warning", "error") or e.text.startswith("withdrawn: ")) and not e.decision
+                if (e.level in ("warning", "error") or e.text.startswith("withdrawn: ") or _waiting(e))
+                and not e.decision
             ]
             progress.reached = {
                 label: (max(v.reached) if v.reached else 0) for label, v in g.vehicles.items()

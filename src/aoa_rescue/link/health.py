@@ -10,12 +10,15 @@ Readiness is the conjunction of what the autopilot itself reports:
 - ``SYS_STATUS``: the pre-arm check bit (``MAV_SYS_STATUS_PREARM_CHECK``) healthy when it is present;
 - a ``GLOBAL_POSITION_INT`` away from 0,0.
 
-PX4 sends no EKF_STATUS_REPORT; a vehicle that never sends one is judged on the rest.
+PX4 sends no EKF_STATUS_REPORT; a vehicle that never sends one is judged on the rest. The reason the
+autopilot gives for failing its pre-arm checks comes only as STATUSTEXT (ArduPilot: ``PreArm: Battery 1
+below minimum arming voltage``, ``Arm: Need Position Estimate``; PX4: ``Preflight Fail: …``): the newest
+one is kept and said with the failing check, so a refusal names the autopilot's own reason.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from aoa_rescue.link.transport import Message
 
@@ -25,6 +28,7 @@ EKF_ATTITUDE, EKF_VELOCITY_HORIZ, EKF_POS_HORIZ_ABS, EKF_POS_VERT_ABS = 1, 2, 16
 EKF_CONST_POS_MODE = 128
 EKF_NEEDED = EKF_ATTITUDE | EKF_VELOCITY_HORIZ | EKF_POS_HORIZ_ABS | EKF_POS_VERT_ABS
 PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK
+_PREARM_PREFIXES = ("PreArm:", "Arm:", "Preflight Fail", "Preflight fail")  # ArduPilot, PX4
 
 # What the ground station needs from every vehicle, with the period it asks for (MAV_CMD_SET_MESSAGE_INTERVAL).
 TELEMETRY: dict[str, tuple[int, float]] = {
@@ -48,6 +52,7 @@ class Readiness:
     fix_type: int | None = None
     ekf_flags: int | None = None
     prearm_ok: bool | None = None
+    prearm_reasons: dict[str, float] = field(default_factory=dict)  # pre-arm STATUSTEXT → when received
 
     def update(self, msg: Message) -> None:
         """Take one message from the vehicle (any type; the others are ignored)."""
@@ -60,6 +65,22 @@ class Readiness:
             self.ekf_flags = int(msg.flags)
         elif t == "SYS_STATUS" and int(msg.onboard_control_sensors_present) & PREARM_CHECK:
             self.prearm_ok = bool(int(msg.onboard_control_sensors_health) & PREARM_CHECK)
+        elif t == "STATUSTEXT":
+            text = str(msg.text).strip()
+            if text.startswith(_PREARM_PREFIXES):
+                self.prearm_reasons.pop(text[:120], None)
+                self.prearm_reasons[text[:120]] = float(getattr(msg, "_timestamp", 0.0) or 0.0)
+                while len(self.prearm_reasons) > 8:
+                    self.prearm_reasons.pop(next(iter(self.prearm_reasons)))
+
+    def prearm_reason(self) -> str | None:
+        """The autopilot's newest refusal: the pre-arm STATUSTEXTs that came with the newest one (an
+        ArduPilot refusal sends several at once, recorded: ``Arm: Accels inconsistent``, ``Arm: AHRS:
+        waiting for home``), in order; None before any."""
+        if not self.prearm_reasons:
+            return None
+        newest = max(self.prearm_reasons.values())
+        return "; ".join(k for k, at in self.prearm_reasons.items() if at >= newest - 1.0)
 
     def missing(self) -> list[str]:
         """What stands between the vehicle and arming, in words; empty when ready."""
@@ -77,7 +98,8 @@ class Readiness:
             if lacking or self.ekf_flags & EKF_CONST_POS_MODE:
                 out.append(f"EKF not using an absolute position (flags 0x{self.ekf_flags:x})")
         if self.prearm_ok is False:
-            out.append("pre-arm checks failing")
+            why = f" ({reason})" if (reason := self.prearm_reason()) else ""
+            out.append(f"pre-arm checks failing{why}")
         return out
 
     @property
