@@ -90,8 +90,12 @@ def _en(m: Mission, stop: int) -> np.ndarray:
 
 
 def test_ardupilot_keeps_flying_an_unchanged_current_item_and_takes_the_new_later_stops() -> None:
+    """As recorded (replace-in-auto): ArduCopter says it restarted the current command once per item
+    written, even when that item is unchanged; a leg to an unchanged waypoint flies on."""
     r = _run(Autopilot.ARDUPILOT, change_current=False)
-    assert r["after"] == r["stop2"] and r["texts"] == []  # nothing restarted, nothing said
+    n = len(r["new"].wire_items()) - 1  # type: ignore[attr-defined]
+    assert r["after"] == r["stop2"] and r["texts"] == ["Auto mission changed, restarted command"] * n
+    assert np.allclose(r["target"], _en(r["m"], 1), atol=0.05)  # type: ignore[arg-type]
     assert np.allclose(r["t3"], _en(r["new"], 2), atol=0.05)  # type: ignore[arg-type]
 
 
@@ -143,3 +147,34 @@ def test_a_refused_upload_leaves_the_old_plan_flying(autopilot: Autopilot) -> No
     before, later, t3, want = vclock.run(main())
     assert later == before + 1  # flew on to the next item of the old plan
     assert np.allclose(t3, want, atol=0.05)
+
+
+def test_an_upload_during_a_hover_restarts_its_hold_as_arducopter_does() -> None:
+    """ArduCopter restarts the command it flies on every upload in AUTO: an upload that lands in a hover
+    begins the hold again (the hover lasts longer; the measurement loses nothing)."""
+    port = free_udp_port()
+    m = _er1(Autopilot.ARDUPILOT)
+    stop2 = m.stop_seqs()[1]
+    hold_s = m.items[m.stop_items[1]].param1
+
+    async def main() -> float:
+        loop = asyncio.get_running_loop()
+        async with (
+            FakeVehicle(fake_for(m, f"udpin:127.0.0.1:{port}", ready_after_s=0.0, speedup=1.0)) as v,
+            MavEndpoint(f"udpout:127.0.0.1:{port}", heartbeat_s=1.0) as link,
+        ):
+            client = MissionClient(link)
+            await client.upload_verified(m)
+            await VehicleControl(link, m.sysid, m.autopilot).start_mission()
+            await _flying_to(v, stop2)
+            while v.flight._hold_left_s is None:  # arrived: the hold runs
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(hold_s / 2)
+            await client.upload(m.sysid, m.wire_items())  # the same mission again
+            uploaded = loop.time()
+            while v.flight.current_seq == stop2:
+                await asyncio.sleep(0.05)
+            return loop.time() - uploaded
+
+    assert hold_s >= 2.0
+    assert vclock.run(main()) == pytest.approx(hold_s, abs=0.2)  # the whole hold again, not its second half

@@ -1015,3 +1015,26 @@ def test_silence_the_ground_could_not_hear_is_not_a_lost_link() -> None:
     for i in range(61, 200):  # later probes on time; the oldest drop out of what is kept
         lag.record(100.0 + 0.1 * i, 0.0)
     assert lag.lag_since(50.0) == 0.0  # what is no longer kept (over 10 s old) excuses no silence
+
+
+def test_arducopters_restart_after_our_upload_is_a_note_and_its_refusals_stay_warnings() -> None:
+    """ArduCopter answers every upload in AUTO (each re-plan) with a severity-2 ``Auto mission changed,
+    restarted command`` per item: the ground's own doing, a note, not a warning in every adaptive run;
+    other severity ≤ 4 texts (a failsafe, a refusal) stay warnings."""
+    from types import SimpleNamespace
+
+    from aoa_rescue.ground.events import EventLog
+    from aoa_rescue.ground.vehicles import Telemetry, VehicleState
+    from aoa_rescue.plan.missions.builder import build_scenario_missions
+    from aoa_rescue.plan.planning import plan_scenario
+
+    v = VehicleState(build_scenario_missions(plan_scenario(SCENARIO))[0].missions[1])
+    log = EventLog()
+    t = Telemetry({v.label: v}, log, listen_only=True, on_reached=lambda *_: None, on_mission=lambda _v: None)
+    for text in ("Auto mission changed, restarted command", "Battery 1 low"):
+        msg = SimpleNamespace(text=text, severity=2, get_srcComponent=lambda: 1)
+        t._statustext(v, msg)  # type: ignore[arg-type]
+    assert [(e.level, e.text.split(": ", 1)[1]) for e in log.events] == [
+        ("info", "Auto mission changed, restarted command"),
+        ("warning", "Battery 1 low"),
+    ]

@@ -28,6 +28,7 @@ TELEMETRY_CHECK_S = 5.0  # after asking a vehicle for its telemetry, say what ha
 LANDED_ALT_M = 1.0  # below this (relative) altitude, disarmed, a vehicle counts as landed
 TRACK_STEP_M = 1.0  # a flown track keeps a point each time the vehicle has moved this far
 TRACK_MAX_POINTS = 20_000
+RESTARTED = "Auto mission changed, restarted command"  # ArduCopter, after each item of an upload in AUTO
 STATUSTEXT_REPEAT_S = 60.0  # the same STATUSTEXT from the same component is logged once a minute
 
 
@@ -197,7 +198,9 @@ class Telemetry:
         key = (st.mission.sysid, msg.get_srcComponent(), text)
         if now - self._said.get(key, -math.inf) >= STATUSTEXT_REPEAT_S:  # a repeated one, once a minute
             self._said[key] = now
-            self.events.log("warning" if int(msg.severity) <= 4 else "info", f"{st.label}: {text}")
+            expected = text == RESTARTED  # ArduCopter's answer to every upload in AUTO (our re-plans)
+            level = "warning" if int(msg.severity) <= 4 and not expected else "info"
+            self.events.log(level, f"{st.label}: {text}")
 
     def ask(self, v: VehicleState) -> None:
         """Request ``health.TELEMETRY`` of a vehicle: when first heard, after a reconnect, when it stops."""

@@ -338,7 +338,8 @@ class FakeVehicle:
     def _mission_loaded(self, items: list[MissionItem], current: int | None) -> None:
         """A mission stored (``Flight.load`` says what a running mission does with it)."""
         if self.flight.load(items, current) and self.config.autopilot is Autopilot.ARDUPILOT:
-            self.statustext(MAV_SEVERITY_CRITICAL, "Auto mission changed, restarted command")
+            for _ in items[1:]:  # recorded: once per item written after home
+                self.statustext(MAV_SEVERITY_CRITICAL, "Auto mission changed, restarted command")
 
     def statustext(self, severity: int, text: str) -> None:
         """A STATUSTEXT to the ground station (at most 50 characters, as MAVLink carries)."""

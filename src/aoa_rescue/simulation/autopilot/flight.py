@@ -85,9 +85,11 @@ class Flight:
         """A new mission. On the ground, or with no mission running, it starts from its first item.
         Uploaded while a mission runs in AUTO, it replaces the old one as the autopilots do:
 
-        - ArduPilot keeps the current item's index and, if that item's content changed, restarts it
-          (``AP_Mission_ChangeDetector_Copter``, ``ModeAuto::run``: "Auto mission changed, restarted
-          command"); an unchanged current item flies on undisturbed;
+        - ArduPilot keeps the current item's index and restarts it, changed or not (its change
+          detector looks beyond the current item; recorded: an identical upload in AUTO still said
+          "Auto mission changed, restarted command" once per item): a hold begins again, a leg to a
+          changed position starts anew from where the vehicle is, a leg to the same one flies on (the
+          recorded restart cost it 0.5 s);
         - PX4 continues from the item uploaded with ``current`` = 1, else from the same index, and
           re-flies it (``MissionBase::updateMavlinkMission`` → ``onMissionUpdate``: triplets reset).
 
@@ -106,10 +108,10 @@ class Flight:
                 seq = min(current if current is not None else self.current_seq, last)
                 changed = True
             self.current_seq = max(seq, self.first_seq)
+            self._hold_left_s = None  # a hold in progress begins again
             if changed:
-                self._hold_left_s = None
                 self._leg = None
-            return changed
+            return self.first_seq == 1 or changed
         self.current_seq = self.first_seq if len(items) > self.first_seq else 0
         self.state = MissionState.NOT_STARTED if items else MissionState.NO_MISSION
         self._hold_left_s = None
