@@ -1038,3 +1038,36 @@ def test_arducopters_restart_after_our_upload_is_a_note_and_its_refusals_stay_wa
         ("info", "Auto mission changed, restarted command"),
         ("warning", "Battery 1 low"),
     ]
+
+
+def test_a_firmware_the_storage_rules_were_not_read_from_is_a_warning_once() -> None:
+    """AUTOPILOT_VERSION (the ground asks for it with the telemetry): a version the verify's rules were
+    checked against says nothing; another one is a warning, once; 0 (not said) is not judged."""
+    from types import SimpleNamespace
+
+    from aoa_rescue.ground.events import EventLog
+    from aoa_rescue.ground.vehicles import Telemetry, VehicleState
+    from aoa_rescue.plan.missions.builder import build_scenario_missions
+    from aoa_rescue.plan.planning import plan_scenario
+
+    mission = build_scenario_missions(plan_scenario(SCENARIO))[0].missions[1]
+    texts = []
+    for version in (0x04070000, 0x04030700, 0):
+        v, log = VehicleState(mission), EventLog()
+        t = Telemetry(
+            {v.label: v}, log, listen_only=True, on_reached=lambda *_: None, on_mission=lambda _v: None
+        )
+        t.by_sysid = {mission.sysid: v}
+        msg = SimpleNamespace(
+            flight_sw_version=version,
+            get_type=lambda: "AUTOPILOT_VERSION",
+            get_srcSystem=lambda: mission.sysid,
+            get_srcComponent=lambda: 1,
+        )
+        t.handle(msg)  # type: ignore[arg-type]
+        t.handle(msg)  # type: ignore[arg-type]
+        texts.append([(e.level, e.text) for e in log.events])
+    assert texts[0] == [] and texts[2] == []
+    assert (
+        len(texts[1]) == 1 and texts[1][0][0] == "warning" and "ardupilot 4.3: the verify's" in texts[1][0][1]
+    )

@@ -17,6 +17,7 @@ from aoa_rescue.link.commands import MissionState, VehicleControl, mode_name, st
 from aoa_rescue.link.health import TELEMETRY, Readiness
 from aoa_rescue.link.transport import MavEndpoint, Message
 from aoa_rescue.plan.missions.items import Mission
+from aoa_rescue.plan.missions.verify import unchecked_firmware
 from aoa_rescue.plan.scenario import Autopilot
 
 __all__ = ["LANDED_ALT_M", "LOST_AFTER_S", "TELEMETRY_CHECK_S", "Telemetry", "VehicleState", "mode_name"]
@@ -56,6 +57,7 @@ class VehicleState:
     track: list[tuple[float, float]] = field(default_factory=list)  # (lat, lon) every TRACK_STEP_M
     terminated_at: int | None = None  # stops flown when the ground ended its measuring on the target
     gaps_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=30))
+    firmware: int | None = None  # AUTOPILOT_VERSION's flight_sw_version, once heard
 
     def lost_after_s(self) -> float:
         """Silence that counts as a lost link: two heartbeat periods, or 1.5× the longest of its last 30
@@ -172,6 +174,10 @@ class Telemetry:
                 self.events.changed()
         elif t == "STATUSTEXT":  # the autopilot's (or its companion's) words: refusals, failsafes, sensors
             self._statustext(st, msg)
+        elif t == "AUTOPILOT_VERSION" and autopilot and st.firmware is None:
+            st.firmware = int(msg.flight_sw_version)
+            if st.firmware and (warn := unchecked_firmware(st.mission.autopilot, st.firmware)) is not None:
+                self.events.log("warning", f"{st.label}: {warn}")
         elif t == "MISSION_ITEM_REACHED" and int(msg.seq) not in st.reached:
             st.reached.append(int(msg.seq))
             self.on_reached(st, int(msg.seq))

@@ -20,6 +20,7 @@ from aoa_rescue.plan.scenario import Autopilot
 __all__ = ["MissionState", "Progress", "VehicleControl", "command_ack", "mode_name", "statustext"]
 
 MAV_CMD = {
+    "REQUEST_MESSAGE": 512,
     "ARM_DISARM": 400,
     "DO_SET_MODE": 176,
     "MISSION_START": 300,
@@ -207,6 +208,13 @@ class VehicleControl:
             self.link.send(
                 mav.request_data_stream_encode(self.sysid, self.compid, stream, rate_hz, 1), self.sysid
             )
+        # AUTOPILOT_VERSION (148), once: the firmware the verify's storage rules are judged against
+        self.link.send(
+            mav.command_long_encode(
+                self.sysid, self.compid, MAV_CMD["REQUEST_MESSAGE"], 0, 148, 0, 0, 0, 0, 0, 0
+            ),
+            self.sysid,
+        )
 
     async def wait_ready(self, timeout_s: float = 90.0) -> Readiness:
         """Until the vehicle reports a position estimate, a 3D fix and passing pre-arm checks

@@ -384,9 +384,11 @@ class FakeVehicle:
 
     def _autopilot_version(self) -> None:
         caps = CAP_MISSION_FLOAT | CAP_MISSION_INT | CAP_COMMAND_INT | CAP_MAVLINK2
+        # the firmware it behaves as: ArduCopter 4.7.0-dev (recorded: 0x04070000), PX4 1.15.0 official
+        version = 0x04070000 if self.ardupilot else 0x010F00FF
         self._send(
             self.link.mav.autopilot_version_encode(
-                caps, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid, [0] * 18
+                caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid, [0] * 18
             )
         )
 
