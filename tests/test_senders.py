@@ -1071,3 +1071,24 @@ def test_a_firmware_the_storage_rules_were_not_read_from_is_a_warning_once() -> 
     assert (
         len(texts[1]) == 1 and texts[1][0][0] == "warning" and "ardupilot 4.3: the verify's" in texts[1][0][1]
     )
+
+
+def test_the_end_of_the_mission_is_said_once_when_every_vehicle_has_landed() -> None:
+    from aoa_rescue.ground.events import EventLog
+    from aoa_rescue.ground.vehicles import Telemetry, VehicleState
+    from aoa_rescue.link.commands import MissionState
+    from aoa_rescue.plan.missions.builder import build_scenario_missions
+    from aoa_rescue.plan.planning import plan_scenario
+
+    vs = [VehicleState(m) for m in build_scenario_missions(plan_scenario(SCENARIO))[0].missions]
+    log = EventLog()
+    t = Telemetry({v.label: v for v in vs}, log, listen_only=True, on_reached=lambda *_: None,
+                  on_mission=lambda _v: None)  # fmt: skip
+    for v in vs:
+        t.check()
+        assert not any("mission complete" in e.text for e in log.events)  # not before the last one
+        v.armed, v.alt_m, v.mission_state = False, 0.1, int(MissionState.COMPLETE)
+    t.check()
+    t.check()
+    said = [e.text for e in log.events if "mission complete" in e.text]
+    assert said == [f"mission complete: all {len(vs)} vehicles landed and disarmed"]

@@ -139,6 +139,7 @@ class Telemetry:
         self.events, self.listen_only = events, listen_only
         self.on_reached, self.on_mission = on_reached, on_mission
         self.links: dict[int, MavEndpoint] = {}  # sysid → the link it is reached on
+        self._all_landed_said = False
         self._said: dict[tuple[int, int, str], float] = {}  # STATUSTEXT (sysid, compid, text) → logged at
         self._checked_s = time.monotonic()  # when ``check`` last ran …
         self._stalled_s = -math.inf  # … and when it last came late (the ground's loop was starved)
@@ -222,6 +223,10 @@ class Telemetry:
         still, so it heard nothing); say which vehicle does not send the telemetry asked of it, and ask
         again."""
         now = time.monotonic()
+        if not self._all_landed_said and self.vehicles and all(v.landed() for v in self.vehicles.values()):
+            self._all_landed_said = True
+            n = len(self.vehicles)
+            self.events.log("info", f"mission complete: all {n} vehicles landed and disarmed")
         late = now - self._checked_s > STALL_S  # this process was starved: silence it could not hear
         self._checked_s = now
         if late:
