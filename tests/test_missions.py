@@ -34,7 +34,7 @@ from aoa_rescue.plan.missions.formats import (
     write_waypoints,
 )
 from aoa_rescue.plan.missions.items import Frame, MavCmd, Mission, e7
-from aoa_rescue.plan.missions.kinematics import LegProfile, descent_legs, leg_time_s
+from aoa_rescue.plan.missions.kinematics import LegProfile, descent_legs, leg_time_s, rtl_altitude_m
 from aoa_rescue.plan.missions.maps import team_geojson, team_kml
 from aoa_rescue.plan.missions.output import prepare, write_mission_set
 from aoa_rescue.plan.missions.safety import check
@@ -392,3 +392,16 @@ def test_home_item_is_absolute_at_ground(trf_set: tuple[Scenario, tuple[TeamMiss
     h = m.home_item()
     assert h.frame == Frame.GLOBAL and h.alt_m == 0.0
     assert waypoints_text(m).splitlines()[1].split("\t")[:4] == ["0", "1", "0", "16"]
+
+
+def test_rtl_climbs_to_rtl_alt_first_but_not_near_home() -> None:
+    """ArduCopter's RTL (``compute_return_target``): below RTL_ALT (15 m) it climbs before flying home,
+    never descends to it, and near home the cone (RTL_CONE_SLOPE 3 × distance) caps the climb."""
+    from aoa_rescue.plan.scenario import Landing
+
+    ld = Landing()
+    assert rtl_altitude_m(10.0, 40.0, ld) == 15.0  # climbs to RTL_ALT
+    assert rtl_altitude_m(30.0, 40.0, ld) == 30.0  # above it: returns at its altitude
+    assert rtl_altitude_m(5.0, 3.0, ld) == 9.0  # 3 m from home: the cone allows 9 m
+    assert rtl_altitude_m(5.0, 1.0, ld) == 5.0  # right above home: no climb at all
+    assert rtl_altitude_m(5.0, 3.0, Landing(rtl_cone_slope=0.0)) == 15.0

@@ -99,6 +99,9 @@ class Landing:
         land_alt_low_m: below it the final descent (``LAND_ALT_LOW``, 1000 cm).
         land_speed_m_s: the final descent's speed (``LAND_SPEED``, 50 cm/s).
         disarm_after_s: touch-down to disarmed (landing detection; recorded 2.1 s).
+        rtl_alt_m: RTL first climbs to this altitude when below it (``RTL_ALT``, 1500 cm) ...
+        rtl_cone_slope: ... but near home no higher than this times its distance (``RTL_CONE_SLOPE``, 3;
+            0: no cone).
     """
 
     takeoff_delay_s: float = 2.3
@@ -107,6 +110,8 @@ class Landing:
     land_alt_low_m: float = 10.0
     land_speed_m_s: float = 0.5
     disarm_after_s: float = 2.0
+    rtl_alt_m: float = 15.0
+    rtl_cone_slope: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -435,6 +440,8 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         _or(r.number("land_alt_low_m", d.land_alt_low_m, minimum=0.0, maximum=100.0), d.land_alt_low_m),
         _or(r.number("land_speed_m_s", d.land_speed_m_s, positive=True, maximum=5.0), d.land_speed_m_s),
         _or(r.number("disarm_after_s", d.disarm_after_s, minimum=0.0, maximum=60.0), d.disarm_after_s),
+        _or(r.number("rtl_alt_m", d.rtl_alt_m, minimum=0.0, maximum=300.0), d.rtl_alt_m),
+        _or(r.number("rtl_cone_slope", d.rtl_cone_slope, minimum=0.0, maximum=10.0), d.rtl_cone_slope),
     )
     bearing = r.number("start_bearing_deg", 90.0, minimum=0.0, maximum=360.0)
     autopilot = r.choice("autopilot", Autopilot, Autopilot.ARDUPILOT)

@@ -23,7 +23,16 @@ from numpy.typing import NDArray
 
 from aoa_rescue.plan.scenario import Landing, TeamConfig
 
-__all__ = ["SETTLE_S", "Kinematics", "Leg", "LegProfile", "descent_legs", "leg_time_s", "leg_time_table"]
+__all__ = [
+    "SETTLE_S",
+    "Kinematics",
+    "Leg",
+    "LegProfile",
+    "descent_legs",
+    "leg_time_s",
+    "leg_time_table",
+    "rtl_altitude_m",
+]
 
 SETTLE_S = 0.5  # after the motion, before a waypoint counts as reached (ArduCopter SITL: 7.5 s vs 7.0 s)
 
@@ -136,6 +145,16 @@ class Leg:
         if self.pace.distance_m <= 0.0:
             return 1.0
         return self.pace.distance_at(t_s) / self.pace.distance_m
+
+
+def rtl_altitude_m(alt_m: float, home_m: float, landing: Landing) -> float:
+    """The altitude RTL flies home at, from ``alt_m`` and ``home_m`` from home (ArduCopter's
+    ``ModeRTL::compute_return_target``): at least ``rtl_alt_m``, never below the current altitude, and
+    near home capped by the cone (``rtl_cone_slope`` × distance, if that is above the current altitude)."""
+    target = max(alt_m, landing.rtl_alt_m)
+    if landing.rtl_cone_slope > 0.0:
+        target = min(target, max(alt_m, landing.rtl_cone_slope * home_m))
+    return target
 
 
 def descent_legs(alt_m: float, kin: Kinematics) -> list[tuple[float, Kinematics]]:

@@ -4,7 +4,8 @@ The kinematic model is the one the fake vehicle flies (``missions.kinematics``):
 line flown as a jerk-limited S-curve from rest to rest, the slower of its horizontal and vertical
 profiles setting the pace, then a settle; take-off goes straight up; a hold of param1 seconds (as the
 vehicle stores it) at each waypoint; ``DO_CHANGE_SPEED`` sets the horizontal speed. Take-off waits
-``takeoff_delay_s`` on the ground (spool-up) and climbs; RTL flies home at the current altitude, hovers
+``takeoff_delay_s`` on the ground (spool-up) and climbs; RTL climbs to ``rtl_alt_m`` if below it (capped
+near home by ``rtl_cone_slope``), flies home at that altitude, hovers
 ``rtl_loiter_s`` and lands; land descends where it is: fast to ``land_alt_low_m``, then at
 ``land_speed_m_s``, then ``disarm_after_s`` on the ground (``scenario.Landing``: ArduCopter's
 parameters). All vehicles start at t = 0.
@@ -25,7 +26,7 @@ from numpy.typing import NDArray
 
 from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.plan.missions.items import MavCmd, Mission
-from aoa_rescue.plan.missions.kinematics import Kinematics, Leg, descent_legs
+from aoa_rescue.plan.missions.kinematics import Kinematics, Leg, descent_legs, rtl_altitude_m
 
 __all__ = ["SAMPLES_PER_LEG", "Approach", "Kinematics", "Track", "closest_approach", "fly"]
 
@@ -122,7 +123,9 @@ def fly(mission: Mission, kin: Kinematics, ref_lat_deg: float, ref_lon_deg: floa
             if it.param2 > 0:
                 speed = it.param2
         elif cmd == MavCmd.NAV_RETURN_TO_LAUNCH:
-            go(np.array([home[0], home[1], pos[2]]), i)
+            up = rtl_altitude_m(float(pos[2]), math.hypot(home[0] - pos[0], home[1] - pos[1]), kin.landing)
+            go(np.array([pos[0], pos[1], up]), i)
+            go(np.array([home[0], home[1], up]), i)
             if kin.landing.rtl_loiter_s > 0:
                 _hold(times, points, items, pos, kin.landing.rtl_loiter_s, i)
             land(i)

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.link.commands import MissionState
 from aoa_rescue.plan.missions.items import MavCmd, MissionItem
-from aoa_rescue.plan.missions.kinematics import Kinematics, Leg, descent_legs
+from aoa_rescue.plan.missions.kinematics import Kinematics, Leg, descent_legs, rtl_altitude_m
 from aoa_rescue.plan.scenario import Landing
 
 __all__ = ["Flight", "FlightMode", "MissionState"]
@@ -266,10 +266,13 @@ class Flight:
         ld = self.landing
         x, y = (0.0, 0.0) if home else (float(self.pos_m[0]), float(self.pos_m[1]))
         phases: list[tuple[float, Array | None, Kinematics | None]] = []
+        alt_m = float(self.pos_m[2])
         if home:
-            phases.append((0.0, np.array([x, y, self.pos_m[2]]), None))
+            alt_m = rtl_altitude_m(alt_m, math.hypot(self.pos_m[0], self.pos_m[1]), ld)
+            phases.append((0.0, np.array([self.pos_m[0], self.pos_m[1], alt_m]), None))
+            phases.append((0.0, np.array([x, y, alt_m]), None))
             phases.append((ld.rtl_loiter_s, None, None))
-        for alt, limits in descent_legs(float(self.pos_m[2]), self._kinematics()):
+        for alt, limits in descent_legs(alt_m, self._kinematics()):
             phases.append((0.0, np.array([x, y, alt]), limits))
         phases.append((ld.disarm_after_s, None, None))
         return phases
