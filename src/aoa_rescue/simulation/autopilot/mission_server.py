@@ -22,7 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
-from aoa_rescue.link.codec import encode_item, encode_legacy_item, item_of
+from aoa_rescue.link.codec import encode_item, item_of
 from aoa_rescue.link.errors import MavMissionResult
 from aoa_rescue.link.transport import Message
 from aoa_rescue.plan.missions.items import FLOAT_FRAME, Frame, MavCmd, MissionItem
@@ -260,7 +260,7 @@ class MissionServer:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
         current = not self.ardupilot and seq == 0  # ArduCopter gives every item back with current 0
         if self.ardupilot and msg.get_type() == "MISSION_REQUEST":  # legacy: float degrees, and a nag
-            self.send(encode_legacy_item(self.mav, partner, seq, current, it), msg.get_srcSystem())
+            self.send(encode_item(self.mav, partner, seq, current, it, legacy=True), msg.get_srcSystem())
             self._nag(msg)
             return
         self.send(encode_item(self.mav, partner, seq, current, it), msg.get_srcSystem())
