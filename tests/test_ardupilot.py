@@ -217,13 +217,14 @@ def test_the_current_item_is_set_with_do_set_mission_current_or_the_old_message(
 
 
 def _slow_explorers(monkeypatch: pytest.MonkeyPatch, jerk_m_s3: float) -> None:
-    """The explorers fly their legs much slower than the plan assumes (a heavier or windier day)."""
-    made = simfleet.FakeVehicleConfig
+    """The explorers fly their legs much slower than the plan assumes (a heavier or windier day); called
+    again, it replaces the slowness set before (it wraps the real class, not the last wrapper)."""
+    from aoa_rescue.simulation.autopilot.config import FakeVehicleConfig
 
     def config(**kw: Any) -> Any:
         if kw["sysid"] != 1:
             kw["jerk_m_s3"] = jerk_m_s3
-        return made(**kw)
+        return FakeVehicleConfig(**kw)
 
     monkeypatch.setattr(simfleet, "FakeVehicleConfig", config)
 
@@ -260,6 +261,8 @@ def test_cr_measures_every_explorer_stop_however_long_the_legs_take(
 
     monkeypatch.setattr(builder, "CR_HOLD_FACTOR", 1.0)
     monkeypatch.setattr(InFlight, "release_if_done", lambda _self, _team: None)  # the link to the CR is lost
+    # slower still: the CR goes on measuring through RTL_LOIT_TIME (5 s) over its point after its hold
+    _slow_explorers(monkeypatch, 0.1)
     _, control = asyncio.run(_fly(with_free_ports("single-trf", tmp_path), tmp_path / "b"))
     (team,) = control.teams
     assert len(team.stops_used) < k or not math.isfinite(team.std_rad)

@@ -296,10 +296,11 @@ def test_replayed_arrivals_become_reports_only_on_a_steady_hover(tmp_path: Path)
 
 
 def test_no_measurement_outside_auto_or_away_from_the_stops_hover_item(tmp_path: Path) -> None:
-    """Issue 22 §6: steady at a stop's position is not enough. In RTL (or any mode but AUTO) nothing is
-    measured; in AUTO only while the autopilot flies that stop's hover item, or the item after it once
-    this stop is being measured (MISSION_CURRENT moves on as the hold ends): an explorer sent home that
-    brakes near its next stop (current item: the RTL) measures nothing, as it did on ArduCopter."""
+    """Issue 22 §6: steady at a stop's position is not enough to begin it. In RTL (or any mode but AUTO)
+    nothing is begun; in AUTO only on that stop's hover item: an explorer sent home that brakes near its
+    next stop (current item: the RTL) measures nothing, as it did on ArduCopter. A stop being measured
+    goes on whatever MISSION_CURRENT and the mode say by now (they move on as the hold ends, a message
+    before the vehicle does: the hover's last pulses must not hang on when a message came)."""
     from aoa_rescue.onboard.agent import _Mission
     from aoa_rescue.onboard.receivers import Arrival
     from aoa_rescue.plan.missions.items import Frame, MavCmd, MissionItem, e7
@@ -328,8 +329,8 @@ def test_no_measurement_outside_auto_or_away_from_the_stops_hover_item(tmp_path:
     pulse(1, "AUTO", 4)  # AUTO, but the current item is the RTL: on its way home
     pulse(2, "AUTO", 3)  # the stop's hover item: measured
     pulse(3, "AUTO", 4)  # its hold has just ended, still there: measured
-    pulse(4, "GUIDED", 3)
-    assert measured == [2, 3] and a.state.not_steady == 3
+    pulse(4, "RTL", 4)  # and the mode has changed too: still the stop being measured
+    assert measured == [2, 3, 4] and a.state.not_steady == 2
 
 
 def test_a_lost_time_source_is_said(tmp_path: Path) -> None:

@@ -387,13 +387,11 @@ class Agent:
         not from the MISSION_CURRENT that came last (it lags or leads the hover by a message, which would
         make the pulses at a hover's edges depend on when messages happened to arrive); in order, so a stop
         passed over again later (the return to a take-off point that is the first stop) is not measured.
-        Only in AUTO, and only while the autopilot flies that stop's hover item (or the item after it, the
-        hover it has just ended): a vehicle braking near a stop in RTL, or on its way elsewhere, measures
-        nothing (as recorded on ArduCopter, an explorer sent home braked 0.08 m from its next stop)."""
+        A stop is begun only in AUTO on its hover item (:meth:`_flying_item_of`): a vehicle braking near
+        a stop in RTL, or on its way elsewhere, measures nothing (as recorded on ArduCopter, an explorer
+        sent home braked 0.08 m from its next stop)."""
         m, seq = self.state.mission, self.state.current_seq
         if m is None or where.speed_m_s > STEADY_M_S:
-            return None
-        if self.state.mode is not None and self.state.mode != "AUTO":
             return None
         radius = max(self.cfg.team.acceptance_radius_m, 0.5)
         for item, stop in m.stops.items():
@@ -412,14 +410,25 @@ class Agent:
         return None
 
     def _flying_item_of(self, stop: int, seq: int | None) -> bool:
-        """The autopilot's current item is one of ``stop``'s hover items, or the one after it while this
-        stop is the one being measured (MISSION_CURRENT moves on as the hold ends, a message before the
-        vehicle does). Unknown (no MISSION_CURRENT yet): True."""
+        """May a steady sample at ``stop``'s position be measured? Going on with the stop being measured:
+        yes, whatever MISSION_CURRENT and the mode say by now (they move on as the hold ends, a message
+        before the vehicle does, and a hover's last pulses must not depend on when a message happened to
+        arrive: a simulation repeats exactly). A stop not measured yet: only in AUTO, with the autopilot
+        on that stop's hover item or on its way into it (a take-off or DO command before it, no waypoint
+        between: an explorer that takes off at its first stop). Unknown (nothing heard yet): yes."""
+        if self._last_stop == stop:
+            return True
+        if self.state.mode is not None and self.state.mode != "AUTO":
+            return False
         m = self.state.mission
         if seq is None or m is None:
             return True
-        items = {i for i, s in m.stops.items() if s == stop}
-        return seq in items or (seq - 1 in items and self._last_stop == stop)
+        items = sorted(i for i, s in m.stops.items() if s == stop)
+        if seq in items:
+            return True
+        return 0 <= seq < items[0] and all(
+            m.items[i].command != MavCmd.NAV_WAYPOINT for i in range(seq, items[0])
+        )
 
     def _hovering_elsewhere(self, where: Sample, seq: int) -> None:
         """Hovering steadily at a stop item, but not where our copy of the mission has it: the ground has
