@@ -209,7 +209,8 @@ def _said(name: str, seconds: float, failed: int) -> str:
 
 
 def _ratio(theirs: float, base: float) -> str:
-    return f"{theirs / base:.2f}" if math.isfinite(theirs) and math.isfinite(base) else "nan"
+    """``2.19``, or ``none`` when either side failed every try (never ``nan``)."""
+    return f"{theirs / base:.2f}" if math.isfinite(theirs) and math.isfinite(base) else "none"
 
 
 async def main(out: TextIO) -> None:
