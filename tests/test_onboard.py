@@ -206,6 +206,7 @@ def _stored(out: Path, vehicle: str) -> list[int]:
         return sorted(r.seq for r in s.reports() if r.vehicle == vehicle)
 
 
+@pytest.mark.slow  # 50 s since the flight lands as ArduCopter does (RTL loiter, slow final descent)
 def test_field_processes_end_to_end(tmp_path: Path) -> None:
     """Agents + fake vehicles + mosquitto + run (not --simulate): the bearing within 4 σ of the truth, every
     report the agents committed is in the ground's store exactly once."""

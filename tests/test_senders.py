@@ -8,6 +8,7 @@ import asyncio
 import contextlib
 import json
 import os
+from collections.abc import AsyncIterator
 from dataclasses import replace
 from fractions import Fraction
 from pathlib import Path
@@ -29,6 +30,7 @@ from aoa_rescue.plan.scenario import load_scenario
 from aoa_rescue.report import control_sig, ground_status_topic, resend_topic, sign_claim, status_topic
 from aoa_rescue.store import Store
 
+from .brokers import MOSQUITTO, Mosquitto
 from .linkutil import ROOT
 from .test_onboard_parts import _agent, _m
 
@@ -713,7 +715,24 @@ TREE = (
 REPORT_TIME_S = 1_797_444_000.0  # 2026-12-16T18:00:00Z, the time of ``_m``'s measurements
 
 
-@settings(max_examples=3, deadline=None)
+@contextlib.asynccontextmanager
+async def _field_broker(workdir: Path) -> AsyncIterator[Any]:
+    """mosquitto, the field's broker, where it is installed (CI installs it); else the embedded one. The
+    embedded amqtt broker itself fails on some junk (seen: ``dictionary changed size during iteration``
+    in its connection handler), which is not what this test is about."""
+    if MOSQUITTO is None:
+        async with EmbeddedBroker() as broker:
+            yield broker
+        return
+    broker = Mosquitto(workdir)
+    broker.start()
+    try:
+        yield broker
+    finally:
+        broker.stop()
+
+
+@settings(max_examples=3, deadline=None, derandomize=True)  # seeded: the same three examples every run
 @given(
     messages=st.lists(
         st.tuples(
@@ -738,7 +757,7 @@ def test_any_messages_on_the_operation_tree_stop_neither_the_ground_nor_an_agent
     from aoa_rescue.onboard.agent import Agent, AgentConfig
 
     async def scenario(data: Path) -> None:
-        async with EmbeddedBroker() as broker:
+        async with _field_broker(data) as broker:
             with Store(":memory:") as store:
                 col = Collector(
                     SCENARIO, store, broker.address, {"alpha": 3}, op=OP, started_s=REPORT_TIME_S - 60,
