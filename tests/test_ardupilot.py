@@ -148,6 +148,7 @@ def test_an_armed_copter_that_does_not_take_off_disarms_itself() -> None:
     assert any("Disarming" in t for t in texts)
 
 
+@pytest.mark.slow  # the default tier keeps within its 5 minutes
 def test_set_current_in_auto_flies_that_item_at_once() -> None:
     """MISSION_SET_CURRENT during a hold ends it (ArduPilot's set_current_cmd): how the ground ends the CR's."""
     port = free_udp_port()

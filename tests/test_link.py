@@ -420,6 +420,7 @@ def test_signing_key_sources(tmp_path: pytest.TempPathFactory, monkeypatch: pyte
     assert load_signing_key() is None
 
 
+@pytest.mark.slow  # the default tier keeps within its 5 minutes
 def test_flight_reaches_every_item_in_order_and_hovers() -> None:
     """Upload, start; every item reached in order, as ArduCopter reports them (DO_CHANGE_SPEED included,
     RTL after landing and disarming); within the acceptance radius for the whole hold; after landing the

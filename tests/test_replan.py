@@ -113,6 +113,7 @@ def test_px4_continues_from_the_item_flagged_current() -> None:
     assert np.allclose(r["t3"], _en(r["new"], 2), atol=0.05)  # type: ignore[arg-type]
 
 
+@pytest.mark.slow  # the default tier keeps within its 5 minutes
 def test_px4_flagged_at_the_take_off_would_fly_the_mission_again() -> None:
     """Why the ground flags the current item: PX4 jumps to whatever is flagged (here the take-off)."""
     m = _er1(Autopilot.PX4)
@@ -149,6 +150,7 @@ def test_a_refused_upload_leaves_the_old_plan_flying(autopilot: Autopilot) -> No
     assert np.allclose(t3, want, atol=0.05)
 
 
+@pytest.mark.slow  # the default tier keeps within its 5 minutes
 def test_an_upload_during_a_hover_restarts_its_hold_as_arducopter_does() -> None:
     """ArduCopter restarts the command it flies on every upload in AUTO: an upload that lands in a hover
     begins the hold again (the hover lasts longer; the measurement loses nothing)."""

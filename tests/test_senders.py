@@ -640,6 +640,7 @@ def full_disk(tmp_path: Path) -> Any:
         subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
+@pytest.mark.slow  # the default tier keeps within its 5 minutes
 def test_a_full_disk_is_one_line_naming_the_file(full_disk: Path, tmp_path: Path) -> None:
     """§9: a full disk at store creation was a traceback; now ``run`` says which file cannot be written
     and exits 2 (the mission files fit, the store does not)."""
