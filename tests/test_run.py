@@ -356,3 +356,84 @@ def test_a_ground_that_fails_in_flight_still_gives_the_estimate_of_what_it_store
         "the ground station failed" in doc["ended_early"] and "a bug in the link watch" in doc["ended_early"]
     )
     assert doc["teams"][0]["bearing_deg"] is not None and doc["teams"][0]["stops_used"] >= 1
+
+
+def test_the_pacer_slows_a_simulation_the_machine_cannot_keep_up_with_and_speeds_it_up_again() -> None:
+    from aoa_rescue.simulation.pace import DOWN, LATE_HIGH_S, LATE_LOW_S, MIN_RATE, Pacer
+
+    p = Pacer(10.0)
+    t, tick_s = 0.0, 0.02
+
+    def run(seconds: float, late_s: float) -> None:
+        nonlocal t
+        for _ in range(round(seconds / tick_s)):
+            t += tick_s + late_s
+            p.tick(t, late_s, p.rate * (tick_s + late_s), tick_s + late_s)
+
+    run(5.0, LATE_LOW_S / 2)  # keeping up: the speed-up asked for, and nothing to say
+    assert p.rate == 10.0 and p.summary() is None
+    run(1.1, LATE_HIGH_S * 2)  # a second behind: a step down (two, if a window began before it)
+    assert 10.0 * DOWN**2 <= p.rate < 10.0
+    run(30.0, LATE_HIGH_S * 2)  # behind for long: down to real time, never below
+    assert p.rate == MIN_RATE and p.lowest == MIN_RATE
+    run(5.0, (LATE_LOW_S + LATE_HIGH_S) / 2)  # between the thresholds: it holds
+    assert p.rate == MIN_RATE
+    run(60.0, 0.0)  # room again: back to the speed-up asked for, not beyond
+    assert p.rate == 10.0
+    said = p.summary()
+    assert (
+        said is not None and "could not keep the simulation at 10×" in said and "1.0× at the slowest" in said
+    )
+    assert 1.0 < p.mean_rate < 10.0
+    assert Pacer(0.5).rate == 0.5 and Pacer(0.5).min_rate == 0.5  # asked for slower than real time: as asked
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_demo_on_a_starved_machine_prints_no_false_alarm(tmp_path: Path) -> None:
+    """Issue 21 §5: two CPU hogs and the run share one core, the run at nice 3 (about a fifth of a core,
+    the load at which the demo printed red in every good rehearsal). The simulation slows itself down
+    (a note says so: the positive event that proves the machine was starved) and the run prints no error
+    and no warning, lands every vehicle and fixes the position."""
+    import os
+    import subprocess
+    import sys
+
+    core = max(os.sched_getaffinity(0))
+    scenario = with_free_ports("demo", tmp_path)
+
+    def pinned() -> None:
+        os.sched_setaffinity(0, {core})
+
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=pinned) for _ in range(2)]
+    try:
+        done = subprocess.run(
+            [
+                "nice",
+                "-n",
+                "3",
+                sys.executable,
+                "-m",
+                "aoa_rescue.cli",
+                "run",
+                str(scenario),
+                "--simulate",
+                "--out",
+                str(tmp_path / "out"),
+            ],
+            preexec_fn=pinned,
+            capture_output=True,
+            text=True,
+            timeout=800,
+        )
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait(10)
+    out = done.stdout + done.stderr
+    alarms = [line for line in out.splitlines() if line.startswith(("error", "warning"))]
+    assert done.returncode == 0 and not alarms, out[-3000:]
+    assert "this machine could not keep the simulation at 10×" in out, out[-3000:]
+    assert "9 of 9 vehicles landed, disarmed, mission complete" in out
+    fix = re.search(r"(\d+\.\d) m from the true position", out)
+    assert fix is not None and float(fix.group(1)) < 10.0, out[-3000:]

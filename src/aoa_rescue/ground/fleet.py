@@ -102,6 +102,8 @@ class Fleet(Protocol):
 
     def flight_clock_s(self) -> float: ...
 
+    def remarks(self) -> list[str]: ...
+
     async def start(self, ctx: FleetContext, missions: MissionSet) -> None: ...
 
     async def stop(self) -> None: ...
@@ -138,6 +140,10 @@ class FieldFleet:
     def flight_clock_s(self) -> float:
         """The clock the flight bound is measured on: the wall's."""
         return time.monotonic()
+
+    def remarks(self) -> list[str]:
+        """Nothing to add: real drones say what they do themselves."""
+        return []
 
     async def start(self, ctx: FleetContext, missions: MissionSet) -> None:
         """Nothing to start: the drones are switched on by their crews."""

@@ -156,9 +156,10 @@ class DecisionReplay:
 
 
 def _waiting(e: Event) -> bool:
-    """A readiness line (what a vehicle still lacks before it can arm): ``run`` says it as a note, so an
-    operator waiting for an EKF or a pre-arm check knows what for."""
-    return e.level == "info" and (e.key or "").startswith("ready:")
+    """A readiness line (what a vehicle still lacks before it can arm) or what the fleet says of itself
+    (a simulation this machine slowed down): ``run`` says it as a note, so an operator waiting for an
+    EKF or a pre-arm check knows what for, and a slow rehearsal says why it was slow."""
+    return e.level == "info" and (e.key or "").startswith(("ready:", "fleet:"))
 
 
 def replay(

@@ -459,7 +459,10 @@ class Ground:
     async def drain(self, timeout_s: float = 30.0) -> OperationEstimate:
         """Every report the vehicles say they made, or the bound (``ending.drain``); then fuse and record."""
         assert self.collector is not None
-        return await drain(self.collector, self.fleet, self.check, timeout_s)
+        est = await drain(self.collector, self.fleet, self.check, timeout_s)
+        for line in self.fleet.remarks():  # ``run`` says these as notes (the key's prefix)
+            self.log_.log("info", line, key="fleet:remark")
+        return est
 
     def gaps(self) -> list[VehicleGaps]:
         """Per vehicle, the reports it made (as its status says) that the ground has not stored."""

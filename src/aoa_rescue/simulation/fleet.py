@@ -49,6 +49,7 @@ from aoa_rescue.plan.missions.output import MissionSet
 from aoa_rescue.plan.scenario import Scenario
 from aoa_rescue.report import report_keys_from_env
 from aoa_rescue.simulation.autopilot.fake import PHYSICS_PERIOD_S, FakeVehicle, FakeVehicleConfig, SimClock
+from aoa_rescue.simulation.pace import Pacer
 
 __all__ = ["SimulatedFleet"]
 
@@ -100,6 +101,7 @@ class SimulatedFleet:
         self._stack = contextlib.AsyncExitStack()
         self._tasks: list[asyncio.Task[None]] = []
         self.sim_clock: SimClock | None = None
+        self.pacer = Pacer(self.speedup)  # the clock's rate on this machine (``simulation.pace``)
         self.waiting = True  # the clock stands still until every vehicle has started its mission
 
     def clock(self) -> OperationClock:
@@ -122,6 +124,11 @@ class SimulatedFleet:
         """The field's bound on the flight, in simulated seconds: a machine that slows the simulation down
         slows its bound with it (a wall-clock bound expired under load on flights that were fine)."""
         return FLIGHT_BOUND_FACTOR * planned_s + FLIGHT_BOUND_MARGIN_S
+
+    def remarks(self) -> list[str]:
+        """What the operator should know of the simulation itself: that this machine slowed it down."""
+        line = self.pacer.summary()
+        return [] if line is None else [line]
 
     def flight_clock_s(self) -> float:
         """Simulated seconds since the fleet's start (they stand still while it waits for its vehicles)."""
@@ -153,6 +160,10 @@ class SimulatedFleet:
                 last = now
                 continue
             dt = self.sim_clock.advance(now - last)
+            rate = self.pacer.tick(now, now - last - PHYSICS_PERIOD_S, dt, now - last)
+            if rate != self.sim_clock.rate:
+                log.debug("simulation paced at %.2f×", rate)
+                self.sim_clock.rate = rate
             last = now
             for fake in self.fakes.values():
                 fake.step(dt)

@@ -10,18 +10,21 @@ __all__ = ["FakeVehicleConfig", "Position", "SimClock"]
 
 
 class SimClock:
-    """One simulated clock for a fleet of fake vehicles, stepped by the fleet: ``speedup`` × the loop time
+    """One simulated clock for a fleet of fake vehicles, stepped by the fleet: ``rate`` × the loop time
     elapsed, but at most ``max_tick_s`` simulated seconds a tick, so a starved event loop slows the whole
     simulation down (every vehicle alike) instead of letting a vehicle fly through a hover between two
-    position reports. Its time is also the vehicles' GNSS time (``utc_epoch_s`` + simulated seconds)."""
+    position reports. ``rate`` starts at ``speedup`` and the fleet's pacer lowers it while the machine
+    cannot keep up (``simulation.pace``). Its time is also the vehicles' GNSS time (``utc_epoch_s`` +
+    simulated seconds)."""
 
     def __init__(self, speedup: float, utc_epoch_s: float, max_tick_s: float = 1.0) -> None:
         self.speedup, self.utc_epoch_s, self.max_tick_s = speedup, utc_epoch_s, max_tick_s
+        self.rate = speedup  # simulated seconds per loop second now (≤ speedup)
         self.t_s = 0.0
 
     def advance(self, loop_dt_s: float) -> float:
         """Step by the loop time elapsed; return the simulated seconds stepped."""
-        dt = min(max(loop_dt_s, 0.0) * self.speedup, self.max_tick_s)
+        dt = min(max(loop_dt_s, 0.0) * self.rate, self.max_tick_s)
         self.t_s += dt
         return dt
 

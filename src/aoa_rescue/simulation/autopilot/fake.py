@@ -193,6 +193,10 @@ class FakeVehicle:
             return self.config.clock.t_s - self._boot_sim_s
         return (asyncio.get_running_loop().time() - self._t0) * self.config.speedup
 
+    def _rate(self) -> float:
+        """Simulated seconds per loop second now: a fleet's paced clock, or the configured speed-up."""
+        return self.config.clock.rate if self.config.clock is not None else self.config.speedup
+
     def _boot_ms(self) -> int:
         return int(self._sim_since_boot_s() * 1000) & 0xFFFFFFFF
 
@@ -307,7 +311,7 @@ class FakeVehicle:
             if now >= self._due.get(msg_id, 0.0):
                 # periods are in the vehicle's (simulated) time, within what the loop can send
                 floor = FAST_STREAM_FLOOR_S if msg_id in (33, 42) else SLOW_STREAM_FLOOR_S
-                self._due[msg_id] = now + max(period / self.config.speedup, min(period, floor))
+                self._due[msg_id] = now + max(period / self._rate(), min(period, floor))
                 senders.get(msg_id, lambda: None)()
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
