@@ -50,6 +50,7 @@ from aoa_rescue.science.estimators import mirror_candidate, mle_design
 from aoa_rescue.science.measurement import ToaNoise
 from aoa_rescue.science.nearfield import RangeSpan, plane_wave_bias_rad, profile_bearing
 from aoa_rescue.science.robust import robust_stops
+from aoa_rescue.science.timing import stop_timing_var_m2
 
 __all__ = [
     "EstimateStatus",
@@ -295,9 +296,24 @@ def _stacked(team: TeamConfig, data: list[StopData]) -> tuple[np.ndarray, np.nda
             for b, pb in enumerate(d.pulses):
                 C[i + a, i + b] += (
                     (se2 + sc2) / len(pa) if a == b else sc2 * len(pa & pb) / (len(pa) * len(pb))
-                )
+                ) + _timing_m2(team, pa, pb, a == b)
         i += len(d.pulses)
     return P, y, C
+
+
+def _timing_m2(team: TeamConfig, pa: frozenset[int], pb: frozenset[int], same: bool) -> float:
+    """The time transfer's share of two averaged DToAs of one stop (``science.timing``): an explorer's
+    own and its CR's over its pulses, 2τ²(P); two explorers share the CR's over the pulses both heard."""
+    if not team.timing_sigma_ns:
+        return 0.0
+    period = team.pulse_period_s
+    if same:
+        return 2.0 * stop_timing_var_m2(len(pa), period, team.timing_sigma_ns)
+    shared = len(pa & pb)
+    if not shared:
+        return 0.0
+    # the CR's mean over the shared pulses, weighted into each explorer's mean (shared/P_a · shared/P_b)
+    return stop_timing_var_m2(shared, period, team.timing_sigma_ns) * shared**2 / (len(pa) * len(pb))
 
 
 def estimate_team(
@@ -337,9 +353,9 @@ def _with_known_parts(
     """The degrees of freedom of the bearing's whole variance when only its ToA part is estimated
     (GNSS and clock errors come from the scenario, not from the scatter): Satterthwaite,
     ν·(V / V_ToA)², V_ToA the variance the ToA noise alone would give (``C_all``: the full covariance)."""
-    if not math.isfinite(nu) or not (team.gnss_sigma_m or team.clock_offset_sigma_m):
+    if not math.isfinite(nu) or not (team.gnss_sigma_m or team.clock_offset_sigma_m or team.timing_sigma_ns):
         return nu
-    P, _, C = _stacked(replace(team, gnss_sigma_m=0.0, clock_offset_sigma_m=0.0), data)
+    P, _, C = _stacked(replace(team, gnss_sigma_m=0.0, clock_offset_sigma_m=0.0, timing_sigma_ns=0.0), data)
     u = np.array([-math.sin(phi), math.cos(phi)])
     # the ToA part of the bearing's variance: its sandwich with the ToA covariance alone
     g = np.linalg.solve(C_all, P @ u)

@@ -104,7 +104,7 @@ def design(
         need = stops_to_target(
             flown, heard[: len(full)] + [typical] * len(fixed), new, typical, est.phi_rad, sigma_hat,
             target_deg or math.inf, dof + len(fixed) * M * max(typical - 1, 0),
-            cfg.gnss_sigma_m, cfg.clock_offset_sigma_m,
+            cfg.gnss_sigma_m, cfg.clock_offset_sigma_m, cfg.timing_sigma_ns, cfg.pulse_period_s,
         )  # fmt: skip
         short = need is None
         extended = max((total if need is None else need) - R, 0)

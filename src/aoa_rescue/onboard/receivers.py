@@ -28,6 +28,7 @@ import numpy as np
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.onboard.track import Sample
 from aoa_rescue.plan.scenario import LatLon, SimulationConfig, TeamConfig
+from aoa_rescue.science.timing import FIT_EDGES, arrival_weights
 
 __all__ = [
     "C_M_S",
@@ -73,6 +74,7 @@ class ReceiverNoise:
     gnss_sigma_m: float = 0.0
     nlos_fraction: float = 0.0  # the share of arrivals that are non-line-of-sight: late by …
     nlos_excess_m: float = 0.0  # … an exponential excess path of this mean
+    timing_sigma_ns: float = 0.0  # each PPS edge's jitter after qErr: the time transfer's error source
 
     @classmethod
     def of_team(
@@ -91,6 +93,7 @@ class ReceiverNoise:
             team.gnss_sigma_m,
             nlos_fraction,
             nlos_excess_m,
+            team.timing_sigma_ns,
         )
 
     @classmethod
@@ -151,12 +154,28 @@ class SimulatedReceiver:
         d = math.sqrt(float(e) ** 2 + float(n) ** 2 + float(u) ** 2)
         noise = self.noise.toa_error_m(np.random.default_rng([*self.seed, pulse]))
         t_emit = self.emitted_s(pulse)
+        t_arrive = t_emit + d / C_M_S
         toa = (
             T0_PS
             + round(pulse * self.period_s * 1e12)
-            + round((d + noise + self.clock_offset_m) / C_M_S * 1e12)
+            + round((d + noise + self.clock_offset_m + self.mapping_error_m(t_arrive)) / C_M_S * 1e12)
         )
-        return Arrival(pulse, t_emit + d / C_M_S, toa)
+        return Arrival(pulse, t_arrive, toa)
+
+    def edge_jitter_s(self, second: int) -> float:
+        """The PPS edge of GNSS second ``second`` is this late (after qErr): drawn from its own seed."""
+        sigma = self.noise.timing_sigma_ns * 1e-9
+        return float(np.random.default_rng([*self.seed, 2**32 - 2, second]).normal(0.0, sigma))
+
+    def mapping_error_m(self, unix_s: float) -> float:
+        """How far (as a length) the receiver's PPS fit puts an arrival at GNSS time ``unix_s``: the fit's
+        line through the jittered edges of the last ``FIT_EDGES`` seconds, evaluated there (the filter
+        of ``TickClock``; ``science.timing`` gives its variance)."""
+        if not self.noise.timing_sigma_ns:
+            return 0.0
+        edges, W = arrival_weights(np.array([unix_s]))
+        jitter = np.array([self.edge_jitter_s(int(j)) for j in edges])
+        return float(W[0] @ jitter) * C_M_S
 
     def reported(self, pulse: int, where: Sample) -> Sample:
         """The position reported with ``pulse``'s arrival: ``where`` with the GNSS error (East, North)."""
@@ -204,7 +223,7 @@ class TickClock:
     far past the last edge a tick count is: beyond ``STALE_S`` the mapping is not trusted.
     """
 
-    FIT_EDGES = 8
+    FIT_EDGES = FIT_EDGES  # the noise model's (``science.timing``)
     GATE_S = 250e-9
     RESET_AFTER = 3
     STALE_S = 3.0

@@ -66,8 +66,9 @@ class TeamPlan:
         per += [self.pulses_per_stop] * (self.stops - len(per))
         t = self.team
         return predicted_std_by_stop_deg(
-            self.stops_en_m, per, t.dtoa_sigma_m, t.gnss_sigma_m, t.clock_offset_sigma_m
-        )
+            self.stops_en_m, per, t.dtoa_sigma_m, t.gnss_sigma_m, t.clock_offset_sigma_m,
+            t.timing_sigma_ns, t.pulse_period_s,
+        )  # fmt: skip
 
     @property
     def monte_carlo_std_deg(self) -> float:

@@ -135,6 +135,10 @@ class TeamConfig:
     vehicles: tuple[VehicleConfig, ...]
     gnss_sigma_m: float = 0.0  # each reported horizontal position's error, per axis, independent per report
     clock_offset_sigma_m: float = 0.0  # each receiver's constant clock offset (as a length), per operation
+    timing_sigma_ns: float = (
+        0.0  # each receiver's PPS edge jitter after qErr (``science.timing``); 0: perfect
+    )
+    pulse_period_s: float = 1.0  # the transmitter's pulse period ([simulation].pulse_period_s)
     accel_m_s2: float = 2.5  # horizontal acceleration limit (ArduCopter WPNAV_ACCEL, 250 cm/s²)
     accel_z_m_s2: float = 1.0  # vertical acceleration limit (WPNAV_ACCEL_Z, 100 cm/s²)
     jerk_m_s3: float = 1.0  # jerk limit of the S-curve legs (WPNAV_JERK)
@@ -417,6 +421,7 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
     sigma = r.number("dtoa_sigma_m", required=True, positive=True, maximum=1000.0)
     gnss = r.number("gnss_sigma_m", 0.0, minimum=0.0) or 0.0
     clock = r.number("clock_offset_sigma_m", 0.0, minimum=0.0) or 0.0
+    timing = r.number("timing_sigma_ns", 0.0, minimum=0.0, maximum=1e6) or 0.0
     stop_at = r.number("stop_at_std_deg", positive=True)
     replan = r.integer("replan_after_stops", minimum=1, maximum=200)
     range_min = r.number("range_min_m", 50.0, positive=True, maximum=1e6) or 50.0
@@ -518,6 +523,7 @@ def _team(r: _Reader, index: int, sysids: dict[int, str]) -> TeamConfig | None:
         vehicles=tuple(vehicles),
         gnss_sigma_m=gnss,
         clock_offset_sigma_m=clock,
+        timing_sigma_ns=timing,
         accel_m_s2=accel,
         accel_z_m_s2=accel_z,
         jerk_m_s3=jerk,
@@ -610,7 +616,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         raise ScenarioError(source, problems)
     return Scenario(
         name=name,
-        teams=tuple(teams),
+        teams=tuple(replace(t, pulse_period_s=simulation.pulse_period_s) for t in teams),
         bus=BusConfig(broker, username, ca_file, unsigned),
         safety=safety,
         simulation=simulation,

@@ -313,6 +313,8 @@ def stops_to_target(
     dof: int,
     gnss_sigma_m: float = 0.0,
     clock_offset_sigma_m: float = 0.0,
+    timing_sigma_ns: float = 0.0,
+    pulse_period_s: float = 1.0,
 ) -> int | None:
     """How many of the designed stops ``next_en_m`` (R, M, 2) the team still needs, after the stops
     flown (``flown_en_m`` with the pulses heard at each), for the termination rule's interval to meet
@@ -323,8 +325,9 @@ def stops_to_target(
     for j in range(len(next_en_m) + 1):
         stops = np.concatenate([flown_en_m, next_en_m[:j]])
         std = std_at_bearing_deg(
-            stops, [*flown_pulses, *[pulses] * j], phi_rad, sigma_m, gnss_sigma_m, clock_offset_sigma_m
-        )
+            stops, [*flown_pulses, *[pulses] * j], phi_rad, sigma_m, gnss_sigma_m, clock_offset_sigma_m,
+            timing_sigma_ns, pulse_period_s,
+        )  # fmt: skip
         nu = max(dof + j * M * max(pulses - 1, 0), 1)
         if float(stats.t.ppf(0.975, nu)) * std <= Z95 * target_deg:
             return j

@@ -21,6 +21,7 @@ from aoa_rescue.onboard.track import Sample
 from aoa_rescue.plan.planning import TeamPlan
 from aoa_rescue.plan.scenario import LatLon, SimulationConfig, TeamConfig, VehicleConfig
 from aoa_rescue.report import Measurement, ToaReport
+from aoa_rescue.science.timing import C_M_S, arrival_weights
 
 __all__ = ["EPOCH", "SyntheticStops", "ToaSensor", "synthetic_reports"]
 
@@ -213,6 +214,8 @@ class SyntheticStops:
         sigma, g, b = noise.toa_sigma_m, noise.gnss_sigma_m, noise.clock_offset_sigma_m
         offsets = rng.normal(0.0, b, M + 1) if b else np.zeros(M + 1)  # [CR, ER 1, …]
         per_pulse = rng.normal(0.0, sigma, (K, M + 1, self.per_stop))
+        if noise.timing_sigma_ns:  # each receiver's PPS fit at each stop (``science.timing``)
+            per_pulse = per_pulse + self._timing_m(rng, noise.timing_sigma_ns, (K, M + 1))
         if noise.nlos_fraction:
             late = rng.random(per_pulse.shape) < noise.nlos_fraction
             per_pulse = per_pulse + late * rng.exponential(noise.nlos_excess_m, per_pulse.shape)
@@ -236,6 +239,17 @@ class SyntheticStops:
                     PulseGroup(k, names[m], pulses, dtoa, self.er_true[k, m] + pos_err[k, m + 1], cr_pos)
                 )
         return groups
+
+    def _timing_m(self, rng: np.random.Generator, sigma_ns: float, shape: tuple[int, int]) -> np.ndarray:
+        """Per stop and receiver, its P arrivals' mapping errors (m): fresh PPS edges per stop (stops a
+        transit apart), the arrivals at a random phase against the PPS, through the fit's weights."""
+        period = self.team.pulse_period_s
+        out = np.empty((*shape, self.per_stop))
+        for k in range(shape[0]):
+            _, W = arrival_weights(float(rng.random()) + period * np.arange(self.per_stop))
+            edges = rng.normal(0.0, sigma_ns * 1e-9 * C_M_S, (shape[1], W.shape[1]))
+            out[k] = edges @ W.T
+        return out
 
 
 def _enu(lat: float, lon: float, alt: float, ref: LatLon) -> np.ndarray:
