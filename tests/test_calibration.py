@@ -121,6 +121,44 @@ def test_gnss_error_and_clock_offsets_are_in_the_covariance() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("timing_ns", [0.5, 1.0, 3.0])
+def test_the_time_transfer_error_is_in_the_plan_and_the_interval(timing_ns: float) -> None:
+    """Issue 20 §5: each receiver's PPS edges jitter by ``timing_ns`` after qErr (0.15–0.9 m of range;
+    the designed DToA σ is 0.54 m), through the 8-edge fit (``science.timing``). 2,000 seeded operations
+    of ``single-trf`` (far field): coverage, mean and variance of z in their bands at 0.1 %; the planned
+    σ, which now carries the timing term, is what the operations print (within 10 %); the same data
+    judged without the timing term covers below the band (88 % at 1 ns, 73 % at 3 ns)."""
+    n = 2000
+    tp, em, s, truth = far_field("single-trf", timing_sigma_ns=timing_ns)
+    gen = SyntheticStops.of(tp.team, tp, em, s.simulation)
+    rng = np.random.default_rng(41)
+    naive = replace(tp.team, timing_sigma_ns=0.0)
+    z, zn, printed = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        data = gen.draw(rng)
+        e, en = estimate_stops(tp.team, data, tp.stops), estimate_stops(naive, data, tp.stops)
+        z[i] = math.remainder(e.bearing_deg - truth, 360.0) / e.std_deg
+        zn[i] = math.remainder(en.bearing_deg - truth, 360.0) / en.std_deg
+        printed[i] = e.std_deg
+    assert Band(n).problems(z) == []
+    assert float(np.median(printed)) == pytest.approx(tp.predicted_std_deg, rel=0.1)
+    if timing_ns >= 1.0:
+        assert np.mean(np.abs(zn) < Z95) < Band(n).coverage[0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["single-drf", "single-trf"])
+@pytest.mark.parametrize("range_m", [150.0, 600.0])
+def test_the_time_transfer_error_near_the_emitter(name: str, range_m: float) -> None:
+    """The near field with a 1 ns PPS (2,000 operations): the printed interval (the range unknown in
+    50 m–2 km) still covers, at least the binomial floor at 0.1 %."""
+    tp, em, s, truth = near(name, range_m, timing_sigma_ns=1.0)
+    n = 2000
+    cov, width, _ = coverage(tp, em, s, truth, n, seed=int(range_m) + 11)
+    assert cov >= Band(n).coverage[0], (cov, width)
+
+
+@pytest.mark.slow
 def test_operation_bearings_and_fix_are_calibrated_with_every_noise_on() -> None:
     """The demo's three teams 300–630 m from the emitter, GNSS error and clock offsets on: each bearing
     (spherical model at the fix's range) and the 95 % fix ellipse."""

@@ -19,6 +19,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from rich.console import Console
+from scipy import stats
 
 from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import EmbeddedBroker
@@ -28,6 +29,8 @@ from aoa_rescue.onboard.receivers import DW1000_TICK_PS, T0_PS, Arrival, SerialR
 from aoa_rescue.onboard.track import Sample
 from aoa_rescue.plan.scenario import load_scenario
 from aoa_rescue.report import control_sig, ground_status_topic, resend_topic, sign_claim, status_topic
+from aoa_rescue.science.timing import arrival_weights, timing_factor
+from aoa_rescue.simulation.serial_receiver import PpsTruth, serial_lines
 from aoa_rescue.store import Store
 
 from .brokers import MOSQUITTO, Mosquitto
@@ -507,6 +510,54 @@ def test_the_pps_filter_maps_arrivals_closer_than_two_edges_did() -> None:
     rms_two, rms_eight = float(np.sqrt(np.mean(two**2))), float(np.sqrt(np.mean(eight**2)))
     print(f"PPS mapping RMS: two edges {rms_two * 1e9:.1f} ns, eight {rms_eight * 1e9:.1f} ns")
     assert rms_eight < 0.6 * rms_two and rms_eight < 8e-9, (rms_two, rms_eight)
+
+
+def _stop_mapping_errors(truth: PpsTruth, stops: int, pulses: int, seed: int) -> np.ndarray:
+    """(stops, pulses) mapping errors (s) of arrivals through the onboard filter: stops of ``pulses``
+    arrivals 1 s apart, 15 s apart (their fits share no edge), each at a random phase against the PPS."""
+    rng = np.random.default_rng(seed)
+    starts = 12.0 + 15.0 * np.arange(stops) + rng.random(stops)
+    arrivals = (starts[:, None] + np.arange(pulses)[None, :]).ravel()
+    rx = SerialReceiver(base_unix_s=float(truth.base_unix_s))
+    errors = []
+    for line, t in serial_lines(truth, arrivals, seed + 1):
+        a = rx.feed(line)
+        if t is not None:
+            assert a is not None
+            errors.append((a.toa_ps - T0_PS) * 1e-12 - t)
+    assert rx.bad_syncs == 0
+    return np.array(errors).reshape(stops, pulses)
+
+
+@pytest.mark.parametrize("jitter_ns", [2.0, 10.0])
+def test_the_time_transfer_error_through_the_onboard_filter_is_the_noise_models(jitter_ns: float) -> None:
+    """Issue 20 §5: the simulated serial receiver (PPS jitter, qErr reported and a 20 ppm crystal, no
+    drift) through ``SerialReceiver``'s fit, against ``science.timing``: the variance of a 5-pulse stop's
+    mean mapping error (600 stops) inside the χ²(599) band at 0.1 % of σ_e²·v(5, 1 s), where v counts
+    the errors' correlation over the stop (independent arrivals would have a third of it); one arrival's
+    RMS within 10 % of σ_e √(Σw²)."""
+    n, p = 600, 5
+    e = _stop_mapping_errors(PpsTruth(jitter_ns=jitter_ns, drift_ppm_s=0.0), n, p, seed=int(jitter_ns))
+    model = (jitter_ns * 1e-9) ** 2 * timing_factor(p, 1.0)
+    lo, hi = stats.chi2.ppf([0.0005, 0.9995], n - 1) / (n - 1)
+    ratio = float(np.mean(e.mean(axis=1) ** 2)) / model  # the truth's mean error is 0
+    assert lo <= ratio <= hi, (ratio, lo, hi)
+    one = float(np.mean([np.sum(arrival_weights(np.array([ph]))[1] ** 2) for ph in np.arange(16) / 16]))
+    rms = float(np.sqrt(np.mean(e**2)))
+    assert rms == pytest.approx(jitter_ns * 1e-9 * np.sqrt(one), rel=0.1)
+    assert timing_factor(p, 1.0) > 2.0 * one / p
+
+
+def test_a_drifting_crystal_adds_a_bias_the_fit_cannot_follow() -> None:
+    """A TCXO warming by 0.2 ppb a second: the eight-edge line lags the curving clock by about 1 ns (a
+    third of a metre; ``docs/onboard.md`` says to let the receiver warm up), while the stops' scatter
+    stays the model's within 15 %."""
+    truth = PpsTruth(jitter_ns=5.0, drift_ppm_s=0.0002)
+    e = _stop_mapping_errors(truth, 300, 5, seed=9)
+    bias = float(e.mean())
+    assert 0.3e-9 < bias < 2e-9, bias
+    sd = float(np.std(e.mean(axis=1)))
+    assert sd == pytest.approx(5e-9 * np.sqrt(timing_factor(5, 1.0)), rel=0.15)
 
 
 def test_an_odd_pps_edge_is_gated_and_a_stopped_pps_stops_measuring() -> None:

@@ -50,7 +50,7 @@ from aoa_rescue.science.estimators import mirror_candidate, mle_design
 from aoa_rescue.science.measurement import ToaNoise
 from aoa_rescue.science.nearfield import RangeSpan, plane_wave_bias_rad, profile_bearing
 from aoa_rescue.science.robust import robust_stops
-from aoa_rescue.science.timing import stop_timing_var_m2
+from aoa_rescue.science.timing import edge_var_m2, scatter_factor, stop_timing_var_m2
 
 __all__ = [
     "EstimateStatus",
@@ -68,6 +68,7 @@ __all__ = [
 C_M_PER_PS = 299_792_458.0e-12
 Z95 = 1.959963984540054
 NOISE_TEST_P = 0.01  # the scatter's χ² test: a planned noise too small at this level is replaced by σ̂
+MIN_NOISE_RATIO = 0.01  # σ̂² at least this × the planned (the time transfer taken out of a tiny scatter)
 AMBIGUITY_DCHI2 = 10.83  # χ²₁(0.999): a mirror candidate that fits less well than this is not excluded
 PLANE_WAVE_BIAS_MAX = 0.3  # the plane wave stands in for the spherical model while its bias is below this × σ
 IMPOSSIBLE_SIGMAS = 10.0  # a DToA beyond the receivers' distance by more than this many σ is not physics
@@ -338,13 +339,25 @@ def _honest_noise(team: TeamConfig, data: list[StopData], warnings: list[str]) -
     nu = _effective_dof(data)
     if dof < 2:
         return team, math.inf
-    ratio = sum(d.scatter_m2 for d in data) / dof / team.dtoa_sigma_m**2
+    ratio = max(sum(d.scatter_m2 for d in data) - _timing_scatter_m2(team, data), 0.0) / dof
+    ratio = max(ratio / team.dtoa_sigma_m**2, MIN_NOISE_RATIO)
     if ratio > _noise_test_level(nu):
         warnings.append(
             f"the pulses scatter {math.sqrt(ratio) * team.dtoa_sigma_m * 100:.1f} cm, more than the "
             f"planned dtoa_sigma_m {team.dtoa_sigma_m * 100:.1f} cm: the interval uses the measured noise"
         )
     return replace(team, dtoa_sigma_m=max(math.sqrt(ratio) * team.dtoa_sigma_m, 1e-6)), nu
+
+
+def _timing_scatter_m2(team: TeamConfig, data: list[StopData]) -> float:
+    """What the time transfer adds to the stops' scatter (``science.timing.scatter_factor``): each
+    explorer's pulses carry its own and its CR's mapping errors."""
+    if not team.timing_sigma_ns:
+        return 0.0
+    e2 = edge_var_m2(team.timing_sigma_ns)
+    return sum(
+        2.0 * e2 * (len(p) - 1) * scatter_factor(len(p), team.pulse_period_s) for d in data for p in d.pulses
+    )
 
 
 def _with_known_parts(
