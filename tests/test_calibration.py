@@ -18,7 +18,16 @@ from scipy import stats
 
 from aoa_rescue.fusion.fix import level_2d
 from aoa_rescue.fusion.operation import fuse_stops
-from aoa_rescue.fusion.team import Z95, PulseGroup, StopData, averaged, estimate_stops, stacked, stop_data
+from aoa_rescue.fusion.team import (
+    Z95,
+    PulseGroup,
+    StopData,
+    averaged,
+    estimate_stops,
+    estimate_team,
+    stacked,
+    stop_data,
+)
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.plan.planning import TeamPlan, plan_scenario
 from aoa_rescue.plan.scenario import LatLon, Scenario, load_scenario
@@ -144,6 +153,23 @@ def test_the_time_transfer_error_is_in_the_plan_and_the_interval(timing_ns: floa
     assert float(np.median(printed)) == pytest.approx(tp.predicted_std_deg, rel=0.1)
     if timing_ns >= 1.0:
         assert np.mean(np.abs(zn) < Z95) < Band(n).coverage[0]
+
+
+@pytest.mark.slow
+def test_the_time_transfer_error_on_the_report_path() -> None:
+    """The agents' receiver (``SimulatedReceiver``: one jittered PPS edge per GNSS second, each arrival
+    through the fit of its last eight) makes the reports; its stops are only two pulses apart and the
+    CR's arrivals of consecutive stops share edges, which the model takes as independent. 2,000
+    operations at 3 ns: coverage in the binomial band at 0.1 % (measured 94.75 %, var z 1.03)."""
+    n = 2000
+    tp, em, s, truth = far_field("single-trf", timing_sigma_ns=3.0)
+    rng = np.random.default_rng(5)
+    z = np.empty(n)
+    for i in range(n):
+        e = estimate_team(tp.team, synthetic_reports(tp.team, tp, em, s.simulation, rng), tp.stops)
+        z[i] = math.remainder(e.bearing_deg - truth, 360.0) / e.std_deg
+    lo, hi = Band(n).coverage
+    assert lo <= float(np.mean(np.abs(z) < Z95)) <= hi
 
 
 @pytest.mark.slow

@@ -123,6 +123,8 @@ def test_defaults_and_types() -> None:
         ("team[0].stops", 0, "team[0].stops: must be ≥ 1 and ≤ 200, got 0"),
         ("team[0].name", "Alpha Team", "team[0].name: must be 1–32 lowercase letters"),
         ("team[0].speed_m_s", 50, "team[0].speed_m_s: must be ≤ 30, got 50"),
+        ("team[0].timing_sigma_ns", -1, "team[0].timing_sigma_ns: must be ≥ 0, got -1"),
+        ("team[0].timing_sigma_ns", "5ns", "team[0].timing_sigma_ns: must be a finite number, got '5ns'"),
         ("safety", {"max_altitude_m": -5}, "safety.max_altitude_m: must be positive, got -5"),
         ("bus", {"broker": "http://x"}, "bus.broker: must be empty (embedded broker) or mqtt://HOST[:PORT]"),
         ("simulation", {"speedup": 5000}, "simulation.speedup: must be ≤ 1000, got 5000"),

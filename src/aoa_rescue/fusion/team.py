@@ -339,8 +339,10 @@ def _honest_noise(team: TeamConfig, data: list[StopData], warnings: list[str]) -
     nu = _effective_dof(data)
     if dof < 2:
         return team, math.inf
-    ratio = max(sum(d.scatter_m2 for d in data) - _timing_scatter_m2(team, data), 0.0) / dof
-    ratio = max(ratio / team.dtoa_sigma_m**2, MIN_NOISE_RATIO)
+    ratio = sum(d.scatter_m2 for d in data) / dof / team.dtoa_sigma_m**2
+    if team.timing_sigma_ns:  # what the time transfer adds to the scatter is not the pulses' noise
+        timing = _timing_scatter_m2(team, data) / dof / team.dtoa_sigma_m**2
+        ratio = max(ratio - timing, MIN_NOISE_RATIO)
     if ratio > _noise_test_level(nu):
         warnings.append(
             f"the pulses scatter {math.sqrt(ratio) * team.dtoa_sigma_m * 100:.1f} cm, more than the "

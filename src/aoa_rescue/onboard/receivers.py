@@ -165,7 +165,7 @@ class SimulatedReceiver:
     def edge_jitter_s(self, second: int) -> float:
         """The PPS edge of GNSS second ``second`` is this late (after qErr): drawn from its own seed."""
         sigma = self.noise.timing_sigma_ns * 1e-9
-        return float(np.random.default_rng([*self.seed, 2**32 - 2, second]).normal(0.0, sigma))
+        return float(np.random.default_rng([*self.seed, 2**32 - 2, second % (1 << 62)]).normal(0.0, sigma))
 
     def mapping_error_m(self, unix_s: float) -> float:
         """How far (as a length) the receiver's PPS fit puts an arrival at GNSS time ``unix_s``: the fit's
