@@ -83,7 +83,10 @@ def test_the_study_command_writes_its_table(tmp_path: Path) -> None:
     doc = json.loads((tmp_path / "summary.json").read_text())
     assert doc["operations_per_configuration"] == 100 and len(doc["savings"]) == 12
     assert (tmp_path / "adaptive.png").stat().st_size > 10_000
-    assert len((tmp_path / "adaptive.csv").read_text().splitlines()) == 1 + 72
+    assert len((tmp_path / "adaptive.csv").read_text().splitlines()) == 1 + 108  # static, sure, adaptive
+    rows = [line for line in p.stdout.splitlines() if line.startswith((" DRF", " TRF", " form"))]
+    assert len(rows) == 37 and max(len(line) for line in rows) <= 80, rows  # the table fits 80 columns
+    assert doc["coverage_in_band"]["of"] == 36 and "does_not_pay" in doc
     bad = subprocess.run(
         [sys.executable, "-m", "aoa_rescue.cli", "study", "adaptive", "--out", str(tmp_path), "--operations", "5"],
         capture_output=True, text=True, timeout=60,

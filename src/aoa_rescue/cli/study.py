@@ -47,7 +47,7 @@ def cmd_study(args: argparse.Namespace, console: Console) -> int:
     # fits 80 columns without breaking a word: short headers on two lines, no side borders, each value
     # column as wide as its widest value
     t = Table(
-        title=f"static plan against adaptive operation, {args.operations} operations each",
+        title=f"the static plan sure at 2× the noise (95) against adaptive (A), {args.operations} operations each",
         box=box.SIMPLE_HEAD,
         pad_edge=False,
     )
@@ -56,13 +56,13 @@ def cmd_study(args: argparse.Namespace, console: Console) -> int:
         ("target", 6),
         ("noise\nplanned", 7),
         ("true", 4),
-        ("stops\nS→A", 7),
-        ("flight s\nS→A", 7),
-        ("met\nS→A", 9),
-        ("coverage\nS / A", 13),
+        ("stops\n95→A", 8),
+        ("flight s\n95→A", 7),
+        ("met\n95→A", 9),
+        ("cover %\n95/A", 9),
     ):
         t.add_column(col, min_width=width)
-    for s_row in (r for r in rows if r.method == "static"):
+    for s_row in (r for r in rows if r.method == "assured"):
         a = next(
             r for r in rows
             if r.method == "adaptive"
@@ -73,15 +73,20 @@ def cmd_study(args: argparse.Namespace, console: Console) -> int:
             s_row.formation.upper(), f"{s_row.target_deg:g}°", f"{s_row.planned_m * 100:.1f} cm", f"×{s_row.true_factor:g}",
             f"{s_row.stops:.1f}→{a.stops:.1f}", f"{s_row.flight_s:.0f}→{a.flight_s:.0f}",
             f"{s_row.met:.0%}→{a.met:.0%}",
-            f"{s_row.coverage:.3f} / {a.coverage:.3f}" + ("" if s_row.covered_ok and a.covered_ok else " OUT"),
+            f"{s_row.coverage * 100:.1f}/{a.coverage * 100:.1f}"
+            + ("" if s_row.covered_ok and a.covered_ok else " OUT"),
         )  # fmt: skip
     console.print(t)
     sm = summary(rows)
+    cov = sm["coverage_in_band"]
     console.print(
-        f"flight time saved, averaged over the true noises and then the {len(savings(rows))} plans: "
-        f"{sm['mean_saving']:.0%}; target met at least as often: {sm['target_met_at_least_as_often']}; "
-        f"coverage in its band: static {sm['coverage_in_band']['static']}, adaptive "
-        f"{sm['coverage_in_band']['adaptive']} of {sm['coverage_in_band']['of']}",
+        f"flight time saved against the plan sure at 2× the noise, averaged over the true noises and then "
+        f"the {len(savings(rows))} plans: {sm['mean_saving']:.0%} (against the plan for the planned noise, "
+        f"which misses its target when the noise is higher: "
+        f"{sm['mean_saving_against_the_planned_noise_plan']:.0%}); it does not pay for "
+        f"{', '.join(sm['does_not_pay']) or 'none'}; target met at least as often: "
+        f"{sm['target_met_at_least_as_often']}; coverage in its band: static {cov['static']}, sure "
+        f"{cov['assured']}, adaptive {cov['adaptive']} of {cov['of']}",
         highlight=False,
     )
     console.print(

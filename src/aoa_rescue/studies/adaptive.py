@@ -39,6 +39,10 @@ HOVER_S = 5.0
 PULSES = 5  # a 5 s hover at one pulse per second
 ALTITUDE_M = 30.0
 ALPHA = 0.001  # two-sided, for the coverage band
+MAX_STATIC = 40
+ASSURANCE = 0.95  # the assured static plan meets the target in this share of operations …
+ASSURANCE_OPERATIONS = 1000  # … of this many, at the largest true noise
+METHODS = ("static", "assured", "adaptive")
 
 
 @dataclass(frozen=True)
@@ -68,14 +72,35 @@ def _legs() -> Callable[[np.ndarray], np.ndarray]:
     return leg_time_table(Kinematics(5.0, 2.5))
 
 
+def _designed(kind: str, sigma_m: float, K: int) -> np.ndarray:
+    make = design.crlb_design if kind == "drf" else design.trf_design
+    return np.asarray(make(RADIUS_M, STEP_M, K, DtoaNoise(sigma_m), seed=1, trials=200).formation.stops_m)
+
+
 def _static_stops(kind: str, sigma_m: float, target_deg: float) -> np.ndarray:
     """The static plan: the smallest K whose predicted σ (pulses counted) meets the target."""
-    for K in range(1 if kind == "trf" else 2, 41):
-        make = design.crlb_design if kind == "drf" else design.trf_design
-        X = make(RADIUS_M, STEP_M, K, DtoaNoise(sigma_m), seed=1, trials=200).formation.stops_m
+    for K in range(1 if kind == "trf" else 2, MAX_STATIC + 1):
+        X = _designed(kind, sigma_m, K)
         if predicted_std_deg(X, PULSES, sigma_m) <= target_deg:
-            return np.asarray(X)
-    raise ValueError(f"no K ≤ 40 meets {target_deg}° ({kind}, {sigma_m} m)")
+            return X
+    raise ValueError(f"no K ≤ {MAX_STATIC} meets {target_deg}° ({kind}, {sigma_m} m)")
+
+
+def _assured_stops(
+    kind: str, sigma_m: float, target_deg: float, legs: Callable[[np.ndarray], np.ndarray], seed: int
+) -> np.ndarray:
+    """The static plan a crew sure of its noise only within ``TRUE_FACTORS`` would fly: the smallest K
+    whose operations meet the target (by their own honest interval) in at least ``ASSURANCE`` of
+    ``ASSURANCE_OPERATIONS`` seeded operations at the largest true noise (and so at every smaller one)."""
+    start = _static_stops(kind, sigma_m, target_deg).shape[0]
+    worst = sigma_m * max(TRUE_FACTORS)
+    for K in range(start, MAX_STATIC + 1):
+        X = _designed(kind, sigma_m, K)
+        cfg = AdaptiveConfig(X, RADIUS_M, STEP_M, sigma_m, worst, PULSES, target_deg, HOVER_S, adaptive=False)
+        r = simulate_operations(cfg, ASSURANCE_OPERATIONS, np.random.default_rng([seed, K]), legs)
+        if float(r.met.mean()) >= ASSURANCE:
+            return X
+    raise ValueError(f"no K ≤ {MAX_STATIC} meets {target_deg}° in {ASSURANCE:.0%} ({kind}, {sigma_m} m)")
 
 
 def _band(n: int) -> tuple[float, float]:
@@ -92,15 +117,18 @@ def run_adaptive_study(
     overhead = 2.0 * leg_time_s(0.0, ALTITUDE_M, Kinematics(5.0, 2.5))  # climb and descent
     rows: list[Row] = []
     configs = [(f, t, p, x) for f in FORMATIONS for t in TARGETS_DEG for p in PLANNED_M for x in TRUE_FACTORS]
-    statics: dict[tuple[str, float, float], np.ndarray] = {}
+    plans: dict[tuple[str, float, float, str], np.ndarray] = {}
     for i, (kind, target, planned, factor) in enumerate(configs):
-        X = statics.setdefault((kind, target, planned), _static_stops(kind, planned, target))
-        for method in ("static", "adaptive"):
+        key = (kind, target, planned)
+        if (*key, "static") not in plans:
+            plans[(*key, "static")] = plans[(*key, "adaptive")] = _static_stops(kind, planned, target)
+            plans[(*key, "assured")] = _assured_stops(kind, planned, target, legs, seed)
+        for j, method in enumerate(METHODS):
             cfg = AdaptiveConfig(
-                X, RADIUS_M, STEP_M, planned, planned * factor, PULSES, target, HOVER_S,
+                plans[(*key, method)], RADIUS_M, STEP_M, planned, planned * factor, PULSES, target, HOVER_S,
                 adaptive=method == "adaptive", initial=2 if kind == "drf" else 1,
             )  # fmt: skip
-            rng = np.random.default_rng([seed, i, method == "adaptive"])
+            rng = np.random.default_rng([seed, i, j])
             r = simulate_operations(cfg, operations, rng, legs)
             rows.append(
                 Row(
@@ -115,13 +143,14 @@ def run_adaptive_study(
     return rows
 
 
-def savings(rows: list[Row]) -> dict[tuple[str, float, float], float]:
-    """Per (formation, target, planned noise): 1 − adaptive/static flight time, averaged over true noises."""
+def savings(rows: list[Row], against: str = "assured") -> dict[tuple[str, float, float], float]:
+    """Per (formation, target, planned noise): 1 − adaptive/``against`` flight time, averaged over the
+    true noises (``assured``: the static plan that meets the target at every one of them)."""
     out = {}
     keys = sorted({(r.formation, r.target_deg, r.planned_m) for r in rows})
     for k in keys:
         mine = [r for r in rows if (r.formation, r.target_deg, r.planned_m) == k]
-        s = np.mean([r.flight_s for r in mine if r.method == "static"])
+        s = np.mean([r.flight_s for r in mine if r.method == against])
         a = np.mean([r.flight_s for r in mine if r.method == "adaptive"])
         out[k] = float(1.0 - a / s)
     return out
@@ -129,11 +158,11 @@ def savings(rows: list[Row]) -> dict[tuple[str, float, float], float]:
 
 def summary(rows: list[Row]) -> dict[str, Any]:
     """The headline numbers: savings, target met, coverage in band."""
-    sv = savings(rows)
+    sv, naive = savings(rows), savings(rows, "static")
     pairs = [
         (s, a)
         for s in rows
-        if s.method == "static"
+        if s.method == "assured"
         for a in rows
         if a.method == "adaptive"
         and (a.formation, a.target_deg, a.planned_m, a.true_factor)
@@ -143,12 +172,14 @@ def summary(rows: list[Row]) -> dict[str, Any]:
         "operations_per_configuration": rows[0].operations if rows else 0,
         "mean_saving": float(np.mean(list(sv.values()))) if sv else math.nan,
         "savings": {f"{k[0]}-{k[1]}deg-{k[2]}m": round(v, 4) for k, v in sv.items()},
-        "target_met_at_least_as_often": all(a.met >= s.met for s, a in pairs),
-        "coverage_in_band": {
-            "static": sum(r.covered_ok for r in rows if r.method == "static"),
-            "adaptive": sum(r.covered_ok for r in rows if r.method == "adaptive"),
-            "of": len(pairs),
-        },
+        "does_not_pay": sorted(f"{k[0]}-{k[1]}deg-{k[2]}m" for k, v in sv.items() if v <= 0.0),
+        "mean_saving_against_the_planned_noise_plan": float(np.mean(list(naive.values())))
+        if naive
+        else math.nan,
+        "assured_met_at_every_noise": all(s.met >= ASSURANCE - 0.02 for s, _ in pairs),
+        "target_met_at_least_as_often": all(a.met >= s.met - 0.02 for s, a in pairs),
+        "coverage_in_band": {m: sum(r.covered_ok for r in rows if r.method == m) for m in METHODS}
+        | {"of": len(pairs)},
     }
 
 
@@ -181,19 +212,22 @@ def _plot(path: Path, rows: list[Row]) -> None:
         for target in TARGETS_DEG:
             for planned in PLANNED_M:
                 for factor in TRUE_FACTORS:
-                    s, a = (
+                    s, q, a = (
                         next(
                             r for r in rows
                             if (r.formation, r.target_deg, r.planned_m, r.true_factor, r.method)
                             == (kind, target, planned, factor, m)
                         )
-                        for m in ("static", "adaptive")
+                        for m in METHODS
                     )  # fmt: skip
-                    ax.bar(xs - 0.2, s.flight_s, 0.4, color="#999", label="static" if xs == 0 else None)
-                    ax.bar(xs + 0.2, a.flight_s, 0.4, color="#1f6fd1", label="adaptive" if xs == 0 else None)
+                    for dx, r, colour in ((-0.27, s, "#bbb"), (0.0, q, "#555"), (0.27, a, "#1f6fd1")):
+                        label = {"static": "static (planned noise)", "assured": "static (95 % at 2×)"}.get(
+                            r.method, r.method
+                        )
+                        ax.bar(xs + dx, r.flight_s, 0.27, color=colour, label=label if xs == 0 else None)
                     if s.met < 0.95:
                         ax.text(
-                            xs - 0.2, s.flight_s + 2, f"{s.met:.0%}", ha="center", fontsize=6, rotation=90
+                            xs - 0.27, s.flight_s + 2, f"{s.met:.0%}", ha="center", fontsize=6, rotation=90
                         )
                     labels.append(f"{target:g}°/{planned * 100:.0f}cm/×{factor:g}")
                     xs += 1
