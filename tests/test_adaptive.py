@@ -92,3 +92,26 @@ def test_the_study_command_writes_its_table(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert bad.returncode == 2 and "--operations must be ≥ 100" in bad.stderr
+
+
+def test_an_ambiguous_bearing_is_re_planned_to_tell_it_from_its_mirror() -> None:
+    """Issue 20 §2: after one stop on the East–West line a TRF's bearing (here 40° from East) and its
+    mirror (−40°) fit alike. The first designed stop puts the explorers where the two candidates'
+    DToAs differ most per second (the North–South line), not where the static design goes next (the same
+    line again, in this test); without a known mirror it flies the static design; the stops after it too."""
+    import math
+
+    from aoa_rescue.science.adaptive import replan_stops
+
+    here = np.array([[10.7, 0.0], [-10.7, 0.0]])
+    radii = np.array([21.4, 32.1])
+    collinear = np.array([[[21.4, 0.0], [-21.4, 0.0]], [[32.1, 0.0], [-32.1, 0.0]]])
+    phi, mirror = math.radians(40.0), math.radians(-40.0)
+    new = replan_stops(phi, 30.0, True, here, radii, collinear, 5.0, _legs(), mirror)
+    du = np.array([math.cos(phi) - math.cos(mirror), math.sin(phi) - math.sin(mirror)])
+    split = float(np.sum((new[0] @ du) ** 2))
+    assert split > 0.9 * float(np.sum((radii[0] * np.array([0.0, 2 * math.sin(phi)])) ** 2))  # ≈ N–S
+    assert float(np.sum((collinear[0] @ du) ** 2)) < 1e-9  # the static stop cannot tell them apart
+    assert np.allclose(new[1], collinear[1])  # the next re-plan sees the answer first
+    blind = replan_stops(phi, 30.0, True, here, radii, collinear, 5.0, _legs())
+    assert np.allclose(blind, collinear)

@@ -71,7 +71,8 @@ def design(
     ``fixed_en_m`` (F, M, 2): stops after k already committed (the one being flown stays as planned);
     the design starts after them. ``here_en_m`` (M, 2): where the explorers are when the first designed
     stop begins (the last fixed stop, or stop k); ``planned_en_m`` (R, M, 2): the stops still planned
-    after the fixed ones (flown as they are while the bearing is ambiguous). Each designed stop keeps
+    after the fixed ones (flown as they are while the bearing is ambiguous, except the first, which is
+placed to tell the bearing from its mirror). Each designed stop keeps
     its radius on the plan's schedule and gets the direction of most information per second
     (``science.adaptive.replan_stops``). With a target, and a one-pulse noise in the pulses' scatter
     larger than the team's ``dtoa_sigma_m``, the plan is extended (up to ``max_stops`` stops in all) to
@@ -94,7 +95,10 @@ def design(
     static = np.zeros((total, M, 2))
     static[:R] = planned_en_m
     legs = leg_time_table(Kinematics.of(cfg))
-    new = replan_stops(est.phi_rad, est.std_deg, est.ambiguous, here_en_m, radii, static, cfg.hover_s, legs)
+    new = replan_stops(
+        est.phi_rad, est.std_deg, est.ambiguous, here_en_m, radii, static, cfg.hover_s, legs,
+        est.mirror_phi_rad if est.ambiguous else math.nan,
+    )  # fmt: skip
     extended, short = 0, False
     if total > R:
         full = [d for d in data if len(d.explorers) == M]  # a stop some explorer missed adds nothing here

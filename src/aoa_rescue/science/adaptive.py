@@ -242,8 +242,10 @@ def _replan(
     W: NDArray[np.float64],
     hover_s: float,
     leg_time_s: Legs,
+    mirror: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
-    """The next stop of every explorer of each operation in ``idx`` (module docstring)."""
+    """The next stop of every explorer of each operation in ``idx`` (module docstring); ``mirror``: the
+    other candidate bearing of an ambiguous estimate (NaN: not known)."""
     ph = phi[idx]
     s2 = np.radians(np.where(np.isfinite(std_deg[idx]), std_deg[idx], 180.0)) ** 2
     damp = np.exp(-2.0 * s2)
@@ -259,8 +261,17 @@ def _replan(
     rate = gain / (leg_time_s(dist) + hover_s)
     best = np.argmax(rate, axis=1)
     out = U[best]
-    keep = amb[idx]  # ambiguous: fly the static design's next stops
-    out[keep] = static_next[keep]
+    keep = amb[idx]  # ambiguous: tell the bearing from its mirror where the mirror is known …
+    if mirror is not None:
+        tell = keep & np.isfinite(mirror[idx])
+        if tell.any():
+            # the candidates' predicted DToAs differ by x·(u₁ − u₂) at an explorer at x: the stop
+            # that separates them most per second of flight, (u₁ − u₂)ᵀ A_c (u₁ − u₂) / (leg + hover)
+            du = np.stack([np.cos(ph) - np.cos(mirror[idx]), np.sin(ph) - np.sin(mirror[idx])], axis=1)
+            split = np.einsum("ni,cij,nj->nc", du, A, du) / (leg_time_s(dist) + hover_s)
+            out[tell] = U[np.argmax(split, axis=1)][tell]
+            keep = keep & ~tell
+    out[keep] = static_next[keep]  # … else fly the static design's next stops
     return np.asarray(out)
 
 
@@ -273,10 +284,13 @@ def replan_stops(
     static_next_m: NDArray[np.float64],
     hover_s: float,
     leg_time_s: Legs,
+    mirror_rad: float = math.nan,
 ) -> NDArray[np.float64]:
     """The remaining stops of one team, (R, M, 2), one radius of ``radii_m`` each, by the study's rule
     applied stop after stop from the explorers' positions ``here_m`` (M, 2), the estimate held fixed
-    (it is refined by the data only once they are measured). Ambiguous: the static design's stops."""
+    (it is refined by the data only once they are measured). Ambiguous: the first designed stop is the
+    one that best tells ``phi_rad`` from ``mirror_rad`` per second of flight (the static design's when
+    the mirror is not known), the others the static design's (the next re-plan sees the answer)."""
     M = here_m.shape[0]
     W = _stop_shape(M)
     cands = _candidates(M)
@@ -296,6 +310,7 @@ def replan_stops(
             W,
             hover_s,
             leg_time_s,
+            np.array([mirror_rad if j == 0 else math.nan]),
         )
         out[j] = nxt[0]
         pos = nxt
