@@ -437,3 +437,40 @@ def test_the_demo_on_a_starved_machine_prints_no_false_alarm(tmp_path: Path) -> 
     assert "9 of 9 vehicles landed, disarmed, mission complete" in out
     fix = re.search(r"(\d+\.\d) m from the true position", out)
     assert fix is not None and float(fix.group(1)) < 10.0, out[-3000:]
+
+
+@pytest.mark.slow
+def test_an_explorer_whose_agent_is_down_is_refused_then_flown_without_and_said(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 20 §2 and 21 §1 end to end: ``single-trf`` with er1's agent never started
+    (``[simulation].agents_down``). The start is refused naming er1 (exit 2); with ``--fly-without
+    alpha/er1`` the team flies, er2 alone measures, and the estimate (the opposed design: er2's stops
+    alternate between two lines, so no mirror) covers the truth, is not ambiguous, and ends INCOMPLETE
+    naming er1; no error says er1's stops lack reports (the operator chose that, and was told)."""
+    scenario = with_free_ports("single-trf", tmp_path)
+    text = scenario.read_text().replace("[simulation]\n", '[simulation]\nagents_down = ["alpha/er1"]\n')
+    scenario.write_text(text)
+    assert main(["run", str(scenario), "--simulate", "--out", str(tmp_path / "a")]) == 2
+    out = capsys.readouterr()
+    assert "alpha/er1 (sysid 2): start refused: its agent cannot measure (no agent" in out.out + out.err
+    args = [
+        "run",
+        str(scenario),
+        "--simulate",
+        "--json",
+        "--fly-without",
+        "alpha/er1",
+        "--out",
+        str(tmp_path / "b"),
+    ]
+    assert main(args) == 1
+    doc = json.loads(capsys.readouterr().out)
+    (team,) = doc["teams"]
+    assert doc["unmeasured"] == ["alpha/er1"] and doc["complete"] is False and doc["silent"] == []
+    assert not team["ambiguous"] and abs(team["error_sigma"]) < 3.0
+    lo, hi = team["ci95_deg"]
+    assert lo <= team["true_bearing_deg"] <= hi
+    texts = [e["text"] for e in doc["events"]]
+    assert any("alpha/er1 (sysid 2): flies without measuring" in t for t in texts)
+    assert not any("no reports for stop" in t for t in texts), texts

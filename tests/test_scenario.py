@@ -128,6 +128,11 @@ def test_defaults_and_types() -> None:
         ("safety", {"max_altitude_m": -5}, "safety.max_altitude_m: must be positive, got -5"),
         ("bus", {"broker": "http://x"}, "bus.broker: must be empty (embedded broker) or mqtt://HOST[:PORT]"),
         ("simulation", {"speedup": 5000}, "simulation.speedup: must be ≤ 1000, got 5000"),
+        (
+            "simulation",
+            {"agents_down": ["alpha/er9"]},
+            "simulation.agents_down: 'alpha/er9' is not a vehicle of the scenario",
+        ),
         ("simulation", {"emitter": {"lat_deg": 46.5}}, "simulation.emitter.lon_deg: is required"),
         ("team[0].range_min_m", 0, "team[0].range_min_m: must be positive, got 0"),
         ("team[0].range_max_m", 20, "team[0].range_max_m: must be at least range_min_m (50 m), got 20"),

@@ -210,7 +210,14 @@ def _say_incomplete(result: object, console: Console) -> bool:
             style="bold red",
             highlight=False,
         )
-    if not result.complete:
+    for label in result.unmeasured:
+        console.print(
+            f"INCOMPLETE: {label} flew without measuring (--fly-without): the estimates above rest on "
+            "the other vehicles alone",
+            style="bold red",
+            highlight=False,
+        )
+    if result.short_of_measured:
         console.print(
             "INCOMPLETE RESULT: the estimates above rest on fewer reports than were measured"
             + (

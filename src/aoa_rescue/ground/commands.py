@@ -133,6 +133,7 @@ class Commands:
             excused = {lb: r for lb, r in why.items() if _short(lb) in self.state.fly_without}
             blocking = {lb: r for lb, r in why.items() if lb not in excused}
             if not blocking:
+                self.state.unmeasured = frozenset(_short(lb) for lb in excused)
                 for lb, r in excused.items():
                     self.state.events.log("warning", f"{lb}: flies without measuring ({r}): --fly-without")
                 return True

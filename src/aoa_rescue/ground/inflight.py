@@ -74,8 +74,8 @@ class InFlight:
         An alarm whose reports arrive after all is withdrawn (``REPORTS_WATCH_S``)."""
         await asyncio.sleep(STOP_REPORT_GRACE_S)
         col = self.state.collector
-        if col is None:
-            return
+        if col is None or f"{er.mission.team}/{er.mission.vehicle}" in self.state.unmeasured:
+            return  # flown without measuring, as the operator chose and was told: nothing to wait for
         s, team, vehicle = self.state, er.mission.team, er.mission.vehicle
         cfg, cr = s.team(team), s.cr_name(team)
         key = f"reports:{er.label}:{k}"

@@ -70,6 +70,7 @@ class OperationResult:
     decisions: tuple[str, ...] = ()  # the ground's re-plans and terminations, as the event log said them
     alarms: tuple[tuple[str, str], ...] = ()  # every warning and error of the event log: (level, text)
     ended_early: str | None = None  # why the flight was not followed to its end (a flight bound, a link)
+    unmeasured: tuple[str, ...] = ()  # ``team/vehicle`` flown without measuring (``--fly-without``)
 
     @property
     def incomplete(self) -> list[VehicleGaps]:
@@ -83,17 +84,22 @@ class OperationResult:
         return [
             f"{g.team}/{g.vehicle}"
             for g in self.gaps
-            if g.received == 0 and f"{g.team}/{g.vehicle}" not in self.lost
+            if g.received == 0
+            and f"{g.team}/{g.vehicle}" not in self.lost
+            and f"{g.team}/{g.vehicle}" not in self.unmeasured
         ]
+
+    @property
+    def short_of_measured(self) -> bool:
+        """Reports that were measured (or may have been) are not in the estimate."""
+        return bool(self.incomplete or self.silent or self.bus_down_at_end or self.ended_early is not None)
 
     @property
     def complete(self) -> bool:
         """True when every vehicle that was not lost delivered every report it made, and each delivered
-        some. Only the vehicles' own counts (their status on the bus) can say so: with the broker
-        unreachable at the end nothing can, and the result is not complete."""
-        return (
-            not self.incomplete and not self.silent and not self.bus_down_at_end and self.ended_early is None
-        )
+        some, and none flew without measuring. Only the vehicles' own counts (their status on the bus) can
+        say so: with the broker unreachable at the end nothing can, and the result is not complete."""
+        return not self.short_of_measured and not self.unmeasured
 
     def to_json(self) -> dict[str, object]:
         """``aoa-rescue run --json``."""
@@ -131,6 +137,7 @@ class OperationResult:
             "reports": self.counts,
             "missing_by_vehicle": {f"{g.team}/{g.vehicle}": g.missing for g in self.gaps},
             "silent": self.silent,
+            "unmeasured": list(self.unmeasured),
             "bus_down_at_end": self.bus_down_at_end,
             "ended_early": self.ended_early,
             "decisions": list(self.decisions),
@@ -305,6 +312,7 @@ async def run_operation(
         progress.stage = "done"
         tick()
         counts = dict(g.collector.counts) if g.collector else {}
+        unmeasured = g.state.unmeasured
         db_path = g.db_path
         ms = g.missions
         op = g.op
@@ -323,4 +331,5 @@ async def run_operation(
         decisions,
         alarms,
         ended_early,
+        tuple(sorted(unmeasured)),
     )

@@ -37,6 +37,7 @@ class OperationState:
     store: Store | None = None  # None: read only
     collector: Collector | None = None
     fly_without: frozenset[str] = frozenset()  # "team/vehicle" labels the operator lets fly unmeasured
+    unmeasured: frozenset[str] = frozenset()  # … those of them that did fly without a measuring agent
 
     @classmethod
     def of(cls, missions: MissionSet, out_dir: Path, events: EventLog, read_only: bool) -> OperationState:

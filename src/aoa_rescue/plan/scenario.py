@@ -223,6 +223,7 @@ class SimulationConfig:
     noise_factor: float = 1.0  # the simulated sensors' noise in multiples of each team's dtoa_sigma_m
     nlos_fraction: float = 0.0  # the share of simulated arrivals that are non-line-of-sight (late)
     nlos_excess_m: float = 1.0  # the mean of their exponential excess delay, as a length
+    agents_down: tuple[str, ...] = ()  # ``team/vehicle``: a rehearsal whose agents there never start
 
 
 @dataclass(frozen=True)
@@ -608,6 +609,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         noise_factor=sim_r.number("noise_factor", 1.0, positive=True, maximum=10.0) or 1.0,
         nlos_fraction=sim_r.number("nlos_fraction", 0.0, minimum=0.0, maximum=0.9) or 0.0,
         nlos_excess_m=sim_r.number("nlos_excess_m", 1.0, positive=True, maximum=1000.0) or 1.0,
+        agents_down=_agents_down(sim_r, teams),
     )
     sim_r.finish()
     tak = _tak(top.sub("tak"))
@@ -623,6 +625,18 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         tak=tak,
         seed=seed if seed is not None else 1,
     )
+
+
+def _agents_down(r: _Reader, teams: list[TeamConfig]) -> tuple[str, ...]:
+    """``[simulation].agents_down``: vehicles (``team/vehicle``) whose simulated agents never start."""
+    known = {f"{t.name}/{v.name}" for t in teams for v in t.vehicles}
+    out = []
+    for label in r.array("agents_down"):
+        if not isinstance(label, str) or label not in known:
+            r.fail("agents_down", f"{label!r} is not a vehicle of the scenario ({', '.join(sorted(known))})")
+        else:
+            out.append(label)
+    return tuple(out)
 
 
 def _tak(r: _Reader | None) -> TakConfig:

@@ -198,8 +198,12 @@ class SimulatedFleet:
                 await self._stack.enter_async_context(fake)
                 self.fakes[m.label] = fake
         self._tasks.append(asyncio.get_running_loop().create_task(self._tick(), name="fleet physics"))
+        down = set(sc.simulation.agents_down)
         for tm in missions.teams:
             for m in tm.missions:
+                if f"{tm.team.name}/{m.vehicle}" in down:
+                    log.info("simulation: the agent of %s/%s is down (agents_down)", tm.team.name, m.vehicle)
+                    continue
                 v = next(x for x in tm.team.vehicles if x.name == m.vehicle)
                 agent = Agent(
                     AgentConfig(
