@@ -1025,7 +1025,12 @@ async def test_a_stop_without_reports_is_an_error_only_on_evidence_and_withdrawn
         reports=reports, connected=connected, statuses=SimpleNamespace(measuring=lambda _key: "ok")
     )
     state = SimpleNamespace(
-        collector=col, events=log, scenario=SCENARIO, team=lambda _t: team, cr_name=lambda _t: "cr"
+        collector=col,
+        events=log,
+        scenario=SCENARIO,
+        team=lambda _t: team,
+        cr_name=lambda _t: "cr",
+        unmeasured=frozenset(),
     )
     f: Any = InFlight.__new__(InFlight)
     f.state = state

@@ -15,6 +15,7 @@ from aoa_rescue.cli import (
     collect,
     console,
     design,
+    dispatch,
     fake_vehicle,
     figures,
     onboard,
@@ -29,7 +30,19 @@ from aoa_rescue.errors import AoaRescueError
 __all__ = ["main", "plan_mission_main"]
 
 PROG = "aoa-rescue"
-COMMANDS = (design, plan_mission, figures, study, fake_vehicle, run, console, collect, onboard, replay)
+COMMANDS = (
+    design,
+    plan_mission,
+    figures,
+    study,
+    fake_vehicle,
+    run,
+    console,
+    collect,
+    onboard,
+    replay,
+    dispatch,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def dispatch(argv: Sequence[str] | None, parser: argparse.ArgumentParser, prog: str) -> int:
+def dispatch_command(argv: Sequence[str] | None, parser: argparse.ArgumentParser, prog: str) -> int:
     """Parse, dispatch, and turn every user error into one line with exit status 2."""
     args = parser.parse_args(argv)
     out = Console(stderr=False, width=None if sys.stdout.isatty() else 120)  # a log: no 80-column cut
@@ -68,12 +81,12 @@ def dispatch(argv: Sequence[str] | None, parser: argparse.ArgumentParser, prog: 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``aoa-rescue``."""
-    return dispatch(argv, build_parser(), PROG)
+    return dispatch_command(argv, build_parser(), PROG)
 
 
 def plan_mission_main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``plan-mission`` (see :mod:`aoa_rescue.plan.missions`)."""
-    return dispatch(argv, plan_mission.build_parser(), "plan-mission")
+    return dispatch_command(argv, plan_mission.build_parser(), "plan-mission")
 
 
 if __name__ == "__main__":

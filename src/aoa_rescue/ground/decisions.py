@@ -68,16 +68,16 @@ def design(
 ) -> Design | None:
     """The stops to design after the data of stops 0…k (None while there is no bearing yet).
 
-    ``fixed_en_m`` (F, M, 2): stops after k already committed (the one being flown stays as planned);
-    the design starts after them. ``here_en_m`` (M, 2): where the explorers are when the first designed
-    stop begins (the last fixed stop, or stop k); ``planned_en_m`` (R, M, 2): the stops still planned
-    after the fixed ones (flown as they are while the bearing is ambiguous, except the first, which is
-placed to tell the bearing from its mirror). Each designed stop keeps
-    its radius on the plan's schedule and gets the direction of most information per second
-    (``science.adaptive.replan_stops``). With a target, and a one-pulse noise in the pulses' scatter
-    larger than the team's ``dtoa_sigma_m``, the plan is extended (up to ``max_stops`` stops in all) to
-    as many stops as the target needs at that noise (``science.adaptive.stops_to_target``), rather than
-    ending short of it."""
+        ``fixed_en_m`` (F, M, 2): stops after k already committed (the one being flown stays as planned);
+        the design starts after them. ``here_en_m`` (M, 2): where the explorers are when the first designed
+        stop begins (the last fixed stop, or stop k); ``planned_en_m`` (R, M, 2): the stops still planned
+        after the fixed ones (flown as they are while the bearing is ambiguous, except the first, which is
+    placed to tell the bearing from its mirror). Each designed stop keeps
+        its radius on the plan's schedule and gets the direction of most information per second
+        (``science.adaptive.replan_stops``). With a target, and a one-pulse noise in the pulses' scatter
+        larger than the team's ``dtoa_sigma_m``, the plan is extended (up to ``max_stops`` stops in all) to
+        as many stops as the target needs at that noise (``science.adaptive.stops_to_target``), rather than
+        ending short of it."""
     M = here_en_m.shape[0]
     fixed = np.zeros((0, M, 2)) if fixed_en_m is None else np.asarray(fixed_en_m, dtype=np.float64)
     data = team_stops(cfg, reports, k)

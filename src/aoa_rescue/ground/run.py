@@ -32,7 +32,7 @@ from aoa_rescue.plan.missions.output import MissionSet
 from aoa_rescue.plan.scenario import Scenario, parse_scenario
 from aoa_rescue.store import Store
 
-__all__ = ["DecisionReplay", "OperationResult", "Progress", "replay", "run_operation"]
+__all__ = ["DecisionReplay", "OperationResult", "Progress", "replay", "run_operation", "stored_estimate"]
 
 EARLY_DRAIN_S = 5.0  # a flight not followed to its end: vehicles still flying, the bus never quiet
 
@@ -169,26 +169,42 @@ def _waiting(e: Event) -> bool:
     return e.level == "info" and (e.key or "").startswith(("ready:", "fleet:"))
 
 
+def _store_file(db_path: Path) -> Path:
+    """The store of ``db_path`` (a directory means its ``operation.db``), or AoaRescueError."""
+    if db_path.is_dir():
+        db_path = db_path / "operation.db"
+    if not db_path.is_file():
+        raise AoaRescueError(f"{db_path}: no such store")
+    return db_path
+
+
+def _recorded(store: Store, db_path: Path) -> tuple[Scenario, str]:
+    """The scenario a store's operation flew and its planned stops (JSON), or AoaRescueError."""
+    if store.is_empty() and store.meta("scenario_toml") is None:
+        raise AoaRescueError(f"{db_path}: the store is empty (no operation was recorded in it)")
+    text, planned = store.meta("scenario_toml"), store.meta("planned_stops")
+    if text is None or planned is None:
+        raise AoaRescueError(f"{db_path}: no scenario recorded in this store (written by aoa-rescue run?)")
+    name = store.meta("scenario_name") or "replay"
+    return parse_scenario(tomllib.loads(text), source=str(db_path), name=name), planned
+
+
+def stored_estimate(db_path: Path) -> tuple[Scenario, OperationEstimate]:
+    """The scenario a store's operation flew and the estimate its reports give now."""
+    db_path = _store_file(db_path)
+    with Store(db_path) as store:
+        scenario, planned = _recorded(store, db_path)
+        return scenario, fuse(scenario, store.reports(), json.loads(planned))
+
+
 def replay(
     db_path: Path,
 ) -> tuple[OperationEstimate, list[dict[str, object]], list[DecisionReplay]]:
     """Recompute the estimates and the in-flight decisions from a store; return them with the last
     estimates stored per team."""
-    if db_path.is_dir():
-        db_path = db_path / "operation.db"
-    if not db_path.is_file():
-        raise AoaRescueError(f"{db_path}: no such store")
+    db_path = _store_file(db_path)
     with Store(db_path) as store:
-        if store.is_empty() and store.meta("scenario_toml") is None:
-            raise AoaRescueError(f"{db_path}: the store is empty (no operation was recorded in it)")
-        text, planned = store.meta("scenario_toml"), store.meta("planned_stops")
-        if text is None or planned is None:
-            raise AoaRescueError(
-                f"{db_path}: no scenario recorded in this store (written by aoa-rescue run?)"
-            )
-        scenario = parse_scenario(
-            tomllib.loads(text), source=str(db_path), name=store.meta("scenario_name") or "replay"
-        )
+        scenario, planned = _recorded(store, db_path)
         reports = store.reports()
         est = fuse(scenario, reports, json.loads(planned))
         last = {}

@@ -227,6 +227,16 @@ class SimulationConfig:
 
 
 @dataclass(frozen=True)
+class SearchConfig:
+    """Where the person may be (a disk: the prior of ``dispatch`` and the search-area regions) and where a
+    team may not set up (polygons of lat/lon); None: the first team's centre and reach."""
+
+    center: LatLon | None = None
+    radius_m: float | None = None
+    no_go: tuple[tuple[LatLon, ...], ...] = ()
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole operation: teams, broker, safety limits, simulation, and the design seed."""
 
@@ -238,6 +248,7 @@ class Scenario:
     seed: int
     tak: TakConfig = TakConfig()
     source_text: str = ""
+    search: SearchConfig = SearchConfig()
 
     def all_vehicles(self) -> Iterator[tuple[TeamConfig, VehicleConfig]]:
         """Every (team, vehicle) pair."""
@@ -613,6 +624,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
     )
     sim_r.finish()
     tak = _tak(top.sub("tak"))
+    search = _search(top.sub("search"))
     top.finish()
     if problems:
         raise ScenarioError(source, problems)
@@ -623,8 +635,39 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", name: str = "
         safety=safety,
         simulation=simulation,
         tak=tak,
+        search=search,
         seed=seed if seed is not None else 1,
     )
+
+
+def _search(r: _Reader | None) -> SearchConfig:
+    """``[search]``: ``center``, ``radius_m`` and ``no_go`` (an array of polygons, each an array of at
+    least three ``[lat_deg, lon_deg]``)."""
+    if r is None:
+        return SearchConfig()
+    center = _latlon(r.sub("center"))
+    radius = r.number("radius_m", positive=True, maximum=1e6)
+    polygons = []
+    for i, poly in enumerate(r.array("no_go")):
+        ok = isinstance(poly, list) and len(poly) >= 3
+        pts = []
+        for p in poly if ok else []:
+            if not (
+                isinstance(p, list)
+                and len(p) == 2
+                and all(isinstance(v, int | float) and math.isfinite(v) for v in p)
+                and -90 <= p[0] <= 90
+                and -180 <= p[1] <= 180
+            ):
+                ok = False
+                break
+            pts.append(LatLon(float(p[0]), float(p[1])))
+        if not ok:
+            r.fail(f"no_go[{i}]", "must be an array of at least three [lat_deg, lon_deg] points")
+        else:
+            polygons.append(tuple(pts))
+    r.finish()
+    return SearchConfig(center, radius, tuple(polygons))
 
 
 def _agents_down(r: _Reader, teams: list[TeamConfig]) -> tuple[str, ...]:

@@ -1,0 +1,228 @@
+"""``aoa-rescue dispatch``: where the next team should set up, from what an operation's store says so far.
+
+The teams' honest estimates (bearing, σ, the mirror of an ambiguous one) from their sites (each team's
+centre, where its CR hovers) and the scenario's search area (``[search]``) go to
+``science.dispatch.suggest``, in East/North metres about the search area's centre; the sites come back
+as latitude/longitude, with the expected 95 % area of the fix once that team has measured, and are
+written as GeoJSON, KML and a ``[[team]]`` fragment that ``plan-mission`` takes (its links to be edited).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.fusion.operation import OperationEstimate
+from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
+from aoa_rescue.ground.run import stored_estimate
+from aoa_rescue.plan.missions.maps import features_kml
+from aoa_rescue.plan.planning import plan_team
+from aoa_rescue.plan.scenario import LatLon, Scenario, TeamConfig
+from aoa_rescue.science.dispatch import Bearing, SearchArea, current_area_m2, posterior_samples, suggest
+
+__all__ = ["DispatchResult", "Suggestion", "dispatch", "write_dispatch"]
+
+
+@dataclass(frozen=True)
+class Suggestion:
+    """One suggested site, in the order the teams should go."""
+
+    rank: int
+    lat_deg: float
+    lon_deg: float
+    expected_area_m2: float
+    crossing_deg: float
+    distance_m: float  # from the posterior's mean
+
+
+@dataclass(frozen=True)
+class DispatchResult:
+    """The suggestion and what it rests on: the teams whose bearings count, those without one, the 95 %
+    area now, and the team the next ones are like (its predicted σ)."""
+
+    scenario: Scenario
+    used: tuple[str, ...]
+    ignored: tuple[str, ...]
+    now_area_m2: float
+    sites: tuple[Suggestion, ...]
+    like: TeamConfig
+    std_deg: float
+    estimate_lat_lon: tuple[float, float]
+
+    def to_json(self) -> dict[str, Any]:
+        """``dispatch --json``."""
+        return {
+            "bearings_used": list(self.used),
+            "teams_without_a_bearing": list(self.ignored),
+            "area_now_m2": round(self.now_area_m2, 1),
+            "like_team": self.like.name,
+            "predicted_std_deg": round(self.std_deg, 4),
+            "estimate": {"lat_deg": self.estimate_lat_lon[0], "lon_deg": self.estimate_lat_lon[1]},
+            "sites": [
+                {
+                    "rank": s.rank,
+                    "lat_deg": round(s.lat_deg, 7),
+                    "lon_deg": round(s.lon_deg, 7),
+                    "expected_area_m2": round(s.expected_area_m2, 1),
+                    "crossing_deg": round(s.crossing_deg, 1),
+                    "distance_m": round(s.distance_m, 1),
+                }
+                for s in self.sites
+            ],
+        }
+
+
+def _search_area(scenario: Scenario, ref: LatLon, first: TeamConfig) -> SearchArea:
+    s = scenario.search
+    c = s.center or first.center
+    e, n, _ = geodetic_to_enu(c.lat_deg, c.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
+    polys = []
+    for poly in s.no_go:
+        pts = []
+        for p in poly:
+            pe, pn, _ = geodetic_to_enu(p.lat_deg, p.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
+            pts.append((float(pe), float(pn)))
+        polys.append(tuple(pts))
+    return SearchArea(float(e), float(n), s.radius_m or first.range_max_m, tuple(polys))
+
+
+def _bearings(flown: Scenario, est: OperationEstimate, ref: LatLon) -> tuple[list[Bearing], list[str]]:
+    """The teams' estimates as bearings from their sites; the names of those without one."""
+    out, ignored = [], []
+    for t in flown.teams:
+        try:
+            e = est.team(t.name)
+        except StopIteration:
+            ignored.append(t.name)
+            continue
+        if e.status.value != "estimate" or not math.isfinite(e.std_deg):
+            ignored.append(t.name)
+            continue
+        se, sn, _ = geodetic_to_enu(t.center.lat_deg, t.center.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
+        out.append(
+            Bearing(
+                float(se),
+                float(sn),
+                e.bearing_deg,
+                e.std_deg,
+                t.range_min_m,
+                t.range_max_m,
+                e.mirror_bearing_deg,
+            )
+        )
+    return out, ignored
+
+
+def dispatch(
+    scenario: Scenario, db_path: Path, teams: int, like: str | None, seed: int = 1
+) -> DispatchResult:
+    """The next ``teams`` sites for teams like ``like`` (default: the scenario's first team), from the
+    store's estimates; AoaRescueError when the store has no bearing or the search area no site."""
+    flown, est = stored_estimate(db_path)
+    names = [t.name for t in scenario.teams]
+    if like is not None and like not in names:
+        raise AoaRescueError(f"--like {like!r}: not a team of the scenario ({', '.join(names)})")
+    template = next(t for t in scenario.teams if t.name == (like or names[0]))
+    ref = scenario.search.center or scenario.teams[0].center
+    area = _search_area(scenario, ref, scenario.teams[0])
+    bearings, ignored = _bearings(flown, est, ref)
+    if not bearings:
+        raise AoaRescueError(f"{db_path}: no team has a bearing yet: nothing to dispatch from")
+    std = plan_team(template, scenario.seed, scenario.simulation.pulse_period_s).predicted_std_deg
+    rng = np.random.default_rng(seed)
+    try:
+        sites = suggest(bearings, area, std, template.range_min_m, template.range_max_m, teams, rng)
+        x = posterior_samples(bearings, area, 2000, np.random.default_rng(seed + 1))
+    except ValueError as exc:
+        raise AoaRescueError(f"dispatch: {exc}") from None
+    mean = x.mean(axis=0)
+    lat0, lon0, _ = enu_to_geodetic(float(mean[0]), float(mean[1]), 0.0, ref.lat_deg, ref.lon_deg)
+    out = []
+    for i, s in enumerate(sites, 1):
+        lat, lon, _ = enu_to_geodetic(s.east_m, s.north_m, 0.0, ref.lat_deg, ref.lon_deg)
+        out.append(Suggestion(i, float(lat), float(lon), s.expected_area_m2, s.crossing_deg, s.distance_m))
+    return DispatchResult(
+        scenario,
+        tuple(b_name for b_name in (t.name for t in flown.teams) if b_name not in ignored),
+        tuple(ignored),
+        current_area_m2(bearings, x, area),
+        tuple(out),
+        template,
+        std,
+        (float(lat0), float(lon0)),
+    )
+
+
+def _geojson(r: DispatchResult) -> dict[str, Any]:
+    feats: list[dict[str, Any]] = [
+        {
+            "type": "Feature",
+            "geometry": {"type": "Point", "coordinates": [s.lon_deg, s.lat_deg]},
+            "properties": {
+                "kind": "suggested_site",
+                "name": f"next team {s.rank}",
+                "rank": s.rank,
+                "expected_area_m2": round(s.expected_area_m2, 1),
+                "crossing_deg": round(s.crossing_deg, 1),
+            },
+        }
+        for s in r.sites
+    ]
+    lat, lon = r.estimate_lat_lon
+    feats.append(
+        {
+            "type": "Feature",
+            "geometry": {"type": "Point", "coordinates": [lon, lat]},
+            "properties": {"kind": "posterior_mean", "name": "where the bearings so far point (mean)"},
+        }
+    )
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def _fragment(r: DispatchResult) -> str:
+    """``[[team]]`` tables for the suggested sites, like the template team, with fresh system ids."""
+    t = r.like
+    next_id = max(v.sysid for _, v in r.scenario.all_vehicles()) + 1
+    lines = [
+        "# Suggested by `aoa-rescue dispatch`: one [[team]] per site, like team "
+        f"{t.name!r}. Edit each vehicle's link before planning.",
+    ]
+    for s in r.sites:
+        size = f"stops = {t.stops}" if t.stops is not None else f"target_std_deg = {t.target_std_deg}"
+        lines += [
+            "",
+            "[[team]]",
+            f'name = "next-{s.rank}"',
+            f'formation = "{t.formation.value}"',
+            size,
+            f"radius_m = {t.radius_m}",
+            f"step_m = {t.step_m}",
+            f"dtoa_sigma_m = {t.dtoa_sigma_m}",
+            f"altitude_m = {t.altitude_m}",
+            f"hover_s = {t.hover_s}",
+            f"center = {{ lat_deg = {s.lat_deg:.7f}, lon_deg = {s.lon_deg:.7f} }}",
+            "vehicles = [",
+        ]
+        for v in t.vehicles:
+            lines.append(f'  {{ role = "{v.role.value}", sysid = {next_id}, link = "{v.link}" }},')
+            next_id += 1
+        lines.append("]")
+    return "\n".join(lines) + "\n"
+
+
+def write_dispatch(r: DispatchResult, out_dir: Path) -> list[Path]:
+    """``dispatch.geojson``, ``dispatch.kml`` and ``dispatch-teams.toml`` in ``out_dir``."""
+    import json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    doc = _geojson(r)
+    paths = [out_dir / "dispatch.geojson", out_dir / "dispatch.kml", out_dir / "dispatch-teams.toml"]
+    paths[0].write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    paths[1].write_text(features_kml(doc), encoding="utf-8")
+    paths[2].write_text(_fragment(r), encoding="utf-8")
+    return paths
