@@ -41,6 +41,18 @@ class Suggestion:
 
 
 @dataclass(frozen=True)
+class Picture:
+    """The suggestion in East/North metres about ``reference``: the posterior's samples, the bearings,
+    the search area and the sites (for ``dispatch.png``)."""
+
+    reference: LatLon
+    samples_en_m: np.ndarray
+    bearings: tuple[Bearing, ...]
+    area: SearchArea
+    sites_en_m: np.ndarray
+
+
+@dataclass(frozen=True)
 class DispatchResult:
     """The suggestion and what it rests on: the teams whose bearings count, those without one, the 95 %
     area now, and the team the next ones are like (its predicted σ)."""
@@ -53,6 +65,7 @@ class DispatchResult:
     like: TeamConfig
     std_deg: float
     estimate_lat_lon: tuple[float, float]
+    picture: Picture | None = None  # what the map of the suggestion draws
 
     def to_json(self) -> dict[str, Any]:
         """``dispatch --json``."""
@@ -155,6 +168,7 @@ def dispatch(
         template,
         std,
         (float(lat0), float(lon0)),
+        Picture(ref, x, tuple(bearings), area, np.array([[s.east_m, s.north_m] for s in sites])),
     )
 
 
@@ -216,7 +230,7 @@ def _fragment(r: DispatchResult) -> str:
 
 
 def write_dispatch(r: DispatchResult, out_dir: Path) -> list[Path]:
-    """``dispatch.geojson``, ``dispatch.kml`` and ``dispatch-teams.toml`` in ``out_dir``."""
+    """``dispatch.geojson``, ``dispatch.kml``, ``dispatch-teams.toml`` and the map ``dispatch.png``."""
     import json
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -225,4 +239,55 @@ def write_dispatch(r: DispatchResult, out_dir: Path) -> list[Path]:
     paths[0].write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     paths[1].write_text(features_kml(doc), encoding="utf-8")
     paths[2].write_text(_fragment(r), encoding="utf-8")
+    if r.picture is not None:
+        paths.append(out_dir / "dispatch.png")
+        _plot(r, r.picture, paths[-1])
     return paths
+
+
+def _plot(r: DispatchResult, p: Picture, path: Path) -> None:
+    """The map: where the bearings so far put the person (samples), each team's site and bearing, the
+    search area, and the suggested sites numbered with their expected 95 % area."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    a = p.area
+    t = np.linspace(0.0, 2.0 * math.pi, 200)
+    ax.plot(a.east_m + a.radius_m * np.sin(t), a.north_m + a.radius_m * np.cos(t), color="#888", lw=1)
+    for poly in a.no_go:
+        q = np.array([*poly, poly[0]])
+        ax.fill(q[:, 0], q[:, 1], color="#d33", alpha=0.25, label="no-go")
+    ax.scatter(
+        p.samples_en_m[:, 0],
+        p.samples_en_m[:, 1],
+        s=1,
+        color="#1f6fd1",
+        alpha=0.3,
+        label="where the person may be",
+    )
+    for b in p.bearings:
+        for deg in (b.bearing_deg, *(() if b.mirror_deg is None else (b.mirror_deg,))):
+            ax.plot(
+                [b.east_m, b.east_m + b.range_max_m * math.sin(math.radians(deg))],
+                [b.north_m, b.north_m + b.range_max_m * math.cos(math.radians(deg))],
+                color="#1f6fd1", lw=0.8,
+            )  # fmt: skip
+        ax.plot(b.east_m, b.north_m, "s", color="k")
+    for s, (e, n) in zip(r.sites, p.sites_en_m, strict=True):
+        ax.plot(e, n, "*", color="#e80", ms=14)
+        ax.annotate(
+            f"{s.rank}: {s.expected_area_m2:.0f} m²", (e, n), textcoords="offset points", xytext=(6, 6)
+        )
+    ax.set_aspect("equal")
+    ax.set_xlabel("East (m)")
+    ax.set_ylabel("North (m)")
+    ax.set_title(
+        f"next team sites (★, expected 95 % area after), bearings from {', '.join(r.used)}", fontsize=9
+    )
+    ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
