@@ -69,6 +69,7 @@ def test_dispatch_is_near_the_grid_search_and_beats_the_rule_of_thumb() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_dispatch_on_200_first_bearings() -> None:
     """Issue 23 §1's check: on 200 simulated first bearings its site's expected 95 % area is at most 10 %
     above the best of an exhaustive 50 m grid of sites (judged on fresh samples) in every case, and the

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from aoa_rescue.errors import AoaRescueError
-from aoa_rescue.fusion.operation import OperationEstimate
-from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
+from aoa_rescue.geodesy import enu_to_geodetic
+from aoa_rescue.ground.bearings import bearings_of, search_area_of, search_reference
 from aoa_rescue.ground.run import stored_estimate
 from aoa_rescue.plan.missions.maps import features_kml
 from aoa_rescue.plan.planning import plan_team
@@ -90,47 +90,6 @@ class DispatchResult:
         }
 
 
-def _search_area(scenario: Scenario, ref: LatLon, first: TeamConfig) -> SearchArea:
-    s = scenario.search
-    c = s.center or first.center
-    e, n, _ = geodetic_to_enu(c.lat_deg, c.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
-    polys = []
-    for poly in s.no_go:
-        pts = []
-        for p in poly:
-            pe, pn, _ = geodetic_to_enu(p.lat_deg, p.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
-            pts.append((float(pe), float(pn)))
-        polys.append(tuple(pts))
-    return SearchArea(float(e), float(n), s.radius_m or first.range_max_m, tuple(polys))
-
-
-def _bearings(flown: Scenario, est: OperationEstimate, ref: LatLon) -> tuple[list[Bearing], list[str]]:
-    """The teams' estimates as bearings from their sites; the names of those without one."""
-    out, ignored = [], []
-    for t in flown.teams:
-        try:
-            e = est.team(t.name)
-        except StopIteration:
-            ignored.append(t.name)
-            continue
-        if e.status.value != "estimate" or not math.isfinite(e.std_deg):
-            ignored.append(t.name)
-            continue
-        se, sn, _ = geodetic_to_enu(t.center.lat_deg, t.center.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
-        out.append(
-            Bearing(
-                float(se),
-                float(sn),
-                e.bearing_deg,
-                e.std_deg,
-                t.range_min_m,
-                t.range_max_m,
-                e.mirror_bearing_deg,
-            )
-        )
-    return out, ignored
-
-
 def dispatch(
     scenario: Scenario, db_path: Path, teams: int, like: str | None, seed: int = 1
 ) -> DispatchResult:
@@ -141,9 +100,9 @@ def dispatch(
     if like is not None and like not in names:
         raise AoaRescueError(f"--like {like!r}: not a team of the scenario ({', '.join(names)})")
     template = next(t for t in scenario.teams if t.name == (like or names[0]))
-    ref = scenario.search.center or scenario.teams[0].center
-    area = _search_area(scenario, ref, scenario.teams[0])
-    bearings, ignored = _bearings(flown, est, ref)
+    ref = search_reference(scenario)
+    area = search_area_of(scenario, ref)
+    bearings, ignored = bearings_of(flown, est, ref)
     if not bearings:
         raise AoaRescueError(f"{db_path}: no team has a bearing yet: nothing to dispatch from")
     std = plan_team(template, scenario.seed, scenario.simulation.pulse_period_s).predicted_std_deg

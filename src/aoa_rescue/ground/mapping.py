@@ -26,6 +26,7 @@ from aoa_rescue.fusion.fix import Fix
 from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.fusion.team import EstimateStatus, TeamEstimate
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
+from aoa_rescue.ground.regions import region_features
 from aoa_rescue.plan.missions.maps import emitter_feature, features_kml, team_features
 from aoa_rescue.plan.missions.output import MissionSet
 from aoa_rescue.plan.scenario import LatLon
@@ -173,6 +174,7 @@ def operation_geojson(
     for t in estimate.teams if estimate is not None else ():
         if t.status is EstimateStatus.ESTIMATE and math.isfinite(t.std_deg):
             feats += [_wedge(c, centers[t.team], fix, i) for i, c in enumerate(t.candidates())]
+    feats += region_features(ms.scenario, estimate)  # the search area for the people on foot
     if fix is not None:
         feats += _fix_features(fix)
     if operator is not None:

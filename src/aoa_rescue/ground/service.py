@@ -285,7 +285,14 @@ class Ground:
         self._collector_task = self._spawn(col.run(), "collector")
         if self.scenario.tak.url and not self.attached:  # one feed per operation: the driving ground's
             self.tak = await s.enter_async_context(
-                TakFeed(self.scenario.tak, self.scenario.teams, self.op, lambda: self.estimate, self.log)
+                TakFeed(
+                    self.scenario.tak,
+                    self.scenario.teams,
+                    self.op,
+                    lambda: self.estimate,
+                    self.log,
+                    scenario=self.scenario,
+                )
             )
         ctx = FleetContext(
             self.op,

@@ -10,6 +10,8 @@ UDP unicast or multicast, TCP, TLS with a client certificate):
 - each bearing: an ATAK drawing line (``u-d-f``) from the team's centre through the bearing, its two
   ``<link point=…/>`` vertices, out to ``mapping.WEDGE_REACH`` × the distance to the fix; the callsign
   says bearing ± σ, the remarks the 95 % interval and the stops behind it.
+- the search area for the people on foot: each outline of the 50 % and 95 % regions (``ground.regions``)
+  as a closed, filled ``u-d-f`` drawing shape, its callsign the level and the area.
 
 Every event is stale ``stale_s`` after it is sent, and unchanged ones are sent again every ``period_s``:
 a device drops an estimate within ``stale_s`` once the ground stops sending it. The uids carry the
@@ -29,6 +31,7 @@ from collections.abc import Callable
 from types import TracebackType
 from typing import Any
 
+import numpy as np
 import pytak
 
 from aoa_rescue.aio import cancel_and_wait, supervised
@@ -37,9 +40,11 @@ from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.fusion.team import EstimateStatus, TeamEstimate
 from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.ground.mapping import DEFAULT_WEDGE_M, WEDGE_REACH
-from aoa_rescue.plan.scenario import LatLon, TakConfig, TeamConfig
+from aoa_rescue.ground.regions import search_regions
+from aoa_rescue.plan.scenario import LatLon, Scenario, TakConfig, TeamConfig
+from aoa_rescue.science.region import Region
 
-__all__ = ["FIX_TYPE", "LINE_TYPE", "TakFeed", "bearing_event", "cot_events", "fix_event"]
+__all__ = ["FIX_TYPE", "LINE_TYPE", "TakFeed", "bearing_event", "cot_events", "fix_event", "region_event"]
 
 FIX_TYPE = "a-u-G"
 LINE_TYPE = "u-d-f"
@@ -48,6 +53,10 @@ CONNECT_TIMEOUT_S = 10.0
 RETRY_MAX_S = 30.0
 SETTLE_S = 2.0  # a connection closed sooner than this counts as refused (and is retried with back-off)
 LINE_ARGB = -23296  # opaque orange (0xFFFFA500) as the signed 32-bit integer ATAK's strokeColor wants
+REGION_ARGB = -14505438  # opaque green 0xFF22AA22
+REGION_FILL_ARGB = 0x4022AA22  # the 50 % region: green, a quarter opaque
+REGION_FILL_95_ARGB = 0x1A22AA22  # the 95 % region: fainter
+REGION_VERTICES = 64  # a CoT event stays well inside one UDP datagram
 
 
 def _point(lat_deg: float, lon_deg: float, ce_m: float = UNKNOWN) -> ET.Element:
@@ -128,10 +137,53 @@ def _range_m(a: LatLon, fix: Fix | None) -> float:
     return max(WEDGE_REACH * math.hypot(float(e), float(n)), 50.0)
 
 
+def region_event(region: Region, ref: LatLon, op: str, stale_s: float, part: int) -> ET.Element:
+    """One outline of a search-area region as an ATAK drawing shape: a closed ``u-d-f`` (the first vertex
+    repeated last), green, filled, at most ``REGION_VERTICES`` vertices; the callsign says its level and
+    area, as the map page does."""
+    ring = region.rings[part]
+    step = max(1, math.ceil(len(ring) / REGION_VERTICES))
+    pts = ring[::step]
+    lat, lon, _ = enu_to_geodetic(pts[:, 0], pts[:, 1], np.zeros(len(pts)), ref.lat_deg, ref.lon_deg)
+    lats, lons = np.atleast_1d(lat), np.atleast_1d(lon)
+    detail = pytak.cot_detail(flow_tag=False)
+    for la, lo in [*zip(lats, lons, strict=True), (lats[0], lons[0])]:
+        ET.SubElement(detail, "link", point=f"{float(la):.7f},{float(lo):.7f}")
+    ET.SubElement(detail, "strokeColor", value=str(REGION_ARGB))
+    ET.SubElement(
+        detail, "fillColor", value=str(REGION_FILL_ARGB if region.level < 0.9 else REGION_FILL_95_ARGB)
+    )
+    ET.SubElement(detail, "strokeWeight", value="2.0")
+    ET.SubElement(detail, "labels_on", value="true")
+    size = f"{region.area_m2 / 1e4:.2f} ha" if region.area_m2 >= 1e4 else f"{region.area_m2:.0f} m²"
+    ET.SubElement(detail, "contact", callsign=f"search area {region.level:.0%} ({size})")
+    pytak.add_remarks(
+        detail,
+        [
+            f"aoa-rescue {op}: the person is inside with probability {region.level:.0%} (from every bearing so far)"
+        ],
+    )
+    level = round(region.level * 100)
+    event: ET.Element = pytak.cot_event(
+        uid=f"aoa-rescue-{op}-search-{level}-{part}",
+        stale=max(int(stale_s), 1),
+        cot_type=LINE_TYPE,
+        how="m-f",
+        point=_point(float(lats.mean()), float(lons.mean())),
+        detail=detail,
+    )
+    return _stamped(event, max(int(stale_s), 1))
+
+
 def cot_events(
-    teams: tuple[TeamConfig, ...], estimate: OperationEstimate | None, op: str, stale_s: float
+    teams: tuple[TeamConfig, ...],
+    estimate: OperationEstimate | None,
+    op: str,
+    stale_s: float,
+    scenario: Scenario | None = None,
 ) -> list[bytes]:
-    """Every event for the estimate now: one line per team with a bearing, and the fix when there is one."""
+    """Every event for the estimate now: one line per team with a bearing, the fix when there is one, and
+    (given the scenario) the search area's regions."""
     if estimate is None:
         return []
     by_name = {t.name: t for t in teams}
@@ -143,6 +195,9 @@ def cot_events(
     ]
     if estimate.fix is not None:
         out.append(fix_event(estimate.fix, op, stale_s))
+    if scenario is not None:
+        ref, regions = search_regions(scenario, estimate)
+        out += [region_event(r, ref, op, stale_s, i) for r in regions for i in range(len(r.rings))]
     return [pytak.serialize_cot(e) for e in out]
 
 
@@ -160,8 +215,10 @@ class TakFeed:
         op: str,
         estimate: Callable[[], OperationEstimate | None],
         log: Callable[[str, str], None],
+        scenario: Scenario | None = None,
     ) -> None:
         self.config, self.teams, self.op, self.estimate, self.log = config, teams, op, estimate, log
+        self.scenario = scenario  # given: the search area's regions are sent too
         self.sent = 0  # events written
         self.looks = 0  # times the feed has looked at the estimate while connected
         self.failures = 0  # connection attempts or writes that failed
@@ -263,7 +320,7 @@ class TakFeed:
             est = self.estimate()
             self.looks += 1
             if est is not None and (est is not last or now - sent_at >= self.config.period_s):
-                for event in cot_events(self.teams, est, self.op, self.config.stale_s):
+                for event in cot_events(self.teams, est, self.op, self.config.stale_s, self.scenario):
                     await tx.send_data(event)
                     self.sent += 1
                 last, sent_at = est, now

@@ -181,9 +181,21 @@ def expected_area_m2(
 ) -> NDArray[np.float64]:
     """The expected 95 % area (m²) for each candidate site (C, 2), the information so far J (N, 2, 2)
     at the posterior's samples x (N, 2)."""
-    out = np.empty(len(sites_en_m))
-    for i, c in enumerate(np.atleast_2d(sites_en_m)):
-        out[i] = float(np.mean(_area(J + _one(x, c, std_deg, rmin, rmax), cap_m2)))
+    sites = np.atleast_2d(np.asarray(sites_en_m, dtype=np.float64))
+    out = np.empty(len(sites))
+    k0 = 1.0 / math.radians(std_deg) ** 2
+    for i in range(0, len(sites), 128):  # candidates in chunks: (chunk, N) arrays
+        d = x[None, :, :] - sites[i : i + 128, None, :]
+        r2 = np.maximum(np.sum(d * d, axis=2), 1e-6)
+        k = np.where((r2 >= rmin**2) & (r2 <= rmax**2), k0 / r2, 0.0)
+        ue, un = -d[..., 1] / np.sqrt(r2), d[..., 0] / np.sqrt(r2)  # across the line of sight
+        a = J[None, :, 0, 0] + k * ue * ue
+        b = J[None, :, 0, 1] + k * ue * un
+        c = J[None, :, 1, 1] + k * un * un
+        det = a * c - b * b
+        with np.errstate(divide="ignore"):
+            area = np.minimum(math.pi * Q95 / np.sqrt(np.maximum(det, 0.0)), cap_m2)
+        out[i : i + 128] = area.mean(axis=1)
     return out
 
 

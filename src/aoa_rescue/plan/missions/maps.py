@@ -122,6 +122,7 @@ _STYLES = {  # KML colours are aabbggrr: line, fill
     "planned": ("ffff9900", "00000000"),
     "track": ("ffff9900", "00000000"),
     "flown": ("ff00cc00", "00000000"),
+    "search_area": ("ff22aa22", "3322aa22"),
 }
 
 
@@ -141,6 +142,7 @@ def _name(p: dict[str, Any]) -> str:
         "ellipse": "fix 95 % ellipse",
         "operator": "operator",
         "emitter": "emitter (simulated)",
+        "search_area": f"search area {p.get('level', 0):.0%} ({p.get('area_m2', 0):.0f} m²)",
     }
     return names.get(kind, str(kind))
 

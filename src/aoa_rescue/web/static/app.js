@@ -28,7 +28,7 @@ let updates = 0;
 
 const COLORS = {
   center: "#333", stop: "#1f6fd1", planned: "#1f6fd1", flown: "#0a0", geofence: "#888",
-  wedge: "#ff8c00", fix: "#d00", ellipse: "#d00", operator: "#6a0dad", emitter: "#999",
+  wedge: "#ff8c00", fix: "#d00", ellipse: "#d00", operator: "#6a0dad", emitter: "#999", search_area: "#2a2",
 };
 
 function pathStyle(p) {
@@ -41,6 +41,7 @@ function pathStyle(p) {
   if (k === "geofence") Object.assign(s, { fill: false, weight: 1, dashArray: "6 6" });
   if (k === "planned") Object.assign(s, { weight: 1, dashArray: "3 5", opacity: 0.7 });
   if (k === "flown") Object.assign(s, { weight: 2.5 });
+  if (k === "search_area") Object.assign(s, { fillOpacity: p.level < 0.9 ? 0.25 : 0.1, weight: 1, dashArray: p.level < 0.9 ? null : "5 4" });
   return s;
 }
 
@@ -188,7 +189,13 @@ function draw(st) {
     basemap = L.tileLayer(`/tiles/{z}/{x}/{y}${QS}`, { minZoom: st.tiles.min_zoom, maxNativeZoom: st.tiles.max_zoom, maxZoom: 22 }).addTo(map);
   } else if (!st.tiles && !map.hasLayer(gridLayer)) gridLayer.addTo(map);
   features.clearLayers();
-  const gj = L.geoJSON(st.map, { style: f => pathStyle(f.properties), pointToLayer: pointLayer }).addTo(features);
+  const gj = L.geoJSON(st.map, {
+    style: f => pathStyle(f.properties), pointToLayer: pointLayer,
+    onEachFeature: (f, layer) => {  // the search area says its level and size
+      const p = f.properties;
+      if (p.kind === "search_area") layer.bindTooltip(`search area ${Math.round(p.level * 100)} %: ${p.area_m2 >= 1e4 ? (p.area_m2 / 1e4).toFixed(2) + " ha" : Math.round(p.area_m2) + " m²"}`);
+    },
+  }).addTo(features);
   vehicles.clearLayers();
   for (const v of st.vehicles) {
     if (v.lat_deg === null) continue;
