@@ -33,6 +33,7 @@ __all__ = [
     "Site",
     "current_area_m2",
     "expected_area_m2",
+    "log_likelihood",
     "posterior_samples",
     "rule_of_thumb",
     "suggest",
@@ -109,7 +110,7 @@ def _wedge(b: Bearing, n: int, rng: np.random.Generator) -> NDArray[np.float64]:
     return np.stack([b.east_m + r * np.sin(theta), b.north_m + r * np.cos(theta)], axis=1)
 
 
-def _log_likelihood(b: Bearing, x: NDArray[np.float64]) -> NDArray[np.float64]:
+def log_likelihood(b: Bearing, x: NDArray[np.float64]) -> NDArray[np.float64]:
     """log p(b | x) up to a constant: the bearing's Gaussian (the nearer of it and its mirror), −∞ out of
     the team's reach."""
     d = x - np.array([b.east_m, b.north_m])
@@ -134,7 +135,7 @@ def posterior_samples(
     proposals = _wedge(bearings[0], 20 * n, rng)
     logw = np.zeros(len(proposals))
     for b in bearings[1:]:
-        logw += _log_likelihood(b, proposals)
+        logw += log_likelihood(b, proposals)
     inside = np.hypot(proposals[:, 0] - area.east_m, proposals[:, 1] - area.north_m) <= area.radius_m
     logw = np.where(inside, logw, -np.inf)
     if not np.isfinite(logw).any():

@@ -22,7 +22,7 @@ import contourpy
 import numpy as np
 from numpy.typing import NDArray
 
-from aoa_rescue.science.dispatch import Bearing, SearchArea, _log_likelihood
+from aoa_rescue.science.dispatch import Bearing, SearchArea, log_likelihood
 
 __all__ = ["LEVELS", "Posterior", "Region", "posterior"]
 
@@ -102,7 +102,7 @@ def _log_unnormalised(
 ) -> NDArray[np.float64]:
     out = np.zeros(len(x))
     for b in bearings:
-        out += _log_likelihood(b, x)
+        out += log_likelihood(b, x)
     inside = np.hypot(x[:, 0] - area.east_m, x[:, 1] - area.north_m) <= area.radius_m
     return np.where(inside, out, -np.inf)
 
