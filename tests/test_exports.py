@@ -70,8 +70,13 @@ def test_geojson_features_read_by_shapely_have_the_right_geometry(demo: MissionS
         by_kind.setdefault(f["properties"]["kind"], []).append(f)
     assert {k: len(v) for k, v in by_kind.items()} == {
         "center": 3, "stop": 24, "planned": 6, "geofence": 3, "flown": 1,
-        "wedge": 3, "fix": 1, "ellipse": 1, "operator": 1, "emitter": 1,
+        "wedge": 3, "fix": 1, "ellipse": 1, "operator": 1, "emitter": 1, "search_area": 2,
     }  # fmt: skip
+    for f in by_kind["search_area"]:  # the search area: valid, counter-clockwise, its area as said
+        poly = shape(f["geometry"])
+        assert poly.is_valid and poly.exterior.is_ccw and poly.contains(Point(TARGET.lon_deg, TARGET.lat_deg))
+        area, _ = GEOD.geometry_area_perimeter(poly)
+        assert abs(area) == pytest.approx(f["properties"]["area_m2"], rel=0.05)
     assert sum(bool(f["properties"]["reached"]) for f in by_kind["stop"]) == 2
     target = Point(TARGET.lon_deg, TARGET.lat_deg)
     for w in by_kind["wedge"]:

@@ -18,6 +18,8 @@ from aoa_rescue.science.region import LEVELS, Region, posterior
 
 __all__ = ["region_features", "search_regions"]
 
+MAX_VERTICES = 240  # per outline: a map page and a KML stay light
+
 
 @functools.lru_cache(maxsize=32)
 def _regions(bearings: tuple[Bearing, ...], area: SearchArea) -> tuple[Region, ...]:
@@ -40,6 +42,23 @@ def search_regions(
     return ref, _regions(tuple(bearings), search_area_of(scenario, ref))
 
 
+def _ring(lon: np.ndarray, lat: np.ndarray) -> list[list[float]]:
+    """A closed, counter-clockwise (RFC 7946) ring at 7 decimals, at most ``MAX_VERTICES`` vertices and no
+    vertex repeated in a row (mapping tools drop those)."""
+    step = max(1, -(-len(lon) // MAX_VERTICES))
+    pts: list[list[float]] = []
+    for x, y in zip(lon[::step], lat[::step], strict=True):
+        p = [round(float(x), 7), round(float(y), 7)]
+        if not pts or p != pts[-1]:
+            pts.append(p)
+    if len(pts) > 1 and pts[0] == pts[-1]:
+        pts.pop()
+    twice_area = sum(a[0] * b[1] - b[0] * a[1] for a, b in zip(pts, pts[1:] + pts[:1], strict=True))
+    if twice_area < 0:
+        pts.reverse()
+    return [*pts, pts[0]] if pts else pts
+
+
 def region_features(scenario: Scenario, estimate: OperationEstimate | None) -> list[dict[str, Any]]:
     """One GeoJSON polygon per outline of each region, kind ``search_area``, with its level and area."""
     ref, regions = search_regions(scenario, estimate)
@@ -49,12 +68,9 @@ def region_features(scenario: Scenario, estimate: OperationEstimate | None) -> l
             lat, lon, _ = enu_to_geodetic(
                 ring[:, 0], ring[:, 1], np.zeros(len(ring)), ref.lat_deg, ref.lon_deg
             )
-            coords = [
-                [round(float(x), 7), round(float(y), 7)]
-                for x, y in zip(np.atleast_1d(lon), np.atleast_1d(lat), strict=True)
-            ]
-            if coords[0] != coords[-1]:
-                coords.append(coords[0])
+            coords = _ring(np.atleast_1d(lon), np.atleast_1d(lat))
+            if len(coords) < 4:
+                continue
             feats.append(
                 {
                     "type": "Feature",
