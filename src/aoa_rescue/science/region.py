@@ -27,7 +27,7 @@ from aoa_rescue.science.dispatch import Bearing, SearchArea, log_likelihood
 __all__ = ["LEVELS", "Posterior", "Region", "posterior"]
 
 LEVELS = (0.5, 0.95)
-N_R, N_THETA = 400, 160  # the grid of each pass
+N_R, N_THETA = 300, 160  # the grid of each pass (≈ 50 ms for three teams: once per new estimate)
 SPAN_SIGMAS = 6.0  # the first pass spans the sharpest bearing ± this many σ
 
 
