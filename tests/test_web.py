@@ -138,6 +138,7 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             label = await page.text_content("#fix")
             assert label is not None and "±" in label and "m (95 %)" in label
             assert await page.evaluate(VISIBLE_JS, "path.aoa-flown") == 6  # the CRs go up and down only
+            assert await page.evaluate(VISIBLE_JS, "path.aoa-search_area") >= 2  # the 50 % and 95 % regions
             # every explorer's stops reached: 4 each in bravo and charlie, alpha's until its target was met
             reached = sum(
                 len(set(v.reached) & set(v.mission.stop_seqs()))
