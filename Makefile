@@ -27,7 +27,9 @@ test: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
 
 # the rest: the long flights, the 20-kill and 50 k-flood versions, both dialects, third-party peers
+# (taky: a real TAK server for the TAK feed's test, needed by that test only)
 test-all: $(STAMP)
+	test -x $(BIN)/taky || $(BIN)/python -m pip install -q 'taky==0.10'
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m slow
 
 figures: $(STAMP)

@@ -4,9 +4,11 @@ UDP, TCP and TLS with a client certificate to local listeners, re-sent and recon
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import shutil
 import ssl
+import sys
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -299,3 +301,99 @@ def test_bad_adaptive_settings_are_named(key: str, says: str) -> None:
     with pytest.raises(ScenarioError) as e:
         parse_scenario(tomllib.loads(text), source="s.toml", name="s")
     assert any(p.startswith(says) for p in e.value.problems), e.value.problems
+
+
+def _taky() -> str | None:
+    """The taky TAK server's executable (``make test-all`` installs it into the venv), or None."""
+    here = Path(sys.executable).parent / "taky"
+    return str(here) if here.exists() else shutil.which("taky")
+
+
+def _free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(_taky() is None, reason="taky not installed (make test-all installs it)")
+@pytest.mark.parametrize("mode", ["tcp", pytest.param("tls", marks=needs_openssl)])
+async def test_a_real_tak_server_relays_our_events_to_another_client(
+    demo: MissionSet, tmp_path: Path, mode: str
+) -> None:
+    """Issue 23 §4: taky (a TAK server from PyPI) on 127.0.0.1, over TCP and over TLS with client
+    certificates. Our feed connects as a client; a second client, connected first, receives through the
+    server every bearing, the fix and the search area's shapes, and takproto decodes them."""
+    import subprocess
+
+    taky = _taky()
+    assert taky is not None
+    port, mon = _free_tcp_port(), _free_tcp_port()
+    c = make_certs(tmp_path) if mode == "tls" else {}
+    ssl_section = (
+        "enabled = true\nclient_cert_required = true\n"
+        f"ca = {c['ca.pem']}\nca_key = {c['ca.key']}\ncert = {c['server.pem']}\nkey = {c['server.key']}\n"
+        f"cert_db = {tmp_path / 'cert-db.txt'}\n"
+        if c
+        else "enabled = false\n"
+    )
+    (tmp_path / "taky.conf").write_text(
+        f"[taky]\nhostname = 127.0.0.1\nnode_id = TEST\nbind_ip = 127.0.0.1\nroot_dir = {tmp_path}\n\n"
+        f"[cot_server]\nport = {port}\nmon_ip = 127.0.0.1\nmon_port = {mon}\n\n"
+        f"[dp_server]\nupload_path = {tmp_path / 'dp'}\n\n[ssl]\n{ssl_section}"
+    )
+    log = (tmp_path / "taky.log").open("w")
+    server = subprocess.Popen([taky, "-c", str(tmp_path / "taky.conf"), "-l", "info"], stdout=log, stderr=log)
+    try:
+        await until(
+            lambda: (
+                f"Listening for {'ssl' if c else 'tcp'} on 127.0.0.1:{port}"
+                in (tmp_path / "taky.log").read_text()
+            )
+        )
+        client_ctx = None
+        if c:
+            client_ctx = ssl.create_default_context(cafile=str(c["ca.pem"]))
+            client_ctx.load_cert_chain(c["client.pem"], c["client.key"])
+        reader, writer = await asyncio.open_connection("127.0.0.1", port, ssl=client_ctx)
+        est = _estimate(demo, std_deg=0.5)
+        cfg = TakConfig(
+            url=f"{mode}://127.0.0.1:{port}",
+            stale_s=30,
+            period_s=1.0,
+            cert_file=str(c["client.pem"]) if c else None,
+            key_file=str(c["client.key"]) if c else None,
+            ca_file=str(c["ca.pem"]) if c else None,
+        )
+        got = Listener()
+        want = {f"aoa-rescue-op7-bearing-{t.name}" for t in demo.scenario.teams} | {"aoa-rescue-op7-fix"}
+        want |= {"aoa-rescue-op7-search-50-0", "aoa-rescue-op7-search-95-0"}
+
+        def uids() -> set[str]:
+            return {decode(e).cotEvent.uid for e in got.events}
+
+        async with TakFeed(
+            cfg, demo.scenario.teams, "op7", lambda: est, lambda _l, _t: None, scenario=demo.scenario
+        ):
+            deadline = time.monotonic() + 30
+            while not want <= uids():
+                assert time.monotonic() < deadline, (uids(), (tmp_path / "taky.log").read_text()[-2000:])
+                with contextlib.suppress(TimeoutError):
+                    got.feed(await asyncio.wait_for(reader.read(65536), 1.0))
+        writer.close()
+        events = {decode(e).cotEvent.uid: decode(e).cotEvent for e in got.events}
+        fix = events["aoa-rescue-op7-fix"]
+        assert (fix.lat, fix.lon) == pytest.approx((TARGET.lat_deg, TARGET.lon_deg), abs=2e-7)
+        shape_ = events["aoa-rescue-op7-search-95-0"]
+        links = [x.get("point") for x in ET.fromstring(f"<d>{shape_.detail.xmlDetail}</d>").iter("link")]
+        assert len(links) > 8 and links[0] == links[-1]
+    finally:
+        server.terminate()
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(10)
+        log.close()
