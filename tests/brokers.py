@@ -15,12 +15,23 @@ MOSQUITTO = shutil.which("mosquitto") or (
 )
 
 
+def bridge_conf(to_port: int, name: str) -> str:
+    """A mosquitto bridge to the broker on ``to_port`` carrying every operation topic both ways at QoS 1,
+    its session kept (``cleansession false``) so messages queue while the link is down: what
+    ``docs/field.md`` gives a team's laptop toward the command post."""
+    return (
+        f"\nconnection {name}\naddress 127.0.0.1:{to_port}\ntopic aoa/v2/# both 1\n"
+        f"cleansession false\nclientid {name}\nrestart_timeout 1 2\nnotifications false\n"
+    )
+
+
 class Mosquitto:
     """A mosquitto process bound to 127.0.0.1 that can be stopped and restarted on the same port and store."""
 
-    def __init__(self, workdir: Path, *, durable: bool = False) -> None:
+    def __init__(self, workdir: Path, *, durable: bool = False, extra: str = "") -> None:
         self.port = free_tcp_port()
         self.dir = workdir
+        workdir.mkdir(parents=True, exist_ok=True)
         self.conf = workdir / "mosquitto.conf"
         # durable: save after every change (autosave_on_changes), so a SIGKILL loses no acknowledged message
         self.conf.write_text(
@@ -28,6 +39,7 @@ class Mosquitto:
             f"persistence_location {workdir}/\nautosave_interval 1\nmax_queued_messages 100000\n"
             + ("autosave_on_changes true\n" if durable else "")
             + "log_dest none\n"
+            + extra  # e.g. a bridge (``bridge_conf``)
         )
         self.proc: subprocess.Popen[bytes] | None = None
 

@@ -5,7 +5,9 @@ collector subscribes with a persistent session whose client id is the operation'
 (``aoa-ground-<op>``), so the broker keeps the operation's reports while it is away and no other
 operation's; before it takes that id it checks the operation's retained ground status and refuses to
 start when another live ground station holds it (:class:`GroundConflictError`). An observer (``read_only``)
-uses a clean session with an id unique to its process and publishes nothing.
+uses a clean session with an id unique to its process and publishes nothing; one given an
+``observer_session`` (a command post's collector behind a bridge) keeps a persistent session under that
+name, so the broker queues what arrives while it is away.
 
 Acknowledged means stored. aiomqtt 2.5 has no manual acknowledgement, so the collector switches its paho
 client to paho's own (``manual_ack_set``) and acknowledges each QoS 1 message only after the transaction
@@ -178,6 +180,7 @@ class Collector:
         read_only: bool = False,
         stop_range: dict[str, int] | None = None,
         follow_gnss: bool = True,
+        observer_session: str | None = None,
     ) -> None:
         self.scenario, self.store, self.address, self.planned = scenario, store, address, planned_stops
         # the stops a report may name: the missions' (a team that ended its measuring early still has the
@@ -192,6 +195,11 @@ class Collector:
         self.read_only = read_only
         token = secrets.token_hex(4)
         self.client_id = f"aoa-watch-{os.getpid()}-{token}" if read_only else f"aoa-ground-{op}"
+        # an observer that must miss nothing while it is away (a command post behind a bridge) keeps a
+        # persistent session under its own name; a console's watch needs none
+        self.persistent = not read_only or observer_session is not None
+        if read_only and observer_session is not None:
+            self.client_id = f"aoa-watch-{op}-{observer_session}"
         self.claim = {
             "state": "online",
             "pid": os.getpid(),
@@ -515,7 +523,7 @@ class Collector:
         if not self.read_only:
             offline = self._claim_payload("offline")
             will = aiomqtt.Will(ground_status_topic(self.op), offline, qos=1, retain=True)
-        c = self.address.client(self.client_id, clean_session=self.read_only, will=will)
+        c = self.address.client(self.client_id, clean_session=not self.persistent, will=will)
         # aiomqtt 2.5 acknowledges on receipt; paho's manual acknowledgement lets us ack after the commit
         c._client.manual_ack_set(True)
         return c

@@ -15,6 +15,8 @@ OP_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 def cmd_collect(args: argparse.Namespace, console: Console) -> int:
     """The collector alone, as its own process: one operation's reports from a named broker into a store."""
+    if args.observe is not None and not re.fullmatch(r"[a-z0-9_-]{1,32}", args.observe):
+        raise UserError(f"--observe must be 1–32 lowercase letters, digits, '-' or '_', got {args.observe!r}")
     import asyncio
     import time
 
@@ -54,8 +56,11 @@ def cmd_collect(args: argparse.Namespace, console: Console) -> int:
             started_s=started,
             keys=keys,
             allow_unsigned=scenario.bus.allow_unsigned,
+            read_only=args.observe is not None,
+            observer_session=args.observe,
         )
-        console.print(f"collecting operation {op} from {address.url} into {args.db}", highlight=False)
+        role = f" as observer {args.observe!r} (the team's ground drives)" if args.observe else ""
+        console.print(f"collecting operation {op} from {address.url} into {args.db}{role}", highlight=False)
         asyncio.run(_collect(col, console))
     return 0
 
@@ -107,4 +112,10 @@ def add_parser(sub: Any) -> None:
     k.add_argument("--op", help="the operation id (taken from the store when it has one)")
     k.add_argument("--broker", help="mqtt://HOST[:PORT] (overrides the scenario's)")
     k.add_argument("--started-s", type=float, help="when the operation started (Unix s; default now)")
+    k.add_argument(
+        "--observe",
+        metavar="NAME",
+        help="collect without claiming the operation (a command post behind a bridge: the team's ground "
+        "drives), under a persistent session of this name so the broker keeps what arrives meanwhile",
+    )
     k.set_defaults(func=cmd_collect)
