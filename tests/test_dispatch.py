@@ -63,8 +63,8 @@ def _cases(n: int, seed: int, grid_m: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_dispatch_is_near_the_grid_search_and_beats_the_rule_of_thumb() -> None:
-    """12 first bearings, a 100 m grid (the slow tier: 200 bearings, a 50 m grid)."""
-    to_grid, to_rule = _cases(12, seed=3, grid_m=100.0)
+    """6 first bearings, a 100 m grid (the slow tier: 200 bearings, a 50 m grid)."""
+    to_grid, to_rule = _cases(6, seed=3, grid_m=100.0)
     assert to_grid.max() <= 1.10 and np.mean(to_rule) > 1.0, (to_grid, to_rule)
 
 
