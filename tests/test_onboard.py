@@ -325,8 +325,9 @@ def test_a_failed_receiver_is_said_through_the_autopilot_while_the_team_flies(tm
     """er1's UWB receiver cannot be opened; the operator flies it anyway (``--fly-without alpha/er1``, said
     as a warning; without it the start is refused, tested in ``test_field.py``): its agent
     says so in a STATUSTEXT to its autopilot, the fake vehicle routes it to the ground station as ArduPilot
-    routes between its ports, and ``run`` prints it while the team flies, with the stops that brought no
-    reports; the result is incomplete (exit 1)."""
+    routes between its ports, and ``run`` prints it while the team flies; er1's stops raise no
+    missing-report error (the operator chose to fly it without measuring, and was told), and the result
+    is incomplete, naming er1 as flown without measuring (exit 1)."""
     with field_of(tmp_path) as f:
         f.agents["er1"].kill()
         f.agents["er1"].wait(10)
@@ -338,7 +339,7 @@ def test_a_failed_receiver_is_said_through_the_autopilot_while_the_team_flies(tm
         said = [e["text"] for e in doc["events"]]
         routed = [t for t in said if "AOA er1: receiver: cannot open" in t]
         assert routed and routed[0].startswith("alpha/er1 (sysid 2): "), said
-        assert any("er1 (sysid 2): no reports for stop 1" in t for t in said), said
-        assert "AOA er1: receiver: cannot open" in err and "no reports for stop 1" in err  # as it flew
-        assert doc["complete"] is False and doc["silent"] == ["alpha/er1"]
+        assert not any("no reports for stop" in t for t in said), said
+        assert "AOA er1: receiver: cannot open" in err  # as it flew
+        assert doc["complete"] is False and doc["unmeasured"] == ["alpha/er1"] and doc["silent"] == []
         assert any("alpha/er1 (sysid 2): flies without measuring (receiver" in t for t in said), said

@@ -21,6 +21,11 @@ Key = tuple[str, str]  # (team, vehicle)
 STATUS_OFF_AFTER_S = 10.0  # the statuses' GNSS time corrects the collector's clock beyond this
 
 
+MEASURING_TRANSIENT = frozenset({"no mission downloaded", "not in an operation"})
+# … an agent between operations or re-downloading its mission (after every re-plan): said as info; one
+# that stays so is refused at the start (``ground.commands``) or said on evidence in flight (``inflight``)
+
+
 class StatusBook:
     """Every vehicle's last status (module docstring); counts go into the collector's ``counts``."""
 
@@ -70,7 +75,11 @@ class StatusBook:
             self.fields[key] = {str(k)[:20]: str(v)[:60] for k, v in list(health.items())[:8]}
             text = ", ".join(f"{str(k)[:20]}: {str(v)[:60]}" for k, v in sorted(health.items(), key=str)[:5])
             if self.health.get(key) != text:
-                bad = any(str(v) != "ok" for k, v in health.items() if k != "mission")  # a name, not a state
+                bad = any(  # "mission" is a name, not a state; a download under way is not a fault
+                    str(v) != "ok" and not (k == "measuring" and v in MEASURING_TRANSIENT)
+                    for k, v in health.items()
+                    if k != "mission"
+                )
                 self.on_event("warning" if bad else "info", f"{key[0]}/{key[1]} {text}")
             self.health[key] = text
 
