@@ -142,3 +142,5 @@ def test_the_dispatch_command_prints_writes_and_plans(
     assert "--like 'zulu': not a team of the scenario" in capsys.readouterr().err
     assert main(["dispatch", str(scenario), "--store", str(tmp_path / "none.db")]) == 2
     assert "no such store" in capsys.readouterr().err
+    assert main(["dispatch", str(scenario), "--store", str(db), "--teams", "0"]) == 2
+    assert "--teams must be 1–10, got 0" in capsys.readouterr().err

@@ -128,6 +128,14 @@ def test_defaults_and_types() -> None:
         ("safety", {"max_altitude_m": -5}, "safety.max_altitude_m: must be positive, got -5"),
         ("bus", {"broker": "http://x"}, "bus.broker: must be empty (embedded broker) or mqtt://HOST[:PORT]"),
         ("simulation", {"speedup": 5000}, "simulation.speedup: must be ≤ 1000, got 5000"),
+        ("search", {"radius_m": -1}, "search.radius_m: must be positive, got -1"),
+        (
+            "search",
+            {"no_go": [[[46.5, 6.6], [46.6, 6.6]]]},
+            "search.no_go[0]: must be an array of at least three [lat_deg, lon_deg] points",
+        ),
+        ("search", {"no_go": [[[46.5, 6.6], [46.6, 6.6], [95.0, 6.7]]]}, "search.no_go[0]: must be an array"),
+        ("search", {"colour": "red"}, "search.colour: unknown key"),
         (
             "simulation",
             {"agents_down": ["alpha/er9"]},

@@ -152,15 +152,23 @@ def _information(bearings: Sequence[Bearing], x: NDArray[np.float64]) -> NDArray
     return J
 
 
+def _across(
+    d: NDArray[np.float64], std_deg: float, rmin: float, rmax: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """For lines of sight ``d`` (…, 2): the information weight 1/(σ² r²) (zero out of reach) and the unit
+    vector across each line, East and North parts: J = k u⊥u⊥ᵀ."""
+    r2 = np.maximum(np.sum(d * d, axis=-1), 1e-6)
+    k = np.where((r2 >= rmin**2) & (r2 <= rmax**2), 1.0 / (math.radians(std_deg) ** 2 * r2), 0.0)
+    r = np.sqrt(r2)
+    return k, -d[..., 1] / r, d[..., 0] / r
+
+
 def _one(
     x: NDArray[np.float64], site: NDArray[np.float64], std_deg: float, rmin: float, rmax: float
 ) -> NDArray[np.float64]:
     """J of one bearing from ``site`` at each x (zero out of its reach)."""
-    d = x - site
-    r2 = np.maximum(np.sum(d * d, axis=1), 1e-6)
-    u = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.sqrt(r2)[:, None]  # across the line of sight
-    k = 1.0 / (math.radians(std_deg) ** 2 * r2)
-    k = np.where((r2 >= rmin**2) & (r2 <= rmax**2), k, 0.0)
+    k, ue, un = _across(x - site, std_deg, rmin, rmax)
+    u = np.stack([ue, un], axis=1)
     return np.asarray(k[:, None, None] * u[:, :, None] * u[:, None, :])
 
 
@@ -184,19 +192,13 @@ def expected_area_m2(
     at the posterior's samples x (N, 2)."""
     sites = np.atleast_2d(np.asarray(sites_en_m, dtype=np.float64))
     out = np.empty(len(sites))
-    k0 = 1.0 / math.radians(std_deg) ** 2
     for i in range(0, len(sites), 128):  # candidates in chunks: (chunk, N) arrays
-        d = x[None, :, :] - sites[i : i + 128, None, :]
-        r2 = np.maximum(np.sum(d * d, axis=2), 1e-6)
-        k = np.where((r2 >= rmin**2) & (r2 <= rmax**2), k0 / r2, 0.0)
-        ue, un = -d[..., 1] / np.sqrt(r2), d[..., 0] / np.sqrt(r2)  # across the line of sight
-        a = J[None, :, 0, 0] + k * ue * ue
-        b = J[None, :, 0, 1] + k * ue * un
-        c = J[None, :, 1, 1] + k * un * un
-        det = a * c - b * b
-        with np.errstate(divide="ignore"):
-            area = np.minimum(math.pi * Q95 / np.sqrt(np.maximum(det, 0.0)), cap_m2)
-        out[i : i + 128] = area.mean(axis=1)
+        k, ue, un = _across(x[None, :, :] - sites[i : i + 128, None, :], std_deg, rmin, rmax)
+        Jc = np.stack(
+            [np.stack([k * ue * ue, k * ue * un], axis=-1), np.stack([k * ue * un, k * un * un], axis=-1)],
+            axis=-2,
+        )
+        out[i : i + 128] = _area(J[None] + Jc, cap_m2).mean(axis=1)
     return out
 
 

@@ -87,12 +87,17 @@ def _static_stops(kind: str, sigma_m: float, target_deg: float) -> np.ndarray:
 
 
 def _assured_stops(
-    kind: str, sigma_m: float, target_deg: float, legs: Callable[[np.ndarray], np.ndarray], seed: int
+    kind: str,
+    sigma_m: float,
+    target_deg: float,
+    legs: Callable[[np.ndarray], np.ndarray],
+    seed: int,
+    start: int,
 ) -> np.ndarray:
     """The static plan a crew sure of its noise only within ``TRUE_FACTORS`` would fly: the smallest K
     whose operations meet the target (by their own honest interval) in at least ``ASSURANCE`` of
-    ``ASSURANCE_OPERATIONS`` seeded operations at the largest true noise (and so at every smaller one)."""
-    start = _static_stops(kind, sigma_m, target_deg).shape[0]
+    ``ASSURANCE_OPERATIONS`` seeded operations at the largest true noise (and so at every smaller one),
+    searched from ``start`` (the planned-noise plan's K)."""
     worst = sigma_m * max(TRUE_FACTORS)
     for K in range(start, MAX_STATIC + 1):
         X = _designed(kind, sigma_m, K)
@@ -122,7 +127,8 @@ def run_adaptive_study(
         key = (kind, target, planned)
         if (*key, "static") not in plans:
             plans[(*key, "static")] = plans[(*key, "adaptive")] = _static_stops(kind, planned, target)
-            plans[(*key, "assured")] = _assured_stops(kind, planned, target, legs, seed)
+            start = plans[(*key, "static")].shape[0]
+            plans[(*key, "assured")] = _assured_stops(kind, planned, target, legs, seed, start)
         for j, method in enumerate(METHODS):
             cfg = AdaptiveConfig(
                 plans[(*key, method)], RADIUS_M, STEP_M, planned, planned * factor, PULSES, target, HOVER_S,
