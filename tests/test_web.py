@@ -46,6 +46,16 @@ VISIBLE_JS = """(sel) => [...document.querySelectorAll(sel)].filter(e => {
   return (r.width > 0 || r.height > 0) && r.right >= m.left && r.left <= m.right && r.bottom >= m.top && r.top <= m.bottom;
 }).length"""
 
+ZOOM_TO_SEARCH_AREA_JS = """() => {
+  let b = null;
+  features.eachLayer(g => g.eachLayer(l => {
+    if (l.feature && l.feature.properties.kind === "search_area") b = b ? b.extend(l.getBounds()) : L.latLngBounds([l.getBounds()]);
+  }));
+  if (b === null) return null;
+  map.fitBounds(b, { animate: false, maxZoom: 22 });
+  return map.getZoom();
+}"""
+
 
 async def until_page(page: Any, js: str, arg: object = None, timeout_s: float = 60.0) -> None:
     """Poll a page expression until truthy (the page's CSP forbids Playwright's eval-based waits)."""
@@ -138,7 +148,6 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             label = await page.text_content("#fix")
             assert label is not None and "±" in label and "m (95 %)" in label
             assert await page.evaluate(VISIBLE_JS, "path.aoa-flown") == 6  # the CRs go up and down only
-            assert await page.evaluate(VISIBLE_JS, "path.aoa-search_area") >= 2  # the 50 % and 95 % regions
             # every explorer's stops reached: 4 each in bravo and charlie, alpha's until its target was met
             reached = sum(
                 len(set(v.reached) & set(v.mission.stop_seqs()))
@@ -148,6 +157,10 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             assert reached >= 2 * (4 + 4 + 2)
             assert await page.evaluate(VISIBLE_JS, "path.aoa-reached") == reached
             assert await page.text_content("#conn") == "live"
+            # the 50 % and 95 % regions: a pixel or two at the fitted zoom, so zoom to them as a person would
+            zoom = await page.evaluate(ZOOM_TO_SEARCH_AREA_JS)
+            assert zoom is not None and zoom > 16, zoom
+            await until_page(page, f"() => ({VISIBLE_JS})('path.aoa-search_area') >= 2", timeout_s=10)
             shot = tmp_path / "map.png"
             await page.screenshot(path=str(shot))
             assert shot.stat().st_size > 20_000
