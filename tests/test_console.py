@@ -93,6 +93,12 @@ async def test_console_runs_the_demo_from_the_keyboard(tmp_path: Path) -> None:
             )
         assert "fix 46.52" in text and "you→fix" in text and " plan " in text
         assert re.search(r" σ    (\d\.\d\d ){3}\d\.\d\d", text), text  # σ after each of the 4 stops
+        # the next team's site, on top of the panel: n accepts it (its files beside the missions)
+        await until(pilot, lambda: "next team" in str(app.query_one("#estimate", Static).render()), 15)
+        assert "n accept · d dismiss" in str(app.query_one("#estimate", Static).render())
+        await pilot.press("n")
+        await until(pilot, lambda: (out / "dispatch-teams.toml").is_file(), 15)
+        assert any(e.startswith("accepted: next team's site") for e in events(app))
         await pilot.press("m")
         await until(pilot, lambda: "X fix" in str(app.query_one("#estimate", Static).render()), 5)
         shown = str(app.query_one("#estimate", Static).render())

@@ -144,3 +144,44 @@ def test_the_dispatch_command_prints_writes_and_plans(
     assert "no such store" in capsys.readouterr().err
     assert main(["dispatch", str(scenario), "--store", str(db), "--teams", "0"]) == 2
     assert "--teams must be 1–10, got 0" in capsys.readouterr().err
+
+
+async def test_the_live_suggestion_follows_the_bearings_and_is_accepted_or_dismissed(tmp_path: Path) -> None:
+    """``ground.next_site``, what the console and the map page show: computed off the event loop for each
+    new bearing, hidden once dismissed until a bearing changes, its files written when accepted."""
+    from aoa_rescue.fusion.operation import fuse
+    from aoa_rescue.ground.events import EventLog
+    from aoa_rescue.ground.next_site import NextSite
+    from aoa_rescue.ground.run import stored_estimate
+
+    scenario_path, db = _store(tmp_path)
+    s = load_scenario(scenario_path)
+    flown, est = stored_estimate(db)
+    log = EventLog()
+    ns = NextSite(s, tmp_path / "out", log)
+    empty = fuse(flown, [], {"alpha": 4})  # no bearing yet: nothing to suggest
+    ns.update(empty)
+    await ns.wait_idle()
+    assert ns.shown() is None and ns.describe() is None
+    assert not await ns.accept() and not ns.dismiss()  # said as warnings, nothing written
+    assert [e.level for e in log.events] == ["warning", "warning"]
+    ns.update(est)
+    await ns.wait_idle()
+    r = ns.shown()
+    assert r is not None and r.used == ("alpha",) and len(r.sites) == 1
+    assert r.sites[0].expected_area_m2 < r.now_area_m2
+    line = ns.describe()
+    assert line is not None and "next team's site" in line and "crossing at" in line and "→" in line
+    assert ns.dismiss() and ns.shown() is None
+    ns.update(est)  # the same bearing: still dismissed
+    await ns.wait_idle()
+    assert ns.shown() is None
+    moved = replace(est, teams=tuple(replace(t, phi_rad=t.phi_rad + math.radians(5.0)) for t in est.teams))
+    ns.update(moved)  # a changed bearing suggests again, from where it now points
+    await ns.wait_idle()
+    again = ns.shown()
+    assert again is not None and again.sites[0] != r.sites[0]
+    assert await ns.accept() and ns.accepted
+    for name in ("dispatch.geojson", "dispatch.kml", "dispatch-teams.toml", "dispatch.png"):
+        assert (tmp_path / "out" / name).is_file(), name
+    assert "dispatch-teams.toml" in log.events[-1].text and log.events[-1].text.startswith("accepted: ")

@@ -157,6 +157,20 @@ async def test_the_map_page_in_chromium_drives_the_demo_and_shows_wedges_and_the
             assert reached >= 2 * (4 + 4 + 2)
             assert await page.evaluate(VISIBLE_JS, "path.aoa-reached") == reached
             assert await page.text_content("#conn") == "live"
+            # the next team's site: a suggestion with its marker, accepted from its own button
+            await until_page(
+                page,
+                "() => document.getElementById('next-site').textContent.startsWith('next team')",
+                timeout_s=15,
+            )
+            assert await page.evaluate(VISIBLE_JS, "path.aoa-suggested_site") == 1
+            await page.click("#act-accept_site")
+            await until(lambda: (tmp_path / "out" / "dispatch-teams.toml").is_file(), 15)
+            await until_page(
+                page,
+                "() => document.getElementById('next-site').textContent.endsWith('(accepted)')",
+                timeout_s=10,
+            )
             # the 50 % and 95 % regions: a pixel or two at the fitted zoom, so zoom to them as a person would
             zoom = await page.evaluate(ZOOM_TO_SEARCH_AREA_JS)
             assert zoom is not None and zoom > 16, zoom
@@ -265,7 +279,10 @@ async def test_the_page_guards_its_actions_and_its_data(tmp_path: Path) -> None:
         assert st["tiles"] == {"min_zoom": 2, "max_zoom": 3} and not st["read_only"]
         kinds = {f["properties"]["kind"] for f in st["map"]["features"]}
         assert {"center", "stop", "planned", "geofence"} <= kinds
-        assert [a["name"] for a in st["actions"]] == ["upload", "start", "hold", "rtl", "export"]
+        fleet_actions = ["upload", "start", "hold", "rtl", "export"]
+        assert [a["name"] for a in st["actions"]] == [*fleet_actions, "accept_site", "dismiss_site"]
+        assert [a["panel"] for a in st["actions"]] == ["fleet"] * 5 + ["next_site"] * 2
+        assert st["next_site"] is None  # no bearing yet: nothing suggested
         # a DNS-rebinding page (Host: evil.example) and a cross-site request (Origin) are refused
         async with http.get(base + "/api/state", params=auth, headers={"Host": "evil.example"}) as r:
             assert r.status == 403

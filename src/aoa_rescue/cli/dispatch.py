@@ -19,7 +19,8 @@ def _area(m2: float) -> str:
 
 def cmd_dispatch(args: argparse.Namespace, console: Console) -> int:
     """Suggest the next teams' sites (``aoa_rescue.ground.dispatch``), print and write them."""
-    from aoa_rescue.ground.dispatch import dispatch, write_dispatch
+    from aoa_rescue.ground.dispatch import write_dispatch
+    from aoa_rescue.ground.run import dispatch
     from aoa_rescue.plan.scenario import load_scenario
 
     if not 1 <= args.teams <= 10:

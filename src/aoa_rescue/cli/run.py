@@ -168,6 +168,8 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         f"{len(landed)} of {len(result.landings)} vehicles landed, disarmed, mission complete",
         highlight=False,
     )
+    if result.next_site:  # a suggestion for the incident commander, not part of the answer
+        console.print(f"suggestion: {result.next_site} (aoa-rescue dispatch writes it)", highlight=False)
     console.print(f"operation {result.op}: missions and store in {out}", highlight=False)
     return 0 if _say_incomplete(result, console) else 1
 

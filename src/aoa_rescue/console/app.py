@@ -3,7 +3,8 @@
 It drives a :class:`~aoa_rescue.ground.service.Ground`, the same service ``aoa-rescue run`` uses, and only
 renders its state. Laid out for 80×24 and the keyboard alone: u upload, s start, h hold, r return to
 launch (the last three with a confirmation), m toggles the right panel between the estimates (bearing ± σ, the
-95 % interval, σ after each stop against the plan's) and the map, x exports the fix, q quits.
+95 % interval, σ after each stop against the plan's) and the map, x exports the fix, n accepts the next
+team's suggested site (its files written) and d dismisses it, q quits.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from aoa_rescue.console.canvas import compass, fix_map, rose_with_geometry
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.ground.actions import ACTIONS, airborne, export_map, perform, question_for
+from aoa_rescue.ground.next_site import area_text
 from aoa_rescue.ground.service import Ground
 from aoa_rescue.plan.scenario import LatLon, Role
 from aoa_rescue.web.server import MapServer, WebConfig
@@ -98,6 +100,8 @@ class ConsoleApp(App[None]):
         Binding("r", "rtl", "RTL all"),
         Binding("m", "toggle_map", "Map"),
         Binding("x", "export", "Export fix"),
+        Binding("n", "accept_site", "Next site", show=False),
+        Binding("d", "dismiss_site", "Dismiss site", show=False),
         Binding("q", "quit", "Quit"),
     ]
 
@@ -236,6 +240,7 @@ class ConsoleApp(App[None]):
         plan = {
             tp.team.name: tp.std_by_stop_deg(g.pulses_heard(tp.team.name)) for tp in g.missions.plan.teams
         }
+        self._next_site(g, lines)
         if est is None:
             lines.append("no reports yet\n")
         for t in est.teams if est else ():
@@ -278,6 +283,22 @@ class ConsoleApp(App[None]):
             )
         else:
             self.query_one("#estimate", Static).update(lines)
+
+    @staticmethod
+    def _next_site(g: Ground, lines: Text) -> None:
+        """The next team's suggested site, on top (the panel may not show its end): how far and which way
+        from the estimate, the crossing, the 95 % area now and after, and the keys that answer it."""
+        site = g.next_site.shown()
+        if site is None or not site.sites:
+            return
+        s, (lat0, lon0) = site.sites[0], site.estimate_lat_lon
+        e, n, _ = geodetic_to_enu(s.lat_deg, s.lon_deg, 0.0, lat0, lon0)
+        way = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")[round(math.degrees(math.atan2(e, n)) / 45.0) % 8]
+        lines.append(f"next team {s.distance_m:,.0f} m {way}, ×{s.crossing_deg:.0f}°\n", style="yellow")
+        answer = "accepted" if g.next_site.accepted else "n accept · d dismiss"
+        lines.append(
+            f" {area_text(site.now_area_m2)}→{area_text(s.expected_area_m2)} {answer}\n", style="dim"
+        )
 
     def action_toggle_map(self) -> None:
         """Switch the right panel between the estimates and the map."""
@@ -362,3 +383,11 @@ class ConsoleApp(App[None]):
             self.notify("not connected", severity="warning")
             return
         export_map(g, self.operator)
+
+    def action_accept_site(self) -> None:
+        """Accept the next team's suggested site: its GeoJSON, KML and [[team]] fragment are written."""
+        self._confirmed("accept_site")
+
+    def action_dismiss_site(self) -> None:
+        """Dismiss the next team's suggested site until the bearings change."""
+        self._confirmed("dismiss_site")

@@ -1,7 +1,8 @@
 """The operator's actions, one list for every front end (the console's keys, the map page's buttons).
 
 Each has a name, a label, the console key, and the question to confirm it (``None``: no confirmation); the
-front ends ask that question, then call :func:`perform`. Exports write the operation map as GeoJSON and KML.
+front ends ask that question, then call :func:`perform`. Exports write the operation map as GeoJSON and KML;
+the next team's suggested site (``next_site``) is accepted (its files written) or dismissed.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ class Action:
     label: str
     key: str
     question: str | None  # asked before it runs; None: runs at once
+    panel: str = "fleet"  # where the map page puts its button: the fleet's bar, or "next_site"
 
 
 ACTIONS: dict[str, Action] = {
@@ -37,6 +39,8 @@ ACTIONS: dict[str, Action] = {
         Action("hold", "Hold", "h", "Hold every vehicle where it is?"),
         Action("rtl", "RTL all", "r", "Return ALL vehicles to launch?"),
         Action("export", "Export", "x", None),
+        Action("accept_site", "Accept site", "n", None, "next_site"),
+        Action("dismiss_site", "Dismiss site", "d", None, "next_site"),
     )
 }
 
@@ -90,4 +94,11 @@ async def perform(g: Ground, name: str, operator: LatLon | None = None) -> bool:
     if name == "export":
         export_map(g, operator)
         return True
+    if name == "accept_site":
+        if g.attached:  # it writes files: the driving ground station's to do
+            g.log("warning", "accept the next team's site: this console is attached (read-only)")
+            return False
+        return await g.next_site.accept()
+    if name == "dismiss_site":
+        return g.next_site.dismiss()
     raise KeyError(name)

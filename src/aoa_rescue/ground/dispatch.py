@@ -1,4 +1,5 @@
-"""``aoa-rescue dispatch``: where the next team should set up, from what an operation's store says so far.
+"""Where the next team should set up, from the estimates so far (``aoa-rescue dispatch`` on a store, the
+console and the map page live).
 
 The teams' honest estimates (bearing, σ, the mirror of an ambiguous one) from their sites (each team's
 centre, where its CR hovers) and the scenario's search area (``[search]``) go to
@@ -17,15 +18,15 @@ from typing import Any
 import numpy as np
 
 from aoa_rescue.errors import AoaRescueError
+from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.geodesy import enu_to_geodetic
 from aoa_rescue.ground.bearings import bearings_of, search_area_of, search_reference
-from aoa_rescue.ground.run import stored_estimate
 from aoa_rescue.plan.missions.maps import features_kml
 from aoa_rescue.plan.planning import plan_team
 from aoa_rescue.plan.scenario import LatLon, Scenario, TeamConfig
 from aoa_rescue.science.dispatch import Bearing, SearchArea, current_area_m2, posterior_samples, suggest
 
-__all__ = ["DispatchResult", "Suggestion", "dispatch", "write_dispatch"]
+__all__ = ["DispatchResult", "Suggestion", "site_features", "suggest_next", "write_dispatch"]
 
 
 @dataclass(frozen=True)
@@ -90,12 +91,16 @@ class DispatchResult:
         }
 
 
-def dispatch(
-    scenario: Scenario, db_path: Path, teams: int, like: str | None, seed: int = 1
-) -> DispatchResult:
-    """The next ``teams`` sites for teams like ``like`` (default: the scenario's first team), from the
-    store's estimates; AoaRescueError when the store has no bearing or the search area no site."""
-    flown, est = stored_estimate(db_path)
+def suggest_next(
+    scenario: Scenario,
+    flown: Scenario,
+    est: OperationEstimate,
+    teams: int = 1,
+    like: str | None = None,
+    seed: int = 1,
+) -> DispatchResult | None:
+    """The next ``teams`` sites from ``est`` (the teams of ``flown`` at their sites), the search area and
+    the template team of ``scenario``; None without a bearing, AoaRescueError when no site is left."""
     names = [t.name for t in scenario.teams]
     if like is not None and like not in names:
         raise AoaRescueError(f"--like {like!r}: not a team of the scenario ({', '.join(names)})")
@@ -104,7 +109,7 @@ def dispatch(
     area = search_area_of(scenario, ref)
     bearings, ignored = bearings_of(flown, est, ref)
     if not bearings:
-        raise AoaRescueError(f"{db_path}: no team has a bearing yet: nothing to dispatch from")
+        return None
     std = plan_team(template, scenario.seed, scenario.simulation.pulse_period_s).predicted_std_deg
     rng = np.random.default_rng(seed)
     try:
@@ -131,21 +136,27 @@ def dispatch(
     )
 
 
-def _geojson(r: DispatchResult) -> dict[str, Any]:
-    feats: list[dict[str, Any]] = [
+def site_features(r: DispatchResult) -> list[dict[str, Any]]:
+    """The suggested sites as GeoJSON points, kind ``suggested_site`` (the exports, the map page)."""
+    return [
         {
             "type": "Feature",
-            "geometry": {"type": "Point", "coordinates": [s.lon_deg, s.lat_deg]},
+            "geometry": {"type": "Point", "coordinates": [round(s.lon_deg, 7), round(s.lat_deg, 7)]},
             "properties": {
                 "kind": "suggested_site",
                 "name": f"next team {s.rank}",
                 "rank": s.rank,
                 "expected_area_m2": round(s.expected_area_m2, 1),
+                "area_now_m2": round(r.now_area_m2, 1),
                 "crossing_deg": round(s.crossing_deg, 1),
             },
         }
         for s in r.sites
     ]
+
+
+def _geojson(r: DispatchResult) -> dict[str, Any]:
+    feats = site_features(r)
     lat, lon = r.estimate_lat_lon
     feats.append(
         {

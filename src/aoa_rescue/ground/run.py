@@ -8,6 +8,7 @@ result carries the final estimate (a simulation adds the truth to it: ``simulati
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import tomllib
@@ -23,6 +24,7 @@ from aoa_rescue.ground.decisions import META_PREFIX as DECISION_PREFIX
 from aoa_rescue.ground.decisions import Decision
 from aoa_rescue.ground.decisions import replay as replay_decision
 from aoa_rescue.ground.decisions import same as same_outcome
+from aoa_rescue.ground.dispatch import DispatchResult, suggest_next
 from aoa_rescue.ground.events import Event
 from aoa_rescue.ground.fleet import Fleet
 from aoa_rescue.ground.service import Ground, prepare_operation
@@ -32,7 +34,15 @@ from aoa_rescue.plan.missions.output import MissionSet
 from aoa_rescue.plan.scenario import Scenario, parse_scenario
 from aoa_rescue.store import Store
 
-__all__ = ["DecisionReplay", "OperationResult", "Progress", "replay", "run_operation", "stored_estimate"]
+__all__ = [
+    "DecisionReplay",
+    "OperationResult",
+    "Progress",
+    "dispatch",
+    "replay",
+    "run_operation",
+    "stored_estimate",
+]
 
 EARLY_DRAIN_S = 5.0  # a flight not followed to its end: vehicles still flying, the bus never quiet
 
@@ -71,6 +81,7 @@ class OperationResult:
     alarms: tuple[tuple[str, str], ...] = ()  # every warning and error of the event log: (level, text)
     ended_early: str | None = None  # why the flight was not followed to its end (a flight bound, a link)
     unmeasured: tuple[str, ...] = ()  # ``team/vehicle`` flown without measuring (``--fly-without``)
+    next_site: str | None = None  # where a next team would shrink the search area most (``next_site``)
 
     @property
     def incomplete(self) -> list[VehicleGaps]:
@@ -138,6 +149,7 @@ class OperationResult:
             "missing_by_vehicle": {f"{g.team}/{g.vehicle}": g.missing for g in self.gaps},
             "silent": self.silent,
             "unmeasured": list(self.unmeasured),
+            "next_site": self.next_site,
             "bus_down_at_end": self.bus_down_at_end,
             "ended_early": self.ended_early,
             "decisions": list(self.decisions),
@@ -195,6 +207,18 @@ def stored_estimate(db_path: Path) -> tuple[Scenario, OperationEstimate]:
     with Store(db_path) as store:
         scenario, planned = _recorded(store, db_path)
         return scenario, fuse(scenario, store.reports(), json.loads(planned))
+
+
+def dispatch(
+    scenario: Scenario, db_path: Path, teams: int, like: str | None, seed: int = 1
+) -> DispatchResult:
+    """The next ``teams`` sites for teams like ``like`` (default: the scenario's first team), from the
+    store's estimates; AoaRescueError when the store has no bearing or the search area no site."""
+    flown, est = stored_estimate(db_path)
+    result = suggest_next(scenario, flown, est, teams, like, seed)
+    if result is None:
+        raise AoaRescueError(f"{db_path}: no team has a bearing yet: nothing to dispatch from")
+    return result
 
 
 def replay(
@@ -308,6 +332,9 @@ async def run_operation(
             estimate = g.collector.fuse_now()
         else:
             estimate = await g.drain(EARLY_DRAIN_S if ended_early else 30.0)
+        with contextlib.suppress(TimeoutError):  # the suggestion of the final estimate, for the map
+            await g.next_site.wait_idle()
+        next_site = g.next_site.describe()
         export_map(g)  # operation.geojson / .kml: plan, flown tracks, wedges, the fix and its ellipse
         bus_down = g.collector is None or not g.collector.connected.is_set()
         gaps = tuple(g.gaps())
@@ -348,4 +375,5 @@ async def run_operation(
         alarms,
         ended_early,
         tuple(sorted(unmeasured)),
+        next_site,
     )

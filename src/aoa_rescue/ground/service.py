@@ -25,12 +25,14 @@ from aoa_rescue.bus.collector import Collector, VehicleGaps
 from aoa_rescue.errors import AoaRescueError, ArgumentError
 from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.ground.commands import READY_TIMEOUT_S, Commands
+from aoa_rescue.ground.dispatch import site_features
 from aoa_rescue.ground.ending import all_landed, drain, landing_report, wait_landed
 from aoa_rescue.ground.events import Event, EventLog
 from aoa_rescue.ground.fleet import FLIGHT_BOUND_MARGIN_S, FieldFleet, Fleet, FleetContext, OperationClock
 from aoa_rescue.ground.inflight import InFlight
 from aoa_rescue.ground.links import open_links
 from aoa_rescue.ground.mapping import operation_geojson
+from aoa_rescue.ground.next_site import NextSite
 from aoa_rescue.ground.opening import Opened, new_operation_id, open_attached, open_driven, remember
 from aoa_rescue.ground.progress import TeamProgress
 from aoa_rescue.ground.state import OperationState
@@ -136,6 +138,7 @@ class Ground:
         self.tak: TakFeed | None = None
         self.op_clock = OperationClock(0.0)
         self.inflight = InFlight(self.state)
+        self.next_site = NextSite(scenario, out_dir, self.log_)  # where the next team goes, live
         self.telemetry = Telemetry(
             self.state.vehicles,
             self.log_,
@@ -211,14 +214,24 @@ class Ground:
         return self.progress.pulses_heard(team)
 
     def map_geojson(self, operator: LatLon | None = None) -> dict[str, Any]:
-        """The operation as GeoJSON (``mapping``): plan, stops reached, flown tracks, wedges and the fix."""
-        return operation_geojson(
+        """The operation as GeoJSON (``mapping``): plan, stops reached, flown tracks, wedges, the fix, the
+        search area and the next team's suggested site (while shown)."""
+        doc = operation_geojson(
             self.missions,
             self.estimate,
             flown={v.label: v.track for v in self.vehicles.values()},
             reached={v.label: v.reached for v in self.vehicles.values()},
             operator=operator,
         )
+        site = self.next_site.shown()
+        if site is not None:
+            doc["features"] += site_features(site)
+        return doc
+
+    def _estimated(self, est: OperationEstimate) -> None:
+        """A new estimate: the front ends redraw, the next team's site follows the bearings."""
+        self.log_.changed()
+        self.next_site.update(est)
 
     def clock(self) -> float:
         """The operation's time now (Unix seconds): the fleet's clock (kept in the store, so an attached
@@ -280,7 +293,7 @@ class Ground:
             stop_range=self.state.stop_range,
             follow_gnss=self.fleet.gnss_clock,
         )
-        col.on_estimate = lambda _est: self.log_.changed()
+        col.on_estimate = self._estimated
         self.state.collector = col
         self._collector_task = self._spawn(col.run(), "collector")
         if self.scenario.tak.url and not self.attached:  # one feed per operation: the driving ground's
@@ -398,6 +411,7 @@ class Ground:
             task.remove_done_callback(self._ended)
         await cancel_and_wait(self._tasks)
         await self.inflight.close()
+        await self.next_site.close()
         self._tasks.clear()
         await self._stack.aclose()
 

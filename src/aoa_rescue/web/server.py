@@ -324,9 +324,17 @@ class MapServer:
             "actions": []
             if read_only
             else [
-                {"name": a.name, "label": a.label, "question": question_for(self.ground, a.name)}
+                {
+                    "name": a.name,
+                    "label": a.label,
+                    "question": question_for(self.ground, a.name),
+                    "panel": a.panel,
+                }
                 for a in ACTIONS.values()
             ],
+            "next_site": None
+            if (line := g.next_site.describe()) is None
+            else {"text": line, "accepted": g.next_site.accepted},
             "vehicles": vehicles,
             "estimate": None if est is None else est.to_json(),
             "map": g.map_geojson(self.config.operator),

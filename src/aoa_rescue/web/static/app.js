@@ -28,7 +28,7 @@ let updates = 0;
 
 const COLORS = {
   center: "#333", stop: "#1f6fd1", planned: "#1f6fd1", flown: "#0a0", geofence: "#888",
-  wedge: "#ff8c00", fix: "#d00", ellipse: "#d00", operator: "#6a0dad", emitter: "#999", search_area: "#2a2",
+  wedge: "#ff8c00", fix: "#d00", ellipse: "#d00", operator: "#6a0dad", emitter: "#999", search_area: "#2a2", suggested_site: "#e80",
 };
 
 function pathStyle(p) {
@@ -60,6 +60,11 @@ function pointLayer(f, ll) {
   }
   if (p.kind === "operator") {
     return L.circleMarker(ll, Object.assign(base, { radius: 6, fillColor: "#6a0dad" })).bindTooltip("you");
+  }
+  if (p.kind === "suggested_site") {  // a suggestion: a hollow orange ring, said as one in its label
+    return L.circleMarker(ll, Object.assign(base, { radius: 9, color: "#e80", weight: 3, fillOpacity: 0 }))
+      .bindTooltip(`next team ${p.rank}? ${p.crossing_deg.toFixed(0)}° crossing, 95 % area → ${p.expected_area_m2 >= 1e4 ? (p.expected_area_m2 / 1e4).toFixed(2) + " ha" : Math.round(p.expected_area_m2) + " m²"}`,
+        { permanent: true, direction: "left", className: "vlabel" });
   }
   if (p.kind === "center") {
     return L.circleMarker(ll, Object.assign(base, { radius: 4, fillColor: "#333" })).bindTooltip(`${p.team} CR`);
@@ -159,17 +164,22 @@ function panel(st) {
   const ev = document.getElementById("events");
   ev.replaceChildren(...st.events.map(e => { const li = document.createElement("li"); li.textContent = `${e.level === "info" ? "note" : e.level}: ${e.text}`; li.className = e.level + (e.withdrawn ? " withdrawn" : ""); return li; }));
   ev.scrollTop = ev.scrollHeight;
-  const acts = document.getElementById("actions");
-  if (st.read_only) { acts.textContent = "read-only: attached to another ground station"; return; }
-  if (acts.childElementCount !== st.actions.length) {
-    acts.replaceChildren(...st.actions.map(a => {
-      const b = document.createElement("button");
-      b.textContent = a.label; b.id = "act-" + a.name;
-      b.onclick = () => act(a);
-      return b;
-    }));
-  }
+  const ns = document.getElementById("next-site");  // a suggestion the operator accepts or dismisses
+  ns.textContent = st.next_site ? st.next_site.text + (st.next_site.accepted ? " (accepted)" : "") : "no suggestion now";
+  ns.className = st.next_site ? "has" : "";
+  const acts = document.getElementById("actions"), siteActs = document.getElementById("site-actions");
+  if (st.read_only) { acts.textContent = "read-only: attached to another ground station"; siteActs.textContent = ""; return; }
+  const button = a => {
+    const b = document.createElement("button");
+    b.textContent = a.label; b.id = "act-" + a.name;
+    b.onclick = () => act(a);
+    return b;
+  };
+  const fleetActs = st.actions.filter(a => a.panel !== "next_site"), nextActs = st.actions.filter(a => a.panel === "next_site");
+  if (acts.childElementCount !== fleetActs.length) acts.replaceChildren(...fleetActs.map(button));
+  if (siteActs.childElementCount !== nextActs.length) siteActs.replaceChildren(...nextActs.map(button));
   for (const b of acts.querySelectorAll("button")) b.disabled = st.busy;
+  for (const b of siteActs.querySelectorAll("button")) b.disabled = st.busy || !st.next_site;
 }
 
 async function act(a) {
