@@ -27,9 +27,11 @@ test: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
 
 # the rest: the long flights, the 20-kill and 50 k-flood versions, both dialects, third-party peers
-# (taky: a real TAK server for the TAK feed's test, needed by that test only)
+# (taky: a real TAK server for the TAK feed's test; rabbitmq-server: the second broker's, from Debian's
+# packages when this user may install them, else those tests skip and say so)
 test-all: $(STAMP)
 	test -x $(BIN)/taky || $(BIN)/python -m pip install -q 'taky==0.10'
+	test -x /usr/lib/rabbitmq/bin/rabbitmq-server || { [ "$$(id -u)" = 0 ] && DEBIAN_FRONTEND=noninteractive apt-get install -y -q rabbitmq-server >/dev/null; } || echo "rabbitmq-server not installed: the second broker's tests skip"
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m slow
 
 figures: $(STAMP)

@@ -76,3 +76,86 @@ class Mosquitto:
             self.proc.terminate()
             self.proc.wait(10)
             self.proc = None
+
+
+RABBITMQ_SERVER = (
+    "/usr/lib/rabbitmq/bin/rabbitmq-server"
+    if Path("/usr/lib/rabbitmq/bin/rabbitmq-server").exists()
+    else None
+)
+RABBITMQ_START_S = 60.0  # an Erlang node boots in about 10 s idle; a loaded CI machine takes longer
+
+
+class RabbitMQ:
+    """A RabbitMQ node (Debian's ``rabbitmq-server``, its MQTT plugin on) whose every listener, Erlang's
+    port mapper and distribution included, is on 127.0.0.1; stopped and restarted on the same ports and
+    database, so durable sessions and retained messages survive a restart as they do in the field."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.dir = workdir
+        workdir.mkdir(parents=True, exist_ok=True)
+        self.port, amqp, epmd, dist = (free_tcp_port() for _ in range(4))
+        self.epmd_port = epmd
+        (workdir / "rabbitmq.conf").write_text(
+            f"listeners.tcp.1 = 127.0.0.1:{amqp}\nmqtt.listeners.tcp.1 = 127.0.0.1:{self.port}\n"
+            "mqtt.allow_anonymous = true\nloopback_users = none\n"
+            "log.file = false\nlog.console = true\nlog.console.level = warning\n"
+        )
+        (workdir / "enabled_plugins").write_text("[rabbitmq_mqtt].\n")
+        self.env = {
+            "PATH": "/usr/bin:/bin:/usr/sbin:/sbin",
+            "HOME": str(workdir),  # the Erlang cookie lives here
+            "RABBITMQ_NODENAME": f"aoatest{self.port}@localhost",
+            "RABBITMQ_CONFIG_FILE": str(workdir / "rabbitmq.conf"),
+            "RABBITMQ_MNESIA_BASE": str(workdir / "mnesia"),
+            "RABBITMQ_LOG_BASE": str(workdir / "log"),
+            "RABBITMQ_ENABLED_PLUGINS_FILE": str(workdir / "enabled_plugins"),
+            "ERL_EPMD_ADDRESS": "127.0.0.1",
+            "ERL_EPMD_PORT": str(epmd),
+            "RABBITMQ_DIST_PORT": str(dist),
+            "RABBITMQ_SERVER_ADDITIONAL_ERL_ARGS": "-kernel inet_dist_use_interface {127,0,0,1}",
+        }
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def address(self) -> BrokerAddress:
+        """Where MQTT clients connect."""
+        return BrokerAddress("127.0.0.1", self.port)
+
+    def start(self) -> None:
+        """Boot the node and wait (bounded) until its MQTT listener accepts connections."""
+        assert RABBITMQ_SERVER is not None
+        log = (self.dir / "server.log").open("ab")
+        self.proc = subprocess.Popen([RABBITMQ_SERVER], env=self.env, stdout=log, stderr=log, cwd=self.dir)
+        deadline = time.monotonic() + RABBITMQ_START_S
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"rabbitmq-server exited: see {self.dir / 'server.log'}")
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.2):
+                    return
+            except OSError:
+                time.sleep(0.2)
+        raise RuntimeError(f"rabbitmq-server did not start in {RABBITMQ_START_S:.0f} s")
+
+    def stop(self) -> None:
+        """SIGTERM: the node shuts down cleanly, its durable queues and retained messages on disk."""
+        if self.proc is not None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+            self.proc = None
+
+    def close(self) -> None:
+        """Stop the node and the port mapper it started."""
+        self.stop()
+        subprocess.run(
+            ["epmd", "-port", str(self.epmd_port), "-kill"],
+            env=self.env,
+            capture_output=True,
+            timeout=10,
+            check=False,
+        )

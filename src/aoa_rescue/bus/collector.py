@@ -59,6 +59,7 @@ from aoa_rescue.report import (
     parse_toa_topic,
     resend_topic,
     sign_claim,
+    status_topic,
 )
 from aoa_rescue.store import Store
 
@@ -540,7 +541,9 @@ class Collector:
                 async with c:
                     backoff.reset()
                     await c.subscribe(f"{PREFIX}/{self.op}/+/+/toa", qos=1)
-                    await c.subscribe(f"{PREFIX}/{self.op}/+/+/status", qos=1)
+                    # each vehicle's status on its own topic, not a wildcard: RabbitMQ's MQTT sends no
+                    # retained message to a wildcard subscription, and the ground needs every agent's last
+                    await c.subscribe([(status_topic(self.op, t, v), 1) for t, v in self._roles])
                     if not self.read_only:
                         claim = self._claim_payload("online")
                         await c.publish(ground_status_topic(self.op), claim, qos=1, retain=True)
