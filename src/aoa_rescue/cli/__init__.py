@@ -13,6 +13,7 @@ from rich.console import Console
 
 from aoa_rescue.cli import (
     collect,
+    command_post,
     console,
     design,
     dispatch,
@@ -39,6 +40,7 @@ COMMANDS = (
     run,
     console,
     collect,
+    command_post,
     onboard,
     replay,
     dispatch,

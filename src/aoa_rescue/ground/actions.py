@@ -12,12 +12,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from aoa_rescue.ground.next_site import NextSite
 from aoa_rescue.ground.service import Ground
 from aoa_rescue.ground.vehicles import LANDED_ALT_M
 from aoa_rescue.plan.missions.maps import features_kml
 from aoa_rescue.plan.scenario import LatLon
 
-__all__ = ["ACTIONS", "Action", "airborne", "export_map", "perform", "question_for", "write_map"]
+__all__ = [
+    "ACTIONS",
+    "Action",
+    "airborne",
+    "export_map",
+    "perform",
+    "perform_site",
+    "question_for",
+    "write_map",
+]
 
 
 @dataclass(frozen=True)
@@ -94,11 +104,18 @@ async def perform(g: Ground, name: str, operator: LatLon | None = None) -> bool:
     if name == "export":
         export_map(g, operator)
         return True
-    if name == "accept_site":
+    if ACTIONS[name].panel == "next_site":
         if g.attached:  # it writes files: the driving ground station's to do
             g.log("warning", "accept the next team's site: this console is attached (read-only)")
             return False
-        return await g.next_site.accept()
+        return await perform_site(g.next_site, name)
+    raise KeyError(name)
+
+
+async def perform_site(ns: NextSite, name: str) -> bool:
+    """Accept or dismiss the next team's suggested site (a ground station's or a command post's)."""
+    if name == "accept_site":
+        return await ns.accept()
     if name == "dismiss_site":
-        return g.next_site.dismiss()
+        return ns.dismiss()
     raise KeyError(name)

@@ -205,6 +205,10 @@ class Ground:
         """The collector's latest estimate."""
         return None if self.collector is None else self.collector.estimate
 
+    def agent_says(self, v: VehicleState) -> str:
+        """What the vehicle's onboard agent says of its measuring ("ok", or why not: ``commands``)."""
+        return self.commands.agent_says(v)
+
     def sigma_by_stop(self, team: str) -> list[float | None]:
         """The team's σ from its first k stops, k = 1…K (``progress``)."""
         return self.progress.sigma_by_stop(team)

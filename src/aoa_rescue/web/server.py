@@ -11,7 +11,8 @@ Who may talk to it:
 - the ``Host`` header must name the address it is bound to (a DNS-rebinding page cannot reach it);
 - an action needs ``Content-Type: application/json`` (a cross-site form or ``no-cors`` fetch cannot send
   one without a preflight, which gets no CORS answer) and, when the browser sends ``Origin``, our origin;
-- attached read-only (``--attach``), every action is refused.
+- attached read-only (``--attach``), every action is refused; over a command post
+  (``ground.command_post``), every one but the next team's site (each team's ground flies its own).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ from typing import Any
 from aiohttp import web
 
 from aoa_rescue.errors import AoaRescueError
-from aoa_rescue.ground.actions import ACTIONS, perform, question_for
+from aoa_rescue.ground.actions import ACTIONS, perform, perform_site, question_for
+from aoa_rescue.ground.command_post import CommandPost
 from aoa_rescue.ground.service import Ground
 from aoa_rescue.plan.scenario import LatLon, Role
 
@@ -139,7 +141,7 @@ def _num(x: float | None, digits: int = 1) -> float | None:
 class MapServer:
     """``async with MapServer(ground, config) as page:`` serves the page until the block ends."""
 
-    def __init__(self, ground: Ground, config: WebConfig) -> None:
+    def __init__(self, ground: Ground | CommandPost, config: WebConfig) -> None:
         self.ground, self.config = ground, config
         need = config.require_token or not _loopback(config.host)
         self.token = secrets.token_urlsafe(18) if need else None
@@ -306,7 +308,7 @@ class MapServer:
                     "stops": len(m.stop_items) if explorer else 1,
                     "lat_deg": v.lat_deg,
                     "lon_deg": v.lon_deg,
-                    "agent": g.commands.agent_says(v),  # "ok" or why its agent cannot measure
+                    "agent": g.agent_says(v),  # "ok" or why its agent cannot measure
                 }
             )
         est = g.estimate
@@ -321,16 +323,16 @@ class MapServer:
             "tiles": None
             if self.tiles is None
             else {"min_zoom": self.tiles.min_zoom, "max_zoom": self.tiles.max_zoom},
-            "actions": []
-            if read_only
-            else [
+            "command_post": isinstance(g, CommandPost),
+            "actions": [
                 {
                     "name": a.name,
                     "label": a.label,
-                    "question": question_for(self.ground, a.name),
+                    "question": question_for(g, a.name) if isinstance(g, Ground) else a.question,
                     "panel": a.panel,
                 }
                 for a in ACTIONS.values()
+                if not read_only or (isinstance(g, CommandPost) and a.panel == "next_site")
             ],
             "next_site": None
             if (line := g.next_site.describe()) is None
@@ -385,7 +387,10 @@ class MapServer:
         act = ACTIONS.get(name)
         if act is None:
             return self._refuse(404, f"no action {name!r}")
-        if self.ground.attached:
+        g = self.ground
+        if isinstance(g, CommandPost) and act.panel != "next_site":
+            return self._refuse(403, "a command post: each team's ground station commands its vehicles")
+        if isinstance(g, Ground) and g.attached:
             return self._refuse(403, "attached to another ground station: read-only")
         try:
             body = await request.json()
@@ -393,14 +398,17 @@ class MapServer:
             return self._refuse(400, "the body must be a JSON object")
         if not isinstance(body, dict):
             return self._refuse(400, "the body must be a JSON object")
-        question = question_for(self.ground, name)
+        question = question_for(g, name) if isinstance(g, Ground) else act.question
         if question is not None and body.get("confirm") is not True:
             return self._refuse(409, f"{act.label} needs a confirmation: {question}")
         if self.busy:
             return self._refuse(409, "another action is running")
         self.busy = True
         try:
-            ok = await perform(self.ground, name, self.config.operator)
+            if isinstance(g, Ground):
+                ok = await perform(g, name, self.config.operator)
+            else:
+                ok = await perform_site(g.next_site, name)
         except Exception as exc:  # one line to the page and the event log, never a traceback
             self.ground.log("error", f"{act.label} from the map page failed: {exc}")
             return web.json_response({"action": name, "ok": False, "error": str(exc)}, status=500)

@@ -168,7 +168,6 @@ function panel(st) {
   ns.textContent = st.next_site ? st.next_site.text + (st.next_site.accepted ? " (accepted)" : "") : "no suggestion now";
   ns.className = st.next_site ? "has" : "";
   const acts = document.getElementById("actions"), siteActs = document.getElementById("site-actions");
-  if (st.read_only) { acts.textContent = "read-only: attached to another ground station"; siteActs.textContent = ""; return; }
   const button = a => {
     const b = document.createElement("button");
     b.textContent = a.label; b.id = "act-" + a.name;
@@ -176,7 +175,8 @@ function panel(st) {
     return b;
   };
   const fleetActs = st.actions.filter(a => a.panel !== "next_site"), nextActs = st.actions.filter(a => a.panel === "next_site");
-  if (acts.childElementCount !== fleetActs.length) acts.replaceChildren(...fleetActs.map(button));
+  if (st.read_only) acts.textContent = st.command_post ? "command post: each team's ground station flies its vehicles" : "read-only: attached to another ground station";
+  else if (acts.childElementCount !== fleetActs.length) acts.replaceChildren(...fleetActs.map(button));
   if (siteActs.childElementCount !== nextActs.length) siteActs.replaceChildren(...nextActs.map(button));
   for (const b of acts.querySelectorAll("button")) b.disabled = st.busy;
   for (const b of siteActs.querySelectorAll("button")) b.disabled = st.busy || !st.next_site;

@@ -1,0 +1,132 @@
+"""Issue 23 §3: two teams, each with its own ground station and broker, bridged to a command post that
+watches both on one map page (``ground.command_post``). Real processes where the field has them: three
+mosquittos (two team laptops, the command post), the bridges, each team's fake vehicles and agents; the
+command post's link down for a minute mid-flight. Nothing is lost or stored twice: per team, the command
+post's store holds exactly the team's reports, and its estimate crosses both bearings into one fix."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import secrets
+from pathlib import Path
+
+import aiohttp
+import pytest
+
+from aoa_rescue.fusion.operation import fuse
+from aoa_rescue.ground.command_post import CommandPost, team_scenario
+from aoa_rescue.ground.service import Ground, prepare_operation
+from aoa_rescue.plan.missions.output import prepare
+from aoa_rescue.plan.scenario import load_scenario
+from aoa_rescue.report import key_variable
+from aoa_rescue.simulation.fleet import SimulatedFleet
+from aoa_rescue.store import Store
+from aoa_rescue.web.server import MapServer, WebConfig
+
+from .brokers import MOSQUITTO, Mosquitto, bridge_conf
+from .test_run import with_free_ports
+
+OUTAGE_S = 60.0
+TEAMS = ("alpha", "bravo")
+
+
+async def until(cond: object, timeout_s: float, what: str) -> None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not cond():  # type: ignore[operator]
+        assert loop.time() < deadline, f"not in {timeout_s:.0f} s: {what}"
+        await asyncio.sleep(0.2)
+
+
+async def fly(g: Ground) -> None:
+    assert all(o.ok for o in await g.upload())
+    assert await g.start()
+    await g.wait_complete(g.flight_timeout_s())
+    await g.drain()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+@pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto not installed (.ci/run installs it)")
+async def test_two_teams_bridged_to_a_command_post_lose_nothing_across_an_outage(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    whole = load_scenario(with_free_ports("demo", tmp_path))
+    whole = dataclasses.replace(whole, teams=tuple(t for t in whole.teams if t.name in TEAMS))
+    keys = {t: secrets.token_bytes(32) for t in TEAMS}  # each team's; the command post holds both
+    for t, k in keys.items():
+        monkeypatch.setenv(key_variable(t), k.hex())
+    cp_broker = Mosquitto(tmp_path / "cp")
+    cp_broker.start()
+    laptops = {t: Mosquitto(tmp_path / t, extra=bridge_conf(cp_broker.port, f"cp-{t}")) for t in TEAMS}
+    for b in laptops.values():
+        b.start()
+    try:
+        grounds = {}
+        for t in TEAMS:  # each team's ground drives its own operation on its own broker
+            s = team_scenario(whole, t)
+            out = tmp_path / f"ground-{t}"
+            grounds[t] = Ground(
+                prepare_operation(s, out), out, fleet=SimulatedFleet(s), broker=laptops[t].address.url
+            )
+        async with grounds["alpha"] as ga, grounds["bravo"] as gb:
+            assert ga.op != gb.op
+            clocks = {"alpha": ga.clock, "bravo": gb.clock}  # a simulation's time runs at 10×
+            cp = CommandPost(prepare(whole), tmp_path / "cp-out", cp_broker.address, keys, clocks=clocks)
+            async with cp, MapServer(cp, WebConfig(port=0)) as page:
+                await until(lambda: set(cp.watches) == set(TEAMS), 30, "the command post finds both claims")
+                assert {t: w.op for t, w in cp.watches.items()} == {"alpha": ga.op, "bravo": gb.op}
+                flights = asyncio.gather(fly(ga), fly(gb))
+
+                def cp_accepted(t: str) -> int:
+                    return cp.watches[t].collector.counts["accepted"]
+
+                await until(
+                    lambda: all(cp_accepted(t) >= 20 for t in TEAMS), 120, "reports at the command post"
+                )
+                cp_broker.stop()  # the command post's link goes down mid-flight
+                before = {t: cp_accepted(t) for t in TEAMS}
+                await asyncio.sleep(OUTAGE_S)
+                cp_broker.start()
+                await flights  # each team flew and collected everything on its own
+                assert ga.collector is not None and gb.collector is not None
+                team_reports = {"alpha": ga.collector, "bravo": gb.collector}
+                await until(
+                    lambda: all(cp_accepted(t) == len(team_reports[t].reports) for t in TEAMS),
+                    90,
+                    "the command post catches up",
+                )
+                # the flights went on through the outage: the bridges queued what the teams measured
+                assert all(len(team_reports[t].reports) > before[t] + 20 for t in TEAMS), before
+                for t in TEAMS:  # nothing lost, nothing stored twice: the same signed reports
+                    w = cp.watches[t]
+                    mine = {r.key for r in w.store.reports()}
+                    theirs = {r.key for r in team_reports[t].reports}
+                    assert mine == theirs and w.store.count() == len(theirs), t
+                await until(lambda: cp.estimate is not None and cp.estimate.fix is not None, 10, "a fix")
+                all_reports = [*ga.collector.reports, *gb.collector.reports]
+                expected = fuse(whole, all_reports, cp.planned)
+                await until(
+                    lambda: cp.estimate is not None and cp.estimate.to_json() == expected.to_json(),
+                    10,
+                    "the command post's estimate is both teams' reports fused",
+                )
+                async with aiohttp.ClientSession() as http:  # the map page: every team, read-only
+                    async with http.get(f"{page.origin}/api/state") as r:
+                        st = await r.json()
+                    kinds = [f["properties"]["kind"] for f in st["map"]["features"]]
+                    assert kinds.count("wedge") == 2 and kinds.count("fix") == 1
+                    assert st["read_only"] and st["command_post"]
+                    assert [a["name"] for a in st["actions"]] == ["accept_site", "dismiss_site"]
+                    assert st["op"] == f"alpha {ga.op} · bravo {gb.op}"
+                    async with http.post(
+                        f"{page.origin}/api/action/start", json={"confirm": True}
+                    ) as r:  # flying is each team's ground station's
+                        assert r.status == 403
+        with Store(tmp_path / "cp-out" / f"alpha-{ga.op}.db") as st_cp:  # the store replays on its own
+            assert st_cp.meta("operation_id") == ga.op and st_cp.count() == len(team_reports["alpha"].reports)
+    finally:
+        for b in laptops.values():
+            b.stop()
+        cp_broker.stop()
