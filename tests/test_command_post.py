@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import re
 import secrets
 from pathlib import Path
 
 import aiohttp
 import pytest
+from textual.widgets import DataTable, Static
 
+from aoa_rescue.console.command_post import CommandPostApp
 from aoa_rescue.fusion.operation import fuse
 from aoa_rescue.ground.command_post import CommandPost, team_scenario
 from aoa_rescue.ground.service import Ground, prepare_operation
@@ -22,9 +25,10 @@ from aoa_rescue.plan.scenario import load_scenario
 from aoa_rescue.report import key_variable
 from aoa_rescue.simulation.fleet import SimulatedFleet
 from aoa_rescue.store import Store
-from aoa_rescue.web.server import MapServer, WebConfig
+from aoa_rescue.web.server import WebConfig
 
 from .brokers import MOSQUITTO, Mosquitto, bridge_conf
+from .linkutil import ROOT
 from .test_run import with_free_ports
 
 OUTAGE_S = 60.0
@@ -73,8 +77,16 @@ async def test_two_teams_bridged_to_a_command_post_lose_nothing_across_an_outage
         async with grounds["alpha"] as ga, grounds["bravo"] as gb:
             assert ga.op != gb.op
             clocks = {"alpha": ga.clock, "bravo": gb.clock}  # a simulation's time runs at 10×
-            cp = CommandPost(prepare(whole), tmp_path / "cp-out", cp_broker.address, keys, clocks=clocks)
-            async with cp, MapServer(cp, WebConfig(port=0)) as page:
+            app = CommandPostApp(
+                lambda: CommandPost(
+                    prepare(whole), tmp_path / "cp-out", cp_broker.address, keys, clocks=clocks
+                ),
+                WebConfig(port=0),
+            )
+            async with app.run_test(size=(80, 24)):  # the command post's console, and its map page
+                await app.wait_ready()
+                cp, page = app.post, app.page
+                assert cp is not None and page is not None
                 await until(lambda: set(cp.watches) == set(TEAMS), 30, "the command post finds both claims")
                 assert {t: w.op for t, w in cp.watches.items()} == {"alpha": ga.op, "bravo": gb.op}
                 flights = asyncio.gather(fly(ga), fly(gb))
@@ -112,6 +124,17 @@ async def test_two_teams_bridged_to_a_command_post_lose_nothing_across_an_outage
                     10,
                     "the command post's estimate is both teams' reports fused",
                 )
+                # the console: every vehicle of both teams, both bearings, the fix, the next team's site
+                panel = app.query_one("#estimate", Static)
+                await until(lambda: "fix 46.5" in str(panel.render()), 10, "the console shows the fix")
+                text = str(panel.render())
+                assert all(re.search(rf"{t}\s+\d+\.\d\d°±\d\.\d\d", text) for t in TEAMS), text
+                table = app.query_one("#vehicles", DataTable)
+                assert table.row_count == 6
+                assert str(table.get_cell("bravo/er1", "miss")) == "0"
+                await until(lambda: "n accept · d dismiss" in str(panel.render()), 20, "a next site")
+                await app.run_action("site('accept_site')")
+                await until(lambda: (tmp_path / "cp-out" / "dispatch-teams.toml").is_file(), 15, "accepted")
                 async with aiohttp.ClientSession() as http:  # the map page: every team, read-only
                     async with http.get(f"{page.origin}/api/state") as r:
                         st = await r.json()
@@ -130,3 +153,23 @@ async def test_two_teams_bridged_to_a_command_post_lose_nothing_across_an_outage
         for b in laptops.values():
             b.stop()
         cp_broker.stop()
+
+
+def test_the_command_post_command_refuses_bad_input_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from aoa_rescue.cli import main
+
+    scenario = str(ROOT / "missions" / "demo.toml")
+    for t in ("alpha", "bravo", "charlie"):
+        monkeypatch.delenv(key_variable(t), raising=False)
+    cases = [
+        (["--broker", "mqtt://127.0.0.1:1", "--observe", "Command Post"], "--observe must be 1–32 lowercase"),
+        ([], "command-post needs the command post's broker"),
+        (["--broker", "mqtt://127.0.0.1:1"], "no report key in $AOA_REPORT_KEY_ALPHA"),
+        (["--broker", "ftp://x"], "mqtt"),
+    ]
+    for extra, said in cases:
+        assert main(["command-post", scenario, "--out", str(tmp_path), *extra]) == 2, extra
+        err = capsys.readouterr().err
+        assert said in err and len(err.strip().splitlines()) == 1, (extra, err)

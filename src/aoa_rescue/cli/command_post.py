@@ -1,4 +1,5 @@
-"""``aoa-rescue command-post``: every team's operation observed across the bridge, on one map page."""
+"""``aoa-rescue command-post``: every team's operation observed across the bridge, on one console (and,
+with ``--web``, one map page)."""
 
 from __future__ import annotations
 
@@ -15,10 +16,11 @@ SESSION = re.compile(r"[a-z0-9_-]{1,32}")
 
 
 def cmd_command_post(args: argparse.Namespace, console: Console) -> int:
-    """Find each team's operation, collect it as an observer, serve the map page; the event log on stdout."""
-    import asyncio
-
+    """The command post's console over every team's operation, observed; with ``--web`` its map page."""
+    del console
     from aoa_rescue.bus.broker import BrokerAddress
+    from aoa_rescue.console.command_post import CommandPostApp
+    from aoa_rescue.ground.command_post import CommandPost
     from aoa_rescue.plan.missions.output import prepare
     from aoa_rescue.plan.scenario import load_scenario
     from aoa_rescue.report import report_keys_from_env
@@ -34,35 +36,18 @@ def cmd_command_post(args: argparse.Namespace, console: Console) -> int:
         )
     address = BrokerAddress.parse(url, scenario.bus.username, scenario.bus.tls_ca_file)
     keys = report_keys_from_env([t.name for t in scenario.teams], required=not scenario.bus.allow_unsigned)
-    host, port = parse_listen(args.listen)
-    check_listen_free(host, port)
-    tiles = Path(args.tiles) if args.tiles else None
-    if tiles is not None:
-        MBTiles(tiles).close()  # a bad archive: one line before anything starts
-    web = WebConfig(host, port, tiles, None, require_token=args.require_token)
+    web = None
+    if args.web or args.listen or args.tiles or args.require_token:
+        host, port = parse_listen(args.listen or "127.0.0.1:8080")
+        check_listen_free(host, port)
+        tiles = Path(args.tiles) if args.tiles else None
+        if tiles is not None:
+            MBTiles(tiles).close()  # a bad archive: one line before anything starts
+        web = WebConfig(host, port, tiles, None, require_token=args.require_token)
     out = Path(args.out) if args.out else Path("out") / f"{scenario.name}-command-post"
-    asyncio.run(_serve(prepare(scenario), out, address, keys, args.observe, web, console))
+    missions = prepare(scenario)
+    CommandPostApp(lambda: CommandPost(missions, out, address, keys, session=args.observe), web).run()
     return 0
-
-
-async def _serve(
-    missions: Any, out: Path, address: Any, keys: dict[str, bytes], session: str, web: Any, console: Console
-) -> None:
-    """Until interrupted: the command post and its map page, each new event line printed."""
-    import asyncio
-
-    from aoa_rescue.ground.command_post import CommandPost
-    from aoa_rescue.web.server import MapServer
-
-    async with CommandPost(missions, out, address, keys, session=session) as cp, MapServer(cp, web):
-        shown = 0
-        while True:
-            new = cp.log_.count - shown
-            for e in list(cp.events)[-new:] if new else ():
-                word = {"error": "error", "warning": "warning"}.get(e.level, "note")
-                console.print(f"{word}: {e.text}", highlight=False)
-            shown = cp.log_.count
-            await asyncio.sleep(0.5)
 
 
 def add_parser(sub: Any) -> None:

@@ -26,10 +26,9 @@ from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Header, RichLog, Static
 
 from aoa_rescue.console.canvas import compass, fix_map, rose_with_geometry
+from aoa_rescue.console.panels import fix_lines, next_site_lines, team_lines
 from aoa_rescue.errors import AoaRescueError
-from aoa_rescue.geodesy import geodetic_to_enu
 from aoa_rescue.ground.actions import ACTIONS, airborne, export_map, perform, question_for
-from aoa_rescue.ground.next_site import area_text
 from aoa_rescue.ground.service import Ground
 from aoa_rescue.plan.scenario import LatLon, Role
 from aoa_rescue.web.server import MapServer, WebConfig
@@ -240,22 +239,13 @@ class ConsoleApp(App[None]):
         plan = {
             tp.team.name: tp.std_by_stop_deg(g.pulses_heard(tp.team.name)) for tp in g.missions.plan.teams
         }
-        self._next_site(g, lines)
+        next_site_lines(g.next_site, lines)
         if est is None:
             lines.append("no reports yet\n")
         for t in est.teams if est else ():
+            team_lines(t, g.planned[t.team], lines)
             if t.status.value != "estimate":
-                lines.append(f"{t.team[:7]:7} waiting for reports\n")
                 continue
-            lo, hi = t.ci95_deg
-            K = max(g.planned[t.team], len(t.stops_used))  # a team that ended early may have begun one more
-            lines.append(
-                f"{t.team[:7]:7} {t.bearing_deg:6.2f}°±{t.std_deg:.2f} {len(t.stops_used)}/{K}\n",
-                style="bold" if len(t.stops_used) == K else "",
-            )
-            if t.mirror_bearing_deg is not None:  # two candidates: said as loudly as the console can
-                lines.append(f" AMBIGUOUS: or {t.mirror_bearing_deg:.1f}°\n", style="bold red")
-            lines.append(f" 95% {lo:.1f}–{hi:.1f}°\n")
             got = " ".join(
                 f"{x:.2f}" if x is not None and math.isfinite(x) else "  – " for x in g.sigma_by_stop(t.team)
             )
@@ -263,15 +253,7 @@ class ConsoleApp(App[None]):
             lines.append(f" σ    {got}\n plan {want}\n", style="dim")
         fix = est.fix if est else None
         if fix is not None:
-            el = fix.ellipse
-            op = self.operator or g.scenario.teams[0].center
-            e, n, _ = geodetic_to_enu(fix.lat_deg, fix.lon_deg, 0.0, op.lat_deg, op.lon_deg)
-            lines.append(
-                f"fix {fix.lat_deg:.5f},{fix.lon_deg:.5f} ±{el.semi_major_m:.0f}×{el.semi_minor_m:.0f}m\n"
-                f" you→fix {math.hypot(float(e), float(n)):.0f} m "
-                f"{math.degrees(math.atan2(float(e), float(n))) % 360:.0f}°",
-                style="bold green",
-            )
+            fix_lines(fix, self.operator or g.scenario.teams[0].center, lines)
         first = est.teams[0] if est and est.teams and est.teams[0].status.value == "estimate" else None
         rose = compass(first.bearing_deg if first else None, first.std_deg if first else None)
         if self.show_map:
@@ -283,22 +265,6 @@ class ConsoleApp(App[None]):
             )
         else:
             self.query_one("#estimate", Static).update(lines)
-
-    @staticmethod
-    def _next_site(g: Ground, lines: Text) -> None:
-        """The next team's suggested site, on top (the panel may not show its end): how far and which way
-        from the estimate, the crossing, the 95 % area now and after, and the keys that answer it."""
-        site = g.next_site.shown()
-        if site is None or not site.sites:
-            return
-        s, (lat0, lon0) = site.sites[0], site.estimate_lat_lon
-        e, n, _ = geodetic_to_enu(s.lat_deg, s.lon_deg, 0.0, lat0, lon0)
-        way = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")[round(math.degrees(math.atan2(e, n)) / 45.0) % 8]
-        lines.append(f"next team {s.distance_m:,.0f} m {way}, ×{s.crossing_deg:.0f}°\n", style="yellow")
-        answer = "accepted" if g.next_site.accepted else "n accept · d dismiss"
-        lines.append(
-            f" {area_text(site.now_area_m2)}→{area_text(s.expected_area_m2)} {answer}\n", style="dim"
-        )
 
     def action_toggle_map(self) -> None:
         """Switch the right panel between the estimates and the map."""

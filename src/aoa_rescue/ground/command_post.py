@@ -98,7 +98,8 @@ class CommandPost:
     @property
     def op(self) -> str:
         """Each team's operation, as the page's header says it."""
-        return " · ".join(f"{w.team} {w.op}" for w in self.watches.values()) or "waiting for the teams"
+        ws = [self.watches[t.name] for t in self.scenario.teams if t.name in self.watches]
+        return " · ".join(f"{w.team} {w.op}" for w in ws) or "waiting for the teams"
 
     @property
     def events(self) -> collections.deque[Event]:
