@@ -7,7 +7,6 @@ post's store holds exactly the team's reports, and its estimate crosses both bea
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import re
 import secrets
 from pathlib import Path
@@ -18,7 +17,7 @@ from textual.widgets import DataTable, Static
 
 from aoa_rescue.console.command_post import CommandPostApp
 from aoa_rescue.fusion.operation import fuse
-from aoa_rescue.ground.command_post import CommandPost, team_scenario
+from aoa_rescue.ground.command_post import CommandPost
 from aoa_rescue.ground.service import Ground, prepare_operation
 from aoa_rescue.plan.missions.output import prepare
 from aoa_rescue.plan.scenario import load_scenario
@@ -43,6 +42,17 @@ async def until(cond: object, timeout_s: float, what: str) -> None:
         await asyncio.sleep(0.2)
 
 
+def teams_file(text: str, keep: tuple[str, ...], tmp_path: Path) -> Path:
+    """The scenario text with only the ``[[team]]`` tables of ``keep`` (the tables after them stay)."""
+    head, *blocks = re.split(r"(?m)^(?=\[)", text)
+    kept = [
+        b for b in blocks if not b.startswith("[[team]]") or re.search(rf'name = "({"|".join(keep)})"', b)
+    ]
+    path = tmp_path / f"{'-'.join(keep)}.toml"
+    path.write_text(head + "".join(kept))
+    return path
+
+
 async def fly(g: Ground) -> None:
     assert all(o.ok for o in await g.upload())
     assert await g.start()
@@ -54,10 +64,13 @@ async def fly(g: Ground) -> None:
 @pytest.mark.timeout(420)
 @pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto not installed (.ci/run installs it)")
 async def test_two_teams_bridged_to_a_command_post_lose_nothing_across_an_outage(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    whole = load_scenario(with_free_ports("demo", tmp_path))
-    whole = dataclasses.replace(whole, teams=tuple(t for t in whole.teams if t.name in TEAMS))
+    from aoa_rescue.cli import main
+
+    text = with_free_ports("demo", tmp_path).read_text()
+    files = {k: teams_file(text, k, tmp_path) for k in (TEAMS, ("alpha",), ("bravo",))}
+    whole = load_scenario(files[TEAMS])  # the command post's: both teams
     keys = {t: secrets.token_bytes(32) for t in TEAMS}  # each team's; the command post holds both
     for t, k in keys.items():
         monkeypatch.setenv(key_variable(t), k.hex())
@@ -69,7 +82,7 @@ async def test_two_teams_bridged_to_a_command_post_lose_nothing_across_an_outage
     try:
         grounds = {}
         for t in TEAMS:  # each team's ground drives its own operation on its own broker
-            s = team_scenario(whole, t)
+            s = load_scenario(files[(t,)])  # a team's laptop has its own scenario
             out = tmp_path / f"ground-{t}"
             grounds[t] = Ground(
                 prepare_operation(s, out), out, fleet=SimulatedFleet(s), broker=laptops[t].address.url
@@ -147,8 +160,18 @@ async def test_two_teams_bridged_to_a_command_post_lose_nothing_across_an_outage
                         f"{page.origin}/api/action/start", json={"confirm": True}
                     ) as r:  # flying is each team's ground station's
                         assert r.status == 403
-        with Store(tmp_path / "cp-out" / f"alpha-{ga.op}.db") as st_cp:  # the store replays on its own
+        with Store(tmp_path / "cp-out" / f"alpha-{ga.op}.db") as st_cp:
             assert st_cp.meta("operation_id") == ga.op and st_cp.count() == len(team_reports["alpha"].reports)
+        # replayed together, the two teams' own stores and the command post's two give the same fix
+        cp_stores = [tmp_path / "cp-out" / f"{t}-{g.op}.db" for t, g in (("alpha", ga), ("bravo", gb))]
+        laptop_stores = [tmp_path / f"ground-{t}" / "operation.db" for t in TEAMS]
+        fixes = []
+        for stores in (cp_stores, laptop_stores):
+            assert main(["replay", *map(str, stores)]) == 0
+            out = capsys.readouterr().out
+            assert "2 stores fused" in out, out
+            fixes.append(next(line for line in out.splitlines() if line.startswith("fix: ")))
+        assert fixes[0] == fixes[1] and fixes[0].startswith(f"fix: {expected.fix.lat_deg:.6f}")  # type: ignore[union-attr]
     finally:
         for b in laptops.values():
             b.stop()

@@ -36,6 +36,7 @@ from aoa_rescue.ground.dispatch import site_features
 from aoa_rescue.ground.events import Event, EventLog
 from aoa_rescue.ground.mapping import operation_geojson
 from aoa_rescue.ground.next_site import NextSite
+from aoa_rescue.ground.opening import remember
 from aoa_rescue.ground.vehicles import VehicleState
 from aoa_rescue.onboard.claims import find_operation
 from aoa_rescue.plan.missions.output import MissionSet
@@ -160,6 +161,7 @@ class CommandPost:
         store = self._stack.enter_context(Store(self.out_dir / f"{team}-{op}.db"))
         store.set_meta("operation_id", op)
         store.set_meta("operation_started_s", repr(started))
+        remember(store, self.scenario, self.planned)  # ``replay`` reads it alone, or with the others
         col = Collector(
             scenario,
             store,

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import math
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +32,8 @@ from aoa_rescue.ground.service import Ground, prepare_operation
 from aoa_rescue.link.errors import LinkError
 from aoa_rescue.link.policy import TransferPolicy
 from aoa_rescue.plan.missions.output import MissionSet
-from aoa_rescue.plan.scenario import Scenario, parse_scenario
+from aoa_rescue.plan.scenario import Scenario, TeamConfig, parse_scenario
+from aoa_rescue.report import ToaReport
 from aoa_rescue.store import Store
 
 __all__ = [
@@ -39,6 +41,7 @@ __all__ = [
     "OperationResult",
     "Progress",
     "dispatch",
+    "merged_estimate",
     "replay",
     "run_operation",
     "stored_estimate",
@@ -207,6 +210,36 @@ def stored_estimate(db_path: Path) -> tuple[Scenario, OperationEstimate]:
     with Store(db_path) as store:
         scenario, planned = _recorded(store, db_path)
         return scenario, fuse(scenario, store.reports(), json.loads(planned))
+
+
+def merged_estimate(db_paths: Sequence[Path]) -> tuple[Scenario, OperationEstimate]:
+    """Several stores fused together: each team's own store from its laptop, or a command post's per team
+    operation, give the whole picture (every bearing, the fix). Each team once (a team recorded in two
+    stores must be the same team), the reports united by their key (one signed report in two stores is
+    the same report; two that differ under one key are an error, as in a store)."""
+    teams: dict[str, TeamConfig] = {}
+    planned: dict[str, int] = {}
+    reports: dict[tuple[str, str, int, int], ToaReport] = {}
+    base: Scenario | None = None
+    for given in db_paths:
+        path = _store_file(given)
+        with Store(path) as store:
+            scenario, stops = _recorded(store, path)
+            base = base or scenario
+            for t in scenario.teams:
+                if teams.setdefault(t.name, t) != t:
+                    raise AoaRescueError(
+                        f"{path}: team {t.name} is not the same team as in the stores before"
+                    )
+            for team, k in json.loads(stops).items():
+                planned[team] = max(planned.get(team, 0), int(k))
+            for r in store.reports():
+                if reports.setdefault(r.key, r) != r:
+                    raise AoaRescueError(f"{path}: report {r.key} differs from the one in the stores before")
+    if base is None:
+        raise AoaRescueError("no store to replay")
+    merged = dataclasses.replace(base, teams=tuple(teams.values()))
+    return merged, fuse(merged, reports.values(), planned)
 
 
 def dispatch(
