@@ -10,7 +10,7 @@ from typing import Any
 
 from rich.console import Console
 
-from aoa_rescue.cli.common import UserError
+from aoa_rescue.cli.common import UserError, web_config
 
 SESSION = re.compile(r"[a-z0-9_-]{1,32}")
 
@@ -24,7 +24,6 @@ def cmd_command_post(args: argparse.Namespace, console: Console) -> int:
     from aoa_rescue.plan.missions.output import prepare
     from aoa_rescue.plan.scenario import load_scenario
     from aoa_rescue.report import report_keys_from_env
-    from aoa_rescue.web.server import MBTiles, WebConfig, check_listen_free, parse_listen
 
     if not SESSION.fullmatch(args.observe):
         raise UserError(f"--observe must be 1–32 lowercase letters, digits, '-' or '_', got {args.observe!r}")
@@ -36,14 +35,7 @@ def cmd_command_post(args: argparse.Namespace, console: Console) -> int:
         )
     address = BrokerAddress.parse(url, scenario.bus.username, scenario.bus.tls_ca_file)
     keys = report_keys_from_env([t.name for t in scenario.teams], required=not scenario.bus.allow_unsigned)
-    web = None
-    if args.web or args.listen or args.tiles or args.require_token:
-        host, port = parse_listen(args.listen or "127.0.0.1:8080")
-        check_listen_free(host, port)
-        tiles = Path(args.tiles) if args.tiles else None
-        if tiles is not None:
-            MBTiles(tiles).close()  # a bad archive: one line before anything starts
-        web = WebConfig(host, port, tiles, None, require_token=args.require_token)
+    web = web_config(args, None)
     out = Path(args.out) if args.out else Path("out") / f"{scenario.name}-command-post"
     missions = prepare(scenario)
     CommandPostApp(lambda: CommandPost(missions, out, address, keys, session=args.observe), web).run()

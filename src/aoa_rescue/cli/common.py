@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -12,7 +16,11 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-__all__ = ["UserError", "home_lat_lon", "progress_bar"]
+if TYPE_CHECKING:
+    from aoa_rescue.plan.scenario import LatLon
+    from aoa_rescue.web.server import WebConfig
+
+__all__ = ["UserError", "home_lat_lon", "progress_bar", "web_config"]
 
 
 class UserError(Exception):
@@ -43,3 +51,18 @@ def home_lat_lon(text: str, flag: str = "--home") -> tuple[float, float]:
     if not (-90 <= lat <= 90 and -180 <= lon <= 180):  # NaN fails both comparisons
         raise UserError(f"{flag} out of range: {text!r}")
     return lat, lon
+
+
+def web_config(args: argparse.Namespace, operator: LatLon | None) -> WebConfig | None:
+    """The map page's configuration from ``--web``, ``--listen``, ``--tiles`` and ``--require-token`` (None
+    without any of them): a busy port or a bad archive is a one-line error before anything starts."""
+    if not (args.web or args.listen or args.tiles or args.require_token):
+        return None
+    from aoa_rescue.web.server import MBTiles, WebConfig, check_listen_free, parse_listen
+
+    host, port = parse_listen(args.listen or "127.0.0.1:8080")
+    check_listen_free(host, port)
+    tiles = Path(args.tiles) if args.tiles else None
+    if tiles is not None:
+        MBTiles(tiles).close()
+    return WebConfig(host, port, tiles, operator, require_token=args.require_token)

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 
-from aoa_rescue.cli.common import UserError, home_lat_lon
+from aoa_rescue.cli.common import UserError, home_lat_lon, web_config
 
 if TYPE_CHECKING:  # imported by the command itself: ``--help`` stays fast
     from aoa_rescue.plan.scenario import LatLon, Scenario
@@ -54,16 +54,7 @@ def cmd_console(args: argparse.Namespace, _console: Console) -> int:
         operator = LatLon(lat, lon)
         _near_the_scenario(operator, scenario, args.operator)
 
-    web = None
-    if args.web or args.listen or args.tiles or args.require_token:
-        from aoa_rescue.web.server import MBTiles, WebConfig, check_listen_free, parse_listen
-
-        host, port = parse_listen(args.listen or "127.0.0.1:8080")
-        check_listen_free(host, port)
-        tiles = Path(args.tiles) if args.tiles else None
-        if tiles is not None:
-            MBTiles(tiles).close()  # a bad archive is a one-line error before the console starts
-        web = WebConfig(host, port, tiles, operator, require_token=args.require_token)
+    web = web_config(args, operator)
 
     def ground() -> Ground:
         fleet = SimulatedFleet(scenario) if args.simulate else None
