@@ -185,3 +185,44 @@ async def test_the_live_suggestion_follows_the_bearings_and_is_accepted_or_dismi
     for name in ("dispatch.geojson", "dispatch.kml", "dispatch-teams.toml", "dispatch.png"):
         assert (tmp_path / "out" / name).is_file(), name
     assert "dispatch-teams.toml" in log.events[-1].text and log.events[-1].text.startswith("accepted: ")
+
+
+def test_a_team_still_measuring_counts_as_it_will() -> None:
+    """A second team already set up across the first bearing, no bearing yet: the third site is chosen
+    for the fix after both have measured, and beats (judged so) the site that ignores the second."""
+    from aoa_rescue.science.dispatch import Pending
+
+    rng = np.random.default_rng(8)
+    first = Bearing(0.0, 0.0, 40.0, SIGMA_DEG, 50.0, 2000.0)
+    second = Pending(900.0, -200.0, SIGMA_DEG, 50.0, 2000.0)
+    blind = suggest([first], AREA, SIGMA_DEG, 50.0, 2000.0, 1, np.random.default_rng(2))[0]
+    aware = suggest([first], AREA, SIGMA_DEG, 50.0, 2000.0, 1, np.random.default_rng(2), pending=[second])[0]
+    x = posterior_samples([first], AREA, 4000, rng)  # the judge's own samples
+    J = _information([first], x) + _information(
+        [Bearing(second.east_m, second.north_m, 0.0, second.std_deg, 50.0, 2000.0)], x
+    )  # the information a bearing adds does not depend on its value: the second's, once measured
+
+    def judged(site: object) -> float:
+        c = np.array([[site.east_m, site.north_m]])  # type: ignore[attr-defined]
+        return float(expected_area_m2(J, x, c, SIGMA_DEG, 50.0, 2000.0, AREA.area_m2)[0])
+
+    assert judged(aware) < judged(blind)
+    assert math.hypot(aware.east_m - blind.east_m, aware.north_m - blind.north_m) > 50.0
+
+
+def test_live_suggestions_count_the_teams_still_measuring_and_a_store_read_later_does_not() -> None:
+    from aoa_rescue.fusion.operation import fuse
+    from aoa_rescue.ground.dispatch import suggest_next
+
+    s = load_scenario(ROOT / "missions" / "demo.toml")
+    plan = plan_scenario(s)
+    tp = plan.teams[0]
+    assert s.simulation.emitter is not None
+    alpha = synthetic_reports(tp.team, tp, s.simulation.emitter, s.simulation, np.random.default_rng(5))
+    est = fuse(s, alpha, {t.team.name: t.stops for t in plan.teams})  # bravo and charlie: no bearing yet
+    live = suggest_next(s, s, est, measuring=True)
+    later = suggest_next(s, s, est)
+    assert live is not None and later is not None
+    assert live.counted_measuring == ("bravo", "charlie") and later.counted_measuring == ()
+    assert live.sites[0].expected_area_m2 < later.sites[0].expected_area_m2  # three bearings, not two
+    assert later.to_json()["counted_as_measuring"] == []

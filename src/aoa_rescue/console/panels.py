@@ -28,6 +28,8 @@ def next_site_lines(ns: NextSite, lines: Text) -> None:
     lines.append(f"next team {s.distance_m:,.0f} m {way}, ×{s.crossing_deg:.0f}°\n", style="yellow")
     answer = "accepted" if ns.accepted else "n accept · d dismiss"
     lines.append(f" {area_text(site.now_area_m2)}→{area_text(s.expected_area_m2)} {answer}\n", style="dim")
+    if site.counted_measuring:  # the area after counts teams still measuring: said, not hidden
+        lines.append(f" with {','.join(site.counted_measuring)} measuring\n", style="dim")
 
 
 def team_lines(t: TeamEstimate, planned: int, lines: Text) -> None:

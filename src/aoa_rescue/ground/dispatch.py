@@ -19,12 +19,19 @@ import numpy as np
 
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.fusion.operation import OperationEstimate
-from aoa_rescue.geodesy import enu_to_geodetic
+from aoa_rescue.geodesy import enu_to_geodetic, geodetic_to_enu
 from aoa_rescue.ground.bearings import bearings_of, search_area_of, search_reference
 from aoa_rescue.plan.missions.maps import features_kml
 from aoa_rescue.plan.planning import plan_team
 from aoa_rescue.plan.scenario import LatLon, Scenario, TeamConfig
-from aoa_rescue.science.dispatch import Bearing, SearchArea, current_area_m2, posterior_samples, suggest
+from aoa_rescue.science.dispatch import (
+    Bearing,
+    Pending,
+    SearchArea,
+    current_area_m2,
+    posterior_samples,
+    suggest,
+)
 
 __all__ = ["DispatchResult", "Suggestion", "site_features", "suggest_next", "write_dispatch"]
 
@@ -67,12 +74,14 @@ class DispatchResult:
     std_deg: float
     estimate_lat_lon: tuple[float, float]
     picture: Picture | None = None  # what the map of the suggestion draws
+    counted_measuring: tuple[str, ...] = ()  # teams without a bearing yet counted as they will measure
 
     def to_json(self) -> dict[str, Any]:
         """``dispatch --json``."""
         return {
             "bearings_used": list(self.used),
             "teams_without_a_bearing": list(self.ignored),
+            "counted_as_measuring": list(self.counted_measuring),
             "area_now_m2": round(self.now_area_m2, 1),
             "like_team": self.like.name,
             "predicted_std_deg": round(self.std_deg, 4),
@@ -98,9 +107,14 @@ def suggest_next(
     teams: int = 1,
     like: str | None = None,
     seed: int = 1,
+    *,
+    measuring: bool = False,
 ) -> DispatchResult | None:
     """The next ``teams`` sites from ``est`` (the teams of ``flown`` at their sites), the search area and
-    the template team of ``scenario``; None without a bearing, AoaRescueError when no site is left."""
+    the template team of ``scenario``; None without a bearing, AoaRescueError when no site is left.
+    ``measuring``: the operation is under way, so a team of ``flown`` without a bearing yet is still
+    measuring and counts as it will (its predicted σ); after it (a store read later) such a team made
+    none, and does not count."""
     names = [t.name for t in scenario.teams]
     if like is not None and like not in names:
         raise AoaRescueError(f"--like {like!r}: not a team of the scenario ({', '.join(names)})")
@@ -110,10 +124,18 @@ def suggest_next(
     bearings, ignored = bearings_of(flown, est, ref)
     if not bearings:
         return None
-    std = plan_team(template, scenario.seed, scenario.simulation.pulse_period_s).predicted_std_deg
+    period_s = scenario.simulation.pulse_period_s
+    std = plan_team(template, scenario.seed, period_s).predicted_std_deg
+    pending = []
+    for t in (t for t in flown.teams if measuring and t.name in ignored):
+        e, n, _ = geodetic_to_enu(t.center.lat_deg, t.center.lon_deg, 0.0, ref.lat_deg, ref.lon_deg)
+        sd = plan_team(t, scenario.seed, period_s).predicted_std_deg
+        pending.append(Pending(float(e), float(n), sd, t.range_min_m, t.range_max_m))
     rng = np.random.default_rng(seed)
     try:
-        sites = suggest(bearings, area, std, template.range_min_m, template.range_max_m, teams, rng)
+        sites = suggest(
+            bearings, area, std, template.range_min_m, template.range_max_m, teams, rng, pending=pending
+        )
         x = posterior_samples(bearings, area, 2000, np.random.default_rng(seed + 1))
     except ValueError as exc:
         raise AoaRescueError(f"dispatch: {exc}") from None
@@ -133,6 +155,7 @@ def suggest_next(
         std,
         (float(lat0), float(lon0)),
         Picture(ref, x, tuple(bearings), area, np.array([[s.east_m, s.north_m] for s in sites])),
+        tuple(t.name for t in flown.teams if measuring and t.name in ignored),
     )
 
 

@@ -1,5 +1,6 @@
 """The next team's site as the console and the map page suggest it, live: ``ground.dispatch`` recomputed
-in a worker thread (about half a second) whenever the teams' bearings change. A suggestion, not a plan:
+in a worker thread (about half a second) whenever the teams' bearings change, counting the teams of the
+operation without a bearing yet as they will measure (at their predicted σ). A suggestion, not a plan:
 the operator accepts it (its GeoJSON, KML, map and ``[[team]]`` fragment written beside the missions and
 named in the event log) or dismisses it (hidden until the bearings change)."""
 
@@ -66,7 +67,7 @@ class NextSite:
     async def _compute(self, est: OperationEstimate) -> None:
         key = _key(est)
         try:
-            result = await asyncio.to_thread(suggest_next, self.scenario, self.scenario, est)
+            result = await asyncio.to_thread(suggest_next, self.scenario, self.scenario, est, measuring=True)
         except AoaRescueError as exc:  # the search area leaves no site: said once, not per estimate
             result = None
             if str(exc) != self._said:
@@ -85,10 +86,11 @@ class NextSite:
         if r is None or not r.sites:
             return None
         s = r.sites[0]
+        counted = f", once {', '.join(r.counted_measuring)} too" if r.counted_measuring else ""
         return (
             f"next team's site {s.lat_deg:.6f}, {s.lon_deg:.6f}: {s.distance_m:,.0f} m from the estimate, "
-            f"crossing at {s.crossing_deg:.0f}°, 95 % area {area_text(r.now_area_m2)} → "
-            f"{area_text(s.expected_area_m2)} (teams like {r.like.name})"
+            f"crossing at {s.crossing_deg:.0f}°, 95 % area {area_text(r.now_area_m2)} now → "
+            f"{area_text(s.expected_area_m2)} after it{counted} (teams like {r.like.name})"
         )
 
     async def accept(self) -> bool:

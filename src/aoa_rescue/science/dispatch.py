@@ -13,7 +13,9 @@ With the teams' information J(x) = Σ J_i(x), the fix's 95 % region at x is the 
 nothing). The criterion is that area's expectation over the posterior: the expected 95 % area after
 the new team has measured. ``suggest`` minimises it over sites in the search area and outside the no-go
 areas, by a polar search about the posterior's mean and a pattern search from the best; for several
-teams, one after the other, each new site's information added to the next one's J. The linearisation is
+teams, one after the other, each new site's information added to the next one's J; teams already set up
+that have not measured yet (``Pending``) add theirs first, as they will have measured by the time the new
+one does (their predicted σ). The linearisation is
 the fix's own (``fusion.fix``); it underrates a shallow crossing's lens, which the criterion avoids anyway.
 """
 
@@ -29,6 +31,7 @@ from scipy import stats
 
 __all__ = [
     "Bearing",
+    "Pending",
     "SearchArea",
     "Site",
     "current_area_m2",
@@ -54,6 +57,18 @@ class Bearing:
     range_min_m: float
     range_max_m: float
     mirror_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class Pending:
+    """A team set up and measuring that has no bearing yet: its site (East, North m), its predicted σ
+    (degrees) and the ranges its receivers reach."""
+
+    east_m: float
+    north_m: float
+    std_deg: float
+    range_min_m: float
+    range_max_m: float
 
 
 @dataclass(frozen=True)
@@ -220,12 +235,15 @@ def suggest(
     teams: int,
     rng: np.random.Generator,
     samples: int = 2000,
+    pending: Sequence[Pending] = (),
 ) -> list[Site]:
     """The next ``teams`` sites, one after the other (module docstring), each a team measuring with
-    ``std_deg`` and reaching ``rmin``–``rmax``."""
+    ``std_deg`` and reaching ``rmin``–``rmax``, after the ``pending`` teams have measured."""
     x = posterior_samples(bearings, area, samples, rng)
     mean = x.mean(axis=0)
     J = _information(bearings, x)
+    for p in pending:
+        J = J + _one(x, np.array([p.east_m, p.north_m]), p.std_deg, p.range_min_m, p.range_max_m)
     out: list[Site] = []
     for _ in range(teams):
         c, value = _minimise(J, x, mean, area, std_deg, rmin, rmax)
