@@ -25,7 +25,8 @@ from hypothesis import strategies as st
 
 from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
-from aoa_rescue.bus.collector import MAX_STORED_REJECTIONS, Collector, GroundConflictError, Outcome
+from aoa_rescue.bus.collector import Collector, GroundConflictError, Outcome
+from aoa_rescue.bus.intake import MAX_STORED_REJECTIONS
 from aoa_rescue.bus.reporter import Reporter, status_payload
 from aoa_rescue.fusion.operation import fuse
 from aoa_rescue.plan.planning import plan_scenario

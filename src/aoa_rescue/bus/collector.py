@@ -1,4 +1,5 @@
-"""The ground station's collector: validate, de-duplicate and store every report of one operation; fuse; publish.
+"""The ground station's collector: every report of one operation from the bus into its store (validated,
+de-duplicated and counted by ``bus.intake``), fused and published.
 
 Identity. Everything it reads and writes is under the operation's id (``aoa/v2/<op>/…``). The driving
 collector subscribes with a persistent session whose client id is the operation's own
@@ -26,7 +27,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import enum
 import json
 import logging
 import math
@@ -35,28 +35,24 @@ import secrets
 import socket
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 
 import aiomqtt
 
 from aoa_rescue.aio import Backoff, cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
+from aoa_rescue.bus.intake import Outcome, ReportIntake, VehicleGaps
 from aoa_rescue.bus.statuses import StatusBook
 from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.fusion.operation import OperationEstimate, fuse
-from aoa_rescue.geodesy import geodetic_to_enu
-from aoa_rescue.plan.scenario import Role, Scenario
+from aoa_rescue.plan.scenario import Scenario
 from aoa_rescue.report import (
     MAX_PAYLOAD_BYTES,
     PREFIX,
-    RejectReason,
-    ReportError,
     ToaReport,
     control_sig,
     control_signed,
     estimate_topic,
     ground_status_topic,
-    parse_toa_topic,
     resend_topic,
     sign_claim,
     status_topic,
@@ -66,53 +62,12 @@ from aoa_rescue.store import Store
 __all__ = ["Collector", "GroundConflictError", "Outcome", "VehicleGaps", "check_claim"]
 
 log = logging.getLogger(__name__)
-C_M_PER_PS = 299_792_458.0e-12
-MAX_STORED_REJECTIONS = 1000  # per reason; beyond it only the count grows
-LOGGED_REJECTIONS = 10  # per reason; then one line every LOG_EVERY
-LOG_EVERY = 1000
-TIME_MARGIN_S = 120.0  # clock disagreement allowed between a vehicle's GNSS time and the ground's
 BATCH = 500
 RESEND_AGAIN_S = 3.0  # a range the ground asked for is asked again only after this long
 
 
-class Outcome(enum.Enum):
-    """What happened to one incoming message."""
-
-    ACCEPTED = "accepted"
-    DUPLICATE = "duplicate"
-    REJECTED = "rejected"
-
-
 class GroundConflictError(AoaRescueError):
     """Another live ground station drives this operation."""
-
-
-@dataclass(frozen=True)
-class VehicleGaps:
-    """One vehicle's reports that the ground has not got: by sequence range, with the stops around them."""
-
-    team: str
-    vehicle: str
-    announced: int  # the vehicle's last sequence number, as it last said (or the highest one received)
-    received: int
-    ranges: tuple[tuple[int, int, int | None, int | None], ...]  # (first seq, last seq, stop before, after)
-
-    @property
-    def missing(self) -> int:
-        """Reports the vehicle made that are not in the store."""
-        return self.announced - self.received
-
-    def to_json(self) -> dict[str, object]:
-        """The ``gaps`` entry of ``run --json``."""
-        return {
-            "vehicle": f"{self.team}/{self.vehicle}",
-            "announced": self.announced,
-            "received": self.received,
-            "missing": self.missing,
-            "ranges": [
-                {"seq": [a, b], "after_stop": s0, "before_stop": s1} for a, b, s0, s1 in self.ranges[:20]
-            ],
-        }
 
 
 def _pid_alive(pid: int) -> bool:
@@ -219,20 +174,21 @@ class Collector:
         self.last_message_s = time.monotonic()  # when the bus last brought anything (reports, statuses)
         self.estimate: OperationEstimate | None = None
         self.connected = asyncio.Event()
-        self._roles = {(t.name, v.name): v.role for t, v in scenario.all_vehicles()}
-        self._teams = {t.name: t for t in scenario.teams}
-        self._cap = {(t.name, v.name): self._pulse_cap(t.name, v.role) for t, v in scenario.all_vehicles()}
-        self._reports: dict[tuple[str, str, int, int], ToaReport] = {}
-        self._by_seq: dict[tuple[str, str, int], ToaReport] = {}
-        self._per_stop: collections.Counter[tuple[str, str, int]] = collections.Counter()
-        self._cr_by_pulse: dict[tuple[str, int], ToaReport] = {}
-        self._stored_rejections: collections.Counter[str] = collections.Counter(store.rejection_counts())
-        for r in store.reports():
-            self._remember(r)
-        self._dirty = bool(self._reports)
-        self._version = 0  # accepted reports so far (this process): an estimate never replaces a newer one
+        self.intake = ReportIntake(
+            scenario,
+            store,
+            planned_stops,
+            self.stop_range,
+            op=op,
+            started_s=started_s,
+            keys=keys,
+            allow_unsigned=allow_unsigned,
+            now_s=self.now_s,
+            counts=self.counts,
+            on_event=self._event,
+        )
+        self._roles = self.intake.roles
         self._estimate_version = -1
-        self.counts["resumed"] = len(self._reports)
 
     def now_s(self) -> float:
         """The operation's time: ``clock``, corrected by the agents' GNSS time in their live statuses when
@@ -240,141 +196,23 @@ class Collector:
         already GNSS time, and the correction is then 0)."""
         return self.clock() + self.statuses.gnss.correction_s()
 
-    def _pulse_cap(self, team: str, role: Role) -> int:
-        """Most pulses a vehicle can hear at one stop: 4× the hover's for an explorer, all stops' for the CR."""
-        t = self._teams[team]
-        per_hover = 4 * math.ceil(t.hover_s / self.scenario.simulation.pulse_period_s) + 20
-        return per_hover * (3 * self.stop_range.get(team, 1) if role is Role.CENTER else 1)
-
     @property
     def reports(self) -> list[ToaReport]:
         """Every accepted report."""
-        return list(self._reports.values())
-
-    def _remember(self, r: ToaReport) -> None:
-        self._reports[r.key] = r
-        self._by_seq[(r.team, r.vehicle, r.seq)] = r
-        self._per_stop[(r.team, r.vehicle, r.stop)] += 1
-        if r.role == Role.CENTER.value:
-            self._cr_by_pulse[(r.team, r.pulse)] = r
-
-    # --- one message ---------------------------------------------------------------------------------
+        return self.intake.reports
 
     def handle(self, topic: str, payload: bytes, qos: int = 1) -> Outcome:
-        """Validate and store one message from a ToA topic. Bad input of any kind is a counted rejection;
-        only a failing store raises (and then nothing is acknowledged)."""
-        try:
-            r = self._validate(topic, payload, qos)
-            dup = self._duplicate(r)
-        except ReportError as exc:
-            self._reject(topic, exc.reason, exc.detail, payload)
-            return Outcome.REJECTED
-        except Exception as exc:  # a validator bug must not stop collection: count it, say it loudly
-            log.exception("collector: unexpected error on a message of %d bytes", len(payload))
-            self._reject(topic, RejectReason.MALFORMED, f"unexpected {type(exc).__name__}", payload)
-            return Outcome.REJECTED
-        if dup:
-            self.counts["duplicate"] += 1
-            return Outcome.DUPLICATE
-        if not self.store.add_report(r, payload=payload):
-            raise AoaRescueError(f"store {self.store.path} and collector disagree on {r.key}")
-        self._remember(r)
-        self._version += 1
-        self.counts["accepted"] += 1
-        self._dirty = True
-        return Outcome.ACCEPTED
+        """Validate and store one message from a ToA topic (``intake``): a counted rejection for bad input
+        of any kind; only a failing store raises (and then nothing is acknowledged)."""
+        return self.intake.handle(topic, payload, qos)
 
-    def _reject(self, topic: str, reason: RejectReason, detail: str, payload: bytes) -> None:
-        key = f"rejected:{reason.value}"
-        self.counts[key] += 1
-        n = self.counts[key]
-        if self._stored_rejections[reason.value] < MAX_STORED_REJECTIONS:
-            self.store.add_rejection(topic, reason.value, detail, payload)
-            self._stored_rejections[reason.value] += 1
-        if n <= LOGGED_REJECTIONS or n % LOG_EVERY == 0:
-            line = f"rejected report on {topic[:80]}: {reason.value}: {detail[:120]}" + (
-                f" ({n} {reason.value} so far)" if n > LOGGED_REJECTIONS else ""
-            )
-            log.warning("%s", line)
-            if self.on_event is not None:
-                self.on_event("warning", line)
+    @property
+    def _dirty(self) -> bool:
+        return self.intake.dirty
 
-    def _validate(self, topic: str, payload: bytes, qos: int) -> ToaReport:
-        if len(payload) > MAX_PAYLOAD_BYTES:
-            raise ReportError(RejectReason.TOO_LARGE, f"{len(payload)} bytes (at most {MAX_PAYLOAD_BYTES})")
-        if qos == 0:
-            raise ReportError(RejectReason.QOS, "reports travel at QoS 1")
-        where = parse_toa_topic(topic)
-        if where is None or where[0] != self.op:
-            raise ReportError(RejectReason.OTHER_OPERATION, f"topic {topic[:80]!r} is not this operation's")
-        r = ToaReport.from_json(payload)
-        if r.op != self.op:
-            raise ReportError(
-                RejectReason.OTHER_OPERATION, f"report of operation {r.op!r}, this is {self.op!r}"
-            )
-        if where[1:] != (r.team, r.vehicle):
-            raise ReportError(RejectReason.TOPIC_MISMATCH, f"payload names {r.team}/{r.vehicle}")
-        if r.team not in self.planned:
-            raise ReportError(RejectReason.UNKNOWN_TEAM, f"team {r.team!r} is not in the scenario")
-        role = self._roles.get((r.team, r.vehicle))
-        if role is None or role.value != r.role:
-            raise ReportError(
-                RejectReason.UNKNOWN_VEHICLE, f"{r.team}/{r.vehicle} ({r.role}) is not in the scenario"
-            )
-        if (role is Role.CENTER and r.stop != 0) or r.stop >= self.stop_range[r.team]:
-            raise ReportError(
-                RejectReason.STOP_RANGE, f"stop {r.stop} outside 0…{self.stop_range[r.team] - 1}"
-            )
-        key = self.keys.get(r.team)
-        if key is None and not self.allow_unsigned:
-            raise ReportError(
-                RejectReason.UNSIGNED, f"no key for team {r.team} and unsigned reports not allowed"
-            )
-        r.check_signature(key)
-        t = r.time_s
-        now = self.now_s()
-        if t is None or not self.started_s - TIME_MARGIN_S <= t <= now + TIME_MARGIN_S:
-            raise ReportError(
-                RejectReason.OUT_OF_TIME,
-                f"time {r.time_utc} outside the operation (started {self.started_s:.0f}, now {now:.0f})",
-            )
-        self._check_physics(r)
-        return r
-
-    def _duplicate(self, r: ToaReport) -> bool:
-        """True for an exact repeat; raises CONFLICT for a repeat that says something else, TOO_MANY past the cap."""
-        old = self._reports.get(r.key) or self._by_seq.get((r.team, r.vehicle, r.seq))
-        if old is not None:
-            if old.measurement == r.measurement and old.seq == r.seq:
-                return True
-            raise ReportError(
-                RejectReason.CONFLICT,
-                f"{r.team}/{r.vehicle} stop {r.stop} pulse {r.pulse} seq {r.seq} differs from the stored "
-                f"report (seq {old.seq}, stop {old.stop}, pulse {old.pulse})",
-            )
-        cap = self._cap[(r.team, r.vehicle)]
-        if self._per_stop[(r.team, r.vehicle, r.stop)] >= cap:
-            raise ReportError(
-                RejectReason.TOO_MANY, f"{r.team}/{r.vehicle} stop {r.stop}: more than {cap} pulses"
-            )
-        return False
-
-    def _check_physics(self, r: ToaReport) -> None:
-        """|T_C − T_E| can never exceed the distance between the two receivers (plus 10 noise σ)."""
-        if r.role != Role.EXPLORER.value:
-            return
-        cr = self._cr_by_pulse.get((r.team, r.pulse))
-        if cr is None:
-            return
-        e, n, u = geodetic_to_enu(r.lat_deg, r.lon_deg, r.alt_m, cr.lat_deg, cr.lon_deg, cr.alt_m)
-        baseline = math.sqrt(float(e) ** 2 + float(n) ** 2 + float(u) ** 2)
-        team = self._teams[r.team]
-        dtoa = abs(cr.toa_ps - r.toa_ps) * C_M_PER_PS
-        if dtoa > baseline + 10 * team.dtoa_sigma_m:
-            raise ReportError(
-                RejectReason.IMPOSSIBLE_TOA,
-                f"DToA {dtoa:.1f} m with pulse {r.pulse} exceeds the {baseline:.1f} m baseline",
-            )
+    @_dirty.setter
+    def _dirty(self, value: bool) -> None:
+        self.intake.dirty = value
 
     def handle_batch(
         self, messages: Sequence[tuple[str, bytes, int]], retained: Sequence[bool] | None = None
@@ -391,29 +229,14 @@ class Collector:
 
     def gaps(self, made: Mapping[tuple[str, str], int] | None = None) -> list[VehicleGaps]:
         """Per scenario vehicle: what it said it made (its status, or ``made`` when larger) against what is
-        stored, and where the holes are. One pass over the stored sequence numbers."""
-        seqs: dict[tuple[str, str], list[tuple[int, int]]] = collections.defaultdict(list)
-        for (t, v, s), r in self._by_seq.items():
-            seqs[(t, v)].append((s, r.stop))
-        out = []
-        for key in self._roles:
-            mine = sorted(seqs.get(key, ()))
-            top = max(self.announced_seq.get(key, 0), (made or {}).get(key, 0), mine[-1][0] if mine else 0)
-            ranges: list[tuple[int, int, int | None, int | None]] = []
-            prev_seq: int = 0
-            prev_stop: int | None = None
-            for s, stop in [*mine, (top + 1, None)]:
-                if s > prev_seq + 1:
-                    ranges.append((prev_seq + 1, s - 1, prev_stop, stop))
-                prev_seq, prev_stop = s, stop
-            out.append(VehicleGaps(key[0], key[1], top, len(mine), tuple(ranges)))
-        return out
+        stored, and where the holes are (``intake``)."""
+        return self.intake.gaps(self.announced_seq, made)
 
     # --- fusion --------------------------------------------------------------------------------------
 
     def fuse_now(self) -> OperationEstimate:
         """Recompute every estimate from the accepted reports."""
-        return self._fused(fuse(self.scenario, list(self._reports.values()), self.planned), self._version)
+        return self._fused(fuse(self.scenario, self.intake.reports, self.planned), self.intake.version)
 
     def _fused(self, est: OperationEstimate, version: int) -> OperationEstimate:
         if version < self._estimate_version and self.estimate is not None:
@@ -457,7 +280,7 @@ class Collector:
                     )
 
     async def _fuse_and_publish(self, c: aiomqtt.Client) -> None:
-        reports, version = list(self._reports.values()), self._version
+        reports, version = self.intake.reports, self.intake.version
         est = self._fused(await asyncio.to_thread(fuse, self.scenario, reports, self.planned), version)
         if est is not self.estimate or version < self._estimate_version:
             return
@@ -598,7 +421,9 @@ class Collector:
         if key not in self._roles:
             self.counts["ignored:status_of_unknown_vehicle"] += 1
             return
-        cap = self._cap[key] * max(1, self.stop_range.get(key[0], 1))  # more than it could ever have made
+        cap = self.intake.cap[key] * max(
+            1, self.stop_range.get(key[0], 1)
+        )  # more than it could ever have made
         live = not retained and self.follow_gnss
         self.statuses.take(topic, key, payload, cap, self.clock() if live else None)
 
