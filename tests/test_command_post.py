@@ -196,3 +196,41 @@ def test_the_command_post_command_refuses_bad_input_in_one_line(
         assert main(["command-post", scenario, "--out", str(tmp_path), *extra]) == 2, extra
         err = capsys.readouterr().err
         assert said in err and len(err.strip().splitlines()) == 1, (extra, err)
+
+
+@pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto not installed (.ci/run installs it)")
+async def test_the_command_post_follows_only_claims_its_teams_keys_signed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Retained claims on the command post's broker: for alpha a genuine one and a newer forged one (another
+    key), for bravo only one signed with alpha's key. The command post watches alpha's genuine operation
+    and says that bravo has none; nothing is collected from a claim no team's own key signed."""
+    import json
+
+    from aoa_rescue.ground import command_post
+    from aoa_rescue.report import ground_status_topic, sign_claim
+
+    monkeypatch.setattr(command_post, "CLAIM_WAIT_S", 1.0)
+    whole = load_scenario(teams_file(with_free_ports("demo", tmp_path).read_text(), TEAMS, tmp_path))
+    keys = {"alpha": b"a" * 32, "bravo": b"b" * 32}
+    claims = {
+        "20261218-000000-aaaaaa": (100.0, {"alpha": keys["alpha"]}),  # alpha's, genuine
+        "20261218-000000-ffffff": (900.0, {"alpha": b"f" * 32}),  # newer, forged
+        "20261218-000000-bbbbbb": (500.0, {"bravo": keys["alpha"]}),  # "bravo's", alpha's key
+    }
+    broker = Mosquitto(tmp_path / "cp")
+    broker.start()
+    try:
+        async with broker.address.client("setup", clean_session=True) as c:
+            for op, (started, signing) in claims.items():
+                topic = ground_status_topic(op)
+                body = sign_claim(topic, {"state": "online", "started_s": started}, signing)
+                await c.publish(topic, json.dumps(body).encode(), qos=1, retain=True)
+        async with CommandPost(prepare(whole), tmp_path / "out", broker.address, keys) as cp:
+            await until(lambda: "alpha" in cp.watches, 15, "alpha's genuine claim is found")
+            assert cp.watches["alpha"].op == "20261218-000000-aaaaaa"
+            said = "bravo: no ground station of this team claims an operation yet"
+            await until(lambda: any(e.text == said for e in cp.events), 15, "bravo's missing claim is said")
+            assert "bravo" not in cp.watches and cp.op == "alpha 20261218-000000-aaaaaa"
+    finally:
+        broker.stop()
