@@ -158,7 +158,7 @@ async def test_the_live_suggestion_follows_the_bearings_and_is_accepted_or_dismi
     s = load_scenario(scenario_path)
     flown, est = stored_estimate(db)
     log = EventLog()
-    ns = NextSite(s, tmp_path / "out", log)
+    ns = NextSite(s, tmp_path / "out", log, refresh_s=0.0)
     empty = fuse(flown, [], {"alpha": 4})  # no bearing yet: nothing to suggest
     ns.update(empty)
     await ns.wait_idle()
@@ -226,3 +226,25 @@ def test_live_suggestions_count_the_teams_still_measuring_and_a_store_read_later
     assert live.counted_measuring == ("bravo", "charlie") and later.counted_measuring == ()
     assert live.sites[0].expected_area_m2 < later.sites[0].expected_area_m2  # three bearings, not two
     assert later.to_json()["counted_as_measuring"] == []
+
+
+async def test_the_live_suggestion_takes_the_newest_estimate_at_most_every_refresh(tmp_path: Path) -> None:
+    """Estimates arriving while one is computed (in flight: every report moves a bearing a little): the
+    newest is computed next, after ``refresh_s``; none in between, none lost."""
+    from aoa_rescue.ground.events import EventLog
+    from aoa_rescue.ground.next_site import NextSite
+    from aoa_rescue.ground.run import stored_estimate
+
+    scenario_path, db = _store(tmp_path)
+    s = load_scenario(scenario_path)
+    _, est = stored_estimate(db)
+    ns = NextSite(s, tmp_path / "out", EventLog(), refresh_s=0.5)
+    moved = [
+        replace(est, teams=tuple(replace(t, phi_rad=t.phi_rad + math.radians(d)) for t in est.teams))
+        for d in (0.0, 1.0, 2.0, 3.0)
+    ]
+    for e in moved:  # all at once: the first is computed, the last follows, the two between are skipped
+        ns.update(e)
+    await ns.wait_idle()
+    r = ns.shown()
+    assert r is not None and abs(r.picture.bearings[0].bearing_deg - moved[-1].teams[0].bearing_deg) < 1e-9  # type: ignore[union-attr]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 from pathlib import Path
 
 from aoa_rescue.aio import cancel_and_wait
@@ -17,7 +18,9 @@ from aoa_rescue.ground.dispatch import DispatchResult, suggest_next, write_dispa
 from aoa_rescue.ground.events import EventLog
 from aoa_rescue.plan.scenario import Scenario
 
-__all__ = ["NextSite", "area_text"]
+__all__ = ["REFRESH_S", "NextSite", "area_text"]
+
+REFRESH_S = 3.0  # at most one computation this often: in flight every report moves the bearings a little
 
 Key = tuple[tuple[str, float, float, float | None], ...]
 
@@ -39,8 +42,11 @@ def _key(est: OperationEstimate) -> Key:
 class NextSite:
     """The live suggestion (module docstring); ``update`` on every new estimate, on the event loop."""
 
-    def __init__(self, scenario: Scenario, out_dir: Path, log: EventLog) -> None:
-        self.scenario, self.out_dir, self.log = scenario, out_dir, log
+    def __init__(
+        self, scenario: Scenario, out_dir: Path, log: EventLog, refresh_s: float = REFRESH_S
+    ) -> None:
+        self.scenario, self.out_dir, self.log, self.refresh_s = scenario, out_dir, log, refresh_s
+        self._last_s = -math.inf  # when the last computation began (the loop's clock)
         self.result: DispatchResult | None = None
         self.accepted = False
         self._key: Key = ()
@@ -54,8 +60,8 @@ class NextSite:
         return None if self._dismissed == self._key else self.result
 
     def update(self, est: OperationEstimate) -> None:
-        """A new estimate: recompute when its bearings changed (one computation at a time; the newest
-        estimate that arrived meanwhile follows)."""
+        """A new estimate: recompute when its bearings changed (one computation at a time, at most every
+        ``refresh_s``; the newest estimate that arrived meanwhile follows)."""
         if _key(est) == self._key:
             return
         if self._task is not None and not self._task.done():
@@ -65,6 +71,12 @@ class NextSite:
             self._task = asyncio.get_running_loop().create_task(self._compute(est))
 
     async def _compute(self, est: OperationEstimate) -> None:
+        loop = asyncio.get_running_loop()
+        wait_s = self._last_s + self.refresh_s - loop.time()
+        if wait_s > 0:  # the newest estimate of the while is taken after it
+            await asyncio.sleep(wait_s)
+            est, self._pending = self._pending or est, None
+        self._last_s = loop.time()
         key = _key(est)
         try:
             result = await asyncio.to_thread(suggest_next, self.scenario, self.scenario, est, measuring=True)
@@ -76,8 +88,8 @@ class NextSite:
         self.result, self._key, self.accepted = result, key, False
         self.log.changed()
         nxt, self._pending = self._pending, None
-        if nxt is not None:
-            self.update(nxt)
+        if nxt is not None and _key(nxt) != key:  # what arrived meanwhile: this task's successor
+            self._task = loop.create_task(self._compute(nxt))
 
     def describe(self) -> str | None:
         """One line for the event log and the page: where, how far from the estimate, the crossing, and
