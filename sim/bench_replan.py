@@ -31,12 +31,19 @@ async def one(autopilot: str, out: Path, extend: bool = False) -> tuple[list[tup
     import tomllib
 
     text = (ROOT / "missions" / "single-trf.toml").read_text()
-    text = text.replace(
-        "target_std_deg = 0.5", f'stops = 4\nreplan_after_stops = 1\nautopilot = "{autopilot}"'
+    text, n = re.subn(
+        r"(?m)^target_std_deg = [\d.]+$",
+        f'stops = 4\nreplan_after_stops = 1\nautopilot = "{autopilot}"',
+        text,
     )
+    if n != 1:  # the scenario changed under the benchmark: say so, never measure nothing
+        raise SystemExit("bench_replan: single-trf.toml has no target_std_deg line to replace")
+    # at single-trf's 50× a stop's hover is shorter than an upload: the re-plan would come too late (and is
+    # rightly dropped); at 10× it is the demo's pace
+    text = text.replace("speedup = 50", "speedup = 10")
     if extend:
         text = text.replace("stops = 4\n", "stops = 3\nstop_at_std_deg = 0.25\n")
-        text = text.replace("speedup = 50", "speedup = 10\nnoise_factor = 2")
+        text = text.replace("speedup = 10", "speedup = 10\nnoise_factor = 2")
     s = parse_scenario(tomllib.loads(text), name="bench-replan")
     async with Ground(prepare_operation(s, out), out, fleet=SimulatedFleet(s), fresh=True) as g:
         t0 = time.monotonic()
@@ -61,6 +68,8 @@ def main() -> None:
                 f"{ap}{' (2× noise: extension)' if extend else ''}: {len(got)} re-plans; design {', '.join(f'{x:.2f}' for x, _ in got)} s; verified "
                 f"{', '.join(f'{y:.2f}' for _, y in got)} s after the stop; first upload of the team {first:.2f} s"
             )
+    if not verified:
+        raise SystemExit("bench_replan: no re-plan happened: nothing measured")
     ratio = max(verified) / max(firsts)
     print(f"re-plan verified / first upload (same missions, same run): {ratio:.2f}")
     print(
