@@ -196,6 +196,13 @@ def test_the_command_post_command_refuses_bad_input_in_one_line(
         assert main(["command-post", scenario, "--out", str(tmp_path), *extra]) == 2, extra
         err = capsys.readouterr().err
         assert said in err and len(err.strip().splitlines()) == 1, (extra, err)
+    from aoa_rescue.bus.broker import BrokerAddress
+    from aoa_rescue.errors import AoaRescueError
+
+    with pytest.raises(AoaRescueError, match=r"every team's report key .* none for bravo, charlie"):
+        CommandPost(
+            prepare(load_scenario(scenario)), tmp_path, BrokerAddress("127.0.0.1", 1), {"alpha": b"a" * 32}
+        )
 
 
 @pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto not installed (.ci/run installs it)")

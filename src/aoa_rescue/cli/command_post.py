@@ -34,7 +34,8 @@ def cmd_command_post(args: argparse.Namespace, console: Console) -> int:
             "command-post needs the command post's broker (--broker mqtt://HOST:PORT or bus.broker)"
         )
     address = BrokerAddress.parse(url, scenario.bus.username, scenario.bus.tls_ca_file)
-    keys = report_keys_from_env([t.name for t in scenario.teams], required=not scenario.bus.allow_unsigned)
+    # every team's, even when unsigned reports are allowed: a claim is told apart by its signature alone
+    keys = report_keys_from_env([t.name for t in scenario.teams], required=True)
     web = web_config(args, None)
     out = Path(args.out) if args.out else Path("out") / f"{scenario.name}-command-post"
     missions = prepare(scenario)

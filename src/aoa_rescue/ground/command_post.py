@@ -31,6 +31,7 @@ from typing import Any
 from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress
 from aoa_rescue.bus.collector import Collector
+from aoa_rescue.errors import AoaRescueError
 from aoa_rescue.fusion.operation import OperationEstimate, fuse
 from aoa_rescue.ground.dispatch import site_features
 from aoa_rescue.ground.events import Event, EventLog
@@ -41,6 +42,7 @@ from aoa_rescue.ground.vehicles import VehicleState
 from aoa_rescue.onboard.claims import find_operation
 from aoa_rescue.plan.missions.output import MissionSet
 from aoa_rescue.plan.scenario import LatLon, Scenario
+from aoa_rescue.report import key_variable
 from aoa_rescue.store import Store
 
 __all__ = ["CLAIM_WAIT_S", "CommandPost", "TeamWatch"]
@@ -84,6 +86,12 @@ class CommandPost:
         clocks: Mapping[str, Callable[[], float]] | None = None,
     ) -> None:
         self.missions, self.scenario, self.out_dir = missions, missions.scenario, out_dir
+        keyless = [t.name for t in self.scenario.teams if t.name not in keys]
+        if keyless:  # a claim names no team: only its signature tells whose operation it is
+            raise AoaRescueError(
+                f"the command post needs every team's report key (a claim is told apart by it): none for "
+                f"{', '.join(keyless)} (${', $'.join(key_variable(t) for t in keyless)})"
+            )
         self.broker, self.keys, self.session = broker, dict(keys), session
         self.clocks = dict(clocks or {})  # per team, its operation's time (a simulation's runs fast)
         self.planned = {tp.team.name: tp.stops for tp in missions.plan.teams}
@@ -150,7 +158,7 @@ class CommandPost:
         while True:
             try:
                 op, started = await find_operation(
-                    self.broker, None, CLAIM_WAIT_S, team=team, key=self.keys.get(team)
+                    self.broker, None, CLAIM_WAIT_S, team=team, key=self.keys[team]
                 )
                 break
             except TimeoutError:
@@ -169,7 +177,7 @@ class CommandPost:
             {team: self.planned[team]},
             op=op,
             started_s=started,
-            keys={team: self.keys[team]} if team in self.keys else {},
+            keys={team: self.keys[team]},
             allow_unsigned=self.scenario.bus.allow_unsigned,
             clock=self.clocks.get(team, time.time),
             on_event=self.log,
