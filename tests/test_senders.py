@@ -272,9 +272,9 @@ async def test_the_fusion_failing_is_said_and_collection_goes_on(
             task = asyncio.create_task(col.run())
             try:
                 await asyncio.wait_for(col.connected.wait(), 10)
-                col._dirty = True
+                col.intake.dirty = True
                 await _until(lambda: col.counts["fusion_failed"] == 1)
-                col._dirty = True
+                col.intake.dirty = True
                 await _until(lambda: calls["n"] >= 2 and col.estimate is not None)
                 assert not task.done()
             finally:

@@ -206,14 +206,6 @@ class Collector:
         of any kind; only a failing store raises (and then nothing is acknowledged)."""
         return self.intake.handle(topic, payload, qos)
 
-    @property
-    def _dirty(self) -> bool:
-        return self.intake.dirty
-
-    @_dirty.setter
-    def _dirty(self, value: bool) -> None:
-        self.intake.dirty = value
-
     def handle_batch(
         self, messages: Sequence[tuple[str, bytes, int]], retained: Sequence[bool] | None = None
     ) -> list[Outcome | None]:
@@ -262,9 +254,9 @@ class Collector:
         estimate must never freeze in silence while collection goes on."""
         while True:
             await asyncio.sleep(self.fuse_interval_s)
-            if not self._dirty:
+            if not self.intake.dirty:
                 continue
-            self._dirty = False
+            self.intake.dirty = False
             try:
                 await self._fuse_and_publish(c)
             except aiomqtt.MqttError as exc:  # the publish timed out: the connection's owner will notice

@@ -13,13 +13,10 @@ from rich.table import Table
 from aoa_rescue.cli.common import UserError
 
 
-def _area(m2: float) -> str:
-    return f"{m2 / 1e4:.2f} ha" if m2 >= 1e4 else f"{m2:.0f} m²"
-
-
 def cmd_dispatch(args: argparse.Namespace, console: Console) -> int:
     """Suggest the next teams' sites (``aoa_rescue.ground.dispatch``), print and write them."""
     from aoa_rescue.ground.dispatch import write_dispatch
+    from aoa_rescue.ground.next_site import area_text
     from aoa_rescue.ground.run import dispatch
     from aoa_rescue.plan.scenario import load_scenario
 
@@ -39,11 +36,11 @@ def cmd_dispatch(args: argparse.Namespace, console: Console) -> int:
     for s in result.sites:
         t.add_row(
             str(s.rank), f"{s.lat_deg:.6f}", f"{s.lon_deg:.6f}", f"{s.distance_m:.0f} m",
-            f"{s.crossing_deg:.0f}°", _area(s.expected_area_m2),
+            f"{s.crossing_deg:.0f}°", area_text(s.expected_area_m2),
         )  # fmt: skip
     console.print(t)
     console.print(
-        f"bearings from {', '.join(result.used)}; the 95 % area they leave now: {_area(result.now_area_m2)}"
+        f"bearings from {', '.join(result.used)}; the 95 % area they leave now: {area_text(result.now_area_m2)}"
         + (f"; no bearing yet from {', '.join(result.ignored)}" if result.ignored else ""),
         highlight=False,
     )

@@ -104,19 +104,25 @@ class CommandPostApp(App[None]):
 
     def _vehicles(self, cp: CommandPost) -> None:
         table = self.query_one("#vehicles", DataTable)
+        gaps = {  # once per team and redraw: one pass over its stored sequence numbers
+            (g.team, g.vehicle): g for w in cp.watches.values() for g in w.collector.gaps()
+        }
         for t, v in cp.scenario.all_vehicles():
             w = cp.watches.get(t.name)
             label = f"{t.name}/{v.name}"
-            if w is None:
+            gap = gaps.get((t.name, v.name))
+            if w is None or gap is None:
                 row: list[str | Text] = [label, Text("no op", style="yellow"), "–", "–"]
             else:
-                col = w.collector
-                said = col.vehicle_status.get((t.name, v.name))
+                said = w.collector.vehicle_status.get((t.name, v.name))
                 bus = Text(said or "none", style="green" if said == "online" else "bold red")
-                stored = sum(1 for r in col.reports if r.vehicle == v.name)
-                gap = next((g for g in col.gaps() if g.vehicle == v.name), None)
-                miss = gap.missing if gap is not None else 0
-                row = [label, bus, str(stored), Text(str(miss), style="bold white on red" if miss else "")]
+                miss = gap.missing
+                row = [
+                    label,
+                    bus,
+                    str(gap.received),
+                    Text(str(miss), style="bold white on red" if miss else ""),
+                ]
             if label not in table.rows:
                 table.add_row(*row, key=label)
             else:

@@ -31,6 +31,9 @@ const COLORS = {
   wedge: "#ff8c00", fix: "#d00", ellipse: "#d00", operator: "#6a0dad", emitter: "#999", search_area: "#2a2", suggested_site: "#e80",
 };
 
+// an area as people on foot read it: m² below a hectare, else hectares (the console's ``area_text``)
+const areaText = m2 => m2 >= 1e4 ? (m2 / 1e4).toFixed(2) + " ha" : Math.round(m2) + " m²";
+
 function pathStyle(p) {
   const k = p.kind;
   // the style applies to points too (Leaflet restyles every layer with it), so the classes live here
@@ -63,7 +66,7 @@ function pointLayer(f, ll) {
   }
   if (p.kind === "suggested_site") {  // a suggestion: a hollow orange ring, said as one in its label
     return L.circleMarker(ll, Object.assign(base, { radius: 9, color: "#e80", weight: 3, fillOpacity: 0 }))
-      .bindTooltip(`next team ${p.rank}? ${p.crossing_deg.toFixed(0)}° crossing, 95 % area → ${p.expected_area_m2 >= 1e4 ? (p.expected_area_m2 / 1e4).toFixed(2) + " ha" : Math.round(p.expected_area_m2) + " m²"}`,
+      .bindTooltip(`next team ${p.rank}? ${p.crossing_deg.toFixed(0)}° crossing, 95 % area → ${areaText(p.expected_area_m2)}`,
         { permanent: true, direction: "left", className: "vlabel" });
   }
   if (p.kind === "center") {
@@ -203,7 +206,7 @@ function draw(st) {
     style: f => pathStyle(f.properties), pointToLayer: pointLayer,
     onEachFeature: (f, layer) => {  // the search area says its level and size
       const p = f.properties;
-      if (p.kind === "search_area") layer.bindTooltip(`search area ${Math.round(p.level * 100)} %: ${p.area_m2 >= 1e4 ? (p.area_m2 / 1e4).toFixed(2) + " ha" : Math.round(p.area_m2) + " m²"}`);
+      if (p.kind === "search_area") layer.bindTooltip(`search area ${Math.round(p.level * 100)} %: ${areaText(p.area_m2)}`);
     },
   }).addTo(features);
   vehicles.clearLayers();
