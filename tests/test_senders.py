@@ -1005,8 +1005,9 @@ async def test_a_stop_without_reports_is_an_error_only_on_evidence_and_withdrawn
 ) -> None:
     """Under load every demo printed red ``no reports for stop 3`` for explorers whose reports came a few
     seconds late. Now: reports that are merely late (the CR's are late too) raise nothing; a stop whose
-    CR has gone on a whole hover past the explorer's newest report is an error at once; if its reports
-    come after all, the error is withdrawn."""
+    CR has gone on a whole hover past the stop's end is an error at once (past the explorer's newest
+    report is not enough: that is its previous stop's end); if its reports come after all, the error is
+    withdrawn."""
     from types import SimpleNamespace
 
     from aoa_rescue.ground import inflight as fmod
@@ -1041,23 +1042,32 @@ async def test_a_stop_without_reports_is_an_error_only_on_evidence_and_withdrawn
     def add(vehicle: str, stop: int, pulses: range) -> None:
         reports.extend(SimpleNamespace(team="alpha", vehicle=vehicle, stop=stop, pulse=p) for p in pulses)
 
+    def heard(k: int) -> asyncio.Task[None]:  # the stop has just ended: the CR's newest pulse is its end
+        cr_then = max(r.pulse for r in reports if r.vehicle == "cr")
+        return asyncio.create_task(f._heard_stop(er, k, cr_then))
+
     # late, not missing: neither the CR's nor the explorer's reports are in yet; they come after 1 s
     add("er1", 0, range(0, hover))
     add("cr", 0, range(0, hover))
-    task = asyncio.create_task(f._heard_stop(er, 1))
+    task = heard(1)
     await asyncio.sleep(1.0)
     add("er1", 1, range(2 * hover, 3 * hover))
     add("cr", 0, range(2 * hover, 4 * hover + 1))
     await asyncio.wait_for(task, 5)
     assert list(log.events) == []
-    # missing: the CR has gone on well past the explorer's newest report
+    # not yet: the CR's reports have gone past the explorer's newest (its previous stop's end), but not
+    # a hover past what the CR had when the stop ended: on a starved machine one
+    # vehicle's reports come seconds behind another's, and an alarm now would be false
     add("cr", 0, range(4 * hover, 6 * hover))
-    task = asyncio.create_task(f._heard_stop(er, 2))
+    task = heard(2)
+    await asyncio.sleep(1.2)
+    assert list(log.events) == []
+    # missing: the CR has gone on a hover past the stop's end, the explorer has not
+    add("cr", 0, range(6 * hover, 7 * hover + 1))
     await _until(lambda: any(e.level == "error" for e in log.events), 3)
     (alarm,) = log.events
     assert alarm.text.startswith("alpha/er1 (sysid 2): no reports for stop 3 (the whole hover;")
     add("er1", 2, range(4 * hover, 5 * hover))  # … they were on their way after all
-    add("cr", 0, range(6 * hover, 7 * hover))
     await asyncio.wait_for(task, 5)
     assert log.events[0].withdrawn
     assert log.events[1].text.endswith(f"{hover} reports of it arrived late")
@@ -1065,8 +1075,11 @@ async def test_a_stop_without_reports_is_an_error_only_on_evidence_and_withdrawn
     few = int(fmod.SHORT_STOP_FRACTION * hover)
     assert hover >= 4 and few >= 1
     add("er1", 3, range(7 * hover, 7 * hover + few))
-    add("cr", 0, range(7 * hover, 9 * hover + 1))
-    task = asyncio.create_task(f._heard_stop(er, 3))
+    add("cr", 0, range(7 * hover + 1, 9 * hover + 1))
+    task = heard(3)
+    await asyncio.sleep(1.2)
+    assert len(log.events) == 2  # the CR has not gone a hover past the stop's end yet
+    add("cr", 0, range(9 * hover + 1, 10 * hover + 2))
     await _until(lambda: len(log.events) == 3, 3)
     assert log.events[2].level == "warning" and log.events[2].text.startswith(
         f"alpha/er1 (sysid 2): stop 4 is short: {few} reports of the {hover} pulses its hover should hear"

@@ -56,22 +56,34 @@ class InFlight:
         stops = v.mission.stop_seqs()
         if seq in stops and len(v.mission.stop_items) > 1:
             k = stops.index(seq)
-            self._later(self._heard_stop(v, k), f"reports of {v.label} stop {k + 1}")
+            cr_then = self._newest_pulse(v.mission.team, self.state.cr_name(v.mission.team))
+            self._later(self._heard_stop(v, k, cr_then), f"reports of {v.label} stop {k + 1}")
             self._later(self._terminate_safely(v.mission.team, k), f"decide {v.mission.team} {k + 1}")
+
+    def _newest_pulse(self, team: str, vehicle: str) -> int:
+        """The newest pulse the ground holds a report of from one vehicle (-1: none, or no collector)."""
+        col = self.state.collector
+        reports = () if col is None else col.reports
+        return max((r.pulse for r in reports if r.team == team and r.vehicle == vehicle), default=-1)
 
     def mission_changed(self, v: VehicleState) -> None:
         """A vehicle's MISSION_CURRENT (it may have moved past its last stop)."""
         self.release_if_done(v.mission.team)
 
-    async def _heard_stop(self, er: VehicleState, k: int) -> None:
+    async def _heard_stop(self, er: VehicleState, k: int, cr_then: int) -> None:
         """An explorer has completed stop k: say while it flies, not at the end, if the ground has no report
         of that stop from it (a sensor, agent or bus failure), or none from its CR of the same pulses.
+        ``cr_then``: the CR's newest pulse held when the ground heard the stop completed.
 
-        Only on evidence: an error once its CR's reports have gone on a whole hover past the explorer's
-        newest (the bus delivers, this explorer does not), or its agent says it cannot measure; a
-        warning while the broker is unreachable (the reports wait in the outbox). Otherwise it waits
+        Only on evidence: an error once its CR's reports have gone on a whole hover past the stop's end
+        (the bus delivers, this explorer does not), or its agent says it cannot measure; a warning while
+        the broker is unreachable (the reports wait in the outbox). Otherwise it waits
         (``REPORTS_LATE_S``): on a loaded machine every report comes late, and the alarm would be false.
-        An alarm whose reports arrive after all is withdrawn (``REPORTS_WATCH_S``)."""
+        The stop's end is the newer of the explorer's newest report and ``cr_then``: the explorer's newest
+        alone is the end of its previous stop, a leg and a hover earlier,
+        which the CR passes at once (on a starved CI machine an explorer's reports came 2 s behind its
+        CR's, and the alarm was false). An alarm whose reports arrive after all is withdrawn
+        (``REPORTS_WATCH_S``)."""
         await asyncio.sleep(STOP_REPORT_GRACE_S)
         col = self.state.collector
         if col is None or f"{er.mission.team}/{er.mission.vehicle}" in self.state.unmeasured:
@@ -107,9 +119,8 @@ class InFlight:
             else:
                 says = col.statuses.measuring((team, vehicle))
                 timed_out = loop.time() - start > REPORTS_LATE_S
-                if (theirs - newest > hover_pulses or says != "ok" or timed_out) and not s.events.standing(
-                    key
-                ):
+                gone_on = theirs > max(newest, cr_then) + hover_pulses
+                if (gone_on or says != "ok" or timed_out) and not s.events.standing(key):
                     why = f"its agent says: {says}" if says != "ok" else "its agent says it measures"
                     s.events.log(
                         "error",
@@ -135,13 +146,16 @@ class InFlight:
                 )
                 return
             await asyncio.sleep(0.5)
-        await self._short_stop(er, k, hover_pulses, start)
+        await self._short_stop(er, k, hover_pulses, start, cr_then)
 
-    async def _short_stop(self, er: VehicleState, k: int, hover_pulses: float, start: float) -> None:
+    async def _short_stop(
+        self, er: VehicleState, k: int, hover_pulses: float, start: float, cr_then: int
+    ) -> None:
         """Say a stop whose reports cover at most ``SHORT_STOP_FRACTION`` of its hover's pulses (an agent
         restarted mid-hover, a receiver gap: recorded on ArduCopter, 4 of 7): the bearing uses what came,
         with fewer pulses than planned. Judged once its CR's reports have gone a hover past the stop's
-        (or ``REPORTS_LATE_S`` after it), and withdrawn if the missing reports arrive late after all."""
+        end (the newer of its newest report and ``cr_then``, the CR's newest when the stop ended; or
+        ``REPORTS_LATE_S`` after it), and withdrawn if the missing reports arrive late after all."""
         s, col = self.state, self.state.collector
         assert col is not None
         team, vehicle, cr = er.mission.team, er.mission.vehicle, s.cr_name(er.mission.team)
@@ -158,7 +172,7 @@ class InFlight:
 
         while True:
             mine, theirs = counts()
-            if theirs > max(mine) + hover_pulses or loop.time() - start > REPORTS_LATE_S:
+            if theirs > max(max(mine), cr_then) + hover_pulses or loop.time() - start > REPORTS_LATE_S:
                 break
             await asyncio.sleep(0.5)
         enough = SHORT_STOP_FRACTION * hover_pulses
