@@ -306,9 +306,9 @@ def test_ground_says_which_vehicle_sends_no_telemetry(
 def test_ground_asks_again_after_a_vehicle_reboot(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A reboot forgets what was asked (every stream back to 0): the ground notices the silence, names the
     vehicle, asks again, and the telemetry comes back (the onboard agents, which ask too, are kept quiet)."""
-    from aoa_rescue.onboard.agent import Agent
+    from aoa_rescue.onboard.autopilot import Autopilot
 
-    monkeypatch.setattr(Agent, "_request_streams", lambda _self: None)
+    monkeypatch.setattr(Autopilot, "request_streams", lambda _self: None)
 
     async def main() -> tuple[list[str], float]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))

@@ -7,8 +7,17 @@ post's store holds exactly the team's reports, and its estimate crosses both bea
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import fcntl
+import os
+import pty
 import re
 import secrets
+import sqlite3
+import struct
+import subprocess
+import termios
+import threading
 from pathlib import Path
 
 import aiohttp
@@ -241,3 +250,113 @@ async def test_the_command_post_follows_only_claims_its_teams_keys_signed(
             assert "bravo" not in cp.watches and cp.op == "alpha 20261218-000000-aaaaaa"
     finally:
         broker.stop()
+
+
+def in_a_terminal(args: list[str], env: dict[str, str]) -> tuple[subprocess.Popen[bytes], int]:
+    """Start a console program on a pseudo-terminal of its own (110 × 30), as an operator's terminal runs
+    it; a thread reads the screen away so the program never blocks on it. Returns the process and the
+    terminal's master side (closed by the caller)."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 30, 110, 0, 0))
+    proc = subprocess.Popen(
+        args, stdin=slave, stdout=slave, stderr=slave, env=env | {"TERM": "xterm-256color"}, close_fds=True
+    )
+    os.close(slave)
+
+    def drain() -> None:
+        with contextlib.suppress(OSError):
+            while os.read(master, 65536):
+                pass
+
+    threading.Thread(target=drain, daemon=True).start()
+    return proc, master
+
+
+def stored(path: Path, table: str, where: str = "") -> int:
+    """Rows of one table of a store another process writes (read-only; 0 before the file exists)."""
+    if not path.is_file():
+        return 0
+    with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)) as db:
+        try:
+            return int(db.execute(f"SELECT count(*) FROM {table} {where}").fetchone()[0])
+        except sqlite3.OperationalError:  # the schema not written yet
+            return 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto not installed (.ci/run installs it)")
+async def test_the_command_post_killed_in_a_flood_and_restarted_loses_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The command post as the incident commander runs it: ``aoa-rescue command-post`` on a terminal of
+    its own, across a bridge from alpha's laptop. Mid-flight an attacker on the command post's network
+    floods its broker (1,500 malformed reports and 500 signed with another key, on alpha's operation);
+    the command post is SIGKILLed while it is storing the flood's rejections, and started again. Its
+    persistent session kept what came meanwhile: its store ends holding exactly alpha's reports, once
+    each, the flood counted as rejections, and the restarted process still running."""
+    import dataclasses
+    import signal
+    import sys
+
+    import aiomqtt
+
+    from aoa_rescue.report import toa_topic
+
+    text = with_free_ports("demo", tmp_path).read_text()
+    alpha = teams_file(text, ("alpha",), tmp_path)
+    key = secrets.token_bytes(32)
+    monkeypatch.setenv(key_variable("alpha"), key.hex())
+    cp_broker = Mosquitto(tmp_path / "cp")
+    cp_broker.start()
+    laptop = Mosquitto(tmp_path / "laptop", extra=bridge_conf(cp_broker.port, "cp-alpha"))
+    laptop.start()
+    out = tmp_path / "cp-out"
+    args = [sys.executable, "-m", "aoa_rescue.cli", "command-post", str(alpha), "--broker"]
+    args += [cp_broker.address.url, "--out", str(out)]
+    env = dict(os.environ)
+    procs: list[tuple[subprocess.Popen[bytes], int]] = [in_a_terminal(args, env)]
+    try:
+        s = load_scenario(alpha)
+        g = Ground(
+            prepare_operation(s, tmp_path / "ground"),
+            tmp_path / "ground",
+            fleet=SimulatedFleet(s),
+            broker=laptop.address.url,
+        )
+        async with g:
+            db = out / f"alpha-{g.op}.db"
+            flight = asyncio.ensure_future(fly(g))
+            await until(lambda: stored(db, "reports") >= 15, 120, "reports at the command post")
+            assert g.collector is not None
+            genuine = g.collector.reports[0]
+            topic = toa_topic(g.op, "alpha", "er1")
+            async with aiomqtt.Client("127.0.0.1", cp_broker.port, identifier="attacker") as c:
+                for i in range(1500):
+                    await c.publish(topic, b"not json %d" % i, qos=1)
+                for i in range(500):
+                    forged = dataclasses.replace(genuine, toa_ps=genuine.toa_ps + i + 1, sig=None)
+                    await c.publish(topic, forged.signed(b"f" * 32).to_json(), qos=1)
+            await until(lambda: stored(db, "rejections") >= 200, 60, "the flood is being stored")
+            procs[0][0].send_signal(signal.SIGKILL)  # mid-flood: some stored, some only delivered
+            procs[0][0].wait(10)
+            await asyncio.sleep(3.0)  # the flight goes on; the broker keeps the session's messages
+            procs.append(in_a_terminal(args, env))
+            await asyncio.wait_for(flight, 200)
+            team = {r.key for r in g.collector.reports}
+            await until(
+                lambda: stored(db, "reports") == len(team), 90, "the restarted command post catches up"
+            )
+            assert procs[1][0].poll() is None, "the restarted command post is running"
+        with Store(db) as st:
+            assert {r.key for r in st.reports()} == team and st.count() == len(team)
+        assert stored(db, "rejections", "WHERE reason = 'malformed'") >= 1000  # stored up to 1,000 a reason
+        assert stored(db, "rejections", "WHERE reason = 'bad_signature'") >= 500
+    finally:
+        for proc, master in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
+            os.close(master)
+        laptop.stop()
+        cp_broker.stop()

@@ -234,7 +234,7 @@ def test_simulated_receiver_noise_is_per_pulse_and_honest() -> None:
     assert 0.963 < ratio < 1.037, ratio
 
 
-def _agent(tmp_path: Path, receiver: str = "simulated") -> object:
+def _agent(tmp_path: Path, receiver: str = "simulated", sysid: int | None = None) -> object:
     from aoa_rescue.bus.broker import BrokerAddress
     from aoa_rescue.bus.reporter import Reporter
     from aoa_rescue.onboard.agent import Agent, AgentConfig
@@ -244,7 +244,7 @@ def _agent(tmp_path: Path, receiver: str = "simulated") -> object:
 
     sc = load_scenario(ROOT / "missions" / "single-drf.toml")
     team = sc.teams[0]
-    er = team.explorers[0]
+    er = team.explorers[0] if sysid is None else next(v for v in team.vehicles if v.sysid == sysid)
     op = "20261216-180000-abcdef"
     cfg = AgentConfig(
         sc, team, er, "udpout:127.0.0.1:9", BrokerAddress("127.0.0.1", 9), tmp_path, None, op, receiver
@@ -259,8 +259,8 @@ def _agent(tmp_path: Path, receiver: str = "simulated") -> object:
 def test_replayed_arrivals_become_reports_only_on_a_steady_hover(tmp_path: Path) -> None:
     """Arrivals from a JSON-lines log against a known flight: the approach (moving) is not measured, the hover
     is, each report carries its stop, the log's pulse and ToA, and the position interpolated to its instant."""
-    from aoa_rescue.onboard.agent import _Mission
     from aoa_rescue.onboard.receivers import ReplayReceiver
+    from aoa_rescue.onboard.stops import MissionCopy
     from aoa_rescue.plan.missions.items import Frame, MavCmd, MissionItem, e7
 
     a: Any = _agent(tmp_path, "replay:x")
@@ -268,8 +268,8 @@ def test_replayed_arrivals_become_reports_only_on_a_steady_hover(tmp_path: Path)
     wp = MissionItem(
         MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT, 5.0, lat_e7=e7(lat0), lon_e7=e7(lon0), alt_m=30.0
     )
-    a.state.mission = _Mission({3: 0}, [wp, wp, wp, wp])
-    a.state.current_seq = 3
+    a.autopilot.mission = MissionCopy({3: 0}, [wp, wp, wp, wp])
+    a.autopilot.current_seq = 3
     boot0 = 10_000
     a.time.update(int(a.base_s * 1e6), boot0)  # boot 10 s = base
     for k in range(60):  # 12 s at 5 Hz: 4 s of approach from 8 m south at 2 m/s, then hovering
@@ -301,8 +301,8 @@ def test_no_measurement_outside_auto_or_away_from_the_stops_hover_item(tmp_path:
     next stop (current item: the RTL) measures nothing, as it did on ArduCopter. A stop being measured
     goes on whatever MISSION_CURRENT and the mode say by now (they move on as the hold ends, a message
     before the vehicle does: the hover's last pulses must not hang on when a message came)."""
-    from aoa_rescue.onboard.agent import _Mission
     from aoa_rescue.onboard.receivers import Arrival
+    from aoa_rescue.onboard.stops import MissionCopy
     from aoa_rescue.plan.missions.items import Frame, MavCmd, MissionItem, e7
 
     a: Any = _agent(tmp_path, "replay:x")
@@ -311,7 +311,7 @@ def test_no_measurement_outside_auto_or_away_from_the_stops_hover_item(tmp_path:
         MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT, 5.0, lat_e7=e7(lat0), lon_e7=e7(lon0), alt_m=30.0
     )
     rtl = MissionItem(MavCmd.NAV_RETURN_TO_LAUNCH, Frame.MISSION)
-    a.state.mission = _Mission({2: 0, 3: 1}, [wp, wp, replace(wp, lat_e7=e7(lat0 - 1e-4)), wp, rtl])
+    a.autopilot.mission = MissionCopy({2: 0, 3: 1}, [wp, wp, replace(wp, lat_e7=e7(lat0 - 1e-4)), wp, rtl])
     boot0 = 10_000
     a.time.update(int(a.base_s * 1e6), boot0)
     for k in range(100):  # 20 s hovering at stop 1's position
@@ -319,7 +319,7 @@ def test_no_measurement_outside_auto_or_away_from_the_stops_hover_item(tmp_path:
     measured = []
 
     def pulse(p: int, mode: str, seq: int) -> None:
-        a.state.mode, a.state.current_seq = mode, seq
+        a.autopilot.mode, a.autopilot.current_seq = mode, seq
         before = a.state.measured
         a.hear(Arrival(p, a.base_s + 0.5 + p, 10**12 + p * 10**12))
         if a.state.measured > before:
@@ -336,12 +336,12 @@ def test_no_measurement_outside_auto_or_away_from_the_stops_hover_item(tmp_path:
 def test_a_lost_time_source_is_said(tmp_path: Path) -> None:
     """GNSS time stops arriving: within TIME_LOST_S the status says so (the STATUSTEXT goes the same way)."""
     from aoa_rescue import vclock
-    from aoa_rescue.onboard.agent import TIME_LOST_S
+    from aoa_rescue.onboard.autopilot import TIME_LOST_S
 
     a: Any = _agent(tmp_path)
 
     async def main() -> tuple[str, str]:
-        a._last_time_s = asyncio.get_running_loop().time()
+        a.autopilot.last_time_s = asyncio.get_running_loop().time()
         a.time.update(int(1.8e15), 1000)
         task = asyncio.get_running_loop().create_task(a._health())
         await asyncio.sleep(2.0)

@@ -83,7 +83,7 @@ async def test_an_agent_over_a_real_arducopter_flight_downloads_once_and_is_read
     every frame of the recorded flight, with the mission the recorded ground uploaded as its download,
     the agent starts no download and is ready once GNSS time and a position are in."""
     from aoa_rescue.link.codec import item_of
-    from aoa_rescue.onboard.agent import _Mission
+    from aoa_rescue.onboard.stops import MissionCopy
 
     from .test_onboard_parts import _agent
 
@@ -93,20 +93,19 @@ async def test_an_agent_over_a_real_arducopter_flight_downloads_once_and_is_read
         uploaded[int(m.seq)] = item_of(m)
     items = [uploaded[s] for s in sorted(uploaded)]
     assert len(items) == 6
-    a: Any = _agent(tmp_path)
-    a.cfg = replace(a.cfg, vehicle=next(v for v in a.cfg.team.vehicles if v.sysid == 1))  # the recording's
+    a: Any = _agent(tmp_path, sysid=1)  # the recording's vehicle
     stops = {
         q: 0 for q, it in enumerate(items) if q > 0 and it.command == MavCmd.NAV_WAYPOINT and it.param1 > 0
     }
-    a.state.mission, a.state.mission_total = _Mission(stops, items), a._counted(items)
+    a.autopilot.mission, a.autopilot.mission_total = MissionCopy(stops, items), a.autopilot.counted(items)
     a.state.health["receiver"] = "ok"
     downloads = []
-    a._download_later = lambda: downloads.append(1)
+    a.autopilot.download_later = lambda: downloads.append(1)
     vehicle = mavutil.mavlink_connection(str(FLIGHT))
     currents = 0
     while (msg := vehicle.recv_match()) is not None:
         currents += msg.get_type() == "MISSION_CURRENT"
-        a._on_message(msg)
+        a.autopilot.on_message(msg)
     assert currents > 50 and downloads == []
     assert a.not_ready() is None, a.not_ready()
     a.outbox.close()

@@ -108,7 +108,7 @@ def test_replayed_resend_requests_queue_nothing_twice_and_are_rate_limited(tmp_p
 def test_an_invalid_arrival_is_dropped_and_those_behind_it_are_measured(tmp_path: Path) -> None:
     """An arrival with pulse < 0 (or a ToA before the base) stayed at the head of the pending list and
     raised at every position sample: nothing behind it was measured."""
-    from aoa_rescue.onboard.agent import _Mission
+    from aoa_rescue.onboard.stops import MissionCopy
     from aoa_rescue.plan.missions.items import Frame, MavCmd, MissionItem, e7
 
     a: Any = _agent(tmp_path, "replay:x")
@@ -116,8 +116,8 @@ def test_an_invalid_arrival_is_dropped_and_those_behind_it_are_measured(tmp_path
     wp = MissionItem(
         MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT, 5.0, lat_e7=e7(lat0), lon_e7=e7(lon0), alt_m=30.0
     )
-    a.state.mission = _Mission({3: 0}, [wp, wp, wp, wp])
-    a.state.current_seq = 3
+    a.autopilot.mission = MissionCopy({3: 0}, [wp, wp, wp, wp])
+    a.autopilot.current_seq = 3
     a.time.update(int(a.base_s * 1e6), 10_000)
     for k in range(30):  # hovering at the stop for 6 s
         a.track.add(Sample(10_000 + k * 200, lat0, lon0, 30.0))
@@ -213,8 +213,8 @@ async def test_no_measuring_while_gnss_time_is_lost(tmp_path: Path) -> None:
     """After GNSS time is lost the agent said "not measuring" and went on measuring with the stale pairing;
     now the pulses of that time are counted, not measured."""
     a: Any = _agent(tmp_path)
-    a._last_time_s = asyncio.get_running_loop().time() - 6.0  # SYSTEM_TIME stopped 6 s ago
-    assert a._time_lost()
+    a.autopilot.last_time_s = asyncio.get_running_loop().time() - 6.0  # SYSTEM_TIME stopped 6 s ago
+    assert a.autopilot.time_lost()
     a.time.update(int(a.base_s * 1e6), 10_000)
     a.track.add(Sample(10_000, 46.519, 6.567, 30.0))
     a.track.add(Sample(13_000, 46.519, 6.567, 30.0))
@@ -719,7 +719,7 @@ def test_an_agent_whose_disk_is_full_says_so_and_measures_again_when_it_can(full
     """The outbox on a full disk raised out of the link handler at every arrival (a traceback each); now
     the arrival is counted as not kept, nothing unkept is sent, the agent's status says why it cannot
     measure (the ground then refuses to arm it), and it measures again once there is room."""
-    from aoa_rescue.onboard.agent import _Mission
+    from aoa_rescue.onboard.stops import MissionCopy
     from aoa_rescue.plan.missions.items import Frame, MavCmd, MissionItem, e7
 
     a: Any = _agent(full_disk, "replay:x")
@@ -727,8 +727,8 @@ def test_an_agent_whose_disk_is_full_says_so_and_measures_again_when_it_can(full
     wp = MissionItem(
         MavCmd.NAV_WAYPOINT, Frame.GLOBAL_RELATIVE_ALT, 5.0, lat_e7=e7(lat0), lon_e7=e7(lon0), alt_m=30.0
     )
-    a.state.mission = _Mission({3: 0}, [wp, wp, wp, wp])
-    a.state.mission_total, a.state.current_seq = 3, 3  # as ArduPilot counts it: without home
+    a.autopilot.mission = MissionCopy({3: 0}, [wp, wp, wp, wp])
+    a.autopilot.mission_total, a.autopilot.current_seq = 3, 3  # as ArduPilot counts it: without home
     a.time.update(int(a.base_s * 1e6), 10_000)
     for k in range(30):
         a.track.add(Sample(10_000 + k * 200, lat0, lon0, 30.0))

@@ -1,7 +1,8 @@
 """Serving the ground's requests for reports again: only those its team's key signed, for this vehicle,
 a whole range of report numbers, each request once (its ``id``) and only while fresh (its ``t``, the
 operation's GNSS time, within ``RESEND_WINDOW_S`` of the agent's), at a bounded rate; each refusal counted
-and a bounded sample logged. (The reporter never queues a report twice either.)"""
+and a bounded sample logged. (The reporter never queues a report twice either.) ``serve_requests`` is
+the subscription that carries them to the agent."""
 
 from __future__ import annotations
 
@@ -10,7 +11,14 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from typing import Any
+
+import aiomqtt
+
+from aoa_rescue.aio import Backoff
+from aoa_rescue.bus.broker import BrokerAddress
+from aoa_rescue.report import control_signed
 
 __all__ = [
     "RESEND_BURST",
@@ -19,6 +27,7 @@ __all__ = [
     "RESEND_WINDOW_S",
     "ResendPolicy",
     "resend_body",
+    "serve_requests",
 ]
 
 log = logging.getLogger(__name__)
@@ -55,6 +64,25 @@ class ResendPolicy:
         self.refused = 0
         self._seen: collections.OrderedDict[str, float] = collections.OrderedDict()  # id → its t
 
+    def asked(
+        self, payload: object, key: bytes | None, topic: str, now_s: float | None
+    ) -> tuple[int, int] | None:
+        """The report numbers (first, last) one request on ``topic`` asks for, when it is genuine (signed
+        with ``key``, if the team has one), fresh against the agent's GNSS time ``now_s`` and within the
+        rate, at most ``RESEND_MAX_REPORTS``; None otherwise, the refusal counted."""
+        body = resend_body(payload)
+        if body is None:
+            why: str | None = "malformed"
+        elif key is not None and not control_signed(key, topic, body):
+            why = "not signed with the team's key"
+        elif (why := self.replayed(body, now_s)) is None and not self.allow():
+            why = "over the rate limit"
+        if why is not None or body is None:
+            self.refuse(why or "malformed")
+            return None
+        first, last = int(body["first"]), int(body["last"])
+        return max(first, 1), min(last, first + RESEND_MAX_REPORTS)
+
     def replayed(self, body: dict[str, Any], now_s: float | None) -> str | None:
         """Why a genuine request must not be served (None: serve it): outside the window of the agent's
         GNSS time ``now_s`` (None: not known yet), or an id already served. Remembers the id."""
@@ -86,3 +114,28 @@ class ResendPolicy:
         self.refused += 1
         if self.refused <= 3 or self.refused % 1000 == 0:
             log.warning("refused a resend request: %s (%d refused so far)", why, self.refused)
+
+
+async def serve_requests(
+    broker: BrokerAddress,
+    client_id: str,
+    topic: str,
+    on_request: Callable[[object], None],
+    on_stray: Callable[[], None],
+) -> None:
+    """Subscribe to one vehicle's resend topic and hand each request to ``on_request``; a message from
+    another topic (a broker that delivers one: amqtt did) goes to ``on_stray``. Reconnects with back-off
+    on any broker error; runs until cancelled."""
+    backoff = Backoff(0.5)
+    while True:
+        try:
+            async with broker.client(client_id, clean_session=True) as c:
+                await c.subscribe(topic, qos=1)
+                backoff.reset()
+                async for m in c.messages:
+                    if str(m.topic) != topic:
+                        on_stray()
+                        continue
+                    on_request(m.payload)
+        except aiomqtt.MqttError:
+            await backoff.wait()
