@@ -195,7 +195,7 @@ def test_the_current_item_is_set_with_do_set_mission_current_or_the_old_message(
         if t == "MISSION_SET_CURRENT" or (t == "COMMAND_LONG" and int(msg.command) == 224):
             seen.append(t)
             if t == "COMMAND_LONG" and not knows_the_command:
-                self._command_ack(msg, MavResult.UNSUPPORTED)
+                self.commands.ack(msg, MavResult.UNSUPPORTED)
                 return
         real(self, msg)
 
@@ -275,18 +275,20 @@ def test_ground_says_which_vehicle_sends_no_telemetry(
 ) -> None:
     """A vehicle that ignores the requests (old firmware, a bad radio): named in the event log within the
     check period, and asked again."""
+    from aoa_rescue.simulation.autopilot.telemetry import Telemetry
+
     deaf = {2}
-    set_interval, data_stream = FakeVehicle._set_interval, FakeVehicle._request_data_stream
+    set_interval, data_stream = Telemetry.set_interval, Telemetry.request_data_stream
 
-    def maybe_interval(self: FakeVehicle, msg_id: int, interval_us: float) -> int:
-        return 0 if self.sysid in deaf else set_interval(self, msg_id, interval_us)
+    def maybe_interval(self: Telemetry, msg_id: int, interval_us: float) -> int:
+        return 0 if self.config.sysid in deaf else set_interval(self, msg_id, interval_us)
 
-    def maybe_stream(self: FakeVehicle, msg: Message) -> None:
-        if self.sysid not in deaf:
+    def maybe_stream(self: Telemetry, msg: Message) -> None:
+        if self.config.sysid not in deaf:
             data_stream(self, msg)
 
-    monkeypatch.setattr(FakeVehicle, "_set_interval", maybe_interval)
-    monkeypatch.setattr(FakeVehicle, "_request_data_stream", maybe_stream)
+    monkeypatch.setattr(Telemetry, "set_interval", maybe_interval)
+    monkeypatch.setattr(Telemetry, "request_data_stream", maybe_stream)
 
     async def main() -> list[str]:
         sc = load_scenario(with_free_ports("single-drf", tmp_path))
