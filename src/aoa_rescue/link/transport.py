@@ -38,6 +38,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from aoa_rescue.aio import supervised
 from aoa_rescue.endpoints import Endpoint, parse_endpoint
 from aoa_rescue.errors import EndpointError
+from aoa_rescue.link.carriers import StreamCarrier
 from aoa_rescue.link.errors import LinkError
 
 __all__ = ["Endpoint", "MavEndpoint", "Message", "load_signing_key", "parse_endpoint"]
@@ -50,7 +51,6 @@ REBIND_AFTER_S = 3.0  # a system id moves to a new address only once its old one
 Message = Any  # a pymavlink MAVLink_message; the generated classes carry no useful static types
 Address = tuple[str, int]
 SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units from 2015-01-01 UTC
-TCP_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)  # reconnect delays, the last repeated while the endpoint is open
 
 
 def load_signing_key(path: str | Path | None = None, env: str = "AOA_MAVLINK_KEY") -> bytes | None:
@@ -121,29 +121,6 @@ class _Protocol(asyncio.DatagramProtocol):
         log.debug("%s: socket error %s", self.owner.url, exc)
 
 
-class _StreamProtocol(asyncio.Protocol):
-    """One TCP connection: bytes in to the owner's parser; the owner writes to the newest connection."""
-
-    def __init__(self, owner: MavEndpoint) -> None:
-        self.owner = owner
-        self.lost = asyncio.get_running_loop().create_future()
-        self.transport: asyncio.Transport | None = None
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
-        self.owner._connected(self)
-
-    def data_received(self, data: bytes) -> None:
-        self.owner._received(data, ("stream", 0))
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        log.info("%s: connection closed%s", self.owner.url, f" ({exc})" if exc else "")
-        if not self.lost.done():
-            self.lost.set_result(None)
-        self.owner._disconnected(self)
-
-
 class MavEndpoint:
     """A MAVLink 2 endpoint with its own system/component id (see the module docstring).
 
@@ -175,9 +152,8 @@ class MavEndpoint:
         self._rng = random.Random(seed)
         self.stats = LinkStats()
         self._transport: asyncio.DatagramTransport | None = None
-        self._stream: _StreamProtocol | None = None  # tcp / tcpin: the connection we write to
-        self._server: asyncio.Server | None = None
-        self._serial: Any = None  # serial.Serial for serial links
+        # tcp, tcpin, serial: the bytes' carrier (``carriers``)
+        self._carrier = StreamCarrier(url, self.endpoint, self._received) if self.endpoint.stream else None
         self._opened = False
         self._peers: dict[Address, None] = {}
         self._heard_at: dict[Address, float] = {}  # when each peer last sent a valid message (monotonic)
@@ -187,7 +163,6 @@ class MavEndpoint:
         self._closed = False
         self.heartbeat_s = heartbeat_s
         self._beat: asyncio.Task[None] | None = None
-        self._keeper: asyncio.Task[None] | None = None
         if signing_key is not None:
             self._setup_signing(signing_key)
 
@@ -208,9 +183,8 @@ class MavEndpoint:
     @property
     def local_address(self) -> Address:
         """The bound address (useful with port 0)."""
-        if self._server is not None:
-            host, port = self._server.sockets[0].getsockname()[:2]
-            return str(host), int(port)
+        if self._carrier is not None and self._carrier.server_address is not None:
+            return self._carrier.server_address
         if self._transport is None:
             raise LinkError(f"{self.url}: not open")
         host, port = self._transport.get_extra_info("sockname")[:2]
@@ -219,7 +193,7 @@ class MavEndpoint:
     @property
     def connected(self) -> bool:
         """A stream link has a live connection (datagram links are always "connected" once open)."""
-        return self._stream is not None or self._transport is not None or self._serial is not None
+        return self._transport is not None or (self._carrier is not None and self._carrier.connected)
 
     async def open(self) -> MavEndpoint:
         """Bind (udpin, tcpin), connect (udpout, tcp) or open the serial port."""
@@ -228,9 +202,11 @@ class MavEndpoint:
         if self._closed:
             raise LinkError(f"{self.url}: closed endpoints cannot be reopened")
         loop = asyncio.get_running_loop()
-        e = self.endpoint
-        if e.stream:
-            await self._open_stream()
+        if self._carrier is not None:
+            try:
+                await self._carrier.open()
+            except OSError as exc:
+                raise LinkError(f"{self.url}: cannot open: {exc.strerror or exc}") from None
         else:
             await self._open_udp()
         self._opened = True
@@ -257,76 +233,6 @@ class MavEndpoint:
             raise LinkError(f"{self.url}: cannot open: {exc.strerror or exc}") from None
         self._transport = transport
 
-    async def _open_stream(self) -> None:
-        loop = asyncio.get_running_loop()
-        e = self.endpoint
-        try:
-            if e.mode == "tcpin":
-                self._server = await loop.create_server(lambda: _StreamProtocol(self), e.host, e.port)
-            elif e.mode == "tcp":
-                proto = await self._connect_tcp()
-                self._keeper = loop.create_task(self._keep_connected(proto), name=f"{self.url} reconnect")
-                supervised(self._keeper)
-            else:
-                self._open_serial()
-        except OSError as exc:
-            raise LinkError(f"{self.url}: cannot open: {exc.strerror or exc}") from None
-
-    async def _connect_tcp(self) -> _StreamProtocol:
-        loop = asyncio.get_running_loop()
-        e = self.endpoint
-        _, proto = await asyncio.wait_for(
-            loop.create_connection(lambda: _StreamProtocol(self), e.host, e.port), 5.0
-        )
-        return proto
-
-    async def _keep_connected(self, proto: _StreamProtocol) -> None:
-        """tcp: when the connection drops (the vehicle rebooted, the bridge restarted), connect again."""
-        attempt = 0
-        while not self._closed:
-            await proto.lost
-            while not self._closed:
-                await asyncio.sleep(TCP_BACKOFF_S[min(attempt, len(TCP_BACKOFF_S) - 1)])
-                attempt += 1
-                try:
-                    proto = await self._connect_tcp()
-                except (OSError, TimeoutError) as exc:
-                    log.info("%s: reconnect failed: %s", self.url, exc)
-                    continue
-                log.info("%s: reconnected", self.url)
-                attempt = 0
-                break
-
-    def _open_serial(self) -> None:
-        import serial  # pyserial
-
-        e = self.endpoint
-        try:
-            port = serial.Serial(e.host, e.port, timeout=0, write_timeout=0, exclusive=True)
-        except (serial.SerialException, ValueError) as exc:
-            raise LinkError(f"{self.url}: cannot open: {exc}") from None
-        self._serial = port
-        asyncio.get_running_loop().add_reader(port.fileno(), self._serial_readable)
-
-    def _serial_readable(self) -> None:
-        try:
-            data = self._serial.read(self._serial.in_waiting or 1)
-        except Exception as exc:  # a USB radio unplugged: say so once, keep the endpoint for the operator
-            log.warning("%s: serial read failed: %s", self.url, exc)
-            asyncio.get_running_loop().remove_reader(self._serial.fileno())
-            return
-        if data:
-            self._received(data, ("serial", 0))
-
-    def _connected(self, proto: _StreamProtocol) -> None:
-        if self._stream is not None and self._stream is not proto and self._stream.transport is not None:
-            self._stream.transport.close()  # tcpin: a new client replaces the old, as on SITL
-        self._stream = proto
-
-    def _disconnected(self, proto: _StreamProtocol) -> None:
-        if self._stream is proto:
-            self._stream = None
-
     async def _heartbeats(self, period_s: float) -> None:
         """A ground station's HEARTBEAT (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID): vehicles learn where we are."""
         while True:
@@ -336,24 +242,14 @@ class MavEndpoint:
     def close(self) -> None:
         """Close the socket, connection or port. Idempotent."""
         self._closed = True
-        for task in (self._beat, self._keeper):
-            if task is not None:
-                task.cancel()
-        self._beat = self._keeper = None
+        if self._beat is not None:
+            self._beat.cancel()
+            self._beat = None
         if self._transport is not None:
             self._transport.close()
             self._transport = None
-        if self._stream is not None and self._stream.transport is not None:
-            self._stream.transport.close()
-        self._stream = None
-        if self._server is not None:
-            self._server.close()
-            self._server = None
-        if self._serial is not None:
-            with contextlib.suppress(Exception):
-                asyncio.get_running_loop().remove_reader(self._serial.fileno())
-            self._serial.close()
-            self._serial = None
+        if self._carrier is not None:
+            self._carrier.close()
 
     async def __aenter__(self) -> MavEndpoint:
         return await self.open()
@@ -462,7 +358,7 @@ class MavEndpoint:
             raise LinkError(f"{self.url}: not open")
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
-        if self.endpoint.stream:
+        if self._carrier is not None:
             self._send_stream(buf)
             return
         assert self._transport is not None
@@ -481,7 +377,7 @@ class MavEndpoint:
             return
         buf = msg.get_msgbuf()
         came_from = self._addr_of.get(msg.get_srcSystem())
-        if self.endpoint.stream:
+        if self._carrier is not None:
             return  # one peer: the sender itself
         assert self._transport is not None
         for a in list(self._peers):
@@ -490,19 +386,8 @@ class MavEndpoint:
                 self._transport.sendto(buf, a)
 
     def _send_stream(self, buf: bytes) -> None:
-        if self.loss and self._rng.random() < self.loss:
-            self.stats.dropped_out += 1
-            return
-        if self._serial is not None:
-            try:
-                self._serial.write(buf)
-            except Exception as exc:  # a full radio buffer (write_timeout 0) or a vanished device
-                self.stats.dropped_out += 1
-                log.debug("%s: serial write failed: %s", self.url, exc)
-                return
-        elif self._stream is not None and self._stream.transport is not None:
-            self._stream.transport.write(buf)
-        else:
+        assert self._carrier is not None
+        if (self.loss and self._rng.random() < self.loss) or not self._carrier.write(buf):
             self.stats.dropped_out += 1
             return
         self.stats.sent += 1
