@@ -205,6 +205,12 @@ def test_the_command_post_command_refuses_bad_input_in_one_line(
         assert main(["command-post", scenario, "--out", str(tmp_path), *extra]) == 2, extra
         err = capsys.readouterr().err
         assert said in err and len(err.strip().splitlines()) == 1, (extra, err)
+    for t in ("alpha", "bravo", "charlie"):  # with every key, the map page's flags are read (as console's)
+        monkeypatch.setenv(key_variable(t), secrets.token_bytes(32).hex())
+    web = ["--broker", "mqtt://127.0.0.1:1", "--web", "--listen", "nowhere"]
+    assert main(["command-post", scenario, "--out", str(tmp_path), *web]) == 2
+    err = capsys.readouterr().err
+    assert "--listen must be IP:PORT" in err and len(err.strip().splitlines()) == 1, err
     from aoa_rescue.bus.broker import BrokerAddress
     from aoa_rescue.errors import AoaRescueError
 
@@ -252,10 +258,12 @@ async def test_the_command_post_follows_only_claims_its_teams_keys_signed(
         broker.stop()
 
 
-def in_a_terminal(args: list[str], env: dict[str, str]) -> tuple[subprocess.Popen[bytes], int]:
+def in_a_terminal(
+    args: list[str], env: dict[str, str], screen: bytearray
+) -> tuple[subprocess.Popen[bytes], int]:
     """Start a console program on a pseudo-terminal of its own (110 × 30), as an operator's terminal runs
-    it; a thread reads the screen away so the program never blocks on it. Returns the process and the
-    terminal's master side (closed by the caller)."""
+    it; a thread reads the screen into ``screen`` (its last 64 KiB) so the program never blocks on it.
+    Returns the process and the terminal's master side (closed by the caller)."""
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 30, 110, 0, 0))
     proc = subprocess.Popen(
@@ -265,8 +273,9 @@ def in_a_terminal(args: list[str], env: dict[str, str]) -> tuple[subprocess.Pope
 
     def drain() -> None:
         with contextlib.suppress(OSError):
-            while os.read(master, 65536):
-                pass
+            while chunk := os.read(master, 65536):
+                screen.extend(chunk)
+                del screen[:-65536]
 
     threading.Thread(target=drain, daemon=True).start()
     return proc, master
@@ -315,7 +324,18 @@ async def test_the_command_post_killed_in_a_flood_and_restarted_loses_nothing(
     args = [sys.executable, "-m", "aoa_rescue.cli", "command-post", str(alpha), "--broker"]
     args += [cp_broker.address.url, "--out", str(out)]
     env = dict(os.environ)
-    procs: list[tuple[subprocess.Popen[bytes], int]] = [in_a_terminal(args, env)]
+    screen = bytearray()  # what the command post's terminal shows (said when a wait fails)
+    procs: list[tuple[subprocess.Popen[bytes], int]] = [in_a_terminal(args, env, screen)]
+
+    async def seen(cond: object, timeout_s: float, what: str) -> None:
+        try:
+            await until(cond, timeout_s, what)
+        except AssertionError as exc:  # with what the command post's terminal showed last
+            text = re.sub(rb"\x1b\[[0-9;?]*[A-Za-z]|\x1b[()][A-Z0-9]", b"", bytes(screen)).decode(
+                errors="replace"
+            )
+            raise AssertionError(f"{exc}; its terminal: {text[-1500:]!r}") from None
+
     try:
         s = load_scenario(alpha)
         g = Ground(
@@ -327,9 +347,13 @@ async def test_the_command_post_killed_in_a_flood_and_restarted_loses_nothing(
         async with g:
             db = out / f"alpha-{g.op}.db"
             flight = asyncio.ensure_future(fly(g))
-            await until(lambda: stored(db, "reports") >= 15, 120, "reports at the command post")
+            await seen(
+                lambda: stored(db, "reports", "WHERE vehicle = 'er1'") >= 1,
+                120,
+                "reports at the command post",
+            )
             assert g.collector is not None
-            genuine = g.collector.reports[0]
+            genuine = next(r for r in g.collector.reports if r.vehicle == "er1")
             topic = toa_topic(g.op, "alpha", "er1")
             async with aiomqtt.Client("127.0.0.1", cp_broker.port, identifier="attacker") as c:
                 for i in range(1500):
@@ -337,14 +361,14 @@ async def test_the_command_post_killed_in_a_flood_and_restarted_loses_nothing(
                 for i in range(500):
                     forged = dataclasses.replace(genuine, toa_ps=genuine.toa_ps + i + 1, sig=None)
                     await c.publish(topic, forged.signed(b"f" * 32).to_json(), qos=1)
-            await until(lambda: stored(db, "rejections") >= 200, 60, "the flood is being stored")
+            await seen(lambda: stored(db, "rejections") >= 200, 60, "the flood is being stored")
             procs[0][0].send_signal(signal.SIGKILL)  # mid-flood: some stored, some only delivered
             procs[0][0].wait(10)
             await asyncio.sleep(3.0)  # the flight goes on; the broker keeps the session's messages
-            procs.append(in_a_terminal(args, env))
+            procs.append(in_a_terminal(args, env, screen))
             await asyncio.wait_for(flight, 200)
             team = {r.key for r in g.collector.reports}
-            await until(
+            await seen(
                 lambda: stored(db, "reports") == len(team), 90, "the restarted command post catches up"
             )
             assert procs[1][0].poll() is None, "the restarted command post is running"

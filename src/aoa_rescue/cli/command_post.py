@@ -10,7 +10,7 @@ from typing import Any
 
 from rich.console import Console
 
-from aoa_rescue.cli.common import UserError, web_config
+from aoa_rescue.cli.common import UserError, add_web_arguments, web_config
 
 SESSION = re.compile(r"[a-z0-9_-]{1,32}")
 
@@ -58,11 +58,5 @@ def add_parser(sub: Any) -> None:
     p.add_argument(
         "--observe", default="cp", metavar="NAME", help="this command post's session name (default cp)"
     )
-    p.add_argument(
-        "--listen", default="127.0.0.1:8080", help="IP:PORT of the map page (default 127.0.0.1:8080)"
-    )
-    p.add_argument("--tiles", help="offline raster basemap for the map page (MBTiles file)")
-    p.add_argument(
-        "--require-token", action="store_true", help="the map page asks for its token on loopback too"
-    )
+    add_web_arguments(p)
     p.set_defaults(func=cmd_command_post)

@@ -53,6 +53,22 @@ def home_lat_lon(text: str, flag: str = "--home") -> tuple[float, float]:
     return lat, lon
 
 
+def add_web_arguments(p: argparse.ArgumentParser) -> None:
+    """The map page's flags, as every command that serves it takes them (read by ``web_config``)."""
+    p.add_argument(
+        "--web", action="store_true", help="also serve the map page (its address is in the event log)"
+    )
+    p.add_argument(
+        "--listen", help="IP:PORT of the map page (default 127.0.0.1:8080; other addresses need its token)"
+    )
+    p.add_argument("--tiles", help="offline raster basemap for the map page (MBTiles file)")
+    p.add_argument(
+        "--require-token",
+        action="store_true",
+        help="the map page asks for its token on a loopback address too (a machine others log in to)",
+    )
+
+
 def web_config(args: argparse.Namespace, operator: LatLon | None) -> WebConfig | None:
     """The map page's configuration from ``--web``, ``--listen``, ``--tiles`` and ``--require-token`` (None
     without any of them): a busy port or a bad archive is a one-line error before anything starts."""

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 
-from aoa_rescue.cli.common import UserError, home_lat_lon, web_config
+from aoa_rescue.cli.common import UserError, add_web_arguments, home_lat_lon, web_config
 
 if TYPE_CHECKING:  # imported by the command itself: ``--help`` stays fast
     from aoa_rescue.plan.scenario import LatLon, Scenario
@@ -98,16 +98,5 @@ def add_parser(sub: Any) -> None:
     c.add_argument("--operator", help="LAT,LON of the operator, for distance and bearing to the fix")
     c.add_argument("--out", help="directory for missions, store and exports (default out/<scenario>)")
     c.add_argument("--signing-key", help="MAVLink 2 signing key file (else $AOA_MAVLINK_KEY, else unsigned)")
-    c.add_argument(
-        "--web", action="store_true", help="also serve the map page (its address is in the event log)"
-    )
-    c.add_argument(
-        "--listen", help="IP:PORT of the map page (default 127.0.0.1:8080; other addresses need its token)"
-    )
-    c.add_argument("--tiles", help="offline raster basemap for the map page (MBTiles file)")
-    c.add_argument(
-        "--require-token",
-        action="store_true",
-        help="the map page asks for its token on a loopback address too (a machine others log in to)",
-    )
+    add_web_arguments(c)
     c.set_defaults(func=cmd_console)
