@@ -72,13 +72,14 @@ class ResendPolicy:
         rate, at most ``RESEND_MAX_REPORTS``; None otherwise, the refusal counted."""
         body = resend_body(payload)
         if body is None:
-            why: str | None = "malformed"
-        elif key is not None and not control_signed(key, topic, body):
-            why = "not signed with the team's key"
+            self.refuse("malformed")
+            return None
+        if key is not None and not control_signed(key, topic, body):
+            why: str | None = "not signed with the team's key"
         elif (why := self.replayed(body, now_s)) is None and not self.allow():
             why = "over the rate limit"
-        if why is not None or body is None:
-            self.refuse(why or "malformed")
+        if why is not None:
+            self.refuse(why)
             return None
         first, last = int(body["first"]), int(body["last"])
         return max(first, 1), min(last, first + RESEND_MAX_REPORTS)

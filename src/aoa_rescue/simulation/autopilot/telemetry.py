@@ -148,7 +148,7 @@ class Telemetry:
             1: self.sys_status,
             2: self.system_time,
             24: self.gps_raw,
-            33: (lambda: None) if self.on_grid else self.position,  # a fleet's running clock: on its grid
+            33: self._position_now,
             42: self.mission_current,
             193: self.ekf_status,
             245: self.extended_sys_state,
@@ -199,7 +199,7 @@ class Telemetry:
             148: self.autopilot_version,
             242: self.home_position,
             0: self.heartbeat,
-            33: (lambda: None) if self.on_grid else self.position,  # a fleet's running clock: on its grid
+            33: self._position_now,
             42: self.mission_current,
             1: self.sys_status,
         }.get(msg_id, lambda: None)
@@ -236,6 +236,11 @@ class Telemetry:
                 65535,
             )
         )
+
+    def _position_now(self) -> None:
+        """GLOBAL_POSITION_INT now, streamed or asked for; none on a fleet's running clock (on its grid)."""
+        if not self.on_grid:
+            self.position()
 
     def velocity_ned(self) -> tuple[float, float, float]:
         """North, East, Down velocity (m/s) over the last physics step."""
