@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import socket
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from aoa_rescue import vclock
 from aoa_rescue.errors import EndpointError
@@ -710,3 +713,30 @@ def test_the_fake_answers_out_of_turn_items_and_downloads_during_an_upload_as_ar
         ("download", MavMissionResult.DENIED),
     ]
     assert np.diff(requests) == pytest.approx([1.0, 1.0], abs=0.02)
+
+
+def test_a_burst_while_the_loop_is_busy_waits_in_the_kernel_not_dropped() -> None:
+    """2,000 position datagrams arrive while the event loop is busy (a starved machine, a 60× simulation's
+    telemetry): all are read afterwards. With Linux's default 208 KiB receive buffer about 170 small
+    datagrams fit, and a hover's edge samples were lost (``RCVBUF_BYTES``)."""
+    try:
+        rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    except OSError:
+        pytest.skip("no /proc/sys/net/core/rmem_max: not Linux")
+    if rmem_max < 2 * 1024 * 1024:
+        pytest.skip(f"net.core.rmem_max is {rmem_max} B here: the kernel caps the buffer below the burst")
+    n = 2000
+
+    async def main() -> int:
+        async with MavEndpoint(f"udpin:127.0.0.1:{free_udp_port()}") as ep:
+            mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                for k in range(n):  # the loop cannot read meanwhile: this coroutine does not yield
+                    msg = mav.global_position_int_encode(k, 465190000, 65668000, 30000, 30000, 0, 0, 0, 0)
+                    s.sendto(msg.pack(mav), ep.local_address)
+            deadline = time.monotonic() + 10.0
+            while ep.stats.received < n and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            return ep.stats.received
+
+    assert asyncio.run(main()) == n

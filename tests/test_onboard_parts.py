@@ -20,7 +20,7 @@ import pytest
 
 from aoa_rescue.onboard.outbox import Outbox
 from aoa_rescue.onboard.receivers import DW1000_TICK_PS, T0_PS, SerialReceiver, TickClock
-from aoa_rescue.onboard.track import PositionTrack, Sample, TimeBase
+from aoa_rescue.onboard.track import MAX_GAP_MS, PositionTrack, Sample, TimeBase
 from aoa_rescue.report import Measurement
 
 from .brokers import MOSQUITTO, Mosquitto
@@ -57,6 +57,20 @@ def test_interpolated_position_follows_a_known_trajectory() -> None:
         worst_latest = max(worst_latest, float(late))
     assert worst_interp < 0.02 and worst_latest > 0.9
     assert track.at(-1.0) is None and track.at(19_900.0) is None  # not bracketed: no guess
+
+
+def test_position_track_does_not_interpolate_across_a_gap_in_the_stream() -> None:
+    """Samples lost for longer than MAX_GAP_MS (a stalled serial port, overflowed datagrams): an instant in
+    the gap has no position (the agent counts the pulse as not covered), one either side still has."""
+    track = PositionTrack()
+    for ms in (0, 50, 100, 100 + MAX_GAP_MS + 1, 150 + MAX_GAP_MS + 1):
+        track.add(Sample(ms, 46.519, 6.5668 + ms * 1e-8, 30.0, 0.0, 5.0, 0.0))
+    assert track.at(75) is not None and track.at(125 + MAX_GAP_MS + 1) is not None
+    assert track.at(101) is None and track.at(100 + MAX_GAP_MS) is None
+    exact = PositionTrack()
+    for ms in (0, MAX_GAP_MS):
+        exact.add(Sample(ms, 46.519, 6.5668, 30.0))
+    assert exact.at(MAX_GAP_MS / 2) is not None  # exactly MAX_GAP_MS apart: still interpolated
 
 
 def test_time_base_pairs_boot_and_gnss_time() -> None:

@@ -77,7 +77,7 @@ class AgentState:
 
     measured: int = 0
     not_steady: int = 0  # pulses heard away from a stop, moving, or outside its hover item in AUTO
-    uncovered: int = 0
+    uncovered: int = 0  # pulses no two position samples bracket (or only ones over MAX_GAP_MS apart)
     refused_requests: int = 0  # resend requests malformed, unsigned or forged
     invalid_arrivals: int = 0  # arrivals that cannot be a measurement (a pulse < 0, a ToA before the base)
     no_time: int = 0  # pulses not measured while GNSS time was lost
@@ -90,8 +90,8 @@ class AgentState:
         return (
             f"operation {op or '(none yet)'}: {self.measured} measured, {made} in the outbox, "
             f"{made - waiting} acknowledged by the broker, {waiting} waiting; not steady {self.not_steady}, "
-            f"no GNSS time {self.no_time}, invalid {self.invalid_arrivals}, not kept (outbox) {self.unkept}, "
-            f"resend requests refused {self.refused_requests}"
+            f"no GNSS time {self.no_time}, no position {self.uncovered}, invalid {self.invalid_arrivals}, "
+            f"not kept (outbox) {self.unkept}, resend requests refused {self.refused_requests}"
         )
 
 

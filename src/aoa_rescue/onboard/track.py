@@ -14,7 +14,9 @@ import collections
 import statistics
 from dataclasses import dataclass
 
-__all__ = ["PositionTrack", "Sample", "TimeBase"]
+__all__ = ["MAX_GAP_MS", "PositionTrack", "Sample", "TimeBase"]
+
+MAX_GAP_MS = 1000  # samples farther apart: no interpolation between them (the agent asks for 20 Hz)
 
 
 @dataclass(frozen=True)
@@ -100,10 +102,14 @@ class TimeBase:
 
 
 class PositionTrack:
-    """The last ``keep`` position samples, in boot-time order; linear interpolation between them."""
+    """The last ``keep`` position samples, in boot-time order; linear interpolation between two no more
+    than ``max_gap_ms`` apart. Across a longer gap in the stream (a stalled serial port, datagrams lost)
+    where the vehicle was is not known: a hover's edge interpolated over seconds of a leg put a pulse at
+    a place and speed it never had."""
 
-    def __init__(self, keep: int = 600) -> None:
+    def __init__(self, keep: int = 600, max_gap_ms: int = MAX_GAP_MS) -> None:
         self._samples: collections.deque[Sample] = collections.deque(maxlen=keep)
+        self.max_gap_ms = max_gap_ms
 
     def add(self, s: Sample) -> None:
         """Append a sample; one older than the newest (a reboot, or a reordered datagram) restarts the
@@ -122,13 +128,15 @@ class PositionTrack:
 
     def at(self, boot_ms: float) -> Sample | None:
         """The interpolated sample at ``boot_ms``; None when no two samples bracket it (too old, or not yet
-        covered: ask again after the next sample)."""
+        covered: ask again after the next sample) or the two that do are more than ``max_gap_ms`` apart."""
         samples = self._samples
         if len(samples) < 2 or not samples[0].boot_ms <= boot_ms <= samples[-1].boot_ms:
             return None
         times = [s.boot_ms for s in samples]
         i = max(1, bisect.bisect_left(times, boot_ms))
         a, b = samples[i - 1], samples[i]
+        if b.boot_ms - a.boot_ms > self.max_gap_ms:
+            return None
         f = 0.0 if b.boot_ms == a.boot_ms else (boot_ms - a.boot_ms) / (b.boot_ms - a.boot_ms)
 
         def mix(x: float, y: float) -> float:

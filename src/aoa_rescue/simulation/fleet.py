@@ -19,7 +19,9 @@ simulated t = 0 whatever the upload and the commands took in wall time; the flig
 simulated time (``vehicle.flight``); each vehicle's position goes out on one grid of simulated time
 (``FLEET_POSITION_GRID_S``), every sample, however late the loop; and each pulse's noise is drawn from
 its own seed. The agents therefore measure the same pulses at the same positions with the same noise at
-any speed-up the machine keeps up with (a slower machine slows the clock: never a skipped sample). What
+any speed-up the machine keeps up with (a slower machine slows the clock: never a skipped sample; a
+sample lost on the way, once seen as the loop's bursts overflowed a default-sized socket buffer, is
+what ``link.transport.RCVBUF_BYTES`` prevents and the agent's track would not bridge). What
 depends on wall time is outside that: when the ground ends a CR's hold (its unpaired pulses after the
 explorers' last stop) and the decisions of an adaptive team (made on the reports held at that moment).
 If some vehicle is never started (a refused arming), the clock starts anyway after ``START_SYNC_S``.
