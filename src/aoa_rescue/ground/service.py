@@ -3,7 +3,9 @@
 ``aoa-rescue run`` and the console both drive a :class:`Ground`; neither has a copy of its logic. Inside:
 one MAVLink endpoint per link (with a ground-station heartbeat) shared by the uploader, the commands
 (``commands``) and the telemetry (``vehicles``); the collector on the broker (the embedded one when the
-scenario names none and the vehicles are local); the decisions made in flight (``inflight``, ``replan``).
+scenario names none and the vehicles are local); the decisions made in flight (``inflight``, ``replan``);
+the background parts, any of which ending fails the operation loudly (``parts``); the read side the
+front ends use (``view``).
 The operation is prepared (planned, its missions written: :func:`prepare_operation`) before the service
 starts. It holds no simulation: what differs there is asked of the :class:`~aoa_rescue.ground.fleet.Fleet`
 it is given, which it starts at the right moment and then reaches only as real drones are reached.
@@ -12,37 +14,33 @@ it is given, which it starts at the right moment and then reaches only as real d
 from __future__ import annotations
 
 import asyncio
-import collections
 import contextlib
-from collections.abc import Callable, Coroutine
 from pathlib import Path
 from types import TracebackType
-from typing import Any
 
-from aoa_rescue.aio import cancel_and_wait
 from aoa_rescue.bus.broker import BrokerAddress, BusError, EmbeddedBroker
 from aoa_rescue.bus.collector import Collector, VehicleGaps
 from aoa_rescue.errors import AoaRescueError, ArgumentError
 from aoa_rescue.fusion.operation import OperationEstimate
 from aoa_rescue.ground.commands import READY_TIMEOUT_S, Commands
-from aoa_rescue.ground.dispatch import site_features
 from aoa_rescue.ground.ending import all_landed, drain, landing_report, wait_landed
 from aoa_rescue.ground.events import Event, EventLog
 from aoa_rescue.ground.fleet import FLIGHT_BOUND_MARGIN_S, FieldFleet, Fleet, FleetContext, OperationClock
 from aoa_rescue.ground.inflight import InFlight
 from aoa_rescue.ground.links import open_links
-from aoa_rescue.ground.mapping import operation_geojson
 from aoa_rescue.ground.next_site import NextSite
 from aoa_rescue.ground.opening import Opened, new_operation_id, open_attached, open_driven, remember
+from aoa_rescue.ground.parts import BackgroundParts, OperationFailedError
 from aoa_rescue.ground.progress import TeamProgress
 from aoa_rescue.ground.state import OperationState
 from aoa_rescue.ground.tak import TakFeed
 from aoa_rescue.ground.vehicles import LOST_AFTER_S, Telemetry, VehicleState
+from aoa_rescue.ground.view import GroundView
 from aoa_rescue.link.fleet import UploadOutcome
 from aoa_rescue.link.policy import TransferPolicy
 from aoa_rescue.link.transport import MavEndpoint
 from aoa_rescue.plan.missions.output import MissionSet, prepare, write_mission_set
-from aoa_rescue.plan.scenario import LatLon, Scenario
+from aoa_rescue.plan.scenario import Scenario
 from aoa_rescue.store import Store
 
 __all__ = [
@@ -59,10 +57,6 @@ __all__ = [
 CONNECT_S = 10.0  # how long the broker may take to accept the collector
 WALL_BOUND_FACTOR = 4.0  # the flight's wall-clock bound: this many times its bound on the fleet's clock
 GNSS_WAIT_S = 10.0  # a new field operation waits this long for a vehicle's GNSS time to start on
-
-
-class OperationFailedError(AoaRescueError):
-    """A part of the ground station stopped (collector, link watch): the operation cannot go on unseen."""
 
 
 def prepare_operation(scenario: Scenario, out_dir: Path, *, write: bool = True) -> MissionSet:
@@ -99,7 +93,7 @@ def _check_arguments(fleet: Fleet, given: bool, attach: bool, broker: str | None
         )
 
 
-class Ground:
+class Ground(GroundView):
     """The ground-station service (module docstring); use as ``async with Ground(...) as g:``."""
 
     def __init__(
@@ -123,11 +117,11 @@ class Ground:
         self.fresh = fresh or not self.fleet.resumable
         self.signing_key = signing_key  # MAVLink 2 signing of every link (and of the fake vehicles)
         self.op = ""
-        self.failure: BaseException | None = None
         self.scenario, self.out_dir = scenario, out_dir
         self.policy = policy or TransferPolicy()
         self.broker_url = named
         self.log_ = EventLog()
+        self.parts = BackgroundParts(self.log)
         self.state = OperationState.of(missions, out_dir, self.log_, read_only=attach)
         self.state.fly_without = _known_vehicles(scenario, fly_without)
         links = {(t.name, v.name): v.link for t, v in scenario.all_vehicles()}
@@ -152,85 +146,9 @@ class Ground:
         self.commands = Commands(self.state, self._links, self.policy, self.check)
         self.progress = TeamProgress(self.state)
         self._stack = contextlib.AsyncExitStack()
-        self._tasks: list[asyncio.Task[None]] = []
         self._collector_task: asyncio.Task[None] | None = None
 
-    # --- what the front ends read --------------------------------------------------------------------
-
-    @property
-    def missions(self) -> MissionSet:
-        """The missions as flown so far."""
-        return self.state.missions
-
-    @property
-    def vehicles(self) -> dict[str, VehicleState]:
-        """Each vehicle's state, by label."""
-        return self.state.vehicles
-
-    @property
-    def planned(self) -> dict[str, int]:
-        """Stops planned per team (a decision changes it)."""
-        return self.state.planned
-
-    @property
-    def collector(self) -> Collector | None:
-        """The collector (None before the start)."""
-        return self.state.collector
-
-    @property
-    def events(self) -> collections.deque[Event]:
-        """The event log's last lines."""
-        return self.log_.events
-
-    @property
-    def event_count(self) -> int:
-        """Lines logged so far."""
-        return self.log_.count
-
-    @property
-    def on_change(self) -> Callable[[], None] | None:
-        """Called whenever something the front ends show has changed."""
-        return self.log_.on_change
-
-    @on_change.setter
-    def on_change(self, hook: Callable[[], None] | None) -> None:
-        self.log_.on_change = hook
-
-    def log(self, level: str, text: str, *, decision: bool = False) -> None:
-        """Add a line to the event log (``decision``: a re-plan or termination, which ``run`` prints)."""
-        self.log_.log(level, text, decision=decision)
-
-    @property
-    def estimate(self) -> OperationEstimate | None:
-        """The collector's latest estimate."""
-        return None if self.collector is None else self.collector.estimate
-
-    def agent_says(self, v: VehicleState) -> str:
-        """What the vehicle's onboard agent says of its measuring ("ok", or why not: ``commands``)."""
-        return self.commands.agent_says(v)
-
-    def sigma_by_stop(self, team: str) -> list[float | None]:
-        """The team's σ from its first k stops, k = 1…K (``progress``)."""
-        return self.progress.sigma_by_stop(team)
-
-    def pulses_heard(self, team: str) -> list[int]:
-        """Pulses heard at each stop with data so far (``progress``)."""
-        return self.progress.pulses_heard(team)
-
-    def map_geojson(self, operator: LatLon | None = None) -> dict[str, Any]:
-        """The operation as GeoJSON (``mapping``): plan, stops reached, flown tracks, wedges, the fix, the
-        search area and the next team's suggested site (while shown)."""
-        doc = operation_geojson(
-            self.missions,
-            self.estimate,
-            flown={v.label: v.track for v in self.vehicles.values()},
-            reached={v.label: v.reached for v in self.vehicles.values()},
-            operator=operator,
-        )
-        site = self.next_site.shown()
-        if site is not None:
-            doc["features"] += site_features(site)
-        return doc
+    # --- what the front ends read: ``view.GroundView``; and the operation's clock ----------------------
 
     def _estimated(self, est: OperationEstimate) -> None:
         """A new estimate: the front ends redraw, the next team's site follows the bearings."""
@@ -299,7 +217,7 @@ class Ground:
         )
         col.on_estimate = self._estimated
         self.state.collector = col
-        self._collector_task = self._spawn(col.run(), "collector")
+        self._collector_task = self.parts.spawn(col.run(), "collector")
         if self.scenario.tak.url and not self.attached:  # one feed per operation: the driving ground's
             self.tak = await s.enter_async_context(
                 TakFeed(
@@ -324,8 +242,7 @@ class Ground:
         s.push_async_callback(self.fleet.stop)
         await self.fleet.start(ctx, self.missions)
         for task in self.fleet.tasks:
-            task.add_done_callback(self._ended)
-            self._tasks.append(task)
+            self.parts.watch(task)
         await open_links(self.state, self.telemetry, self._links, self._stack, self.policy, self.signing_key)
         if self.signing_key is None and not self.fleet.local and not self.attached:
             self.log(
@@ -333,12 +250,9 @@ class Ground:
                 "MAVLink links are not signed: anyone on the radios' network can command the vehicles "
                 "(--signing-key or $AOA_MAVLINK_KEY, docs/field.md)",
             )
-        self._spawn(self._watch(), "link watch")
-        self._spawn(self.telemetry.lag.run(), "loop lag probe")
-        connected = asyncio.create_task(col.connected.wait())
-        await asyncio.wait([connected, *self._tasks], timeout=CONNECT_S, return_when=asyncio.FIRST_COMPLETED)
-        connected.cancel()
-        self.check()
+        self.parts.spawn(self._watch(), "link watch")
+        self.parts.spawn(self.telemetry.lag.run(), "loop lag probe")
+        await self.parts.wait_first(col.connected, CONNECT_S)
         if not col.connected.is_set():
             raise BusError(f"broker {address.url}: not reachable within {CONNECT_S:.0f} s")
         self.log(
@@ -374,28 +288,9 @@ class Ground:
         self.jobs = [(m, links.get(u, u)) for m, u in self.jobs]
         self.state.urls.update({m.sysid: u for m, u in self.jobs})
 
-    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> asyncio.Task[None]:
-        """Run a background part; if it ends, the operation fails loudly (``check``)."""
-        task = asyncio.create_task(coro, name=name)
-        task.add_done_callback(self._ended)
-        self._tasks.append(task)
-        return task
-
-    def _ended(self, task: asyncio.Task[None]) -> None:
-        if task.cancelled() or self.failure is not None:
-            return
-        exc = task.exception()
-        self.failure = exc or OperationFailedError(f"{task.get_name()} stopped")
-        self.log("error", f"{task.get_name()} stopped: {self.failure}")
-
     def check(self) -> None:
-        """Raise if a background part of the ground station has stopped."""
-        if self.failure is not None:
-            if isinstance(self.failure, AoaRescueError):
-                raise self.failure
-            raise OperationFailedError(
-                f"ground station failed: {type(self.failure).__name__}: {self.failure}"
-            )
+        """Raise if a background part of the ground station has stopped (``parts``)."""
+        self.parts.check()
 
     async def finish(self) -> None:
         """Record that the operation is over (a later run or console then starts a new store) and end its
@@ -404,19 +299,15 @@ class Ground:
             self.state.store.set_meta("finished", "1")
         if self.collector is not None:
             if self._collector_task is not None:
-                self._collector_task.remove_done_callback(self._ended)
-                await cancel_and_wait([self._collector_task])
+                await self.parts.stop(self._collector_task)
             await self.collector.release()
 
     async def __aexit__(
         self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
     ) -> None:
-        for task in self._tasks:
-            task.remove_done_callback(self._ended)
-        await cancel_and_wait(self._tasks)
+        await self.parts.close()
         await self.inflight.close()
         await self.next_site.close()
-        self._tasks.clear()
         await self._stack.aclose()
 
     async def _watch(self) -> None:
