@@ -371,6 +371,13 @@ async def test_the_command_post_killed_in_a_flood_and_restarted_loses_nothing(
             await seen(
                 lambda: stored(db, "reports") == len(team), 90, "the restarted command post catches up"
             )
+            # the flood's tail may be stored after the team's last report (seen under load: the forged ones
+            # stored until half a second after it, and the 500th not yet when the reports were all in)
+            await seen(
+                lambda: stored(db, "rejections", "WHERE reason = 'bad_signature'") >= 500,
+                60,
+                "every forged report counted",
+            )
             assert procs[1][0].poll() is None, "the restarted command post is running"
         with Store(db) as st:
             assert {r.key for r in st.reports()} == team and st.count() == len(team)
