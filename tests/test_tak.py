@@ -317,6 +317,21 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+async def _connect_when_listening(
+    port: int, ctx: ssl.SSLContext | None, timeout_s: float = 20.0
+) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+    """Connect to taky's CoT port: it logs "Listening for …" *before* it binds (``taky/cot/server.py``),
+    so on a loaded machine the first connect after the line was refused. Retried until it listens."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while True:
+        try:
+            return await asyncio.open_connection("127.0.0.1", port, ssl=ctx)
+        except ConnectionRefusedError:
+            if asyncio.get_running_loop().time() > deadline:
+                raise
+            await asyncio.sleep(0.1)
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(_taky() is None, reason="taky not installed (make test-all installs it)")
 @pytest.mark.parametrize("mode", ["tcp", pytest.param("tls", marks=needs_openssl)])
@@ -357,7 +372,7 @@ async def test_a_real_tak_server_relays_our_events_to_another_client(
         if c:
             client_ctx = ssl.create_default_context(cafile=str(c["ca.pem"]))
             client_ctx.load_cert_chain(c["client.pem"], c["client.key"])
-        reader, writer = await asyncio.open_connection("127.0.0.1", port, ssl=client_ctx)
+        reader, writer = await _connect_when_listening(port, client_ctx)
         est = _estimate(demo, std_deg=0.5)
         cfg = TakConfig(
             url=f"{mode}://127.0.0.1:{port}",
