@@ -81,8 +81,8 @@ class InFlight:
         (``REPORTS_LATE_S``): on a loaded machine every report comes late, and the alarm would be false.
         The stop's end is the newer of the explorer's newest report and ``cr_then``: the explorer's newest
         alone is the end of its previous stop, a leg and a hover earlier, which the CR passes at once (on
-        a starved CI machine an explorer's reports came 2 s behind its CR's, and the alarm was false). An alarm whose reports arrive after all is withdrawn
-        (``REPORTS_WATCH_S``)."""
+        a starved CI machine an explorer's reports came 2 s behind its CR's, and the alarm was false). An
+        alarm whose reports arrive after all is withdrawn (``REPORTS_WATCH_S``)."""
         await asyncio.sleep(STOP_REPORT_GRACE_S)
         col = self.state.collector
         if col is None or f"{er.mission.team}/{er.mission.vehicle}" in self.state.unmeasured:
